@@ -1,0 +1,209 @@
+"""The six control channels: sensor lag, PID with filtered derivative, amplifier lag (eq. 12-14).
+
+Per channel, state [v_s, x_I, x_D, i] and inputs [u, U_r]:
+
+    T_s dv_s/dt = A_s u - v_s                    sensor voltage (V), u in m
+    e = U_r - v_s                                error voltage (V)
+    dx_I/dt = e                                  integrator (V s)
+    T_d dx_D/dt = e - x_D                        derivative filter (V)
+    U_out = K_p e + K_i x_I + (K_d/T_d)(e - x_D)  = G_c(s) e (V)
+    T_a di/dt = A_a U_out - i                    control current (A)
+
+The same matrices serve the linear model (continuous) and the twin (discretised exactly by
+zero-order hold of u over a step, so the discrete loop converges to the continuous one as dt
+shrinks). State order everywhere: channel-major, CHANNEL_STATES within a channel.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+import numpy as np
+from scipy.linalg import expm
+
+from .parameters import CHANNELS, Parameters
+
+CHANNEL_STATES: tuple[str, ...] = ("sensor_v", "integral", "dfilter", "current")
+N_CH = len(CHANNELS)
+N_CS = len(CHANNEL_STATES)
+
+
+class ControllerRate(StrEnum):
+    """Continuous: the whole channel advances every physics step. Digital: the PID samples."""
+
+    CONTINUOUS = "continuous"
+    DIGITAL = "digital"
+
+
+@dataclass(frozen=True)
+class ChannelMatrices:
+    """Continuous per-channel matrices, stacked over the six channels.
+
+    a: (6, 4, 4), b: (6, 4, 2) for inputs [u, U_r], c_out: (6, 4) and d_out: (6, 2) give U_out.
+    """
+
+    a: np.ndarray
+    b: np.ndarray
+    c_out: np.ndarray
+    d_out: np.ndarray
+
+
+def channel_matrices(p: Parameters) -> ChannelMatrices:
+    """The six channels' continuous state-space matrices from the parameters."""
+    e = p.electronics
+    g = p.control.arrays()
+    kp, ki, kd, td = g["kp"], g["ki"], g["kd"], g["td"]
+    a = np.zeros((N_CH, N_CS, N_CS))
+    b = np.zeros((N_CH, N_CS, 2))
+    c_out = np.zeros((N_CH, N_CS))
+    d_out = np.zeros((N_CH, 2))
+    # sensor
+    a[:, 0, 0] = -1.0 / e.sensor_time_constant
+    b[:, 0, 0] = e.sensor_gain / e.sensor_time_constant
+    # integrator of e = U_r - v_s
+    a[:, 1, 0] = -1.0
+    b[:, 1, 1] = 1.0
+    # derivative filter
+    a[:, 2, 0] = -1.0 / td
+    a[:, 2, 2] = -1.0 / td
+    b[:, 2, 1] = 1.0 / td
+    # PID output
+    c_out[:, 0] = -(kp + kd / td)
+    c_out[:, 1] = ki
+    c_out[:, 2] = -kd / td
+    d_out[:, 1] = kp + kd / td
+    # amplifier
+    gain = e.amplifier_gain / e.amplifier_time_constant
+    a[:, 3, :] = gain * c_out
+    a[:, 3, 3] -= 1.0 / e.amplifier_time_constant
+    b[:, 3, :] = gain * d_out
+    return ChannelMatrices(a, b, c_out, d_out)
+
+
+def zoh(a: np.ndarray, b: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact zero-order-hold discretisation of dx/dt = a x + b w over dt (stacked matrices)."""
+    n, m = a.shape[-1], b.shape[-1]
+    ad = np.empty_like(a)
+    bd = np.empty_like(b)
+    for k in range(a.shape[0]):
+        block = np.zeros((n + m, n + m))
+        block[:n, :n] = a[k] * dt
+        block[:n, n:] = b[k] * dt
+        phi = expm(block)
+        ad[k], bd[k] = phi[:n, :n], phi[:n, n:]
+    return ad, bd
+
+
+def block_diag_stack(blocks: np.ndarray) -> np.ndarray:
+    """(k, r, c) stack to a (k r, k c) block-diagonal matrix."""
+    k, r, c = blocks.shape
+    out = np.zeros((k * r, k * c))
+    for j in range(k):
+        out[j * r:(j + 1) * r, j * c:(j + 1) * c] = blocks[j]
+    return out
+
+
+@dataclass
+class DiscreteController:
+    """The six channels stepped at the physics rate dt (s), one instance per simulation.
+
+    `step(u_sensor)` returns the currents (A) to apply over the coming step, then advances the
+    channel states with the sensor displacements (m) held over dt. Currents are clamped to
+    [low, high] (A); the integrator is frozen while the clamp holds and the error would drive
+    it further (conditional integration anti-windup).
+    """
+
+    params: Parameters
+    dt: float
+    rate: ControllerRate = ControllerRate.CONTINUOUS
+    sample_steps: int = 1
+    delay: bool = False
+    state: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        mats = channel_matrices(self.params)
+        self.low, self.high = self.params.current_limits()
+        self.reference = np.zeros(N_CH)
+        self.state = np.zeros((N_CH, N_CS))
+        self._c_out, self._d_out = mats.c_out, mats.d_out
+        self._step_count = 0
+        if self.rate is ControllerRate.CONTINUOUS:
+            ad, bd = zoh(mats.a, mats.b, self.dt)
+            self._ad = block_diag_stack(ad)
+            self._bu = block_diag_stack(bd[:, :, :1])
+            self._br = block_diag_stack(bd[:, :, 1:])
+        else:
+            self._build_digital(mats)
+        self.u_out = np.zeros(N_CH)
+
+    def _build_digital(self, mats: ChannelMatrices) -> None:
+        """Sensor and amplifier analog at dt, PID (x_I, x_D) sampled every sample_steps."""
+        if self.sample_steps < 1:
+            raise ValueError("sample_steps must be >= 1")
+        e = self.params.electronics
+        ts, ta = e.sensor_time_constant, e.amplifier_time_constant
+        self._sensor_decay = np.exp(-self.dt / ts)
+        self._amp_decay = np.exp(-self.dt / ta)
+        period = self.dt * self.sample_steps
+        pid_a = mats.a[:, 1:3, 1:3]
+        pid_b = mats.b[:, 1:3, 1:2]  # (x_I, x_D) driven by the error e, as by U_r
+        self._pid_ad, self._pid_bd = zoh(pid_a, pid_b, period)
+        self._held = np.zeros(N_CH)
+
+    @property
+    def current(self) -> np.ndarray:
+        """The control currents (A) now applied."""
+        return self.state[:, 3]
+
+    def set_state(self, sensor_u: np.ndarray, current: np.ndarray | None = None) -> None:
+        """Start from sensors settled at displacements sensor_u (m), filters at rest."""
+        e = self.params.electronics
+        self.state[:] = 0.0
+        self.state[:, 0] = e.sensor_gain * np.asarray(sensor_u)
+        self.state[:, 2] = self.reference - self.state[:, 0]
+        if current is not None:
+            self.state[:, 3] = current
+
+    def output_voltage(self) -> np.ndarray:
+        """U_out (V) of each PID for the present state."""
+        return np.einsum("ij,ij->i", self._c_out, self.state) + self._d_out[:, 1] * self.reference
+
+    def step(self, sensor_u: np.ndarray) -> np.ndarray:
+        """Currents (A) for the coming step; then advance the channels by dt."""
+        applied = self.state[:, 3].copy()
+        integral = self.state[:, 1].copy()
+        if self.rate is ControllerRate.CONTINUOUS:
+            flat = self.state.reshape(-1)
+            flat[:] = self._ad @ flat + self._bu @ sensor_u + self._br @ self.reference
+            self.u_out = self.output_voltage()
+        else:
+            self._step_digital(sensor_u)
+        self._clamp(integral)
+        self._step_count += 1
+        return applied
+
+    def _step_digital(self, sensor_u: np.ndarray) -> None:
+        e = self.params.electronics
+        s = self.state
+        if self._step_count % self.sample_steps == 0:
+            error = self.reference - s[:, 0]
+            u_now = (self._c_out[:, 1] * s[:, 1] + self._c_out[:, 2] * s[:, 2]
+                     + (self._d_out[:, 1]) * error)
+            pid = np.einsum("kij,kj->ki", self._pid_ad, s[:, 1:3])
+            s[:, 1:3] = pid + self._pid_bd[:, :, 0] * error[:, None]
+            self.u_out = self._held if self.delay else u_now
+            self._held = u_now
+        s[:, 0] = self._sensor_decay * s[:, 0] + (1 - self._sensor_decay) * e.sensor_gain * sensor_u
+        target = e.amplifier_gain * self.u_out
+        s[:, 3] = self._amp_decay * s[:, 3] + (1 - self._amp_decay) * target
+
+    def _clamp(self, previous_integral: np.ndarray) -> None:
+        s = self.state
+        command = self.params.electronics.amplifier_gain * self.u_out
+        error = self.reference - s[:, 0]
+        over = (command > self.high) & (error > 0)
+        under = (command < self.low) & (error < 0)
+        frozen = over | under
+        s[frozen, 1] = previous_integral[frozen]
+        np.clip(s[:, 3], self.low, self.high, out=s[:, 3])
