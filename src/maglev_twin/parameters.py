@@ -197,7 +197,8 @@ class Parameters:
     def position_stiffness(self) -> float:
         """k_s = mu0 A N^2 (I0^2 + i0^2) / z0^3 (N/m), vertical pairs, with the derived i0."""
         m = self.magnet
-        return self.force_constant * (m.bias_current**2 + self.weight_current**2) / m.vertical_gap**3
+        currents = m.bias_current**2 + self.weight_current**2
+        return self.force_constant * currents / m.vertical_gap**3
 
     @property
     def lateral_position_stiffness(self) -> float:

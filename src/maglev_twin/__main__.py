@@ -1,0 +1,5 @@
+"""`python -m maglev_twin` runs the CLI."""
+
+from .cli import main
+
+raise SystemExit(main())
