@@ -1,0 +1,174 @@
+"""The MuJoCo twin against hand computation and physics (real MuJoCo, no mocks)."""
+
+import threading
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+from maglev_twin import mjcf
+from maglev_twin.geometry import build_geometry
+from maglev_twin.parameters import Parameters
+from maglev_twin.scenario import Scenario, load_scenario, scenario_from_dict
+from maglev_twin.twin import Twin, run_scenario
+
+SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
+
+
+def scenario(data: dict, duration: float) -> Scenario:
+    data = {**data, "simulation": {**data.get("simulation", {}), "duration": duration}}
+    return scenario_from_dict(data, "test")
+
+
+def test_committed_model_is_the_export_of_the_defaults() -> None:
+    assert mjcf.MODEL_PATH.read_text() == mjcf.export()
+    stock = mujoco.MjModel.from_xml_path(str(mjcf.MODEL_PATH))  # loads as it is
+    assert stock.nu == 7 and stock.body_mass[1] == pytest.approx(Parameters().table.mass, 1e-5)
+
+
+def test_model_mass_inertia_and_com_offset_from_parameters() -> None:
+    p = scenario({"parameters": {"geometry": {"delta": 0.01}}}, 0.001).params
+    m = mjcf.build_model(p)
+    assert m.body_mass[1] == p.table.mass
+    np.testing.assert_array_equal(m.body_inertia[1], [0.053, 0.066, 0.066])
+    np.testing.assert_allclose(m.body_ipos[1], [0, 0, 0.01])
+
+
+def test_pair_force_and_moment_match_hand_computation() -> None:
+    delta = 0.01
+    tw = Twin(scenario({"parameters": {"geometry": {"delta": delta}}}, 0.001))
+    m, d = tw.model, tw.data
+    geo = build_geometry(tw.params)
+    origin_from_com = np.array([0.0, 0.0, -delta])  # the body origin is the magnet plane
+    for k, force in ((0, 10.0), (4, 7.0)):  # z1 and y1
+        d.ctrl[:] = 0.0
+        d.ctrl[k] = force
+        mujoco.mj_forward(m, d)
+        f = force * geo.axes[k]
+        # free joint: force, then torque about the body origin (body frame = world here)
+        np.testing.assert_allclose(d.qfrc_actuator[:3], f, atol=1e-12)
+        torque_com = d.qfrc_actuator[3:] + np.cross(origin_from_com, f)
+        np.testing.assert_allclose(torque_com, np.cross(geo.magnet_positions[k], f), atol=1e-12)
+        expected = np.zeros(6)
+        expected[k] = force
+        np.testing.assert_allclose([*f, *torque_com], geo.wrench(expected), atol=1e-12)
+    # the lateral pair acts delta below the CoM: its roll moment about the CoM is +delta F
+    assert torque_com[0] == pytest.approx(delta * 7.0)
+
+
+def test_levitated_table_with_linear_law_stays_at_nominal_gap() -> None:
+    r = run_scenario(scenario({}, 0.01))
+    assert np.abs(r.timeseries["u_magnet"]).max() < 1e-12
+    assert np.abs(r.timeseries["current"]).max() < 1e-9
+    np.testing.assert_allclose(r.timeseries["force"][:, :4].sum(axis=1),
+                               r.params.table.mass * r.params.table.gravity, rtol=1e-9)
+
+
+def test_table_on_pads_sits_within_microns() -> None:
+    tw = Twin(scenario({"initial": {"on_pads": True}}, 0.001))
+    m, d = tw.model, tw.data
+    for _ in range(5000):  # 10 ms resting under its weight, no magnet force
+        mujoco.mj_step(m, d)
+    u = tw.magnet_displacement()[:4]
+    np.testing.assert_allclose(u, -mjcf.stop_distance(tw.params)[:4], atol=2e-6)
+
+
+def test_liftoff_b_levitates_and_settles_to_nominal() -> None:
+    r = run_scenario(load_scenario(SCENARIOS / "liftoff_B.toml", duration=0.03))
+    s = r.summary
+    assert s["verdict"] == "levitated"
+    assert s["settling_time_s"] < 0.015
+    assert max(abs(v) for v in s["steady_state_gap_error_m"].values()) < 1e-6
+    assert s["peak_current_A"]["z1"] == pytest.approx(1.0)  # saturated at first
+    assert r.timeseries["contact"][0] and not r.timeseries["contact"][-1]
+
+
+def test_liftoff_a_does_not_levitate() -> None:
+    s = run_scenario(load_scenario(SCENARIOS / "liftoff_A.toml", duration=0.06)).summary
+    assert s["verdict"] != "levitated"
+
+
+def test_diverging_run_ends_early_without_nan() -> None:
+    sc = load_scenario(SCENARIOS / "liftoff_B.toml", ["parameters.control.vertical.kd=0.0"],
+                       duration=0.1)
+    r = run_scenario(sc)
+    assert r.summary["verdict"] == "unstable"
+    assert r.summary["steps"] < sc.simulation.steps and r.summary["event_time_s"] is not None
+    assert all(np.isfinite(v).all() for v in r.timeseries.values() if v.dtype.kind == "f")
+
+
+@pytest.mark.parametrize("height", [-0.03, 0.03])
+def test_x_acceleration_pitches_the_table_with_the_expected_sign(height: float) -> None:
+    r = run_scenario(scenario({"parameters": {"geometry": {"motor_height": height}},
+                               "motor": {"distance": 0.01, "vmax": 0.1, "amax": 5.0}}, 0.01))
+    ts = r.timeseries
+    accelerating = ts["x_reference"] > 0  # the first 10 ms are the acceleration phase
+    beta = ts["pose"][accelerating, 4]
+    # force F > 0 along x at height h above the CoM: moment h F about +y
+    assert ts["motor_force"][accelerating].mean() > 0
+    assert np.sign(beta.mean()) == np.sign(height) and abs(beta).max() > 1e-7
+
+
+def test_delta_couples_lateral_motion_into_roll() -> None:
+    push = {"events": [{"time": 0.001, "kind": "force", "value": [0.0, 50.0, 0.0],
+                        "duration": 1e-3}]}
+    roll = {}
+    for delta in (0.0, 0.01):
+        r = run_scenario(scenario({**push, "parameters": {"geometry": {"delta": delta}}}, 0.006))
+        assert np.abs(r.timeseries["pose"][:, 1]).max() > 1e-8  # it moved sideways
+        roll[delta] = np.abs(r.timeseries["pose"][:, 3]).max()
+    assert roll[0.0] < 1e-12
+    assert roll[0.01] > 1e-3 * np.abs(r.timeseries["pose"][:, 1]).max() / 0.01
+
+
+def test_two_twins_in_one_process_match_each_alone() -> None:
+    sa = load_scenario(SCENARIOS / "liftoff_B.toml", duration=0.01)
+    sb = load_scenario(SCENARIOS / "liftoff_A.toml", duration=0.01)
+    alone = [run_scenario(sa).timeseries, run_scenario(sb).timeseries]
+    twins = [Twin(sa), Twin(sb)]
+    results: list = [None, None]
+
+    def go(k: int) -> None:
+        results[k] = twins[k].run().timeseries
+
+    threads = [threading.Thread(target=go, args=(k,)) for k in range(2)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    for solo, together in zip(alone, results, strict=True):
+        np.testing.assert_array_equal(solo["u_magnet"], together["u_magnet"])
+        np.testing.assert_array_equal(solo["current"], together["current"])
+    assert not np.array_equal(alone[0]["u_magnet"], alone[1]["u_magnet"])
+
+
+def test_smaller_timestep_converges() -> None:
+    z = {}
+    for dt in (4e-6, 2e-6, 1e-6):
+        sets = [f"simulation.timestep={dt}", f"simulation.log_interval={round(4e-6 / dt)}"]
+        sc = load_scenario(SCENARIOS / "liftoff_B.toml", sets, duration=0.008)
+        z[dt] = run_scenario(sc).timeseries["u_magnet"][:, 0]
+    coarse = np.abs(z[4e-6] - z[2e-6]).max()
+    fine = np.abs(z[2e-6] - z[1e-6]).max()
+    assert fine < 0.7 * coarse
+    assert fine < 2e-6  # under 1 % of the 0.2 mm lift
+
+
+def test_nonlinear_law_lifts_off_with_gains_b() -> None:
+    sc = load_scenario(SCENARIOS / "liftoff_B.toml", ["simulation.force_law=nonlinear"],
+                       duration=0.03)
+    assert run_scenario(sc).summary["verdict"] == "levitated"
+
+
+def test_digital_controller_lifts_off_and_sampling_delay_costs_damping() -> None:
+    base = ["simulation.controller_rate=digital"]
+    fraction = {}
+    for steps in (1, 3):
+        sc = load_scenario(SCENARIOS / "liftoff_B.toml",
+                           [*base, f"simulation.controller_sample_steps={steps}"], duration=0.03)
+        s = run_scenario(sc).summary
+        assert s["settling_time_s"] is not None and s["settling_time_s"] < 0.015
+        fraction[steps] = s["saturation_fraction_final"]["z1"]
+    # B's 2.9 kHz mode has damping ~0.05: a slower sample rate turns it into current chatter
+    assert fraction[3] > fraction[1]
