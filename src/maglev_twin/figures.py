@@ -6,7 +6,7 @@ no global backend or figure state is touched.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +30,20 @@ QUANTITIES: dict[str, tuple[str, str, float]] = {
 def _gains_text(result: RunLike, channel: str) -> str:
     g = result.params.control.channel_gains()[CHANNELS.index(channel)]
     return f"$K_p$ = {g.kp:g} V/V, $K_i$ = {g.ki:g} 1/s, $K_d$ = {g.kd:g} s, $T_d$ = {g.td:g} s"
+
+
+def _settings_text(results: Mapping[str, RunLike]) -> str:
+    """The settings the panels share (or each distinct value): force law, rate, lags, dt."""
+    def values(fn: Callable[[RunLike], str]) -> str:
+        return " / ".join(dict.fromkeys(fn(r) for r in results.values()))
+
+    return ("force law " + values(lambda r: str(r.summary.get("force_law", "n/a")))
+            + ", controller " + values(lambda r: str(r.summary.get("controller_rate", "n/a")))
+            + ", dt " + values(lambda r: f"{r.summary.get('dt_s', float('nan')):g} s")
+            + ", I0 " + values(lambda r: f"{r.params.magnet.bias_current:g} A")
+            + ", T_s " + values(lambda r: f"{r.params.electronics.sensor_time_constant:g} s")
+            + ", T_a " + values(lambda r: f"{r.params.electronics.amplifier_time_constant:g} s")
+            + ", m " + values(lambda r: f"{r.params.table.mass:g} kg"))
 
 
 def plot_liftoff(results: Mapping[str, RunLike], path: str | Path, channel: str = "z1",
@@ -65,7 +79,8 @@ def plot_liftoff(results: Mapping[str, RunLike], path: str | Path, channel: str 
     axes[-1, 0].set_xlabel("simulated time (ms)")
     scenarios = ", ".join(scenario_name(r) for r in results.values())
     fig.suptitle(f"Lift-off response of {channel}: {scenarios}", fontsize=10)
-    fig.set_layout_engine("tight")
+    fig.text(0.01, 0.005, _settings_text(results), fontsize=7, color="0.3", va="bottom")
+    fig.set_layout_engine("tight", rect=(0.0, 0.03, 1.0, 1.0))
     path = Path(path)
     with staged_file(path) as tmp:
         fig.savefig(tmp, format="png", dpi=120)
