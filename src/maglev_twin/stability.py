@@ -269,7 +269,7 @@ def stability_bounds(p: Parameters, direction: Direction, ki: float | None = Non
         else:
             value = brentq(lambda x: best(x)[0], inside_x, outside_x,
                            xtol=1e-15, rtol=rtol / 10)
-            y_at = best(value)[1]
+            y_at = best(value * (1 - rtol / 10) if upper else value * (1 + rtol / 10))[1]
         kp_at, kd_at = point(value, y_at)
         step = 1.0 + 1e-3 if upper else 1.0 - 1e-3
         probe = point(value * step, y_at)

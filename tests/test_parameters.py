@@ -1,0 +1,96 @@
+"""Parameters: hand-computed derived values, TOML round trip, validation naming the key."""
+
+import math
+
+import pytest
+
+from maglev_twin.parameters import (
+    ParameterError,
+    Parameters,
+    dump_parameters,
+    half_extents,
+    parameters_from_dict,
+)
+
+
+def test_hand_computed_stiffnesses_and_weight_current():
+    p = Parameters()
+    mu0_a_n2 = 4e-7 * math.pi * 2.37e-4 * 300**2  # N m^2 / A^2
+    ki = mu0_a_n2 * 1.0 / 0.3e-3**2
+    i0 = 11.49855 * 9.81 / (4 * ki)
+    assert p.current_stiffness == pytest.approx(ki, rel=1e-12)
+    assert ki == pytest.approx(297.82, rel=1e-4)
+    assert p.weight_current == pytest.approx(i0, rel=1e-12)
+    assert p.weight_current == pytest.approx(0.094688, rel=1e-4)
+    assert p.position_stiffness == pytest.approx(mu0_a_n2 * (1 + i0**2) / 0.3e-3**3, rel=1e-12)
+    assert p.lateral_position_stiffness == pytest.approx(mu0_a_n2 / 0.3e-3**3, rel=1e-12)
+    # the paper's printed i0 = 0.09657 A carries the weight only if g is about 10 m/s^2
+    assert p.gravity_implied_by_paper_i0 == pytest.approx(10.005, abs=1e-3)
+
+
+def test_equilibrium_force_balance_of_nonlinear_law():
+    """At the nominal gap with i = 0 the four vertical pairs carry m g exactly."""
+    import numpy as np
+
+    from maglev_twin.forces import ForceLaw, PairForces
+
+    p = Parameters()
+    for law in ForceLaw:
+        f = PairForces.from_parameters(p, law)(np.zeros(6), np.zeros(6))
+        assert f[:4].sum() == pytest.approx(p.table.mass * p.table.gravity, rel=1e-12)
+        assert f[4:] == pytest.approx([0.0, 0.0], abs=1e-12)
+
+
+def test_linearised_law_is_the_tangent_of_the_nonlinear_law():
+    import numpy as np
+
+    from maglev_twin.forces import ForceLaw, PairForces
+
+    p = Parameters()
+    nl = PairForces.from_parameters(p, ForceLaw.NONLINEAR)
+    h = 1e-9
+    ks = (nl(np.full(6, h), np.zeros(6)) - nl(np.full(6, -h), np.zeros(6))) / (2 * h)
+    ki = (nl(np.zeros(6), np.full(6, 1e-6)) - nl(np.zeros(6), np.full(6, -1e-6))) / 2e-6
+    assert ks == pytest.approx(p.channel_arrays()["ks"], rel=1e-6)
+    assert ki == pytest.approx(p.channel_arrays()["ki"], rel=1e-6)
+
+
+def test_equivalent_box_reproduces_inertias():
+    p = Parameters()
+    length, width, height = 2 * half_extents(p)
+    m = p.table.mass
+    assert m * (width**2 + height**2) / 12 == pytest.approx(p.table.inertia_x)
+    assert m * (length**2 + height**2) / 12 == pytest.approx(p.table.inertia_y)
+    assert m * (length**2 + width**2) / 12 == pytest.approx(p.table.inertia_z)
+
+
+def test_toml_round_trip():
+    import tomllib
+
+    p = Parameters().with_gains("vertical", kp=33.0)
+    p = parameters_from_dict({"control": {"channels": {"z3": {"kd": 0.02}}}}, base=p)
+    q = parameters_from_dict(tomllib.loads(dump_parameters(p)))
+    assert q == p
+    assert q.control.arrays()["kd"][2] == 0.02
+    assert q.control.arrays()["kp"][2] == 33.0
+
+
+@pytest.mark.parametrize(("data", "message"), [
+    ({"table": {"mas": 1.0}}, "table.mas: unknown key (did you mean 'mass'?)"),
+    ({"table": {"mass": "heavy"}}, "table.mass: expected a number"),
+    ({"table": {"mass": float("nan")}}, "table.mass: must be finite"),
+    ({"table": {"mass": -1.0}}, "table.mass: must be > 0"),
+    ({"table": {"inertia_y": 0.0}}, "table.inertia_y: must be > 0"),
+    ({"magnet": {"vertical_gap": 0.0}}, "magnet.vertical_gap: must be > 0"),
+    ({"electronics": {"sensor_time_constant": -1e-5}}, "electronics.sensor_time_constant"),
+    ({"control": {"vertical": {"kp": -2.0}}}, "control.vertical.kp: must be >= 0"),
+    ({"control": {"channels": {"z9": {"kp": 1.0}}}}, "control.channels.z9: unknown channel"),
+    ({"geometry": {"a1": 0.5}}, "geometry.a1: sensor at x = 0.5 m lies outside the table"),
+    ({"geometry": {"landing_clearance": 0.4e-3}}, "geometry.landing_clearance"),
+    ({"table": {"inertia_x": 1.0}}, "table.inertia_*: violate the triangle inequality"),
+    ({"table": 3}, "table: expected a table"),
+])
+def test_bad_values_name_the_key(data, message):
+    with pytest.raises(ParameterError) as err:
+        parameters_from_dict(data)
+    assert message in str(err.value)

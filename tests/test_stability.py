@@ -1,0 +1,86 @@
+"""Stability: Routh agrees with eigenvalues, bounds sit on a sign change, known bounds."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from maglev_twin.parameters import Parameters
+from maglev_twin.stability import (
+    Direction,
+    GainPlane,
+    characteristic_coefficients,
+    modal_loops,
+    routh_stable,
+    stability_bounds,
+    stability_map,
+)
+
+
+def test_routh_on_known_polynomials():
+    assert routh_stable(np.poly([-1, -2, -3 + 4j, -3 - 4j]).real)
+    assert not routh_stable(np.poly([-1, 2, -3]).real)
+    assert not routh_stable(np.poly([-1, 0.1 + 5j, 0.1 - 5j]).real)
+
+
+def test_modal_polynomial_roots_are_eigenvalues_of_the_full_model():
+    p = Parameters()
+    lam = np.linalg.eigvals(GainPlane(p, Direction.VERTICAL).matrix(20.0, 0.03))
+    g = p.control.vertical
+    for loop in modal_loops(p, Direction.VERTICAL):
+        roots = np.roots(characteristic_coefficients(loop, p, 20.0, 0.03, g.ki, g.td))
+        for r in roots:
+            assert np.min(np.abs(lam - r)) <= 1e-6 * abs(r)
+
+
+@pytest.mark.parametrize("direction", list(Direction))
+def test_routh_and_eigenvalue_verdicts_agree_on_a_grid(direction):
+    p = Parameters()
+    kp = np.geomspace(0.1, 400.0, 24)
+    kd = np.linspace(0.0, 0.1, 21)
+    routh, _ = stability_map(p, direction, kp, kd, method="routh")
+    eig, _ = stability_map(p, direction, kp, kd, method="eig")
+    assert routh.any() and not routh.all()
+    assert np.array_equal(routh, eig)
+
+
+def test_bounds_sit_on_a_sign_change_of_the_largest_real_part():
+    p = Parameters()
+    bounds = stability_bounds(p, Direction.VERTICAL, ki=10.0)
+    plane = GainPlane(p, Direction.VERTICAL)
+    kp_scan, kd_scan = np.geomspace(0.05, 1000, 400), np.linspace(0, 0.15, 400)
+    step = 1e-5  # the bounds are found to 1e-6 relative
+    for b in bounds.values():
+        inside = b.value * (1 - step if b.name.endswith("max") else 1 + step)
+        outside = b.value * (1 + step if b.name.endswith("max") else 1 - step)
+        # inside: some gain near the reported point is stable (a corner bound, such as kp_min
+        # at the tip of the region, has only a thin stable sliver next to it)
+        if b.name.startswith("kp"):
+            near = b.at_kd * np.linspace(0.95, 1.05, 2001)
+            assert min(plane.abscissa(inside, kd) for kd in near) < 0
+            assert min(plane.abscissa(outside, kd) for kd in kd_scan) > 0
+        else:
+            near = b.at_kp * np.linspace(0.95, 1.05, 2001)
+            assert min(plane.abscissa(kp, inside) for kp in near) < 0
+            assert min(plane.abscissa(kp, outside) for kp in kp_scan) > 0
+
+
+def test_known_bounds_and_limiting_modes():
+    """Kp_min of pitch is k_s / ((a1/a) k_i A_s A_a) to within the integrator's effect."""
+    p = Parameters()
+    bounds = stability_bounds(p, Direction.VERTICAL, ki=0.1)
+    e = p.electronics
+    static = p.position_stiffness / (p.geometry.a1 / p.geometry.a * p.current_stiffness
+                                     * e.sensor_gain * e.amplifier_gain)
+    assert bounds["kp_min"].value == pytest.approx(static, rel=2e-3)
+    assert bounds["kp_min"].limiting_mode == "pitch"
+    assert bounds["kp_max"].limiting_mode == "heave"
+    assert 0 < bounds["kd_min"].value < 1e-3
+
+
+def test_delta_falls_back_to_eigenvalues_and_couples_lateral_and_roll():
+    p = Parameters()
+    q = dataclasses.replace(p, geometry=dataclasses.replace(p.geometry, delta=0.02))
+    kp, kd = np.geomspace(0.2, 300, 8), np.linspace(0.001, 0.08, 6)
+    mask, method = stability_map(q, Direction.HORIZONTAL, kp, kd)
+    assert method == "eig" and mask.any()
