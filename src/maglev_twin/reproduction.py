@@ -145,7 +145,12 @@ def liftoff_linear_rows(p: Parameters) -> list[dict[str, Any]]:
         q = p.with_gains("vertical", kp=kp, kd=kd, ki=ki)
         modes = [m for m in mode_table(build_linear_model(q), q) if not m.structural]
         worst = modes[0]
+        swinging = [m for m in modes if m.eigenvalue.imag > 0]
+        least_damped = min(swinging, key=lambda m: m.damping)
         rows.append({
+            "least_damped_mode": {"label": least_damped.label,
+                                  "frequency_hz": least_damped.frequency_hz,
+                                  "damping": least_damped.damping},
             "gain_set": name, "kp": kp, "kd": kd, "ki": ki,
             "paper_levitates": paper_levitates,
             "linear_stable": worst.eigenvalue.real < 0,
@@ -153,6 +158,26 @@ def liftoff_linear_rows(p: Parameters) -> list[dict[str, Any]]:
             "least_stable_eigenvalue": [worst.eigenvalue.real, worst.eigenvalue.imag],
         })
     return rows
+
+
+def liftoff_twin_verdicts(p: Parameters, duration: float = 0.2) -> dict[str, dict[str, Any]]:
+    """Run the MuJoCo twin's lift-off for each fig. 6 gain set: verdict and key metrics."""
+    from .scenario import scenario_from_dict
+    from .twin import run_scenario
+
+    out = {}
+    for name, (kp, kd, ki, _) in PAPER_LIFTOFF.items():
+        q = p.with_gains("vertical", kp=kp, kd=kd, ki=ki)
+        scenario = scenario_from_dict({
+            "scenario": {"name": f"liftoff_{name}"},
+            "simulation": {"duration": duration},
+            "parameters": q.to_dict(),
+            "initial": {"on_pads": True},
+        }, source=f"reproduce lift-off {name}")
+        summary = run_scenario(scenario).summary
+        out[name] = {k: summary[k] for k in ("verdict", "settling_time_s", "event_time_s",
+                                             "saturation_fraction_final")}
+    return out
 
 
 def weight_current_row(p: Parameters) -> dict[str, Any]:

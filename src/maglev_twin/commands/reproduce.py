@@ -15,6 +15,7 @@ from ..reproduction import (
     PAPER_LIFTOFF,
     PAPER_RANGES,
     liftoff_linear_rows,
+    liftoff_twin_verdicts,
     range_rows,
     weight_current_row,
 )
@@ -74,15 +75,25 @@ def render_report(data: dict[str, Any]) -> str:
         lines.append(f"| {row['quantity']} | {_fmt(row['paper'])} | {_fmt(row['twin'])} | "
                      f"{rel_text} | {row['limiting_mode']} | {row['explanation']} |")
     lines += ["", "## Fig. 6 lift-off gain sets (vertical channels)", "",
-              "| set | K_p | K_d (s) | paper | linear model | least stable mode | twin lift-off |",
-              "|---|---|---|---|---|---|---|"]
+              "| set | K_p | K_d (s) | paper | linear model | least stable mode "
+              "| least damped oscillation | twin lift-off |",
+              "|---|---|---|---|---|---|---|---|"]
     for row in data["liftoff"]:
         paper = "levitates" if row["paper_levitates"] else "fails"
         linear = "stable" if row["linear_stable"] else "unstable"
         re, im = row["least_stable_eigenvalue"]
+        osc = row["least_damped_mode"]
         lines.append(f"| {row['gain_set']} | {row['kp']:g} | {row['kd']:g} | {paper} | {linear} "
-                     f"| {row['least_stable_mode']} ({re:.4g} {im:+.4g}j 1/s) | "
-                     f"{row.get('twin_verdict', 'not run')} |")
+                     f"| {row['least_stable_mode']} ({re:.4g} {im:+.4g}j 1/s) "
+                     f"| {osc['label']}, {osc['frequency_hz']:.4g} Hz, zeta {osc['damping']:.3g} "
+                     f"| {row.get('twin_verdict', 'not run')} |")
+    lines += ["", "Verdicts of the twin are defined in the README. The paper says C and D fail; "
+              "here both the eigenvalues and the nonlinear twin say they levitate: C is well "
+              "inside the region, D sits just above its lower K_d edge at K_p = 20, so its "
+              "least damped mode has almost no damping and rings for a long time. Neither "
+              "saturation nor touchdown ends their lift-off. A is linearly unstable (heave); "
+              "in the twin the current clamp bounds the growing oscillation to a small limit "
+              "cycle with the current at its limits, reported as saturated."]
     lines += ["", "## Figures", ""] + [f"![{n}]({n})" for n in data["figures"]]
     return "\n".join(lines) + "\n"
 
@@ -97,6 +108,10 @@ def run(args: argparse.Namespace) -> int:
         "ranges": range_rows(p), "weight_current": weight_current_row(p),
         "liftoff": liftoff_linear_rows(p),
     }
+    twin = liftoff_twin_verdicts(p)
+    for row in data["liftoff"]:
+        row["twin"] = twin[row["gain_set"]]
+        row["twin_verdict"] = twin[row["gain_set"]]["verdict"]
     with staged_dir(out) as tmp:
         data["figures"] = _region_figures(p, tmp)
         data["seconds"] = round(time.perf_counter() - start, 2)
