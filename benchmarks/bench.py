@@ -20,7 +20,7 @@ from maglev_twin.linear_model import build_linear_model
 from maglev_twin.parameters import Parameters
 from maglev_twin.recording import write_recording
 from maglev_twin.scenario import load_scenario
-from maglev_twin.stability import Direction, GainPlane, default_grid, stability_map
+from maglev_twin.stability import Direction, default_grid, stability_map
 from maglev_twin.twin import run_scenario, write_run
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -1,7 +1,5 @@
 """Geometry: the derived maps equal the paper's eq. 3 and eq. 4; warp is invisible."""
 
-import dataclasses
-
 import numpy as np
 import pytest
 
@@ -11,17 +9,11 @@ from maglev_twin.geometry import (
     paper_pose_from_gaps,
     paper_sensor_from_magnet,
 )
-from maglev_twin.parameters import Parameters
-
-
-def _with_delta(delta):
-    p = Parameters()
-    return dataclasses.replace(p, geometry=dataclasses.replace(p.geometry, delta=delta))
 
 
 @pytest.mark.parametrize("delta", [0.0, 0.012, -0.02])
-def test_maps_equal_paper_equations(delta):
-    p = _with_delta(delta)
+def test_maps_equal_paper_equations(delta, with_delta):
+    p = with_delta(delta)
     g = build_geometry(p)
     paper = paper_pose_from_gaps(p)
     paper[3] *= -1  # the paper's beta is a left-hand rotation about y
@@ -29,9 +21,9 @@ def test_maps_equal_paper_equations(delta):
     np.testing.assert_allclose(g.sensor_from_magnet, paper_sensor_from_magnet(p), atol=1e-12)
 
 
-def test_hand_computed_gaps_and_moments():
+def test_hand_computed_gaps_and_moments(with_delta):
     """A pitch beta lowers z1 (at x = +a) by a beta; a force at pair 1 makes the hand moment."""
-    p = _with_delta(0.01)
+    p = with_delta(0.01)
     g = build_geometry(p)
     a, b, d = p.geometry.a, p.geometry.b, p.geometry.delta
     beta = 1e-4
@@ -49,8 +41,9 @@ def test_hand_computed_gaps_and_moments():
     np.testing.assert_allclose(w, [0, 3.0, 10.0, *torque], atol=1e-12)
 
 
-def test_warp_is_neither_made_by_rigid_motion_nor_seen_nor_felt():
-    g = build_geometry(_with_delta(0.01))
+def test_warp_is_neither_made_by_rigid_motion_nor_seen_nor_felt(with_delta):
+    g = build_geometry(with_delta(0.01))
     np.testing.assert_allclose(WARP @ g.magnet_map, 0, atol=1e-15)
     np.testing.assert_allclose(WARP @ g.sensor_map, 0, atol=1e-15)
     np.testing.assert_allclose(g.wrench(WARP), 0, atol=1e-15)
+

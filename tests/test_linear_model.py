@@ -17,11 +17,6 @@ from maglev_twin.modes import mode_table
 from maglev_twin.parameters import Parameters
 
 
-def _with_delta(delta):
-    p = Parameters()
-    return dataclasses.replace(p, geometry=dataclasses.replace(p.geometry, delta=delta))
-
-
 def test_statespace_is_named_and_stable_for_gains_b():
     p = Parameters()
     sys = build_linear_model(p).ss()
@@ -63,8 +58,8 @@ def test_labels_name_the_rigid_body_modes():
 
 
 @pytest.mark.parametrize("delta", [0.0, 0.01])
-def test_paper_mass_matrix_equals_rigid_kinematics(delta):
-    p = _with_delta(delta)
+def test_paper_mass_matrix_equals_rigid_kinematics(delta, with_delta):
+    p = with_delta(delta)
     g = build_geometry(p)
     t = p.table
     mq = np.diag([t.mass, t.mass, t.inertia_x, t.inertia_y, t.inertia_z])
@@ -77,8 +72,8 @@ def test_paper_mass_matrix_equals_rigid_kinematics(delta):
 
 @pytest.mark.parametrize(("delta", "kp", "kd"), [(0.0, 20.0, 0.03), (0.01, 20.0, 0.03),
                                                    (0.0, 150.0, 0.03), (0.005, 5.0, 0.01)])
-def test_descriptor_and_state_space_agree_on_every_finite_mode(delta, kp, kd):
-    p = _with_delta(delta).with_gains("vertical", kp=kp, kd=kd)
+def test_descriptor_and_state_space_agree_on_every_finite_mode(delta, kp, kd, with_delta):
+    p = with_delta(delta).with_gains("vertical", kp=kp, kd=kd)
     finite, n_infinite, deflated = descriptor_eigenvalues(paper_descriptor(p))
     rigid = np.linalg.eigvals(build_linear_model(p).a)
     assert (finite.size, n_infinite, deflated) == (34, 1, 1)
@@ -96,3 +91,4 @@ def test_literal_paper_signs_give_positive_feedback():
     literal = dataclasses.replace(sys, b=b)
     finite, _, _ = descriptor_eigenvalues(literal)
     assert finite.real.max() > 100.0
+
