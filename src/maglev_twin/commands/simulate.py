@@ -42,5 +42,6 @@ def run(args: argparse.Namespace) -> int:
         write_recording(result, args.rrd, rate_hz=args.rrd_rate)
     s = result.summary
     print(f"{scenario.name}: {s['verdict']} (settling {s['settling_time_s']} s, "
-          f"{s['steps']} steps in {s['wall_time_s']:.2f} s) -> {out}")
+          f"{s['steps']} steps in {s['wall_time_s']:.2f} s) -> {out}/summary.json, "
+          f"{out}/timeseries.npz" + (f", {args.rrd}" if args.rrd is not None else ""))
     return 0
