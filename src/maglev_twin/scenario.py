@@ -31,13 +31,14 @@ import difflib
 import math
 import tomllib
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 from .controller import ControllerRate
 from .forces import ForceLaw
 from .mjcf import DEFAULT_TIMESTEP, PAD_SOLREF, RAIL_HALF_LENGTH
+from .motor import Trapezoid
 from .parameters import ParameterError, Parameters, check_value, parameters_from_dict, read_toml
 
 MAX_STEPS = 200_000_000
@@ -73,12 +74,9 @@ class Initial:
 
 @dataclass(frozen=True)
 class MotorSettings:
-    """Trapezoidal x move (m, m/s, m/s^2, s) and the motor's tracking law (Hz, 1, N)."""
+    """The x move (a motor.Trapezoid) and the motor's tracking law (Hz, 1, N)."""
 
-    distance: float = 0.0
-    vmax: float = 0.1
-    amax: float = 1.0
-    start: float = 0.0
+    move: Trapezoid = field(default_factory=Trapezoid)
     bandwidth_hz: float = 20.0
     damping: float = 1.0
     force_limit: float = 200.0
@@ -189,10 +187,12 @@ def _from_dict(data: Mapping[str, Any], name: str, source: str) -> Scenario:
         pose=_vector("initial.pose", init_raw.get("pose", [0.0] * 6), 6),
     )
     motor_raw = _table(data, "motor", tuple(_MOTOR_CHECKS))
-    motor = MotorSettings(**{k: check_value(f"motor.{k}", v, _MOTOR_CHECKS[k])
-                             for k, v in motor_raw.items()})
-    if abs(motor.distance) > 0.8 * RAIL_HALF_LENGTH:
-        raise ParameterError(f"motor.distance: {motor.distance} m leaves the pads "
+    checked = {k: check_value(f"motor.{k}", v, _MOTOR_CHECKS[k]) for k, v in motor_raw.items()}
+    move_keys = {f.name for f in fields(Trapezoid)}
+    motor = MotorSettings(move=Trapezoid(**{k: v for k, v in checked.items() if k in move_keys}),
+                          **{k: v for k, v in checked.items() if k not in move_keys})
+    if abs(motor.move.distance) > 0.8 * RAIL_HALF_LENGTH:
+        raise ParameterError(f"motor.distance: {motor.move.distance} m leaves the pads "
                              f"(|distance| <= {0.8 * RAIL_HALF_LENGTH} m)")
     events = _events(data.get("events", []), sim)
     return Scenario(

@@ -27,7 +27,7 @@ from .controller import ControllerRate, DiscreteController
 from .files import atomic_write_json, staged_dir
 from .forces import PairForces
 from .geometry import POSE, build_geometry
-from .motor import MotorController, Trapezoid
+from .motor import MotorController
 from .parameters import CHANNELS, VERTICAL, Parameters
 from .scenario import Scenario
 from .summary import MAX_STRIKES, summarize
@@ -107,7 +107,7 @@ class Twin:
         self._sensor_nominal = flat[self._sensor_index].copy()
         self.stop = mjcf.stop_distance(p)
         mc = scenario.motor
-        self.trajectory = Trapezoid(mc.distance, mc.vmax, mc.amax, mc.start)
+        self.trajectory = mc.move
         self.motor = MotorController(p.table.mass, mc.bandwidth_hz, mc.damping, mc.force_limit)
         self.reset()
 
