@@ -40,9 +40,6 @@ class LinearModel:
                           inputs=list(self.inputs), outputs=list(self.outputs),
                           name="maglev_table")
 
-    def state_index(self, name: str) -> int:
-        return self.states.index(name)
-
 
 def dof_indices(include_x: bool) -> list[int]:
     """Indices into POSE of the modelled DOF."""
@@ -114,11 +111,6 @@ def build_linear_model(p: Parameters, include_x: bool = False) -> LinearModel:
         f"us_{ch}" for ch in CHANNELS) + tuple(f"i_{ch}" for ch in CHANNELS) + tuple(
         f"uout_{ch}" for ch in CHANNELS)
     return LinearModel(a, b, c, d, states, inputs, outputs, dofs)
-
-
-def closed_loop_matrix(p: Parameters) -> np.ndarray:
-    """The 34 x 34 closed-loop A matrix (5 suspended DOF), for eigenvalue work."""
-    return build_linear_model(p).a
 
 
 def structural_zero_count(p: Parameters) -> int:

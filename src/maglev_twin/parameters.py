@@ -384,19 +384,3 @@ def dump_parameters(p: Parameters) -> str:
     import tomli_w
 
     return tomli_w.dumps(p.to_dict())
-
-
-def describe() -> list[tuple[str, Any, str, str]]:
-    """(dotted key, default, unit, meaning) for every parameter, for docs and `--help`."""
-    rows: list[tuple[str, Any, str, str]] = []
-
-    def walk(obj: Any, prefix: str) -> None:
-        for f in fields(obj):
-            value = getattr(obj, f.name)
-            if dataclasses.is_dataclass(value):
-                walk(value, f"{prefix}{f.name}.")
-            elif "unit" in f.metadata:
-                rows.append((f"{prefix}{f.name}", value, f.metadata["unit"], f.metadata["doc"]))
-
-    walk(Parameters(), "")
-    return rows

@@ -10,7 +10,7 @@ what assumption the paper's number implies.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -19,7 +19,7 @@ from scipy.optimize import brentq
 from .linear_model import build_linear_model
 from .modes import mode_table
 from .parameters import ParameterError, Parameters
-from .stability import BOUND_NAMES, Direction, stability_bounds
+from .stability import BOUND_NAMES, Bound, Direction, modal_loops, stability_bounds
 
 PAPER_RANGES: dict[Direction, dict[str, float]] = {
     Direction.VERTICAL: {"kp_min": 0.3, "kp_max": 141.5, "kd_min": 0.0, "kd_max": 0.052},
@@ -95,11 +95,12 @@ def relative_difference(twin: float, paper: float) -> float | None:
     return None if paper == 0 else (twin - paper) / abs(paper)
 
 
-def range_rows(p: Parameters, with_explanations: bool = True) -> list[dict[str, Any]]:
-    """One row per stated range bound (8 in all)."""
+def range_rows(p: Parameters, bounds_at_paper_ki: Mapping[Direction, Mapping[str, Bound]],
+               with_explanations: bool = True) -> list[dict[str, Any]]:
+    """One row per stated range bound (8 in all), from each direction's bounds at K_i = 10."""
     rows = []
     for direction, stated in PAPER_RANGES.items():
-        bounds = stability_bounds(p, direction, ki=PAPER_KI)
+        bounds = bounds_at_paper_ki[direction]
         for name in BOUND_NAMES:
             b, paper = bounds[name], stated[name]
             rel = relative_difference(b.value, paper)
@@ -128,8 +129,6 @@ def range_rows(p: Parameters, with_explanations: bool = True) -> list[dict[str, 
 
 def _kp_min_note(p: Parameters, direction: Direction) -> str:
     """Per-mode K_p,min ~ k_s / (r k_i A_s A_a), the static-stiffness condition."""
-    from .stability import modal_loops
-
     e = p.electronics
     gain = e.sensor_gain * e.amplifier_gain
     parts = [f"{loop.shape} {loop.ks / (loop.sensor_ratio * loop.ki * gain):.4g}"

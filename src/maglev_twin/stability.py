@@ -287,10 +287,3 @@ def _limiting(p: Parameters) -> str:
     """Label of the least stable non-structural mode of p's closed loop."""
     modes = [m for m in mode_table(build_linear_model(p), p) if not m.structural]
     return modes[0].label
-
-
-def verdict(p: Parameters) -> bool:
-    """True when the whole closed loop (as parameterised) is asymptotically stable."""
-    return spectral_abscissa(build_linear_model(p).a, structural_zero_count(p)) < 0
-
-

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -12,6 +13,7 @@ from ..files import atomic_write_text, staged_dir
 from ..parameters import Parameters
 from ..region_plot import plot_region
 from ..reproduction import (
+    PAPER_KI,
     PAPER_LIFTOFF,
     PAPER_RANGES,
     liftoff_linear_rows,
@@ -19,7 +21,7 @@ from ..reproduction import (
     range_rows,
     weight_current_row,
 )
-from ..stability import Direction, default_grid, stability_bounds, stability_map
+from ..stability import Bound, Direction, default_grid, stability_bounds, stability_map
 from .common import add_parameter_options, parameters_from_args
 
 
@@ -30,21 +32,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     cmd.set_defaults(run=run)
 
 
-def _region_figures(p: Parameters, folder: Path) -> list[str]:
+FIGURE_KI = (0.1, PAPER_KI)
+"""The K_i of the paper's figs. 4 and 5 (1/s)."""
+
+
+def _region_figures(p: Parameters, folder: Path,
+                    bounds: Mapping[tuple[Direction, float], Mapping[str, Bound]]) -> list[str]:
     """Figs. 4-5 analogues at K_i = 0.1 and 10, both directions, fig. 6 points on vertical."""
     names = []
     kp, kd = default_grid(200)
     for direction in Direction:
         stated = PAPER_RANGES[direction]
         box = (stated["kp_min"], stated["kp_max"], stated["kd_min"], stated["kd_max"])
-        for ki in (0.1, 10.0):
+        for ki in FIGURE_KI:
             mask, method = stability_map(p, direction, kp, kd, ki=ki)
-            bounds = stability_bounds(p, direction, ki=ki)
             points = ({k: (v[0], v[1]) for k, v in PAPER_LIFTOFF.items()}
                       if direction is Direction.VERTICAL else None)
             td = getattr(p.control, direction.gains_key).td
             name = f"region_{direction.value}_ki{ki:g}.png"
-            plot_region(mask, kp, kd, folder / name, bounds=bounds, points=points,
+            plot_region(mask, kp, kd, folder / name, bounds=bounds[direction, ki], points=points,
                         paper_box=box,
                         title=f"{direction.value} stable region (shaded), K_i = {ki:g} 1/s, "
                               f"T_d = {td:g} s, delta = {p.geometry.delta:g} m [{method}]")
@@ -102,10 +108,12 @@ def run(args: argparse.Namespace) -> int:
     p = parameters_from_args(args)
     out = Path(args.out)
     start = time.perf_counter()
+    bounds = {(d, ki): stability_bounds(p, d, ki=ki) for d in Direction for ki in FIGURE_KI}
     data: dict[str, Any] = {
         "td_vertical": p.control.vertical.td, "td_lateral": p.control.lateral.td,
         "delta": p.geometry.delta, "gravity": p.table.gravity,
-        "ranges": range_rows(p), "weight_current": weight_current_row(p),
+        "ranges": range_rows(p, {d: bounds[d, PAPER_KI] for d in Direction}),
+        "weight_current": weight_current_row(p),
         "liftoff": liftoff_linear_rows(p),
     }
     twin = liftoff_twin_verdicts(p)
@@ -113,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
         row["twin"] = twin[row["gain_set"]]
         row["twin_verdict"] = twin[row["gain_set"]]["verdict"]
     with staged_dir(out) as tmp:
-        data["figures"] = _region_figures(p, tmp)
+        data["figures"] = _region_figures(p, tmp, bounds)
         data["seconds"] = round(time.perf_counter() - start, 2)
         atomic_write_text(tmp / "reproduction.json", json.dumps(data, indent=2) + "\n")
         atomic_write_text(tmp / "report.md", render_report(data))
