@@ -14,7 +14,14 @@ from typing import NoReturn
 
 from .parameters import ParameterError
 
-COMMANDS: tuple[str, ...] = ("stability", "modes", "reproduce", "simulate", "liftoff_figure")
+COMMANDS: tuple[str, ...] = (
+    "stability",
+    "modes",
+    "reproduce",
+    "simulate",
+    "liftoff_figure",
+    "sweep",
+)
 
 
 class UsageError(Exception):
