@@ -181,6 +181,7 @@ def _from_dict(data: Mapping[str, Any], name: str, source: str) -> Scenario:
         params = parameters_from_dict(data.get("parameters", {}))
     except ParameterError as exc:
         raise ParameterError(f"parameters.{exc}") from None
+    _check_resolution(sim, params)
     init_raw = _table(data, "initial", ("on_pads", "pose"))
     initial = Initial(
         on_pads=_check("initial.on_pads", init_raw.get("on_pads", False), "bool"),
@@ -200,6 +201,24 @@ def _from_dict(data: Mapping[str, Any], name: str, source: str) -> Scenario:
         source=source, params=params, simulation=sim, initial=initial, motor=motor,
         events=events, data=copy.deepcopy(dict(data)),
     )
+
+
+LAG_RESOLUTION = 5
+"""Physics steps required per sensor or amplifier time constant."""
+
+
+def _check_resolution(sim: Simulation, p: Parameters) -> None:
+    """The timestep must resolve the sensor and amplifier lags (LAG_RESOLUTION steps each).
+
+    The channels are discretised exactly, but the pair force is held over a step, so a step
+    that is not small against T_s and T_a adds a delay the loop does not have.
+    """
+    e = p.electronics
+    limit = min(e.sensor_time_constant, e.amplifier_time_constant) / LAG_RESOLUTION
+    if sim.timestep > limit:
+        raise ParameterError(f"simulation.timestep: {sim.timestep} s does not resolve the "
+                             f"sensor/amplifier lags (<= min(T_s, T_a)/{LAG_RESOLUTION} = "
+                             f"{limit:.3g} s)")
 
 
 def _check_simulation(sim: Simulation) -> None:

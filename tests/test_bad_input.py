@@ -1,0 +1,71 @@
+"""Every kind of bad input to `simulate`: one line naming file and key, exit 2, no output."""
+
+from pathlib import Path
+
+import pytest
+
+from maglev_twin.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+LIFTOFF = ROOT / "scenarios" / "liftoff.toml"
+
+TEXT_CASES = [
+    ("binary", b"\x00\xff\xfe\x00garbage", "not a text TOML file"),
+    ("not_toml", b"hello world\n", "TOML syntax error"),
+    ("syntax", b"[simulation\nduration = 1\n", "TOML syntax error"),
+    ("unknown_key", b"[simulation]\ntimstep = 1e-6\n",
+     "simulation.timstep: unknown key (did you mean 'timestep'?)"),
+    ("unknown_section", b"[simulaton]\n", "simulaton: unknown section"),
+    ("wrong_type", b"[simulation]\nduration = 'long'\n", "simulation.duration"),
+    ("nan", b"[parameters.table]\nmass = nan\n", "parameters.table.mass: must be finite"),
+    ("inf", b"[parameters.electronics]\nsensor_time_constant = inf\n",
+     "parameters.electronics.sensor_time_constant: must be finite"),
+    ("negative_mass", b"[parameters.table]\nmass = -1.0\n", "parameters.table.mass: must be > 0"),
+    ("zero_inertia", b"[parameters.table]\ninertia_x = 0.0\n", "parameters.table.inertia_x"),
+    ("zero_gap", b"[parameters.magnet]\nvertical_gap = 0.0\n", "parameters.magnet.vertical_gap"),
+    ("negative_gain", b"[parameters.control.vertical]\nkd = -0.01\n",
+     "parameters.control.vertical.kd: must be >= 0"),
+    ("zero_time_constant", b"[parameters.control.lateral]\ntd = 0.0\n",
+     "parameters.control.lateral.td: must be > 0"),
+    ("coarse_timestep", b"[simulation]\ntimestep = 2e-5\n",
+     "simulation.timestep: 2e-05 s does not resolve the sensor/amplifier lags"),
+    ("absurd_duration", b"[simulation]\nduration = 1e9\n", "simulation.duration"),
+    ("sensor_off_table", b"[parameters.geometry]\na1 = 0.5\n",
+     "parameters.geometry.a1: sensor at x = 0.5 m lies outside the table"),
+    ("pads_beyond_gap", b"[parameters.geometry]\nlanding_clearance = 1e-3\n",
+     "parameters.geometry.landing_clearance"),
+]
+
+
+def check_one_line(capsys, status: int, needle: str) -> str:
+    """Assert exit 2 and one error line containing `needle`; return the line."""
+    assert status == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert err[0].startswith("maglev-twin: error: ") and needle in err[0], err[0]
+    return err[0]
+
+
+@pytest.mark.parametrize(("name", "content", "needle"), TEXT_CASES, ids=[c[0] for c in TEXT_CASES])
+def test_bad_scenario_file(tmp_path, capsys, name, content, needle):
+    path = tmp_path / f"{name}.toml"
+    path.write_bytes(content)
+    out = tmp_path / "out"
+    line = check_one_line(capsys, main(["simulate", str(path), "--out", str(out)]), needle)
+    assert str(path) in line  # the file is named as well as the key
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(("args", "needle"), [
+    (["simulate", "/nonexistent/scenario.toml"], "/nonexistent/scenario.toml: cannot read"),
+    (["simulate", str(ROOT / "scenarios")], "is a directory"),
+    (["simulate", str(LIFTOFF), "--set", "parameters.table.mas=3"],
+     "parameters.table.mas: unknown key (did you mean 'mass'?)"),
+    (["simulate", str(LIFTOFF), "--set", "simulation.duration"], "expected dotted.key=value"),
+    (["simulate", str(LIFTOFF), "--duration", "nan"], "--duration"),
+    (["simulate", str(LIFTOFF), "--duration", "0.01", "--rrd-rate", "-5"], "--rrd-rate"),
+])
+def test_bad_command_line(tmp_path, capsys, args, needle):
+    out = tmp_path / "out"
+    check_one_line(capsys, main([*args, "--out", str(out)]), needle)
+    assert not out.exists()
