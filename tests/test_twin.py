@@ -122,9 +122,11 @@ def test_delta_couples_lateral_motion_into_roll() -> None:
     assert roll[0.01] > 1e-3 * np.abs(r.timeseries["pose"][:, 1]).max() / 0.01
 
 
-def test_two_twins_in_one_process_match_each_alone() -> None:
-    sa = load_scenario(SCENARIOS / "liftoff_B.toml", duration=0.01)
-    sb = load_scenario(SCENARIOS / "liftoff_A.toml", duration=0.01)
+@pytest.mark.parametrize("engine", ["numpy", "compiled"])
+def test_two_twins_in_one_process_match_each_alone(engine: str) -> None:
+    sets = [f"simulation.engine={engine}"]
+    sa = load_scenario(SCENARIOS / "liftoff_B.toml", sets, duration=0.01)
+    sb = load_scenario(SCENARIOS / "liftoff_A.toml", sets, duration=0.01)
     alone = [run_scenario(sa).timeseries, run_scenario(sb).timeseries]
     twins = [Twin(sa), Twin(sb)]
     results: list = [None, None]

@@ -130,9 +130,8 @@ class DiscreteController:
         self._step_count = 0
         if self.rate is ControllerRate.CONTINUOUS:
             ad, bd = zoh(mats.a, mats.b, self.dt)
-            self._ad = block_diag_stack(ad)
-            self._bu = block_diag_stack(bd[:, :, :1])
-            self._br = block_diag_stack(bd[:, :, 1:])
+            # per-channel blocks, summed in a fixed order that fast.py repeats bit for bit
+            self._ad, self._bu, self._br = ad, bd[:, :, 0], bd[:, :, 1]
         else:
             self._build_digital(mats)
         self.u_out = np.zeros(N_CH)
@@ -167,15 +166,23 @@ class DiscreteController:
 
     def output_voltage(self) -> np.ndarray:
         """U_out (V) of each PID for the present state."""
-        return np.einsum("ij,ij->i", self._c_out, self.state) + self._d_out[:, 1] * self.reference
+        c, s = self._c_out, self.state
+        out = c[:, 0] * s[:, 0]
+        for j in range(1, N_CS):  # fixed summation order (fast.py repeats it)
+            out = out + c[:, j] * s[:, j]
+        return out + self._d_out[:, 1] * self.reference
 
     def step(self, sensor_u: np.ndarray) -> np.ndarray:
         """Currents (A) for the coming step; then advance the channels by dt."""
         applied = self.state[:, 3].copy()
         integral = self.state[:, 1].copy()
         if self.rate is ControllerRate.CONTINUOUS:
-            flat = self.state.reshape(-1)
-            flat[:] = self._ad @ flat + self._bu @ sensor_u + self._br @ self.reference
+            s, ad = self.state, self._ad
+            new = ad[:, :, 0] * s[:, None, 0]
+            for j in range(1, N_CS):  # x_new = A x + b_u u + b_r U_r, fixed summation order
+                new = new + ad[:, :, j] * s[:, None, j]
+            new = new + self._bu * sensor_u[:, None]
+            s[:] = new + self._br * self.reference[:, None]
             self.u_out = self.output_voltage()
         else:
             self._step_digital(sensor_u)

@@ -8,7 +8,8 @@ A scenario file has these tables (every key optional unless stated; units SI)::
                     ("continuous" | "digital"), controller_sample_steps (physics steps per
                     controller sample, digital only), controller_delay (bool: one-sample
                     computation delay, digital only), log_interval (store every k-th step,
-                    default 5)
+                    default 5), engine ("compiled" numba step path, the default |
+                    "numpy" reference loop; same trajectories to 1e-12, see fast.py)
     [parameters.<section>]  overrides of Parameters, same keys as parameters.py, e.g.
                     [parameters.control.vertical] kp = 20
     [initial]       on_pads (bool: table resting on the lower and centred between the side
@@ -32,6 +33,7 @@ import math
 import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +44,15 @@ from .motor import Trapezoid
 from .parameters import ParameterError, Parameters, check_value, parameters_from_dict, read_toml
 
 MAX_STEPS = 200_000_000
+
+
+class Engine(StrEnum):
+    """Step path: the compiled callback (fast.py) or the plain numpy loop (the reference)."""
+
+    COMPILED = "compiled"
+    NUMPY = "numpy"
+
+
 EVENT_KINDS: dict[str, str] = {"force": "N", "torque": "N m"}
 """Timed event kinds and the unit of their value (fault kinds are to be added here)."""
 
@@ -57,6 +68,7 @@ class Simulation:
     controller_sample_steps: int = 1
     controller_delay: bool = False
     log_interval: int = 5
+    engine: Engine = Engine.COMPILED
 
     @property
     def steps(self) -> int:
@@ -111,7 +123,7 @@ class Scenario:
 _SECTIONS = ("scenario", "simulation", "parameters", "initial", "motor", "events")
 _SIM_CHECKS = {"duration": "positive", "timestep": "positive", "controller_sample_steps": "int",
                "controller_delay": "bool", "log_interval": "int", "force_law": ForceLaw,
-               "controller_rate": ControllerRate}
+               "controller_rate": ControllerRate, "engine": Engine}
 _MOTOR_CHECKS = {"distance": "finite", "vmax": "positive", "amax": "positive",
                  "start": "nonneg", "bandwidth_hz": "positive", "damping": "positive",
                  "force_limit": "positive"}

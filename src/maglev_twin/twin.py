@@ -29,7 +29,7 @@ from .forces import PairForces
 from .geometry import POSE, build_geometry
 from .motor import MotorController
 from .parameters import CHANNELS, VERTICAL, Parameters
-from .scenario import Scenario
+from .scenario import Engine, Scenario
 from .summary import MAX_STRIKES, summarize
 
 CHECK_STEPS = 500
@@ -75,11 +75,13 @@ def quat_to_zaxis(q: np.ndarray) -> np.ndarray:
 class Twin:
     """One simulated table: MjModel/MjData, controller, force law and motor of a scenario."""
 
-    def __init__(self, scenario: Scenario) -> None:
+    def __init__(self, scenario: Scenario, model: mujoco.MjModel | None = None) -> None:
+        """`model`: a prebuilt mjcf.build_model of the same parameters and timestep (shared
+        read-only by batched runs); built here if None."""
         self.scenario = scenario
         sim = scenario.simulation
         p = self.params = scenario.params
-        self.model = mjcf.build_model(p, sim.timestep)
+        self.model = mjcf.build_model(p, sim.timestep) if model is None else model
         self.data = mujoco.MjData(self.model)
         self.geometry = build_geometry(p)
         self.forces = PairForces.from_parameters(p, sim.force_law)
@@ -146,6 +148,55 @@ class Twin:
 
     def run(self) -> RunResult:
         """Step the scenario to its end (or to divergence) and summarise it."""
+        if self.scenario.simulation.engine is Engine.COMPILED:
+            return self._run_compiled()
+        return self._run_numpy()
+
+    def _run_compiled(self) -> RunResult:
+        """The same run as _run_numpy, stepped by mj_step(nstep) with the fast.py callback."""
+        from .fast import CompiledStepper, mj_step_nogil
+
+        sim = self.scenario.simulation
+        m, d = self.model, self.data
+        steps, dt, every = sim.steps, sim.timestep, sim.log_interval
+        rows = (steps + every - 1) // every
+        t_log = np.arange(rows) * every * dt
+        ref = np.stack(self.trajectory.reference(np.arange(steps) * dt))
+        stepper = CompiledStepper(self, steps, every, rows, ref, self._event_changes(dt))
+        log = stepper.views()
+        contact_log = stepper.contact.view(bool)
+        monitor = _Monitor(self.stop + mjcf.CONTACT_ALLOWANCE)
+        divergence: tuple[float, str] | None = None
+        checked, done = 0, 0
+        wall = time.perf_counter()
+        with stepper:
+            block = CHECK_STEPS + 1  # the numpy loop checks after steps 500, 1000, ...
+            while done < steps:
+                k = min(block, steps - done)
+                mj_step_nogil(m, d, k)
+                done = stepper.steps_done
+                block = CHECK_STEPS
+                checkpoint = done - 1 >= CHECK_STEPS and (done - 1) % CHECK_STEPS == 0
+                if not checkpoint:  # only the last block can end off a checkpoint
+                    break
+                row = stepper.rows
+                divergence = monitor.check(d, t_log, log["u_magnet"], contact_log, checked, row)
+                checked = row
+                if divergence is not None:
+                    break
+            if divergence is None:
+                divergence = monitor.check(d, t_log, log["u_magnet"], contact_log, checked,
+                                           stepper.rows)
+        wall = time.perf_counter() - wall
+        stepper.sync_controller()
+        row = stepper.rows
+        if divergence is not None:
+            row = min(row, monitor.first_bad_row)
+        return self._result(log, stepper.log[:, -1], contact_log, ref[0], row, every,
+                            divergence, done, wall)
+
+    def _run_numpy(self) -> RunResult:
+        """The reference loop: mj_step1, numpy controller and force law, mj_step2."""
         sc = self.scenario
         sim = sc.simulation
         m, d = self.model, self.data

@@ -1,0 +1,59 @@
+"""Batched runs: each result equals the single run, in order, on several threads."""
+
+from pathlib import Path
+
+import numpy as np
+
+from maglev_twin.batch import ModelCache, run_batch, run_summaries
+from maglev_twin.scenario import load_scenario
+from maglev_twin.twin import run_scenario
+
+SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
+
+
+def grid() -> list:
+    sets = [["parameters.control.vertical.kp=20"], ["parameters.control.vertical.kp=40"],
+            ["parameters.control.vertical.kd=0.005"], ["simulation.engine=numpy"],
+            ["parameters.control.vertical.kd=0.0"]]  # the last one diverges
+    return [load_scenario(SCENARIOS / "liftoff_B.toml", s, duration=0.01 if k < 4 else 0.04)
+            for k, s in enumerate(sets)]
+
+
+def test_batch_results_equal_single_runs_in_order() -> None:
+    scenarios = grid()
+    batch = run_batch(scenarios, nthread=2)
+    assert len(batch) == len(scenarios)
+    for sc, got in zip(scenarios, batch, strict=True):
+        solo = run_scenario(sc)  # the numpy-engine one: the reference path (same to 1e-12)
+        assert got.scenario.params == sc.params
+        for key in ("u_magnet", "current", "contact"):
+            ref = solo.timeseries[key]
+            if ref.dtype.kind == "f":
+                np.testing.assert_allclose(got.timeseries[key], ref, rtol=0,
+                                           atol=1e-12 * np.abs(ref).max())
+            else:
+                np.testing.assert_array_equal(got.timeseries[key], ref)
+        assert got.summary["verdict"] == solo.summary["verdict"]
+        assert got.summary["steps"] == solo.summary["steps"]
+    assert batch[-1].summary["verdict"] == "unstable"
+
+
+def test_summaries_match_batch_summaries() -> None:
+    scenarios = grid()[:3]
+    full = [r.summary for r in run_batch(scenarios, nthread=1)]
+    lean = run_summaries(scenarios, nthread=2)
+    for a, b in zip(full, lean, strict=True):
+        a, b = dict(a), dict(b)
+        for key in ("wall_time_s", "us_per_step"):
+            a.pop(key), b.pop(key)
+        assert a == b
+
+
+def test_model_cache_shares_models_across_gains_only() -> None:
+    cache = ModelCache()
+    a, b = grid()[:2]
+    c = load_scenario(SCENARIOS / "liftoff_B.toml", ["parameters.geometry.delta=0.01"])
+    dt = a.simulation.timestep
+    assert cache.get(a.params, dt) is cache.get(b.params, dt)
+    assert cache.get(c.params, dt) is not cache.get(a.params, dt)
+    assert cache.get(a.params, dt / 2) is not cache.get(a.params, dt)
