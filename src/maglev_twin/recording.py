@@ -224,12 +224,23 @@ def _log_scene(rec: rr.RecordingStream, result: RunLike, exaggeration: float,
 
 
 def _log_signals(rec: rr.RecordingStream, result: RunLike, rows: np.ndarray,
-                 times: rr.TimeColumn) -> None:
-    ts = result.timeseries
-    for path, (key, unit, names) in SIGNALS.items():
+                 times: rr.TimeColumn, ts: Mapping[str, np.ndarray] | None = None,
+                 suffix: str = "", tag: str = "") -> None:
+    """Every SIGNALS entity of `ts` at path + suffix, names + tag.
+
+    Default: the run's own time series, all of them (a missing key is an error); a given `ts`
+    (a prediction) may hold only some of the keys.
+    """
+    partial = ts is not None
+    ts = result.timeseries if ts is None else ts
+    for base, (key, unit, names) in SIGNALS.items():
+        if partial and key not in ts:
+            continue
+        path = base + suffix
         block = signal_columns(key, names, ts)[rows]
         labels = names if names is not None else CHANNELS
-        rec.log(path, rr.SeriesLines(names=[f"{s} ({unit})" for s in labels]), static=True)
+        rec.log(path, rr.SeriesLines(names=[f"{s}{tag} ({unit})" for s in labels]),
+                static=True)
         rec.send_columns(path, indexes=[times],
                          columns=rr.Scalars.columns(scalars=block.reshape(-1)).partition(
                              np.full(len(rows), block.shape[1])))
@@ -279,6 +290,47 @@ def write_recording(result: RunLike, path: str | Path, rate_hz: float | None = N
             media_type=rr.MediaType.MARKDOWN), static=True)
         _log_scene(rec, result, exaggeration, rows, times)
         _log_signals(rec, result, rows, times)
+        _log_events(rec, list(result.summary.get("events", [])))
+        rec.flush()
+        rec.disconnect()
+    return path
+
+
+# ---- comparison recording (maglev-twin compare --rrd): the twin run and the linear model's
+# prediction on the same panels
+
+LINEAR_SUFFIX = "/linear"
+"""Child entity of each signal that holds the linear prediction: every signal panel's origin
+covers its children, so both curves share a panel."""
+
+
+def write_comparison_recording(result: RunLike, linear: Mapping[str, np.ndarray],
+                               path: str | Path, rate_hz: float | None = None, *,
+                               exaggeration: float = GAP_EXAGGERATION,
+                               note: str = "") -> Path:
+    """The run's recording (as write_recording) plus the linear model's prediction `linear`
+    (time series with the run's keys and times) under `<signal>/linear`, same panels."""
+    ts = result.timeseries
+    t = np.asarray(ts["t"], dtype=np.float64)
+    if len(linear["t"]) != len(t) or not np.allclose(linear["t"], t):
+        raise ValueError("linear prediction must be sampled at the run's times")
+    rows = sample_indices(t, rate_hz)
+    path = Path(path)
+    with staged_file(path) as tmp:
+        rec = rr.RecordingStream("maglev_twin")
+        rec.save(tmp, default_blueprint=default_blueprint(exaggeration))
+        rec.send_recording_name(f"{scenario_name(result)}: twin vs linear")
+        times = time_column(t[rows])
+        text = _describe(result, exaggeration, rate_hz, len(t), len(rows))
+        text += (f"\n## Twin against the linear model\nEach signal panel also shows the linear "
+                 f"model's prediction from the same initial state and loads, as the child entity "
+                 f"`<signal>{LINEAR_SUFFIX}` (names end in `linear`); the linear model has no "
+                 f"travel DOF, so its x is not drawn (NaN).\n{note}\n")
+        rec.log("description", rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN),
+                static=True)
+        _log_scene(rec, result, exaggeration, rows, times)
+        _log_signals(rec, result, rows, times)
+        _log_signals(rec, result, rows, times, ts=linear, suffix=LINEAR_SUFFIX, tag=" linear")
         _log_events(rec, list(result.summary.get("events", [])))
         rec.flush()
         rec.disconnect()

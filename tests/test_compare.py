@@ -1,0 +1,136 @@
+"""The twin against the linear model: linearised eigenvalues, small/large signal, verdicts,
+and the comparison recording read back with Rerun's reader."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rerun.chunk as rc
+
+from maglev_twin import compare as cmp
+from maglev_twin.cli import main
+from maglev_twin.recording import LINEAR_SUFFIX, TIMELINE, write_comparison_recording
+from maglev_twin.scenario import Scenario, scenario_from_dict
+from maglev_twin.stability import Direction
+from maglev_twin.twin import run_scenario
+
+GAINS_B = {"control": {"vertical": {"kp": 20.0, "kd": 0.03, "ki": 10.0},
+                       "lateral": {"kp": 20.0, "kd": 0.03, "ki": 10.0}}}
+
+
+@pytest.fixture(scope="module")
+def scenario_b() -> Scenario:
+    return scenario_from_dict({"scenario": {"name": "b"}, "simulation": {"duration": 0.01},
+                               "parameters": GAINS_B}, name="b")
+
+
+def test_linearised_twin_eigenvalues_match_and_tighten_with_dt(scenario_b: Scenario) -> None:
+    eig = cmp.eigen_comparison(scenario_b, dts=(4e-6, 1e-6))
+    # stated tolerance: relative error below 0.03 per microsecond of dt (Euler + ZOH, first order)
+    sweep = {row["dt_s"]: row["max_rel_err"] for row in eig["dt_sweep"]}
+    for dt, err in sweep.items():
+        assert err < 0.03 * dt / 1e-6, (dt, err)
+    assert 3.0 < sweep[4e-6] / sweep[1e-6] < 5.0  # halving dt twice: error / 4
+    assert set(eig["eig_per_mode"]) == set(cmp.MODE_GROUPS)
+    assert eig["eig_max_rel_err"] == pytest.approx(sweep[2e-6])
+    structural = [m for m in eig["eigenvalues"] if m["structural"]]
+    assert len(structural) == 1 and structural[0]["rel_err"] is None
+    assert abs(complex(*structural[0]["twin"])) < 1e-6  # the twin has the same exact zero
+    assert len(eig["eigenvalues"]) == 34
+
+
+def test_small_signal_run_matches_linear_response(scenario_b: Scenario) -> None:
+    small = cmp.small_signal(scenario_b, duration=0.005)
+    assert set(small["nrmse"]) == set(cmp.SUSPENDED)
+    assert small["max_nrmse"] < 0.05, small["nrmse"]
+    assert all(r["verdict"] == "levitated" for r in small["runs"].values())
+    assert small["runs"]["impulse"]["nrmse"] < 0.1
+
+
+def test_far_inside_and_far_outside_get_the_right_verdict(scenario_b: Scenario) -> None:
+    sweep = cmp.verdict_sweep(scenario_b, Direction.VERTICAL, np.array([5.0, 1000.0]),
+                              np.array([0.01]))
+    inside, outside = sweep["points"]
+    assert inside["eig_stable"] and inside["twin_stable"] and inside["twin_linearised_stable"]
+    assert not (outside["eig_stable"] or outside["twin_stable"]
+                or outside["twin_linearised_stable"])
+    assert not inside["near_boundary"] and not outside["near_boundary"]
+    assert sweep["agreement_pct"] == 100.0 and "factor 1.25" in sweep["band"]
+
+
+def test_liftoff_c_levitates_in_the_twin_and_says_why(scenario_b: Scenario) -> None:
+    large = cmp.large_signal(scenario_b, duration=0.03, sets=("C",))
+    c = large["C"]
+    assert c["verdict"] == "levitated" and c["linear_stable"]
+    assert c["touchdowns_after_liftoff"] == 0
+    assert c["linear_predicts_saturation"]  # 0.2 mm off the pads asks for tens of amps
+    assert "Not confirmed" in c["statement"] and "the twin levitates" in c["statement"]
+
+
+def _read(path: Path, entity: str) -> tuple[np.ndarray, np.ndarray]:
+    times, rows = [], []
+    for chunk in rc.RrdReader(path).store().stream():
+        if chunk.entity_path != entity or chunk.is_static:
+            continue
+        batch = chunk.to_record_batch()
+        if "Scalars:scalars" in batch.schema.names:
+            times += batch.column(TIMELINE).cast("int64").to_pylist()
+            rows += batch.column("Scalars:scalars").to_pylist()
+    order = np.argsort(times, kind="stable")
+    return np.asarray(times)[order], np.array([rows[k] for k in order], dtype=float)
+
+
+def test_comparison_recording_holds_twin_and_linear_on_same_panels(tmp_path: Path) -> None:
+    sc = scenario_from_dict({
+        "scenario": {"name": "kick"}, "simulation": {"duration": 0.004, "log_interval": 2},
+        "parameters": GAINS_B,
+        "events": [{"time": 0.001, "kind": "force", "value": [0.0, 0.0, 5.0],
+                    "duration": 5e-4}]}, name="kick")
+    result = run_scenario(sc)
+    entry, linear = cmp.run_against_linear(result)
+    path = write_comparison_recording(result, linear, tmp_path / "cmp.rrd")
+    t_twin, twin = _read(path, "/signals/gap_magnet")
+    t_lin, lin = _read(path, "/signals/gap_magnet" + LINEAR_SUFFIX)
+    np.testing.assert_array_equal(t_twin, t_lin)
+    np.testing.assert_allclose(twin, result.timeseries["gap_magnet"], rtol=1e-12)
+    np.testing.assert_allclose(lin, linear["gap_magnet"], rtol=1e-12)
+    assert np.abs(lin - twin).max() > 0  # two different curves ...
+    assert entry["gap_nrmse"] < 0.1  # ... that agree for a small push
+    # the gap panel's origin covers the linear child entity
+    reader = rc.RrdReader(path)
+    origins = []
+    for chunk in reader.store(store=reader.blueprints()[0]).stream():
+        batch = chunk.to_record_batch()
+        if "ViewBlueprint:space_origin" in batch.schema.names:
+            origins += [v[0] for v in batch.column("ViewBlueprint:space_origin").to_pylist()]
+    assert "signals/gap_magnet" in [o.strip("/") for o in origins]
+
+
+def test_compare_cli_json_keys(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "b.toml"
+    path.write_text('[simulation]\nduration = 0.01\n')
+    assert main(["compare", str(path), "--quick", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    for key in ("eig_max_rel_err", "eig_per_mode", "small_signal_nrmse", "verdict_agreement",
+                "band"):
+        assert key in report
+    assert report["verdict_agreement"]["percent"] == 100.0
+    assert report["eig_max_rel_err"] < 0.06
+
+
+@pytest.mark.parametrize("text, needle", [
+    ("[simulation]\ncontroller_rate = \"digital\"\n", "continuous"),
+    ("[simulation]\nduration = -1\n", "duration"),
+])
+def test_compare_bad_input_one_line_nothing_written(tmp_path: Path, text: str, needle: str,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    out = tmp_path / "out"
+    assert main(["compare", str(path), "--out", str(out), "--rrd", str(tmp_path / "x.rrd")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and needle in err
+    assert not out.exists() and not (tmp_path / "x.rrd").exists()
