@@ -21,6 +21,8 @@ COMMANDS: tuple[str, ...] = (
     "simulate",
     "liftoff_figure",
     "sweep",
+    "compare",
+    "margins",
 )
 
 
