@@ -57,7 +57,8 @@ N_CTX = 36
 
 # state array (float64): channel states, then u_out, held
 S_X, S_UOUT, S_HELD = 0, N_CH * N_CS, N_CH * N_CS + N_CH
-N_STATE = N_CH * N_CS + 2 * N_CH
+S_SCRATCH = N_CH * N_CS + 2 * N_CH  # per-step work space (no allocation in the kernel)
+N_STATE = S_SCRATCH + 5 * N_CH + N_CS
 
 # parameter array (float64) offsets
 P_AD = 0  # (6, 4, 4) continuous ZOH state matrix
@@ -131,8 +132,8 @@ def _build_kernel():
              contact, mods, idx, ncon):
         n = ctx[C_N]
         # sensor and magnet displacements (numpy: flat[sidx] - snom)
-        us = np.empty(N_CH)
-        um = np.empty(N_CH)
+        us = st[S_SCRATCH:S_SCRATCH + N_CH]
+        um = st[S_SCRATCH + N_CH:S_SCRATCH + 2 * N_CH]
         for k in range(N_CH):
             us[k] = site[idx[N_CH + k]] - par[P_SNOM + k]
             um[k] = site[idx[k]] - par[P_MNOM + k]
@@ -148,21 +149,21 @@ def _build_kernel():
                 log[row, L_OUT + k] = st[S_UOUT + k]
             contact[row] = ncon > 0
         # sensor modifiers (identity by default)
-        seen = np.empty(N_CH)
+        seen = st[S_SCRATCH + 2 * N_CH:S_SCRATCH + 3 * N_CH]
         for k in range(N_CH):
             if mods[MOD_S_FLAG, k] != 0.0:
                 seen[k] = mods[MOD_S_VALUE, k]
             else:
                 seen[k] = mods[MOD_S_GAIN, k] * us[k] + mods[MOD_S_BIAS, k]
         # controller (DiscreteController.step)
-        applied = np.empty(N_CH)
-        integral = np.empty(N_CH)
+        applied = st[S_SCRATCH + 3 * N_CH:S_SCRATCH + 4 * N_CH]
+        integral = st[S_SCRATCH + 4 * N_CH:S_SCRATCH + 5 * N_CH]
         for k in range(N_CH):
             applied[k] = st[S_X + k * N_CS + 3]
             integral[k] = st[S_X + k * N_CS + 1]
         scal = P_SCAL
         if ctx[C_RATE] == 0:
-            x = np.empty(N_CS)
+            x = st[S_SCRATCH + 5 * N_CH:S_SCRATCH + 5 * N_CH + N_CS]
             for k in range(N_CH):
                 base = S_X + k * N_CS
                 for j in range(N_CS):
