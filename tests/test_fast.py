@@ -62,6 +62,33 @@ def test_compiled_path_reproduces_numpy_path(name: str, sets: list[str]) -> None
     np.testing.assert_array_equal(tb.data.qpos, ta.data.qpos)
 
 
+FAULT_CASES = [
+    ("faults/sensor_dropout.toml", [], 0.045),
+    ("faults/sensor_stuck.toml", [], 0.024),
+    ("faults/sensor_bias_warp.toml", [], 0.03),
+    ("faults/sensor_noise.toml", [], 0.03),
+    ("faults/amplifier_fail.toml", ["simulation.force_law=nonlinear"], 0.03),
+    ("faults/amplifier_gain.toml", [], 0.03),
+    ("faults/amplifier_gain.toml", ["simulation.controller_rate=digital",
+                                    "simulation.controller_sample_steps=2"], 0.03),
+    ("faults/current_limit.toml", [], 0.035),
+    ("faults/power_loss.toml", [], 0.06),
+    ("faults/payload.toml", [], 0.03),
+    ("faults/force_step.toml", [], 0.03),
+]
+
+
+@pytest.mark.parametrize(("name", "sets", "duration"), FAULT_CASES,
+                         ids=[f"{c[0]}{'+' if c[1] else ''}" for c in FAULT_CASES])
+def test_compiled_path_reproduces_numpy_path_with_faults(name: str, sets: list[str],
+                                                          duration: float) -> None:
+    a, b, ta, tb = both(name, sets, duration)
+    assert a.summary["events"] and "fault_active" in a.timeseries
+    assert_same(a, b)
+    np.testing.assert_allclose(tb.controller.state, ta.controller.state, rtol=RTOL, atol=0)
+    np.testing.assert_array_equal(tb.data.qpos, ta.data.qpos)
+
+
 def test_saturated_run_really_saturates() -> None:
     a, b, _, _ = both("liftoff_A.toml", [], 0.012)
     assert (np.abs(b.timeseries["current"]) >= 1.0 - 1e-12).mean() > 0.05
@@ -118,4 +145,5 @@ def test_fault_hooks_are_identities_by_default() -> None:
     u = np.array([-3e-4, -0.0, 1e-9, 2.5e-5, 0.0, 7.0])
     seen = mods[fast.MOD_S_GAIN] * u + mods[fast.MOD_S_BIAS]
     np.testing.assert_array_equal(seen, u)
-    assert not mods[fast.MOD_S_FLAG].any() and not mods[fast.MOD_A_FLAG].any()
+    assert not mods[fast.MOD_S_FLAG].any() and not mods[fast.MOD_A_DEAD].any()
+    assert not mods[fast.MOD_OFF].any()

@@ -329,6 +329,9 @@ def linear_response(scenario: Scenario, t: np.ndarray, pose0: np.ndarray
     dt = scenario.simulation.timestep
     u = np.zeros((len(model.inputs), t.size))
     for e in scenario.events:
+        if e.kind not in ("force", "torque"):
+            raise ParameterError(f"{scenario.source}: events: the linear model has no "
+                                 f"{e.kind!r} fault (compare takes force/torque events only)")
         names = ("f_x", "f_y", "f_z") if e.kind == "force" else ("tau_alpha", "tau_beta",
                                                                  "tau_omega")
         on = (t >= round(e.time / dt) * dt - dt / 4) & (

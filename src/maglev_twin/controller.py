@@ -124,6 +124,8 @@ class DiscreteController:
     def __post_init__(self) -> None:
         mats = channel_matrices(self.params)
         self.low, self.high = self.params.current_limits()
+        # per-channel amplifier gain A_a (A/V): faults.py's amplifier_gain changes one entry
+        self.amp_gain = np.full(N_CH, self.params.electronics.amplifier_gain)
         self.reference = np.zeros(N_CH)
         self.state = np.zeros((N_CH, N_CS))
         self._c_out, self._d_out = mats.c_out, mats.d_out
@@ -135,6 +137,52 @@ class DiscreteController:
         else:
             self._build_digital(mats)
         self.u_out = np.zeros(N_CH)
+        self._nominal = self._fault_state()
+
+    def _fault_state(self) -> tuple[np.ndarray, ...]:
+        arrays = [self.low, self.high, self.amp_gain]
+        if self.rate is ControllerRate.CONTINUOUS:
+            arrays += [self._ad, self._bu, self._br]
+        return tuple(a.copy() for a in arrays)
+
+    def restore_nominal(self) -> None:
+        """Undo fault changes (limits, amplifier gains and their ZOH blocks)."""
+        arrays = [self.low, self.high, self.amp_gain]
+        if self.rate is ControllerRate.CONTINUOUS:
+            arrays += [self._ad, self._bu, self._br]
+        for a, nominal in zip(arrays, self._nominal, strict=True):
+            a[...] = nominal
+
+    def channel_row(self, k: int, gain: float = 1.0) -> np.ndarray:
+        """[Ad (16), b_u (4), b_r (4), A_a] of channel k with its amplifier gain x `gain`.
+
+        The gain scales the amplifier's commanded target: T_a di/dt = gain A_a U_out - i. For
+        gain 1 it is the nominal channel exactly (the nominal ZOH blocks).
+        """
+        aa = self._nominal[2][k] * gain
+        if self.rate is not ControllerRate.CONTINUOUS:
+            return np.concatenate([np.zeros(24), [aa]])
+        if gain == 1.0:
+            ad, bu, br = self._nominal[3][k], self._nominal[4][k], self._nominal[5][k]
+        else:
+            mats = channel_matrices(self.params)
+            g = aa / self.params.electronics.amplifier_time_constant
+            a = mats.a[k:k + 1].copy()
+            b = mats.b[k:k + 1].copy()
+            a[0, 3, :] = g * mats.c_out[k]
+            a[0, 3, 3] -= 1.0 / self.params.electronics.amplifier_time_constant
+            b[0, 3, :] = g * mats.d_out[k]
+            ad_all, bd_all = zoh(a, b, self.dt)
+            ad, bu, br = ad_all[0], bd_all[0, :, 0], bd_all[0, :, 1]
+        return np.concatenate([ad.reshape(-1), bu, br, [aa]])
+
+    def set_channel_row(self, k: int, row: np.ndarray) -> None:
+        """Install a channel_row for channel k."""
+        if self.rate is ControllerRate.CONTINUOUS:
+            self._ad[k] = row[:16].reshape(N_CS, N_CS)
+            self._bu[k] = row[16:20]
+            self._br[k] = row[20:24]
+        self.amp_gain[k] = row[24]
 
     def _build_digital(self, mats: ChannelMatrices) -> None:
         """Sensor and amplifier analog at dt, PID (x_I, x_D) sampled every sample_steps."""
@@ -202,12 +250,12 @@ class DiscreteController:
             self.u_out = self._held if self.delay else u_now
             self._held = u_now
         s[:, 0] = self._sensor_decay * s[:, 0] + (1 - self._sensor_decay) * e.sensor_gain * sensor_u
-        target = e.amplifier_gain * self.u_out
+        target = self.amp_gain * self.u_out
         s[:, 3] = self._amp_decay * s[:, 3] + (1 - self._amp_decay) * target
 
     def _clamp(self, previous_integral: np.ndarray) -> None:
         s = self.state
-        command = self.params.electronics.amplifier_gain * self.u_out
+        command = self.amp_gain * self.u_out
         error = self.reference - s[:, 0]
         over = (command > self.high) & (error > 0)
         under = (command < self.low) & (error < 0)

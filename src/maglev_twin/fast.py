@@ -20,10 +20,16 @@ some other callback is installed, a compiled run refuses to start rather than ov
 Twins in several threads can therefore step at once (``mj_step`` releases the GIL and the
 callback needs none), which is what :mod:`maglev_twin.batch` does.
 
-Fault hooks (issue 7, not implemented here): every channel has sensor and amplifier modifiers
-``mods`` (rows MOD_*): the sensor displacement the controller sees is ``override`` if the
-override flag is set, else ``gain * u + bias``; the current delivered to the pair likewise.
+Faults (faults.py): the run's :class:`~maglev_twin.faults.FaultPlan` is handed over as arrays:
+a change table [step, op, channel, a, b] applied at the start of each step (sensor mode and
+bias, dead pairs, power, current limits, a channel's amplifier-gain ZOH block from the gain
+table), a pre-drawn noise block added to the readings, and payload model patches (the changed
+MjModel arrays of each load state, copied byte for byte into the live model by the callback).
+Per channel ``mods`` (rows MOD_*) hold the sensor and pair modifiers: the reading is
+``value`` (MOD_S_FLAG 1), the last reading (flag 2), else ``gain * u + bias (+ noise)``;
+a dead pair (MOD_A_DEAD or MOD_OFF) has current and force 0 and its amplifier state held at 0.
 They are identities by default (``1.0 * x + 0.0 == x`` exactly), so results are unchanged.
+The numpy loop (faults.NumpyFaults) does the same operations in the same order.
 
 The per-process callback is compiled once (about a second; the table address is a constant in
 it, so it is not cached on disk); the kernel it calls is ``cache=True``.
@@ -42,6 +48,7 @@ from .controller import N_CH, N_CS, ControllerRate
 from .forces import ForceLaw
 
 if TYPE_CHECKING:
+    from .faults import FaultPlan
     from .twin import Twin
 
 MAX_SLOTS = 256
@@ -49,15 +56,17 @@ MAX_SLOTS = 256
 
 # context layout (int64 array): addresses first, then integers
 (C_SITE, C_CTRL, C_QPOS, C_QVEL, C_XIPOS, C_XFRC, C_STATE, C_PAR, C_REF, C_EVSTEP, C_EVVAL,
- C_LOG, C_CONTACT, C_MODS, C_IDX,
+ C_LOG, C_CONTACT, C_MODS, C_IDX, C_FCHG, C_GTAB, C_NOISE, C_PSTEP, C_PADDR, C_PVAL,
  C_NSITE, C_NU, C_NQ, C_NV, C_NBODY, C_STEPS, C_EVERY, C_ROWS, C_NEV, C_NCON_OFF, C_BODY,
- C_MA, C_RATE, C_SAMPLE, C_DELAY, C_LAW,
- C_N, C_ROW, C_NEXTLOG, C_EVI, C_COUNT) = range(36)
-N_CTX = 36
+ C_MA, C_RATE, C_SAMPLE, C_DELAY, C_LAW, C_NFCHG, C_NGTAB, C_NOISE0, C_NNOISE, C_NPAY,
+ C_NPF, C_PTOT, C_NVAR,
+ C_N, C_ROW, C_NEXTLOG, C_EVI, C_COUNT, C_FI, C_PI) = range(52)
+N_CTX = 52
 
-# state array (float64): channel states, then u_out, held
+# state array (float64): channel states, then u_out, held, last sensor reading
 S_X, S_UOUT, S_HELD = 0, N_CH * N_CS, N_CH * N_CS + N_CH
-S_SCRATCH = N_CH * N_CS + 2 * N_CH  # per-step work space (no allocation in the kernel)
+S_LAST = N_CH * N_CS + 2 * N_CH
+S_SCRATCH = N_CH * N_CS + 3 * N_CH  # per-step work space (no allocation in the kernel)
 N_STATE = S_SCRATCH + 5 * N_CH + N_CS
 
 # parameter array (float64) offsets
@@ -77,28 +86,29 @@ P_KI = P_KS + 6
 P_IW = P_KI + 6
 P_MNOM = P_IW + 6  # magnet nominal site coordinate
 P_SNOM = P_MNOM + 6  # sensor nominal site coordinate
-P_SCAL = P_SNOM + 6  # scalars below
+P_AA = P_SNOM + 6  # (6,) amplifier gain A_a per channel (amplifier_gain faults)
+P_SCAL = P_AA + 6  # scalars below
 (Q_AA, Q_AS, Q_SDEC, Q_ADEC, Q_BIAS, Q_K, Q_MASS, Q_MKP, Q_MKD, Q_MLIM) = range(10)
 N_PAR = P_SCAL + 10
 
 # log columns
-L_QPOS, L_UM, L_US, L_V, L_OUT, L_I, L_F, L_MOTOR = 0, 7, 13, 19, 25, 31, 37, 43
-N_LOG = 44
+L_QPOS, L_UM, L_US, L_V, L_OUT, L_I, L_F, L_MOTOR, L_UR = 0, 7, 13, 19, 25, 31, 37, 43, 44
+N_LOG = 50
 LOG_FIELDS = (("qpos", L_QPOS, 7), ("u_magnet", L_UM, 6), ("u_sensor", L_US, 6),
               ("sensor_voltage", L_V, 6), ("controller_output", L_OUT, 6),
-              ("current", L_I, 6), ("force", L_F, 6))
+              ("current", L_I, 6), ("force", L_F, 6), ("u_read", L_UR, 6))
 
-# modifier rows (issue 7 hooks)
-MOD_S_GAIN, MOD_S_BIAS, MOD_S_FLAG, MOD_S_VALUE, MOD_A_GAIN, MOD_A_BIAS, MOD_A_FLAG, \
-    MOD_A_VALUE = range(8)
-N_MOD = 8
+# modifier rows (faults)
+MOD_S_GAIN, MOD_S_BIAS, MOD_S_FLAG, MOD_S_VALUE, MOD_A_DEAD, MOD_OFF = range(6)
+N_MOD = 6
+# fault ops (faults.OP_*), repeated here as compile-time constants
+OP_S_MODE, OP_S_BIAS, OP_A_DEAD, OP_A_GAIN, OP_LIMIT, OP_POWER = range(6)
 
 
 def identity_mods() -> np.ndarray:
     """Sensor/amplifier modifiers (N_MOD, 6) that change nothing."""
     mods = np.zeros((N_MOD, N_CH))
     mods[MOD_S_GAIN] = 1.0
-    mods[MOD_A_GAIN] = 1.0
     return mods
 
 
@@ -129,8 +139,37 @@ def _build_kernel():
 
     @njit(cache=True, nogil=True, error_model="numpy")
     def step(ctx, site, ctrl, qpos, qvel, xipos, xfrc, st, par, ref, evstep, evval, log,
-             contact, mods, idx, ncon):
+             contact, mods, idx, ncon, fchg, gtab, noise):
         n = ctx[C_N]
+        # fault changes due at this step (faults.NumpyFaults.apply)
+        fi = ctx[C_FI]
+        while fi < ctx[C_NFCHG] and fchg[fi, 0] == n:
+            op = int(fchg[fi, 1])
+            k = int(fchg[fi, 2])
+            a, b = fchg[fi, 3], fchg[fi, 4]
+            if op == OP_S_MODE:
+                mods[MOD_S_FLAG, k] = a
+                mods[MOD_S_VALUE, k] = b
+            elif op == OP_S_BIAS:
+                mods[MOD_S_BIAS, k] = a
+            elif op == OP_A_DEAD:
+                mods[MOD_A_DEAD, k] = 1.0 if a != 0.0 else 0.0
+            elif op == OP_A_GAIN:
+                g = int(a)
+                for j in range(N_CS * N_CS):
+                    par[P_AD + k * N_CS * N_CS + j] = gtab[g, j]
+                for j in range(N_CS):
+                    par[P_BU + k * N_CS + j] = gtab[g, 16 + j]
+                    par[P_BR + k * N_CS + j] = gtab[g, 20 + j]
+                par[P_AA + k] = gtab[g, 24]
+            elif op == OP_LIMIT:
+                par[P_LOW + k] = a
+                par[P_HIGH + k] = b
+            elif op == OP_POWER:
+                for j in range(N_CH):
+                    mods[MOD_OFF, j] = 1.0 if a != 0.0 else 0.0
+            fi += 1
+        ctx[C_FI] = fi
         # sensor and magnet displacements (numpy: flat[sidx] - snom)
         us = st[S_SCRATCH:S_SCRATCH + N_CH]
         um = st[S_SCRATCH + N_CH:S_SCRATCH + 2 * N_CH]
@@ -150,11 +189,22 @@ def _build_kernel():
             contact[row] = ncon > 0
         # sensor modifiers (identity by default)
         seen = st[S_SCRATCH + 2 * N_CH:S_SCRATCH + 3 * N_CH]
+        nz = n - ctx[C_NOISE0]
+        noisy = nz >= 0 and nz < ctx[C_NNOISE]
         for k in range(N_CH):
-            if mods[MOD_S_FLAG, k] != 0.0:
+            flag = mods[MOD_S_FLAG, k]
+            if flag == 1.0:
                 seen[k] = mods[MOD_S_VALUE, k]
+            elif flag == 2.0:
+                seen[k] = st[S_LAST + k]
             else:
-                seen[k] = mods[MOD_S_GAIN, k] * us[k] + mods[MOD_S_BIAS, k]
+                r = mods[MOD_S_GAIN, k] * us[k] + mods[MOD_S_BIAS, k]
+                if noisy:
+                    r = r + noise[nz, k]
+                seen[k] = r
+            st[S_LAST + k] = seen[k]
+            if logging:
+                log[row, L_UR + k] = seen[k]
         # controller (DiscreteController.step)
         applied = st[S_SCRATCH + 3 * N_CH:S_SCRATCH + 4 * N_CH]
         integral = st[S_SCRATCH + 4 * N_CH:S_SCRATCH + 5 * N_CH]
@@ -197,27 +247,29 @@ def _build_kernel():
             for k in range(N_CH):
                 base = S_X + k * N_CS
                 st[base] = sdec * st[base] + (1 - sdec) * par[scal + Q_AS] * seen[k]
-                target = par[scal + Q_AA] * st[S_UOUT + k]
+                target = par[P_AA + k] * st[S_UOUT + k]
                 st[base + 3] = adec * st[base + 3] + (1 - adec) * target
         for k in range(N_CH):  # clamp, conditional integration
             base = S_X + k * N_CS
-            command = par[scal + Q_AA] * st[S_UOUT + k]
+            command = par[P_AA + k] * st[S_UOUT + k]
             error = par[P_REFV + k] - st[base]
             low, high = par[P_LOW + k], par[P_HIGH + k]
             if (command > high and error > 0) or (command < low and error < 0):
                 st[base + 1] = integral[k]
             c = st[base + 3]
             st[base + 3] = low if c < low else (high if c > high else c)
+            if mods[MOD_A_DEAD, k] != 0.0 or mods[MOD_OFF, k] != 0.0:
+                st[base + 3] = 0.0  # a dead pair's amplifier holds 0 A
         ctx[C_COUNT] += 1
-        # amplifier modifiers, force law
+        # dead pairs, force law
         bias, kk = par[scal + Q_BIAS], par[scal + Q_K]
         for k in range(N_CH):
-            if mods[MOD_A_FLAG, k] != 0.0:
-                i = mods[MOD_A_VALUE, k]
-            else:
-                i = mods[MOD_A_GAIN, k] * applied[k] + mods[MOD_A_BIAS, k]
+            dead = mods[MOD_A_DEAD, k] != 0.0 or mods[MOD_OFF, k] != 0.0
+            i = 0.0 if dead else applied[k]
             applied[k] = i
-            if ctx[C_LAW] == 0:
+            if dead:
+                f = 0.0
+            elif ctx[C_LAW] == 0:
                 f = par[P_KI + k] * (par[P_IW + k] + i) + par[P_KS + k] * um[k]
             else:
                 offset = par[P_IW + k] + i
@@ -283,8 +335,27 @@ def _build_kernel():
         mods = carray(as_ptr(ctx[C_MODS]), (N_MOD, N_CH), dtype=f64)
         idx = carray(as_ptr(ctx[C_IDX]), (2 * N_CH,), dtype=np.int64)
         ncon = carray(as_ptr(daddr + ctx[C_NCON_OFF]), (1,), dtype=np.int32)[0]
+        fchg = carray(as_ptr(ctx[C_FCHG]), (max(ctx[C_NFCHG], 1), 5), dtype=f64)
+        gtab = carray(as_ptr(ctx[C_GTAB]), (max(ctx[C_NGTAB], 1), 25), dtype=f64)
+        noise = carray(as_ptr(ctx[C_NOISE]), (max(ctx[C_NNOISE], 1), N_CH), dtype=f64)
+        # payload: copy the load state's model bytes into the live model (faults.copy_fields)
+        pi = ctx[C_PI]
+        if pi < ctx[C_NPAY]:
+            pstep = carray(as_ptr(ctx[C_PSTEP]), (ctx[C_NPAY], 2), dtype=np.int64)
+            npf = ctx[C_NPF]
+            paddr = carray(as_ptr(ctx[C_PADDR]), (npf, 3), dtype=np.int64)
+            pval = carray(as_ptr(ctx[C_PVAL]), (ctx[C_NVAR], ctx[C_PTOT]), dtype=np.uint8)
+            while pi < ctx[C_NPAY] and pstep[pi, 0] == ctx[C_N]:
+                var = pstep[pi, 1]
+                for f in range(npf):
+                    dst = carray(as_ptr(paddr[f, 0]), (paddr[f, 1],), dtype=np.uint8)
+                    off = paddr[f, 2]
+                    for j in range(paddr[f, 1]):
+                        dst[j] = pval[var, off + j]
+                pi += 1
+            ctx[C_PI] = pi
         step(ctx, site, ctrl, qpos, qvel, xipos, xfrc, st, par, ref, evstep, evval, log,
-             contact, mods, idx, ncon)
+             contact, mods, idx, ncon, fchg, gtab, noise)
 
     c_step = _libmujoco().mj_step
     c_step.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
@@ -392,8 +463,12 @@ class CompiledStepper:
     """The per-twin context and arrays of one compiled run (built from a reset Twin)."""
 
     def __init__(self, twin: Twin, steps: int, every: int, rows: int,
-                 ref: np.ndarray, changes: list[tuple[int, np.ndarray]]) -> None:
+                 ref: np.ndarray, changes: list[tuple[int, np.ndarray]],
+                 plan: FaultPlan | None = None) -> None:
+        from .faults import build_plan
+
         m, d = twin.model, twin.data
+        plan = build_plan(twin, steps) if plan is None else plan
         ctl, law = twin.controller, twin.forces
         self.twin = twin
         self.mods = identity_mods()
@@ -408,11 +483,32 @@ class CompiledStepper:
         self.state[S_X:S_UOUT] = ctl.state.reshape(-1)
         self.state[S_UOUT:S_HELD] = ctl.u_out
         self.par = _parameters(twin)
+        # faults: change table, gain table, noise block, payload model patches
+        self.fchg = np.ascontiguousarray(plan.changes if len(plan.changes) else np.zeros((1, 5)))
+        self.gtab = np.ascontiguousarray(plan.gains if len(plan.gains) else np.zeros((1, 25)))
+        self.noise = np.ascontiguousarray(plan.noise if len(plan.noise) else np.zeros((1, N_CH)))
+        self.pstep = np.array(plan.payload_steps or [(-1, 0)], dtype=np.int64).reshape(-1, 2)
+        addr, blocks, off = [], [], 0
+        for name in plan.fields:
+            live = getattr(m, name)
+            if not live.flags.c_contiguous:
+                raise RuntimeError(f"model field {name} is not contiguous")
+            addr.append((live.ctypes.data, live.nbytes, off))
+            off += live.nbytes
+        for v in plan.variants:
+            blocks.append(np.concatenate([np.frombuffer(np.ascontiguousarray(getattr(v, name))
+                                                        .tobytes(), dtype=np.uint8)
+                                          for name in plan.fields] or [np.zeros(0, np.uint8)]))
+        self.paddr = np.array(addr or [(0, 0, 0)], dtype=np.int64).reshape(-1, 3)
+        self.pval = np.ascontiguousarray(np.stack(blocks) if blocks else
+                                         np.zeros((1, 1), np.uint8))
         ctx = self.ctx = np.zeros(N_CTX, dtype=np.int64)
         arrays = {C_SITE: d.site_xpos, C_CTRL: d.ctrl, C_QPOS: d.qpos, C_QVEL: d.qvel,
                   C_XIPOS: d.xipos, C_XFRC: d.xfrc_applied, C_STATE: self.state,
                   C_PAR: self.par, C_REF: self.ref, C_EVSTEP: self.evstep, C_EVVAL: self.evval,
-                  C_LOG: self.log, C_CONTACT: self.contact, C_MODS: self.mods, C_IDX: self.idx}
+                  C_LOG: self.log, C_CONTACT: self.contact, C_MODS: self.mods, C_IDX: self.idx,
+                  C_FCHG: self.fchg, C_GTAB: self.gtab, C_NOISE: self.noise,
+                  C_PSTEP: self.pstep, C_PADDR: self.paddr, C_PVAL: self.pval}
         for slot, arr in arrays.items():
             if not arr.flags.c_contiguous:
                 raise RuntimeError("compiled path needs contiguous arrays")
@@ -426,6 +522,10 @@ class CompiledStepper:
         ctx[C_SAMPLE], ctx[C_DELAY] = ctl.sample_steps, int(ctl.delay)
         ctx[C_LAW] = 0 if law.law is ForceLaw.LINEAR else 1
         ctx[C_COUNT] = ctl._step_count
+        ctx[C_NFCHG], ctx[C_NGTAB] = len(plan.changes), len(plan.gains)
+        ctx[C_NOISE0], ctx[C_NNOISE] = plan.noise_start, len(plan.noise)
+        ctx[C_NPAY], ctx[C_NPF] = len(plan.payload_steps), len(plan.fields)
+        ctx[C_PTOT], ctx[C_NVAR] = self.pval.shape[1], self.pval.shape[0]
         self._slot: int | None = None
 
     @property
@@ -477,7 +577,7 @@ class CompiledStepper:
         ctl.u_out = self.state[S_UOUT:S_HELD].copy()
         ctl._step_count = int(self.ctx[C_COUNT])
         if ctl.rate is not ControllerRate.CONTINUOUS:
-            ctl._held = self.state[S_HELD:].copy()
+            ctl._held = self.state[S_HELD:S_HELD + N_CH].copy()
 
 
 def _parameters(twin: Twin) -> np.ndarray:
@@ -504,7 +604,8 @@ def _parameters(twin: Twin) -> np.ndarray:
     par[P_HIGH:P_PIDAD] = np.broadcast_to(ctl.high, N_CH)
     par[P_GAP:P_KS], par[P_KS:P_KI] = law.gap, law.ks
     par[P_KI:P_IW], par[P_IW:P_MNOM] = law.ki, law.i_weight
-    par[P_MNOM:P_SNOM], par[P_SNOM:P_SCAL] = twin._magnet_nominal, twin._sensor_nominal
+    par[P_MNOM:P_SNOM], par[P_SNOM:P_AA] = twin._magnet_nominal, twin._sensor_nominal
+    par[P_AA:P_SCAL] = ctl.amp_gain
     s = P_SCAL
     par[s + Q_AA], par[s + Q_AS] = e.amplifier_gain, e.sensor_gain
     par[s + Q_SDEC], par[s + Q_ADEC] = sdec, adec

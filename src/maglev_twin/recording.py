@@ -35,6 +35,7 @@ SIGNALS: dict[str, tuple[str, str, tuple[str, ...] | None]] = {
     # entity path: (time-series key, unit, column slice names or None for CHANNELS)
     "signals/gap_magnet": ("gap_magnet", "m", None),
     "signals/gap_sensor": ("gap_sensor", "m", None),
+    "signals/gap_read": ("gap_read", "m", None),
     "signals/sensor_voltage": ("sensor_voltage", "V", None),
     "signals/controller_output": ("controller_output", "V", None),
     "signals/current": ("current", "A", None),
@@ -43,11 +44,16 @@ SIGNALS: dict[str, tuple[str, str, tuple[str, ...] | None]] = {
     "signals/pose/rotation": ("pose", "rad", ("alpha", "beta", "omega")),
     "signals/motor_force": ("motor_force", "N", ("motor_force",)),
     "signals/x_reference": ("x_reference", "m", ("x_reference",)),
+    "signals/fault_active": ("fault_active", "1", None),
+    "signals/power_on": ("power_on", "1", ("power_on",)),
 }
 """Every time-series entity, the time-series key it holds and its unit."""
 
 EVENT_LEVELS = {"touchdown": "WARN", "saturation_onset": "WARN", "fault": "ERROR",
-                "divergence": "ERROR"}
+                "divergence": "ERROR", "sensor_dropout": "ERROR", "sensor_stuck": "ERROR",
+                "amplifier_fail": "ERROR", "power_loss": "ERROR", "sensor_bias": "WARN",
+                "sensor_noise": "WARN", "amplifier_gain": "WARN", "current_limit": "WARN",
+                "payload": "WARN"}
 """Text-log level of each event kind (any other kind is INFO)."""
 
 _GREY = np.array([170.0, 170.0, 170.0])
@@ -146,6 +152,9 @@ def default_blueprint(exaggeration: float) -> rrb.Blueprint:
     right = rrb.Vertical(
         rrb.Tabs(series("signals/gap_magnet", "Gap at magnets (m)"),
                  series("signals/gap_sensor", "Gap at sensors (m)"),
+                 series("signals/gap_read", "Gap as the sensors read it (m)"),
+                 series("signals/fault_active", "Fault active per channel (1 = yes)"),
+                 series("signals/power_on", "Power on (1 = yes)"),
                  series("signals/sensor_voltage", "Sensor voltage (V)")),
         rrb.Tabs(series("signals/current", "Control current (A)"),
                  series("signals/controller_output", "Controller output (V)")),

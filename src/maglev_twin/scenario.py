@@ -17,9 +17,15 @@ A scenario file has these tables (every key optional unless stated; units SI)::
                     levitated pose (m, rad; added after on_pads)
     [motor]         distance (m), vmax (m/s), amax (m/s^2), start (s) of a trapezoidal move;
                     bandwidth_hz, damping, force_limit (N) of the motor's tracking law
-    [[events]]      time (s), kind, value, duration (s), detail. Kinds: "force" (value = world
-                    [Fx, Fy, Fz] N at the CoM) and "torque" (value = world [Tx, Ty, Tz] N m
-                    about the CoM), held for `duration`; an impulse is value x duration.
+    [[events]]      time (s), kind, value, duration (s), detail, channel, seed. Kinds: "force"
+                    (value = world [Fx, Fy, Fz] N at the CoM) and "torque" (value = world
+                    [Tx, Ty, Tz] N m about the CoM), held for `duration` (default one step;
+                    an impulse is value x duration, a long duration is a step); and the fault
+                    kinds of faults.py (FAULT_KINDS: sensor_*, amplifier_*, current_limit,
+                    power_loss, power_restore, payload), which last to the end of the run
+                    unless a duration is given. `channel` (z1..z4, y1, y2, "vertical",
+                    "lateral", "all" or a list of names) selects the channels of the sensor,
+                    amplifier and current-limit faults; `seed` (int) seeds sensor_noise.
 
 Command-line overrides `--set dotted.key=value` (value in TOML syntax, bare words are strings)
 are applied to the file's data and validated the same way.
@@ -38,6 +44,7 @@ from pathlib import Path
 from typing import Any
 
 from .controller import ControllerRate
+from .faults import FAULT_KINDS, FAULT_UNITS, check_fault_event
 from .forces import ForceLaw
 from .mjcf import DEFAULT_TIMESTEP, PAD_SOLREF, RAIL_HALF_LENGTH
 from .motor import Trapezoid
@@ -53,8 +60,8 @@ class Engine(StrEnum):
     NUMPY = "numpy"
 
 
-EVENT_KINDS: dict[str, str] = {"force": "N", "torque": "N m"}
-"""Timed event kinds and the unit of their value (fault kinds are to be added here)."""
+EVENT_KINDS: dict[str, str] = {"force": "N", "torque": "N m", **FAULT_UNITS}
+"""Timed event kinds and the unit of their value (fault kinds: faults.FAULT_KINDS)."""
 
 
 @dataclass(frozen=True)
@@ -96,13 +103,21 @@ class MotorSettings:
 
 @dataclass(frozen=True)
 class Event:
-    """A timed event: kind, start time (s), value (unit per kind), duration (s), detail."""
+    """A timed event: kind, start time (s), value (unit per kind), duration (s), detail.
+
+    Fault events (faults.FAULT_KINDS) also carry `channels` (indices into CHANNELS), `mode`
+    (sensor_dropout: "zero" | "last"; sensor_stuck: "value" | "last") and `seed`
+    (sensor_noise); their duration is None when the fault lasts to the end of the run.
+    """
 
     time: float
     kind: str
     value: tuple[float, ...]
-    duration: float
+    duration: float | None
     detail: str = ""
+    channels: tuple[int, ...] = ()
+    mode: str = ""
+    seed: int = 0
 
 
 @dataclass(frozen=True)
@@ -127,7 +142,7 @@ _SIM_CHECKS = {"duration": "positive", "timestep": "positive", "controller_sampl
 _MOTOR_CHECKS = {"distance": "finite", "vmax": "positive", "amax": "positive",
                  "start": "nonneg", "bandwidth_hz": "positive", "damping": "positive",
                  "force_limit": "positive"}
-_EVENT_KEYS = ("time", "kind", "value", "duration", "detail")
+_EVENT_KEYS = ("time", "kind", "value", "duration", "detail", "channel", "seed")
 
 
 def _suggest(name: str, options: Sequence[str]) -> str:
@@ -207,7 +222,7 @@ def _from_dict(data: Mapping[str, Any], name: str, source: str) -> Scenario:
     if abs(motor.move.distance) > 0.8 * RAIL_HALF_LENGTH:
         raise ParameterError(f"motor.distance: {motor.move.distance} m leaves the pads "
                              f"(|distance| <= {0.8 * RAIL_HALF_LENGTH} m)")
-    events = _events(data.get("events", []), sim)
+    events = _events(data.get("events", []), sim, params)
     return Scenario(
         name=head.get("name", name), description=head.get("description", ""),
         source=source, params=params, simulation=sim, initial=initial, motor=motor,
@@ -246,7 +261,7 @@ def _check_simulation(sim: Simulation) -> None:
                              "with controller_rate = \"digital\"")
 
 
-def _events(raw: Any, sim: Simulation) -> tuple[Event, ...]:
+def _events(raw: Any, sim: Simulation, params: Parameters) -> tuple[Event, ...]:
     if not isinstance(raw, list):
         raise ParameterError(f"events: expected an array of tables [[events]], got {raw!r}")
     out = []
@@ -257,7 +272,7 @@ def _events(raw: Any, sim: Simulation) -> tuple[Event, ...]:
         for k in item:
             if k not in _EVENT_KEYS:
                 raise ParameterError(f"{key}.{k}: unknown key{_suggest(k, _EVENT_KEYS)}")
-        for k in ("time", "kind", "value"):
+        for k in ("time", "kind"):
             if k not in item:
                 raise ParameterError(f"{key}.{k}: missing")
         kind = item["kind"]
@@ -265,15 +280,33 @@ def _events(raw: Any, sim: Simulation) -> tuple[Event, ...]:
             raise ParameterError(f"{key}.kind: unknown kind {kind!r}"
                                  f"{_suggest(str(kind), tuple(EVENT_KINDS))}")
         time = check_value(f"{key}.time", item["time"], "nonneg")
-        duration = check_value(f"{key}.duration", item.get("duration", sim.timestep), "positive")
-        if duration < sim.timestep * (1 - 1e-9):
-            raise ParameterError(f"{key}.duration: {duration} s is shorter than one timestep")
+        fault = kind in FAULT_KINDS
+        default = None if fault else sim.timestep
+        duration = item.get("duration", default)
+        if duration is not None:
+            duration = check_value(f"{key}.duration", duration, "positive")
+            if duration < sim.timestep * (1 - 1e-9):
+                raise ParameterError(f"{key}.duration: {duration} s is shorter than one "
+                                     f"timestep")
         detail = item.get("detail", "")
         if not isinstance(detail, str):
             raise ParameterError(f"{key}.detail: expected a string, got {detail!r}")
+        if fault:
+            value, channels, mode, seed = check_fault_event(key, kind, item, duration)
+            out.append(Event(time, kind, value, duration, detail, channels, mode, seed))
+            continue
+        for k in ("channel", "seed"):
+            if k in item:
+                raise ParameterError(f"{key}.{k}: not used by kind {kind!r}")
+        if "value" not in item:
+            raise ParameterError(f"{key}.value: missing")
         out.append(Event(time, kind, _vector(f"{key}.value", item["value"], 3), duration,
                          detail))
-    return tuple(sorted(out, key=lambda e: e.time))
+    events = tuple(sorted(out, key=lambda e: e.time))
+    from .faults import check_payloads
+
+    check_payloads(events, params)
+    return events
 
 
 def parse_set(item: str) -> tuple[list[str], Any]:

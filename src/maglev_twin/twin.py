@@ -14,6 +14,7 @@ the currents and forces applied over [t, t + dt).
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +23,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from . import faults as fl
 from . import mjcf
 from .controller import ControllerRate, DiscreteController
 from .files import atomic_write_json, staged_dir
@@ -82,6 +84,11 @@ class Twin:
         sim = scenario.simulation
         p = self.params = scenario.params
         self.model = mjcf.build_model(p, sim.timestep) if model is None else model
+        self._pristine: mujoco.MjModel | None = None
+        if any(e.kind == "payload" for e in scenario.events):
+            # payload events change the model mid-run: never share it, keep the original
+            self._pristine = copy.deepcopy(self.model)
+            self.model = copy.deepcopy(self.model)
         self.data = mujoco.MjData(self.model)
         self.geometry = build_geometry(p)
         self.forces = PairForces.from_parameters(p, sim.force_law)
@@ -131,12 +138,24 @@ class Twin:
 
     def reset(self) -> None:
         """Initial state, controllers on with sensors settled to the initial gaps."""
+        self.controller.restore_nominal()
+        if self._pristine is not None:
+            fl.copy_fields(self.model, self._pristine, self._payload_fields())
         mujoco.mj_resetData(self.model, self.data)
         self.set_pose(self.initial_pose())
         mujoco.mj_kinematics(self.model, self.data)
         self.controller.set_state(self.sensor_displacement())
         if self.controller.rate is ControllerRate.CONTINUOUS:
             self.controller.u_out = self.controller.output_voltage()
+
+    def _payload_fields(self) -> list[str]:
+        if not hasattr(self, "_pfields"):
+            self._pfields = self.fault_plan(1).fields
+        return self._pfields
+
+    def fault_plan(self, steps: int) -> fl.FaultPlan:
+        """The scenario's fault schedule over `steps` physics steps."""
+        return fl.build_plan(self, steps)
 
     def magnet_displacement(self) -> np.ndarray:
         """u (m) of each magnet point along its pair axis, from site positions."""
@@ -162,10 +181,12 @@ class Twin:
         rows = (steps + every - 1) // every
         t_log = np.arange(rows) * every * dt
         ref = np.stack(self.trajectory.reference(np.arange(steps) * dt))
-        stepper = CompiledStepper(self, steps, every, rows, ref, self._event_changes(dt))
+        plan = self.fault_plan(steps)
+        stepper = CompiledStepper(self, steps, every, rows, ref, self._event_changes(dt), plan)
         log = stepper.views()
         contact_log = stepper.contact.view(bool)
-        monitor = _Monitor(self.stop + mjcf.CONTACT_ALLOWANCE)
+        fault_rows = plan.rows(np.arange(rows) * every, self.params.current_limits())
+        monitor = _Monitor(self.stop + mjcf.CONTACT_ALLOWANCE, fault_rows["power_on"])
         divergence: tuple[float, str] | None = None
         checked, done = 0, 0
         wall = time.perf_counter()
@@ -192,8 +213,10 @@ class Twin:
         row = stepper.rows
         if divergence is not None:
             row = min(row, monitor.first_bad_row)
-        return self._result(log, stepper.log[:, -1], contact_log, ref[0], row, every,
-                            divergence, done, wall)
+        from .fast import L_MOTOR
+
+        return self._result(log, stepper.log[:, L_MOTOR], contact_log, ref[0], row, every,
+                            divergence, done, wall, plan, fault_rows)
 
     def _run_numpy(self) -> RunResult:
         """The reference loop: mj_step1, numpy controller and force law, mj_step2."""
@@ -206,12 +229,16 @@ class Twin:
         xr_all, vr_all, ar_all = self.trajectory.reference(np.arange(steps) * dt)
         log = {k: np.zeros((rows, w)) for k, w in
                (("qpos", 7), ("u_magnet", 6), ("u_sensor", 6), ("sensor_voltage", 6),
-                ("controller_output", 6), ("current", 6), ("force", 6))}
+                ("controller_output", 6), ("current", 6), ("force", 6), ("u_read", 6))}
         motor_log = np.zeros(rows)
         contact_log = np.zeros(rows, dtype=bool)
         changes = self._event_changes(dt)
         next_change = changes[0][0] if changes else -1
         ci = 0
+        plan = self.fault_plan(steps)
+        faults = fl.NumpyFaults(plan, self)
+        fault_rows = plan.rows(np.arange(rows) * every, self.params.current_limits())
+        lur = log["u_read"]
 
         ctl, law = self.controller, self.forces
         state = ctl.state
@@ -226,12 +253,13 @@ class Twin:
             "force"))
         step1, step2 = mujoco.mj_step1, mujoco.mj_step2
         divergence: tuple[float, str] | None = None
-        monitor = _Monitor(self.stop + mjcf.CONTACT_ALLOWANCE)
+        monitor = _Monitor(self.stop + mjcf.CONTACT_ALLOWANCE, fault_rows["power_on"])
         row, next_log, next_check, checked = 0, 0, CHECK_STEPS, 0
         n = 0
         wall = time.perf_counter()
         for n in range(steps):
             step1(m, d)
+            faults.apply(n)
             us = flat[sidx] - snom
             um = flat[midx] - mnom
             logging = n == next_log
@@ -242,8 +270,14 @@ class Twin:
                 lv[row] = state[:, 0]
                 lo[row] = ctl.u_out
                 contact_log[row] = d.ncon > 0
-            i = ctl.step(us)
-            force = law(um, i)
+            seen = faults.read(us, n)
+            if logging:
+                lur[row] = seen
+            i = ctl.step(seen)
+            dead = faults.dead_mask()
+            state[dead, 3] = 0.0  # a dead pair's amplifier holds 0 A
+            i = np.where(dead, 0.0, i)
+            force = np.where(dead, 0.0, law(um, i))
             ctrl[:6] = force
             ctrl[ma] = motor.force(xr_all[n], vr_all[n], ar_all[n], com[0], qvel[0])
             if n == next_change:
@@ -269,12 +303,14 @@ class Twin:
             row = min(row, monitor.first_bad_row)
         done = n + 1
         return self._result(log, motor_log, contact_log, xr_all, row, every, divergence,
-                            done, wall)
+                            done, wall, plan, fault_rows)
 
     def _event_changes(self, dt: float) -> list[tuple[int, np.ndarray]]:
         """(step, xfrc row) at each start and end of a force/torque event, summed if overlapping."""
         edges: dict[int, np.ndarray] = {}
         for e in self.scenario.events:
+            if e.kind not in ("force", "torque"):
+                continue
             w = np.zeros(6)
             part = slice(0, 3) if e.kind == "force" else slice(3, 6)
             w[part] = e.value
@@ -291,7 +327,8 @@ class Twin:
     def _result(self, log: dict[str, np.ndarray], motor_log: np.ndarray,
                 contact_log: np.ndarray, x_ref: np.ndarray, rows: int, every: int,
                 divergence: tuple[float, str] | None, steps_done: int,
-                wall: float) -> RunResult:
+                wall: float, plan: fl.FaultPlan, fault_rows: dict[str, np.ndarray]
+                ) -> RunResult:
         sc, p = self.scenario, self.params
         dt = sc.simulation.timestep
         t = np.arange(rows) * every * dt
@@ -309,15 +346,28 @@ class Twin:
             "current": log["current"][:rows], "force": log["force"][:rows],
             "motor_force": motor_log[:rows], "x_reference": x_ref[::every][:rows],
             "contact": contact_log[:rows],
+            "u_read": log["u_read"][:rows], "gap_read": gap - log["u_read"][:rows],
+            "fault_active": fault_rows["fault_active"][:rows],
+            "power_on": fault_rows["power_on"][:rows],
             "channels": np.array(CHANNELS), "pose_names": np.array(POSE),
         }
-        summary = summarize(t, u_m, ts["current"], ts["contact"], p.current_limits(), gap,
-                            divergence)
+        limits = (fault_rows["low"][:rows], fault_rows["high"][:rows])
+        summary = summarize(t, u_m, ts["current"], ts["contact"], limits, gap, divergence)
+        end = steps_done * dt
         summary["events"] += [
-            {"time_s": e.time, "kind": e.kind,
-             "detail": e.detail or f"{e.value} {_unit(e.kind)} for {e.duration} s"}
-            for e in sc.events if e.time <= steps_done * dt
+            {"time_s": e.time, "kind": e.kind, "detail": e.detail or _detail(e)}
+            for e in sc.events if e.time <= end
         ]
+        summary["events"] += [
+            {"time_s": e.time + e.duration,
+             "kind": "power_restore" if e.kind == "power_loss" else "fault_cleared",
+             "detail": f"{e.kind} ends" + (f" ({e.detail})" if e.detail else "")}
+            for e in sc.events if e.kind in fl.FAULT_KINDS and e.duration is not None
+            and e.time + e.duration <= end
+        ]
+        if plan.records:
+            summary["faults"] = fl.summarize_faults(plan, t, u_m, ts["contact"],
+                                                    ts["power_on"], dt, gap)
         summary["events"].sort(key=lambda e: e["time_s"])
         summary.update({
             "scenario": sc.name, "source": sc.source,
@@ -330,17 +380,20 @@ class Twin:
         return RunResult(summary, ts, sc, p)
 
 
-def _unit(kind: str) -> str:
+def _detail(e: Any) -> str:
+    if e.kind in fl.FAULT_KINDS:
+        return fl.fault_event_details(e)
     from .scenario import EVENT_KINDS
 
-    return EVENT_KINDS[kind]
+    return f"{e.value} {EVENT_KINDS[e.kind]} for {e.duration} s"
 
 
 class _Monitor:
     """Divergence detection over the logged rows (see summary.py for the rules)."""
 
-    def __init__(self, bound: np.ndarray) -> None:
+    def __init__(self, bound: np.ndarray, power_on: np.ndarray | None = None) -> None:
         self.bound = bound
+        self.power_on = power_on  # per logged row; strikes while the power is off do not count
         self.lifted = False
         self.strikes = 0
         self.prev_contact = True
@@ -363,7 +416,8 @@ class _Monitor:
             c = bool(contact[k])
             if not c:
                 self.lifted = True
-            elif self.lifted and not self.prev_contact:
+            elif self.lifted and not self.prev_contact and (
+                    self.power_on is None or self.power_on[k]):
                 self.strikes += 1
                 if self.strikes >= MAX_STRIKES:
                     return float(t[k]), f"{self.strikes} pad strikes after lift-off"
