@@ -492,8 +492,9 @@ def summarize_faults(plan: FaultPlan, t: np.ndarray, u_magnet: np.ndarray,
     if power came back, the re-lift time.
 
     Touchdown = first logged sample in contact at or after the loss; impact speed = the
-    largest downward speed of a vertical magnet point over the logged interval ending there
-    (backward difference of u, m/s); relift = first sample after the restore with every skid
+    largest downward speed of a vertical magnet point over the last logged interval before it
+    (backward difference of u, m/s; the interval that ends in contact is already braked by
+    the pads); relift = first sample after the restore with every skid
     free of the pads; resettle = time after the restore from which every |u| stays within
     SETTLING_BAND of the nominal gap.
     """
@@ -510,10 +511,10 @@ def summarize_faults(plan: FaultPlan, t: np.ndarray, u_magnet: np.ndarray,
                         "impact_speed_m_s": None, "restore_time_s": None,
                         "relift_time_s": None, "relift_delay_s": None,
                         "resettle_time_s": None})
-            if hits.size and hits[0] > 0:
+            if hits.size and hits[0] > 1:
                 k = int(hits[0])
-                v = (u_magnet[k, VERTICAL] - u_magnet[k - 1, VERTICAL]) / (
-                    t[k] - t[k - 1])
+                v = (u_magnet[k - 1, VERTICAL] - u_magnet[k - 2, VERTICAL]) / (
+                    t[k - 1] - t[k - 2])
                 rec["touchdown_time_s"] = float(t[k])
                 rec["fall_time_s"] = float(t[k] - loss)
                 rec["impact_speed_m_s"] = float(max(0.0, -v.min()))

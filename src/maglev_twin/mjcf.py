@@ -35,8 +35,10 @@ PAD_HALF = 0.003
 """Half thickness (m) of a pad strip."""
 SKID_RADIUS = 0.002
 """Radius (m) of the table's contact spheres (skids), centred on the magnet points."""
-PAD_SOLREF = (0.0005, 1.0)
-"""Contact (timeconst s, damping ratio): micron sink at rest, see STACK_NOTES.md."""
+PAD_SOLREF = (0.0001, 1.0)
+"""Contact (timeconst s, damping ratio) of pads and skids. STACK_NOTES' (0.0005, 1) lets the
+magnets, still powered and pulling about 800 N into the pads (a stuck sensor), sink the skids
+more than 20 µm; 0.1 ms keeps that to a few µm, like a real backup bearing."""
 CONTACT_ALLOWANCE = 2e-5
 """Penetration (m) beyond a pad that the twin treats as a failed simulation."""
 
