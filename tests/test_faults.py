@@ -71,7 +71,7 @@ def test_sensor_stuck_pushes_its_channel_to_the_limit_and_the_table_onto_that_co
     assert contact.size  # the table is pulled onto its pads, z1 corner lowest
     first = at(r, 0.02) + contact[0]
     assert np.argmin(ts["u_magnet"][first, :4]) == 0
-    assert s["verdict"] in ("touchdown", "unstable")
+    assert s["verdict"] == "touchdown"  # held on the pads, no skid through them
 
 
 def test_sensor_bias_heave_symmetric_sinks_the_table_by_the_bias() -> None:
