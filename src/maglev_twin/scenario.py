@@ -322,18 +322,26 @@ def parse_set(item: str) -> tuple[list[str], Any]:
     return key.split("."), value
 
 
+def set_dotted(data: dict[str, Any], path: Sequence[str], value: Any) -> None:
+    """data[a][b][c] = value for path (a, b, c), creating tables on the way."""
+    node = data
+    for part in path[:-1]:
+        child = node.setdefault(part, {})
+        if not isinstance(child, dict):
+            raise ParameterError(f"{'.'.join(path)}: {part} is not a table")
+        node = child
+    node[path[-1]] = value
+
+
 def apply_sets(data: Mapping[str, Any], sets: Sequence[str]) -> dict[str, Any]:
     """A deep copy of `data` with the `--set` overrides applied (not yet validated)."""
     out = copy.deepcopy(dict(data))
     for item in sets:
         path, value = parse_set(item)
-        node = out
-        for part in path[:-1]:
-            child = node.setdefault(part, {})
-            if not isinstance(child, dict):
-                raise ParameterError(f"--set {item!r}: {part} is not a table")
-            node = child
-        node[path[-1]] = value
+        try:
+            set_dotted(out, path, value)
+        except ParameterError as exc:
+            raise ParameterError(f"--set {item!r}: {exc}") from None
     return out
 
 

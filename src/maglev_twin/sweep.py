@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from .parameters import ParameterError, read_toml
+from .scenario import scenario_from_dict, set_dotted
 
 EVALUATIONS = ("twin", "linear")
 _SWEEP_KEYS = ("scenario", "evaluate", "chunk_size", "duration")
@@ -79,25 +80,13 @@ class Sweep:
         return hashlib.sha256(blob.encode()).hexdigest()
 
 
-def set_dotted(data: dict[str, Any], dotted: str, value: Any) -> None:
-    """data[a][b][c] = value for dotted = 'a.b.c', creating tables on the way."""
-    node = data
-    parts = dotted.split(".")
-    for part in parts[:-1]:
-        child = node.setdefault(part, {})
-        if not isinstance(child, dict):
-            raise ParameterError(f"{dotted}: {part} is not a table")
-        node = child
-    node[parts[-1]] = value
-
-
 def point_data(sweep: Sweep, overrides: Mapping[str, Any]) -> dict[str, Any]:
     """The scenario data of one point."""
     data = copy.deepcopy(dict(sweep.base))
     for key, value in overrides.items():
-        set_dotted(data, key, value)
+        set_dotted(data, key.split("."), value)
     if sweep.duration is not None:
-        set_dotted(data, "simulation.duration", sweep.duration)
+        set_dotted(data, ("simulation", "duration"), sweep.duration)
     return data
 
 
@@ -148,7 +137,6 @@ def _montecarlo(raw: Mapping[str, Any], where: str) -> tuple[tuple[str, ...], li
 
 def load_sweep(path: str | Path) -> Sweep:
     """Read and validate a sweep file, including every point's scenario."""
-    from .scenario import scenario_from_dict
 
     path = Path(path)
     data = read_toml(path)
@@ -204,7 +192,6 @@ def evaluate_chunk(sweep: Sweep, index: int) -> list[dict[str, Any]]:
     """Rows (inputs and metrics) of chunk `index`; deterministic, run on a Dask worker."""
     from .linear_model import build_linear_model, structural_zero_count
     from .modes import spectral_abscissa
-    from .scenario import scenario_from_dict
     from .twin import run_scenario
 
     rows = []
