@@ -21,7 +21,7 @@ A sweep file (TOML)::
     std = 0.1
 
 Every point is validated as a scenario before anything runs. Chunks are computed on Dask
-workers and written by the driver as they finish (`chunks/chunk_NNNNN.parquet`, atomically);
+workers, each chunk's twin runs by the batched runner (batch.run_summaries), and written by the driver as they finish (`chunks/chunk_NNNNN.parquet`, atomically);
 a rerun with the same sweep and output folder computes only the missing chunks, and the final
 table `results.parquet` (also `results.csv`) is assembled from the chunks in point order, so
 an interrupted and resumed sweep gives the same table as an uninterrupted one. A worker lost
@@ -188,23 +188,30 @@ def load_sweep(path: str | Path) -> Sweep:
     return sweep
 
 
-def evaluate_chunk(sweep: Sweep, index: int) -> list[dict[str, Any]]:
-    """Rows (inputs and metrics) of chunk `index`; deterministic, run on a Dask worker."""
+def evaluate_chunk(sweep: Sweep, index: int, nthread: int = 1) -> list[dict[str, Any]]:
+    """Rows (inputs and metrics) of chunk `index`; deterministic, run on a Dask worker.
+
+    The chunk's twin runs go through the batched runner (batch.run_summaries, `nthread`
+    threads; one per single-threaded Dask worker by default).
+    """
+    from .batch import run_summaries
     from .linear_model import build_linear_model, structural_zero_count
     from .modes import spectral_abscissa
-    from .twin import run_scenario
 
+    points = sweep.chunk(index)
+    scenarios = [scenario_from_dict(point_data(sweep, overrides), f"point {point}")
+                 for point, overrides in points]
+    summaries = (run_summaries(scenarios, nthread=nthread) if "twin" in sweep.evaluate
+                 else [None] * len(points))
     rows = []
-    for point, overrides in sweep.chunk(index):
-        scenario = scenario_from_dict(point_data(sweep, overrides), f"point {point}")
+    for (point, overrides), scenario, s in zip(points, scenarios, summaries, strict=True):
         row: dict[str, Any] = {"point": point, **overrides}
         if "linear" in sweep.evaluate:
             p = scenario.params
             abscissa = spectral_abscissa(build_linear_model(p).a, structural_zero_count(p))
             row["linear_abscissa_per_s"] = abscissa
             row["linear_stable"] = bool(abscissa < 0)
-        if "twin" in sweep.evaluate:
-            s = run_scenario(scenario).summary
+        if s is not None:
             row["verdict"] = s["verdict"]
             row["settling_time_s"] = s["settling_time_s"]
             row["event_time_s"] = s["event_time_s"]
