@@ -21,11 +21,12 @@ A sweep file (TOML)::
     std = 0.1
 
 Every point is validated as a scenario before anything runs. Chunks are computed on Dask
-workers, each chunk's twin runs by the batched runner (batch.run_summaries), and written by the driver as they finish (`chunks/chunk_NNNNN.parquet`, atomically);
-a rerun with the same sweep and output folder computes only the missing chunks, and the final
-table `results.parquet` (also `results.csv`) is assembled from the chunks in point order, so
-an interrupted and resumed sweep gives the same table as an uninterrupted one. A worker lost
-mid-task is replaced by Dask and its task rerun; chunks are pure functions of their points.
+workers (a chunk's twin runs go through the batched runner, batch.run_summaries) and written by
+the driver as they finish (`chunks/chunk_NNNNN.parquet`, atomically); a rerun with the same
+sweep and output folder computes only the missing chunks, and the final table `results.parquet`
+(also `results.csv`) is assembled from the chunks in point order, so an interrupted and resumed
+sweep gives the same table as an uninterrupted one. A worker lost mid-task is replaced by Dask
+and its task rerun; chunks are pure functions of their points.
 """
 
 from __future__ import annotations
