@@ -29,11 +29,21 @@ def scenario_b() -> Scenario:
 
 def test_linearised_twin_eigenvalues_match_and_tighten_with_dt(scenario_b: Scenario) -> None:
     eig = cmp.eigen_comparison(scenario_b, dts=(4e-6, 1e-6))
-    # stated tolerance: relative error below 0.03 per microsecond of dt (Euler + ZOH, first order)
+    # The step applies the exact mean current over the step, which with semi-implicit Euler
+    # centres the loop: no first-order (delay) error is left. Measured: 9.6e-7 at 4 us,
+    # 1.9e-7 at 2 us, 2.8e-7 at 1 us (a dt-independent floor of ~3e-7 from mjd_transitionFD's
+    # round-off: a 1e-8 N ctrl step against the 113 N pair-force/weight cancellation).
     sweep = {row["dt_s"]: row["max_rel_err"] for row in eig["dt_sweep"]}
     for dt, err in sweep.items():
-        assert err < 0.03 * dt / 1e-6, (dt, err)
-    assert 3.0 < sweep[4e-6] / sweep[1e-6] < 5.0  # halving dt twice: error / 4
+        assert err < 1.5e-6, (dt, err)
+    # order where the floor does not mask it (lateral, qpos y = 0): at least second order,
+    # halving dt twice divides the error by more than 16 (measured 62)
+    lateral = {row["dt_s"]: row["per_mode"]["lateral"] for row in eig["dt_sweep"]}
+    assert lateral[4e-6] / lateral[1e-6] > 16.0, lateral
+    # the lightly damped 2.94 kHz heave mode keeps the analytic damping at the default 2 us
+    # (it was 0.030 against 0.053 with the start-of-step current)
+    heave = eig["per_mode_detail"]["heave"]
+    assert abs(heave["damping_twin"] - heave["damping_analytic"]) < 1e-6, heave  # 8.9e-8
     assert set(eig["eig_per_mode"]) == set(cmp.MODE_GROUPS)
     assert eig["eig_max_rel_err"] == pytest.approx(sweep[2e-6])
     structural = [m for m in eig["eigenvalues"] if m["structural"]]
@@ -45,9 +55,9 @@ def test_linearised_twin_eigenvalues_match_and_tighten_with_dt(scenario_b: Scena
 def test_small_signal_run_matches_linear_response(scenario_b: Scenario) -> None:
     small = cmp.small_signal(scenario_b, duration=0.005)
     assert set(small["nrmse"]) == set(cmp.SUSPENDED)
-    assert small["max_nrmse"] < 0.05, small["nrmse"]
+    assert small["max_nrmse"] < 0.002, small["nrmse"]  # measured 0.0008 (z)
     assert all(r["verdict"] == "levitated" for r in small["runs"].values())
-    assert small["runs"]["impulse"]["nrmse"] < 0.1
+    assert small["runs"]["impulse"]["nrmse"] < 0.001  # measured 4e-5: heave damping matches
 
 
 def test_far_inside_and_far_outside_get_the_right_verdict(scenario_b: Scenario) -> None:

@@ -178,3 +178,31 @@ def test_digital_controller_lifts_off_and_sampling_delay_costs_damping() -> None
         fraction[steps] = s["saturation_fraction_final"]["z1"]
     # B's 2.9 kHz mode has damping ~0.05: a slower sample rate turns it into current chatter
     assert fraction[3] > fraction[1]
+
+
+def test_step_mean_matrices_are_the_exact_mean_over_the_step() -> None:
+    """zoh_mean's Phi_bar, Gamma_bar against the mean of the exact solution over the step
+    (Simpson, 2000 intervals), and the digital amplifier's closed-form mean weight."""
+    from scipy.integrate import simpson
+    from scipy.linalg import expm
+
+    from maglev_twin.controller import amplifier_mean_weight, channel_matrices, zoh_mean
+
+    p = Parameters()
+    mats = channel_matrices(p)
+    dt = 4e-6
+    ad, bd, phibar, gammabar = zoh_mean(mats.a[:1], mats.b[:1], dt)
+    a, b = mats.a[0], mats.b[0]
+    tau = np.linspace(0.0, dt, 2001)
+    blocks = [expm(np.block([[a * t, b * t], [np.zeros((2, 6))]])) for t in tau]
+    x_state = np.stack([blk[:4, :4] for blk in blocks])  # e^{a t}
+    x_input = np.stack([blk[:4, 4:] for blk in blocks])  # int_0^t e^{a s} ds b
+    np.testing.assert_allclose(ad[0], x_state[-1], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(bd[0], x_input[-1], rtol=1e-12, atol=1e-15)
+    for got, want in ((phibar[0], simpson(x_state, x=tau, axis=0) / dt),
+                      (gammabar[0], simpson(x_input, x=tau, axis=0) / dt)):
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9 * np.abs(want).max())
+    ta = p.electronics.amplifier_time_constant
+    c = amplifier_mean_weight(dt, ta)
+    t = np.linspace(0.0, dt, 2001)
+    assert c == pytest.approx(simpson(np.exp(-t / ta), x=t) / dt, rel=1e-12)

@@ -3,21 +3,26 @@
 Four comparisons (`maglev-twin compare`):
 
 1. **Eigenvalues.** MuJoCo's ``mjd_transitionFD`` at the levitated equilibrium gives the
-   mechanical transition x+ = A x + B F (tangent space, ctrl = the six pair forces). The
-   twin's controller runs outside MuJoCo, so the loop is closed here exactly as
-   :meth:`maglev_twin.twin.Twin.run` orders one step: the sensor and magnet displacements are
-   read at x_n (site Jacobians), the force over the step uses the current *before* the
-   controller update (c_n), and the channels advance with the ZOH matrices of the twin's own
+   mechanical transition x+ = A x + B F (tangent space, ctrl = the six pair forces). The twin's
+   controller runs outside MuJoCo, so the loop is closed here exactly as
+   :meth:`maglev_twin.twin.Twin.run` orders one step (the position rows of A, B are those of
+   semi-implicit Euler, q+ = q + dt v+, since differencing loses them to round-off): the sensor
+   and magnet displacements are read at x_n (site Jacobians), the force over the step uses the
+   exact mean current over the step from the channel state c_n and the reading held (the current
+   rows M, M_u of the step mean of :func:`~maglev_twin.controller.zoh_mean`), and the channels
+   advance with the ZOH matrices of the twin's own
    :class:`~maglev_twin.controller.DiscreteController`::
 
-       x_{n+1} = (A + B K_u H_m) x_n + B K_i E c_n,      c_{n+1} = A_d c_n + B_u H_s x_n
+       x_{n+1} = (A + B K_u H_m + B K_i M_u H_s) x_n + B K_i M c_n,
+       c_{n+1} = A_d c_n + B_u H_s x_n
 
-   with K_u, K_i the force law's slopes at the operating point (finite differences of the
-   twin's own law). Continuous-time eigenvalues are log(z)/dt. The travel DOF x has no magnet
-   and is exactly decoupled (its columns are zero), so it is dropped. Each remaining eigenvalue
-   is matched one-to-one (Hungarian assignment) to an eigenvalue of the analytic model
-   (:mod:`maglev_twin.linear_model`) and named by its mode (mechanical modes by shape, every
-   channel-dominated mode "electrical"); the structural warp-integrator zero is excluded.
+   with K_u, K_i the force law's slopes at the operating point (finite differences of the twin's
+   own law); the current clip is inactive at the equilibrium. Continuous-time eigenvalues are
+   log(z)/dt. The travel DOF x has no magnet and is exactly decoupled (its columns are zero), so
+   it is dropped. Each remaining eigenvalue is matched one-to-one (Hungarian assignment) to an
+   eigenvalue of the analytic model (:mod:`maglev_twin.linear_model`) and named by its mode
+   (mechanical modes by shape, every channel-dominated mode "electrical"); the structural warp-
+   integrator zero is excluded.
 2. **Small signal.** Twin runs from small offsets in each suspended DOF and under a small force
    impulse, against ``control.forced_response`` of the linear model from the same state.
 3. **Large signal.** The fig. 6 lift-offs A-D against the linear prediction, with time in
@@ -39,7 +44,7 @@ import mujoco
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from .controller import N_CS, block_diag_stack, channel_matrices, zoh
+from .controller import N_CS, block_diag_stack, channel_matrices, zoh_mean
 from .geometry import POSE, build_geometry
 from .linear_model import build_linear_model, structural_zero_count
 from .modes import mode_table
@@ -146,6 +151,16 @@ def twin_mechanics(twin: Twin) -> TwinMechanics:
     a = np.zeros((2 * nv, 2 * nv))
     b = np.zeros((2 * nv, m.nu))
     mujoco.mjd_transitionFD(m, d, FD_EPS, True, a, b, None, None)
+    # Position rows from the integrator's exact structure, not from the differences: semi-
+    # implicit Euler sets q+ = q (+) dt v+ (tangent space, at rest), so d q+ = d q + dt d v+.
+    # Differenced, they drown in round-off where qpos is large: the table's z is 0.25 m (ulp
+    # 5.6e-17 m) and a 1e-8 N ctrl step moves it dt^2/m 1e-8 = 3.5e-21 m; that lost the
+    # dt^2/m force term and biased the vertical eigenvalues by about 1.8 % per 2 us of dt.
+    if m.opt.integrator != mujoco.mjtIntegrator.mjINT_EULER:
+        raise RuntimeError("compare: the linearisation assumes MuJoCo's Euler integrator")
+    dt = float(m.opt.timestep)
+    a[:nv] = np.eye(nv, 2 * nv) + dt * a[nv:]
+    b[:nv] = dt * b[nv:]
 
     def jac(flat_index: np.ndarray) -> np.ndarray:
         out = np.zeros((6, 2 * nv))
@@ -169,27 +184,30 @@ def twin_mechanics(twin: Twin) -> TwinMechanics:
                          float(m.opt.timestep))
 
 
-def channel_transition(p: Parameters, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """(A_d (24, 24), B_u (24, 6)): the twin's continuous-rate channel update over one step.
+def channel_transition(p: Parameters, dt: float
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The twin's continuous-rate channel step: (A_d (24, 24), B_u (24, 6), M (6, 24), M_u (6,)).
 
-    The same ZOH of the same channel matrices that DiscreteController applies, block-diagonal
-    over the channels (states channel-major); currents are the state's last entry per channel.
+    The same ZOH and step mean of the same channel matrices that DiscreteController applies,
+    block-diagonal over the channels (states channel-major): c_{n+1} = A_d c_n + B_u u_n, and
+    the current applied over the step is M c_n + M_u u_n (the current rows of Phi_bar and
+    Gamma_bar).
     """
     mats = channel_matrices(p)
-    ad, bd = zoh(mats.a, mats.b, dt)
-    return block_diag_stack(ad), block_diag_stack(bd[:, :, :1])
+    ad, bd, phibar, gammabar = zoh_mean(mats.a, mats.b, dt)
+    return (block_diag_stack(ad), block_diag_stack(bd[:, :, :1]),
+            block_diag_stack(phibar[:, 3:4, :]), gammabar[:, 3, 0].copy())
 
 
 def twin_transition(mech: TwinMechanics, p: Parameters) -> np.ndarray:
     """Closed-loop one-step matrix of [mechanical state (10), channel states (24)]."""
-    ad, bu = channel_transition(p, mech.dt)
+    ad, bu, mean, mean_u = channel_transition(p, mech.dt)
     n = mech.a.shape[0]
     nc = len(CHANNELS) * N_CS
-    select = np.zeros((len(CHANNELS), nc))
-    select[np.arange(len(CHANNELS)), np.arange(len(CHANNELS)) * N_CS + 3] = 1.0
     z = np.zeros((n + nc, n + nc))
-    z[:n, :n] = mech.a + mech.b @ (mech.du[:, None] * mech.h_magnet)
-    z[:n, n:] = mech.b @ (mech.di[:, None] * select)
+    z[:n, :n] = mech.a + mech.b @ (mech.du[:, None] * mech.h_magnet
+                                   + (mech.di * mean_u)[:, None] * mech.h_sensor)
+    z[:n, n:] = mech.b @ (mech.di[:, None] * mean)
     z[n:, :n] = bu @ mech.h_sensor
     z[n:, n:] = ad
     return z

@@ -5,10 +5,11 @@ does the same work per physics step in one compiled function that MuJoCo calls a
 ``mjcb_control`` from inside ``mj_step(m, d, nstep=k)``; the call sits where the numpy loop
 writes ``ctrl`` (after the position and velocity stages, before actuation), so both paths see
 the same ``site_xpos``, ``qvel``, ``xipos`` and contacts. Per step it reads the sensor and
-magnet sites, logs a row every `log_interval` steps, advances the six channels (continuous or
-digital, clamp with conditional integration), applies the force law, the motor law and any
-timed external load. Python only runs between blocks of ``CHECK_STEPS`` steps (divergence
-checks), so a run costs little more than bare ``mj_step``.
+magnet sites, logs a row every `log_interval` steps, takes the currents applied over the step
+(the exact step mean of each channel current, clipped to its limits), advances the six channels
+(continuous or digital, clamp with conditional integration), applies the force law, the motor
+law and any timed external load. Python only runs between blocks of ``CHECK_STEPS`` steps
+(divergence checks), so a run costs little more than bare ``mj_step``.
 
 Per-simulation state only. ``mjcb_control`` is process-global, so the one callback looks up
 the calling ``mjData`` in a registry of (mjData address, context address) slots and does
@@ -22,8 +23,8 @@ callback needs none), which is what :mod:`maglev_twin.batch` does.
 
 Faults (faults.py): the run's :class:`~maglev_twin.faults.FaultPlan` is handed over as arrays:
 a change table [step, op, channel, a, b] applied at the start of each step (sensor mode and
-bias, dead pairs, power, current limits, a channel's amplifier-gain ZOH block from the gain
-table), a pre-drawn noise block added to the readings, and payload model patches (the changed
+bias, dead pairs, power, current limits, a channel's amplifier-gain ZOH and mean blocks from the
+gain table), a pre-drawn noise block added to the readings, and payload model patches (the changed
 MjModel arrays of each load state, copied byte for byte into the live model by the callback).
 Per channel ``mods`` (rows MOD_*) hold the sensor and pair modifiers: the reading is
 ``value`` (MOD_S_FLAG 1), the last reading (flag 2), else ``gain * u + bias (+ noise)``;
@@ -87,9 +88,14 @@ P_IW = P_KI + 6
 P_MNOM = P_IW + 6  # magnet nominal site coordinate
 P_SNOM = P_MNOM + 6  # sensor nominal site coordinate
 P_AA = P_SNOM + 6  # (6,) amplifier gain A_a per channel (amplifier_gain faults)
-P_SCAL = P_AA + 6  # scalars below
-(Q_AA, Q_AS, Q_SDEC, Q_ADEC, Q_BIAS, Q_K, Q_MASS, Q_MKP, Q_MKD, Q_MLIM) = range(10)
-N_PAR = P_SCAL + 10
+P_M = P_AA + 6  # (6, 4) current row of the step mean Phi_bar (continuous)
+P_MU = P_M + 24  # (6,) its Gamma_bar entry for u
+P_MR = P_MU + 6  # (6,) its Gamma_bar entry for U_r
+P_SCAL = P_MR + 6  # scalars below
+(Q_AA, Q_AS, Q_SDEC, Q_ADEC, Q_BIAS, Q_K, Q_MASS, Q_MKP, Q_MKD, Q_MLIM, Q_AMEAN) = range(11)
+N_PAR = P_SCAL + 11
+N_GAIN_ROW = 31
+"""Columns of a gain-table row (DiscreteController.channel_row)."""
 
 # log columns
 L_QPOS, L_UM, L_US, L_V, L_OUT, L_I, L_F, L_MOTOR, L_UR = 0, 7, 13, 19, 25, 31, 37, 43, 44
@@ -162,6 +168,10 @@ def _build_kernel():
                     par[P_BU + k * N_CS + j] = gtab[g, 16 + j]
                     par[P_BR + k * N_CS + j] = gtab[g, 20 + j]
                 par[P_AA + k] = gtab[g, 24]
+                for j in range(N_CS):
+                    par[P_M + k * N_CS + j] = gtab[g, 25 + j]
+                par[P_MU + k] = gtab[g, 29]
+                par[P_MR + k] = gtab[g, 30]
             elif op == OP_LIMIT:
                 par[P_LOW + k] = a
                 par[P_HIGH + k] = b
@@ -209,7 +219,6 @@ def _build_kernel():
         applied = st[S_SCRATCH + 3 * N_CH:S_SCRATCH + 4 * N_CH]
         integral = st[S_SCRATCH + 4 * N_CH:S_SCRATCH + 5 * N_CH]
         for k in range(N_CH):
-            applied[k] = st[S_X + k * N_CS + 3]
             integral[k] = st[S_X + k * N_CS + 1]
         scal = P_SCAL
         if ctx[C_RATE] == 0:
@@ -218,6 +227,11 @@ def _build_kernel():
                 base = S_X + k * N_CS
                 for j in range(N_CS):
                     x[j] = st[base + j]
+                mean = 0.0  # step-mean current m x + m_u u + m_r U_r
+                for j in range(N_CS):
+                    mean += par[P_M + k * N_CS + j] * x[j]
+                mean = mean + par[P_MU + k] * seen[k]
+                applied[k] = mean + par[P_MR + k] * par[P_REFV + k]
                 for i in range(N_CS):
                     acc = 0.0
                     for j in range(N_CS):
@@ -229,7 +243,7 @@ def _build_kernel():
                     out += par[P_COUT + k * N_CS + j] * st[base + j]
                 st[S_UOUT + k] = out + par[P_DOUT + k] * par[P_REFV + k]
         else:
-            sdec, adec = par[scal + Q_SDEC], par[scal + Q_ADEC]
+            sdec, adec, cm = par[scal + Q_SDEC], par[scal + Q_ADEC], par[scal + Q_AMEAN]
             if ctx[C_COUNT] % ctx[C_SAMPLE] == 0:
                 for k in range(N_CH):
                     base = S_X + k * N_CS
@@ -248,12 +262,15 @@ def _build_kernel():
                 base = S_X + k * N_CS
                 st[base] = sdec * st[base] + (1 - sdec) * par[scal + Q_AS] * seen[k]
                 target = par[P_AA + k] * st[S_UOUT + k]
+                applied[k] = cm * st[base + 3] + (1 - cm) * target
                 st[base + 3] = adec * st[base + 3] + (1 - adec) * target
         for k in range(N_CH):  # clamp, conditional integration
             base = S_X + k * N_CS
             command = par[P_AA + k] * st[S_UOUT + k]
             error = par[P_REFV + k] - st[base]
             low, high = par[P_LOW + k], par[P_HIGH + k]
+            c = applied[k]
+            applied[k] = low if c < low else (high if c > high else c)
             if (command > high and error > 0) or (command < low and error < 0):
                 st[base + 1] = integral[k]
             c = st[base + 3]
@@ -336,7 +353,7 @@ def _build_kernel():
         idx = carray(as_ptr(ctx[C_IDX]), (2 * N_CH,), dtype=np.int64)
         ncon = carray(as_ptr(daddr + ctx[C_NCON_OFF]), (1,), dtype=np.int32)[0]
         fchg = carray(as_ptr(ctx[C_FCHG]), (max(ctx[C_NFCHG], 1), 5), dtype=f64)
-        gtab = carray(as_ptr(ctx[C_GTAB]), (max(ctx[C_NGTAB], 1), 25), dtype=f64)
+        gtab = carray(as_ptr(ctx[C_GTAB]), (max(ctx[C_NGTAB], 1), N_GAIN_ROW), dtype=f64)
         noise = carray(as_ptr(ctx[C_NOISE]), (max(ctx[C_NNOISE], 1), N_CH), dtype=f64)
         # payload: copy the load state's model bytes into the live model (faults.copy_fields)
         pi = ctx[C_PI]
@@ -485,7 +502,8 @@ class CompiledStepper:
         self.par = _parameters(twin)
         # faults: change table, gain table, noise block, payload model patches
         self.fchg = np.ascontiguousarray(plan.changes if len(plan.changes) else np.zeros((1, 5)))
-        self.gtab = np.ascontiguousarray(plan.gains if len(plan.gains) else np.zeros((1, 25)))
+        self.gtab = np.ascontiguousarray(plan.gains if len(plan.gains)
+                                         else np.zeros((1, N_GAIN_ROW)))
         self.noise = np.ascontiguousarray(plan.noise if len(plan.noise) else np.zeros((1, N_CH)))
         self.pstep = np.array(plan.payload_steps or [(-1, 0)], dtype=np.int64).reshape(-1, 2)
         addr, blocks, off = [], [], 0
@@ -592,11 +610,13 @@ def _parameters(twin: Twin) -> np.ndarray:
         par[P_AD:P_BU] = ctl._ad.reshape(-1)
         par[P_BU:P_BR] = ctl._bu.reshape(-1)
         par[P_BR:P_COUT] = ctl._br.reshape(-1)
-        sdec = adec = 0.0
+        par[P_M:P_MU] = ctl._m.reshape(-1)
+        par[P_MU:P_MR], par[P_MR:P_SCAL] = ctl._mu, ctl._mr
+        sdec = adec = amean = 0.0
     else:
         par[P_PIDAD:P_PIDBD] = ctl._pid_ad.reshape(-1)
         par[P_PIDBD:P_GAP] = ctl._pid_bd[:, :, 0].reshape(-1)
-        sdec, adec = ctl._sensor_decay, ctl._amp_decay
+        sdec, adec, amean = ctl._sensor_decay, ctl._amp_decay, ctl._amp_mean
     par[P_COUT:P_DOUT] = mats.c_out.reshape(-1)
     par[P_DOUT:P_REFV] = mats.d_out[:, 1]
     par[P_REFV:P_LOW] = ctl.reference
@@ -605,10 +625,10 @@ def _parameters(twin: Twin) -> np.ndarray:
     par[P_GAP:P_KS], par[P_KS:P_KI] = law.gap, law.ks
     par[P_KI:P_IW], par[P_IW:P_MNOM] = law.ki, law.i_weight
     par[P_MNOM:P_SNOM], par[P_SNOM:P_AA] = twin._magnet_nominal, twin._sensor_nominal
-    par[P_AA:P_SCAL] = ctl.amp_gain
+    par[P_AA:P_M] = ctl.amp_gain
     s = P_SCAL
     par[s + Q_AA], par[s + Q_AS] = e.amplifier_gain, e.sensor_gain
-    par[s + Q_SDEC], par[s + Q_ADEC] = sdec, adec
+    par[s + Q_SDEC], par[s + Q_ADEC], par[s + Q_AMEAN] = sdec, adec, amean
     par[s + Q_BIAS], par[s + Q_K] = law.bias, law.k
     par[s + Q_MASS], par[s + Q_MKP], par[s + Q_MKD] = mot.mass, mot.kp, mot.kd
     par[s + Q_MLIM] = mot.force_limit

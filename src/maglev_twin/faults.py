@@ -21,8 +21,8 @@ means to the end of the run). Kinds, their value and what they model:
   restarts from 0 through the amplifier lag); the controller keeps running.
 - ``amplifier_gain`` (channel; value = factor g >= 0 on A_a): the current loop's gain,
   T_a di/dt = g A_a U_out - i: it scales the commanded target of the first-order lag (not the
-  delivered current), so the current limits stay where they are. Exact ZOH matrices of the
-  faulted channel are computed once per event.
+  delivered current), so the current limits stay where they are. Exact ZOH and step-mean
+  matrices of the faulted channel are computed once per event.
 - ``current_limit`` (channel; value = new |i| limit L, A > 0): the amplifier's saturation
   limit; the pair's own limit (coil currents >= 0) still applies: [max(-L, -(I0 + i_w)),
   min(L, I0 - i_w)]. Conditional integration uses the new limits.
@@ -246,8 +246,9 @@ def payload_model(model: mujoco.MjModel, body: int, p: Parameters,
 class FaultPlan:
     """Everything both step paths need to apply a scenario's faults, built once per run.
 
-    changes: (nc, 5) float64 rows [step, op, channel, a, b], in step order; gains: (ng, 25)
-    rows [Ad (16), b_u (4), b_r (4), amplifier gain A/V] of one channel; noise: (nn, 6) added
+    changes: (nc, 5) float64 rows [step, op, channel, a, b], in step order; gains: (ng, 31)
+    rows [Ad (16), b_u (4), b_r (4), amplifier gain A/V, step-mean current row m (4), m_u,
+    m_r] of one channel (DiscreteController.channel_row); noise: (nn, 6) added
     to the readings of steps noise_start .. noise_start + nn - 1; payload: (step, variant)
     with variant models (0 = nominal) and the model fields that differ between them.
     """
@@ -404,7 +405,7 @@ def build_plan(twin: Twin, steps: int) -> FaultPlan:
             if int(when) < steps:
                 payload_steps.append((int(when), len(variants) - 1))
         fields = _changed_fields(variants)
-    return FaultPlan(table, np.array(gains or np.zeros((0, 25))).reshape(-1, 25), noise, start,
+    return FaultPlan(table, np.array(gains or np.zeros((0, 31))).reshape(-1, 31), noise, start,
                      payload_steps, variants, fields, records, active, power_off, limit_steps)
 
 
