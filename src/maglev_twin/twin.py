@@ -173,7 +173,7 @@ class Twin:
 
     def _run_compiled(self) -> RunResult:
         """The same run as _run_numpy, stepped by mj_step(nstep) with the fast.py callback."""
-        from .fast import CompiledStepper, mj_step_nogil
+        from .fast import CompiledStepper, compile_callback, mj_step_nogil
 
         sim = self.scenario.simulation
         m, d = self.model, self.data
@@ -189,6 +189,7 @@ class Twin:
         monitor = _Monitor(self.stop + mjcf.CONTACT_ALLOWANCE, fault_rows["power_on"])
         divergence: tuple[float, str] | None = None
         checked, done = 0, 0
+        compile_callback()  # once per process (~1 s); wall_time_s times the stepping alone
         wall = time.perf_counter()
         with stepper:
             block = CHECK_STEPS + 1  # the numpy loop checks after steps 500, 1000, ...
