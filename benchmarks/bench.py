@@ -15,14 +15,14 @@ import control
 import mujoco
 import numpy as np
 
-from maglev_twin import mjcf
-from maglev_twin.batch import run_summaries
-from maglev_twin.linear_model import build_linear_model
-from maglev_twin.parameters import Parameters
-from maglev_twin.recording import write_recording
-from maglev_twin.scenario import load_scenario
-from maglev_twin.stability import Direction, default_grid, stability_map
-from maglev_twin.twin import Twin, run_scenario, write_run
+from maglev_twin.analysis.linear_model import build_linear_model
+from maglev_twin.analysis.stability import Direction, default_grid, stability_map
+from maglev_twin.io.recording import write_recording
+from maglev_twin.io.scenario import load_scenario
+from maglev_twin.model.parameters import Parameters
+from maglev_twin.sim import mjcf
+from maglev_twin.sim.batch import run_summaries
+from maglev_twin.sim.twin import Twin, run_scenario, write_run
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -159,7 +159,7 @@ def bench_recording() -> list[tuple[str, float, str, float]]:
 
 
 def main() -> None:
-    from maglev_twin.fast import compile_callback
+    from maglev_twin.sim.fast import compile_callback
 
     start = time.perf_counter()
     compile_callback()

@@ -4,7 +4,7 @@ from collections.abc import Callable
 
 import pytest
 
-from maglev_twin.parameters import Parameters, parameters_from_dict
+from maglev_twin.model.parameters import Parameters, parameters_from_dict
 
 
 @pytest.fixture

@@ -4,9 +4,9 @@ from pathlib import Path
 
 import numpy as np
 
-from maglev_twin.batch import ModelCache, run_batch, run_summaries
-from maglev_twin.scenario import load_scenario
-from maglev_twin.twin import run_scenario
+from maglev_twin.io.scenario import load_scenario
+from maglev_twin.sim.batch import ModelCache, run_batch, run_summaries
+from maglev_twin.sim.twin import run_scenario
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 import rerun.chunk as rc
 
-from maglev_twin import compare as cmp
+from maglev_twin.analysis.stability import Direction
 from maglev_twin.cli import main
-from maglev_twin.recording import LINEAR_SUFFIX, TIMELINE, write_comparison_recording
-from maglev_twin.scenario import Scenario, scenario_from_dict
-from maglev_twin.stability import Direction
-from maglev_twin.twin import run_scenario
+from maglev_twin.io.recording import LINEAR_SUFFIX, TIMELINE, write_comparison_recording
+from maglev_twin.io.scenario import Scenario, scenario_from_dict
+from maglev_twin.sim import compare as cmp
+from maglev_twin.sim.twin import run_scenario
 
 GAINS_B = {"control": {"vertical": {"kp": 20.0, "kd": 0.03, "ki": 10.0},
                        "lateral": {"kp": 20.0, "kd": 0.03, "ki": 10.0}}}

@@ -7,10 +7,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from maglev_twin import fast
-from maglev_twin.parameters import ParameterError
-from maglev_twin.scenario import Engine, load_scenario
-from maglev_twin.twin import Twin, run_scenario
+from maglev_twin.io.scenario import Engine, load_scenario
+from maglev_twin.model.parameters import ParameterError
+from maglev_twin.sim import fast
+from maglev_twin.sim.twin import Twin, run_scenario
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 RTOL = 1e-12

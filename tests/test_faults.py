@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 from maglev_twin.cli import main
-from maglev_twin.parameters import ParameterError, Parameters
-from maglev_twin.scenario import load_scenario, scenario_from_dict
-from maglev_twin.twin import RunResult, Twin, run_scenario
+from maglev_twin.io.scenario import load_scenario, scenario_from_dict
+from maglev_twin.model.parameters import ParameterError, Parameters
+from maglev_twin.sim.twin import RunResult, Twin, run_scenario
 
 FAULTS = Path(__file__).resolve().parents[1] / "scenarios" / "faults"
 P = Parameters()
@@ -219,7 +219,7 @@ def test_payload_is_picked_up_by_the_integrators() -> None:
 
 
 def test_payload_does_not_leak_into_a_shared_model() -> None:
-    from maglev_twin.batch import run_batch
+    from maglev_twin.sim.batch import run_batch
 
     sc = load_scenario(FAULTS / "payload.toml", [], 0.03)
     plain = load_scenario(FAULTS / "force_step.toml", ["events=[]"], 0.03)

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from matplotlib.image import imread
 
-from maglev_twin.figures import plot_liftoff
-from maglev_twin.scenario import scenario_from_dict
-from maglev_twin.twin import run_scenario
+from maglev_twin.io.figures import plot_liftoff
+from maglev_twin.io.scenario import scenario_from_dict
+from maglev_twin.sim.twin import run_scenario
 
 GAINS = {"A": (150.0, 0.03), "B": (20.0, 0.03), "C": (20.0, 0.005), "D": (20.0, 0.002)}
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from maglev_twin.geometry import (
+from maglev_twin.model.geometry import (
     WARP,
     build_geometry,
     paper_pose_from_gaps,

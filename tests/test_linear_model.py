@@ -6,15 +6,15 @@ import control
 import numpy as np
 import pytest
 
-from maglev_twin.descriptor import (
+from maglev_twin.analysis.descriptor import (
     descriptor_eigenvalues,
     paper_descriptor,
     paper_mass_matrix,
 )
-from maglev_twin.geometry import build_geometry
-from maglev_twin.linear_model import build_linear_model, structural_zero_count
-from maglev_twin.modes import mode_table
-from maglev_twin.parameters import Parameters
+from maglev_twin.analysis.linear_model import build_linear_model, structural_zero_count
+from maglev_twin.analysis.modes import mode_table
+from maglev_twin.model.geometry import build_geometry
+from maglev_twin.model.parameters import Parameters
 
 
 def test_statespace_is_named_and_stable_for_gains_b():

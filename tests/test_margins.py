@@ -10,9 +10,8 @@ import numpy as np
 import pytest
 
 from maglev_twin import Parameters
-from maglev_twin.cli import main
-from maglev_twin.linear_model import build_linear_model
-from maglev_twin.margins import (
+from maglev_twin.analysis.linear_model import build_linear_model
+from maglev_twin.analysis.margins import (
     OMEGA,
     broken_loop,
     channel_margins,
@@ -21,6 +20,7 @@ from maglev_twin.margins import (
     loop_margins,
     sensitivity_peaks,
 )
+from maglev_twin.cli import main
 
 
 def test_hand_loop_margins() -> None:

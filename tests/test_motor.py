@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from maglev_twin.motor import MotorController, Trapezoid
+from maglev_twin.model.motor import MotorController, Trapezoid
 
 
 @pytest.mark.parametrize("distance", [0.05, -0.02, 0.001])

@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from maglev_twin.parameters import (
+from maglev_twin.model.parameters import (
     ParameterError,
     Parameters,
     dump_parameters,
@@ -32,7 +32,7 @@ def test_equilibrium_force_balance_of_nonlinear_law():
     """At the nominal gap with i = 0 the four vertical pairs carry m g exactly."""
     import numpy as np
 
-    from maglev_twin.forces import ForceLaw, PairForces
+    from maglev_twin.model.forces import ForceLaw, PairForces
 
     p = Parameters()
     for law in ForceLaw:
@@ -44,7 +44,7 @@ def test_equilibrium_force_balance_of_nonlinear_law():
 def test_linearised_law_is_the_tangent_of_the_nonlinear_law():
     import numpy as np
 
-    from maglev_twin.forces import ForceLaw, PairForces
+    from maglev_twin.model.forces import ForceLaw, PairForces
 
     p = Parameters()
     nl = PairForces.from_parameters(p, ForceLaw.NONLINEAR)

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 import rerun.chunk as rc
 
-from maglev_twin.geometry import build_geometry
-from maglev_twin.recording import GAP_EXAGGERATION, SIGNALS, TIMELINE, signal_columns
-from maglev_twin.recording import write_recording as record
-from maglev_twin.scenario import scenario_from_dict
-from maglev_twin.twin import RunResult, run_scenario, write_run
+from maglev_twin.io.recording import GAP_EXAGGERATION, SIGNALS, TIMELINE, signal_columns
+from maglev_twin.io.recording import write_recording as record
+from maglev_twin.io.scenario import scenario_from_dict
+from maglev_twin.model.geometry import build_geometry
+from maglev_twin.sim.twin import RunResult, run_scenario, write_run
 
 SHORT_LIFTOFF = {
     "scenario": {"name": "short_liftoff"},

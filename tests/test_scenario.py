@@ -5,10 +5,10 @@ from pathlib import Path
 import pytest
 
 from maglev_twin import cli
-from maglev_twin.controller import ControllerRate
-from maglev_twin.forces import ForceLaw
-from maglev_twin.parameters import ParameterError
-from maglev_twin.scenario import load_scenario, scenario_from_dict
+from maglev_twin.controllers.controller import ControllerRate
+from maglev_twin.io.scenario import load_scenario, scenario_from_dict
+from maglev_twin.model.forces import ForceLaw
+from maglev_twin.model.parameters import ParameterError
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 

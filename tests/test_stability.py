@@ -5,8 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from maglev_twin.parameters import Parameters
-from maglev_twin.stability import (
+from maglev_twin.analysis.stability import (
     Direction,
     GainPlane,
     characteristic_coefficients,
@@ -15,6 +14,7 @@ from maglev_twin.stability import (
     stability_bounds,
     stability_map,
 )
+from maglev_twin.model.parameters import Parameters
 
 
 def test_routh_on_known_polynomials():

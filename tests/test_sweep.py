@@ -12,10 +12,10 @@ import pytest
 from dask.distributed import Client, LocalCluster
 
 from maglev_twin.cli import main
-from maglev_twin.parameters import ParameterError
-from maglev_twin.scenario import scenario_from_dict
-from maglev_twin.sweep import evaluate_chunk, load_sweep, point_data, read_results, run_sweep
-from maglev_twin.twin import run_scenario
+from maglev_twin.io.scenario import scenario_from_dict
+from maglev_twin.io.sweep import evaluate_chunk, load_sweep, point_data, read_results, run_sweep
+from maglev_twin.model.parameters import ParameterError
+from maglev_twin.sim.twin import run_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -8,11 +8,11 @@ import mujoco
 import numpy as np
 import pytest
 
-from maglev_twin import mjcf
-from maglev_twin.geometry import build_geometry
-from maglev_twin.parameters import Parameters
-from maglev_twin.scenario import Scenario, load_scenario, scenario_from_dict
-from maglev_twin.twin import Twin, run_scenario
+from maglev_twin.io.scenario import Scenario, load_scenario, scenario_from_dict
+from maglev_twin.model.geometry import build_geometry
+from maglev_twin.model.parameters import Parameters
+from maglev_twin.sim import mjcf
+from maglev_twin.sim.twin import Twin, run_scenario
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 
@@ -186,7 +186,7 @@ def test_step_mean_matrices_are_the_exact_mean_over_the_step() -> None:
     from scipy.integrate import simpson
     from scipy.linalg import expm
 
-    from maglev_twin.controller import amplifier_mean_weight, channel_matrices, zoh_mean
+    from maglev_twin.controllers.controller import amplifier_mean_weight, channel_matrices, zoh_mean
 
     p = Parameters()
     mats = channel_matrices(p)

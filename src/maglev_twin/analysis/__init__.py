@@ -1,0 +1,1 @@
+"""Linear analysis: closed loop, modes, stability maps, margins, the paper's form."""

@@ -1,0 +1,289 @@
+"""Stable regions in the (K_p, K_d) plane, their bounding ranges, and a Routh-Hurwitz check.
+
+Two independent routes:
+
+* Structured (delta = 0, equal gains within each direction): the loop splits exactly into
+  SISO modal loops (heave, roll, pitch; lateral, yaw). Each has, per magnet, an effective mass
+  m_e, the pair stiffness k_s and a sensor ratio r (a1/a for pitch and yaw, whose sensors sit
+  inboard of their magnets), and the characteristic polynomial
+
+      P(s) = (m_e s^2 - k_s) s (1 + T_d s)(1 + T_a s)(1 + T_s s)
+             + r k_i A_s A_a [(K_d + K_p T_d) s^2 + (K_p + K_i T_d) s + K_i]
+
+  tested by Routh-Hurwitz, vectorised over a whole grid.
+* General: eigenvalues of the full 34 x 34 closed-loop matrix (any delta, any gains), less the
+  structural zeros (see linear_model.structural_zero_count).
+
+Bounds are found by root-finding on the largest real part crossing zero, not read off a grid.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from enum import StrEnum
+
+import numpy as np
+from scipy.optimize import brentq, minimize_scalar
+
+from ..model.parameters import ParameterError, Parameters
+from .linear_model import build_linear_model, structural_zero_count
+from .modes import mode_table, spectral_abscissa
+
+
+class Direction(StrEnum):
+    VERTICAL = "vertical"
+    HORIZONTAL = "horizontal"
+
+    @property
+    def gains_key(self) -> str:
+        """The Parameters.control field holding this direction's gains."""
+        return "vertical" if self is Direction.VERTICAL else "lateral"
+
+
+BOUND_NAMES = ("kp_min", "kp_max", "kd_min", "kd_max")
+
+
+@dataclass(frozen=True)
+class ModalLoop:
+    """One decoupled SISO loop: per-magnet effective mass (kg), k_s (N/m), k_i (N/A), ratio r."""
+
+    shape: str
+    mass: float
+    ks: float
+    ki: float
+    sensor_ratio: float
+
+
+def modal_loops(p: Parameters, direction: Direction) -> list[ModalLoop]:
+    """The SISO loops of one direction (exact only for delta = 0)."""
+    t, g = p.table, p.geometry
+    r = g.a1 / g.a
+    if direction is Direction.VERTICAL:
+        ks, ki = p.position_stiffness, p.current_stiffness
+        return [ModalLoop("heave", t.mass / 4, ks, ki, 1.0),
+                ModalLoop("roll", t.inertia_x / (4 * g.b**2), ks, ki, 1.0),
+                ModalLoop("pitch", t.inertia_y / (4 * g.a**2), ks, ki, r)]
+    ks, ki = p.lateral_position_stiffness, p.lateral_current_stiffness
+    return [ModalLoop("lateral", t.mass / 2, ks, ki, 1.0),
+            ModalLoop("yaw", t.inertia_z / (2 * g.a**2), ks, ki, r)]
+
+
+def characteristic_coefficients(loop: ModalLoop, p: Parameters, kp: np.ndarray,
+                                kd: np.ndarray, ki: float, td: float) -> np.ndarray:
+    """Coefficients of P(s), highest power first, shape broadcast(kp, kd) + (7,)."""
+    e = p.electronics
+    ts, ta = e.sensor_time_constant, e.amplifier_time_constant
+    lags = np.polymul(np.polymul([td, 1.0], [ta, 1.0]), [ts, 1.0])
+    plant = np.polymul([loop.mass, 0.0, -loop.ks, 0.0], lags)  # (m s^2 - k_s) s * lags
+    kp, kd = np.broadcast_arrays(np.asarray(kp, float), np.asarray(kd, float))
+    coeffs = np.broadcast_to(plant, (*kp.shape, 7)).copy()
+    c = loop.sensor_ratio * loop.ki * e.sensor_gain * e.amplifier_gain
+    coeffs[..., 4] += c * (kd + kp * td)
+    coeffs[..., 5] += c * (kp + ki * td)
+    coeffs[..., 6] += c * ki
+    return coeffs
+
+
+def routh_stable(coeffs: np.ndarray) -> np.ndarray:
+    """Routh-Hurwitz: True where every root of the polynomial has negative real part.
+
+    `coeffs` (..., n+1), highest power first, leading coefficient > 0. A zero in the first
+    column counts as not stable (a root on or across the imaginary axis).
+    """
+    c = np.asarray(coeffs, float)
+    n = c.shape[-1] - 1
+    width = n // 2 + 1
+    prev = np.zeros((*c.shape[:-1], width))
+    cur = np.zeros_like(prev)
+    prev[..., : len(range(0, n + 1, 2))] = c[..., 0::2]
+    cur[..., : len(range(1, n + 1, 2))] = c[..., 1::2]
+    stable = (prev[..., 0] > 0) & (cur[..., 0] > 0)
+    for _ in range(n - 1):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            nxt = np.zeros_like(prev)
+            pivot = cur[..., :1]
+            nxt[..., :-1] = (pivot * prev[..., 1:] - prev[..., :1] * cur[..., 1:]) / pivot
+        stable &= nxt[..., 0] > 0
+        prev, cur = cur, np.nan_to_num(nxt)
+    return stable
+
+
+def structured(p: Parameters) -> bool:
+    """True when the modal decoupling is exact: delta = 0, equal gains within each direction."""
+    if p.geometry.delta != 0.0:
+        return False
+    g = p.control.arrays()
+    return all(np.all(v[:4] == v[0]) and np.all(v[4:] == v[4]) for v in g.values())
+
+def _direction_gains(p: Parameters, direction: Direction, ki: float | None,
+                     td: float | None) -> Parameters:
+    """p with this direction's ki and td replaced where given."""
+    gains = {k: v for k, v in (("ki", ki), ("td", td)) if v is not None}
+    return p.with_gains(direction.gains_key, **gains) if gains else p
+
+
+class GainPlane:
+    """Closed-loop A as an exact affine function of one direction's (K_p, K_d).
+
+    A(K_p, K_d) = A0 + K_p A_p + K_d A_d: the channel matrices are affine in both gains for a
+    fixed T_d, so three assemblies give every point of the plane.
+    """
+
+    def __init__(self, p: Parameters, direction: Direction) -> None:
+        self.params = p
+        self.direction = direction
+        key = direction.gains_key
+
+        def a_at(kp: float, kd: float) -> np.ndarray:
+            return build_linear_model(p.with_gains(key, kp=kp, kd=kd)).a
+
+        self.a0 = a_at(0.0, 0.0)
+        self.a_kp = a_at(1.0, 0.0) - self.a0
+        self.a_kd = a_at(0.0, 1.0) - self.a0
+        self.n_structural = structural_zero_count(p)
+
+    def matrix(self, kp: float, kd: float) -> np.ndarray:
+        return self.a0 + kp * self.a_kp + kd * self.a_kd
+
+    def abscissa(self, kp: float, kd: float) -> float:
+        """Largest real part (1/s), structural zeros excluded."""
+        return spectral_abscissa(self.matrix(kp, kd), self.n_structural)
+
+    def at(self, kp: float, kd: float) -> Parameters:
+        return self.params.with_gains(self.direction.gains_key, kp=kp, kd=kd)
+
+
+def stability_map(p: Parameters, direction: Direction, kp: np.ndarray, kd: np.ndarray,
+                  ki: float | None = None, td: float | None = None,
+                  method: str = "auto") -> tuple[np.ndarray, str]:
+    """Stable mask (len(kd), len(kp)) over the grid; the other direction keeps p's gains.
+
+    method: "routh" (structured only), "eig" (full eigenvalues, two threads) or "auto".
+    Returns the mask and the method used.
+    """
+    kp, kd = np.asarray(kp, float), np.asarray(kd, float)
+    q = _direction_gains(p, direction, ki, td)
+    if method == "routh" and not structured(q):
+        raise ParameterError("stability: the Routh route needs delta = 0 and equal gains")
+    if method == "routh" or (method == "auto" and structured(q)):
+        g = getattr(q.control, direction.gains_key)
+        kpg, kdg = np.meshgrid(kp, kd)
+        mask = np.ones(kpg.shape, dtype=bool)
+        for loop in modal_loops(q, direction):
+            mask &= routh_stable(characteristic_coefficients(loop, q, kpg, kdg, g.ki, g.td))
+        other = Direction.HORIZONTAL if direction is Direction.VERTICAL else Direction.VERTICAL
+        og = getattr(q.control, other.gains_key)
+        for loop in modal_loops(q, other):
+            if not routh_stable(characteristic_coefficients(loop, q, og.kp, og.kd, og.ki, og.td)):
+                mask[:] = False
+        return mask, "routh"
+    plane = GainPlane(q, direction)
+
+    def row(kd_value: float) -> np.ndarray:
+        return np.array([plane.abscissa(k, kd_value) < 0 for k in kp])
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        rows = list(pool.map(row, kd))
+    return np.array(rows), "eig"
+
+
+@dataclass(frozen=True)
+class Bound:
+    """One bounding value, where on the boundary it sits, and the mode that limits it."""
+
+    name: str
+    value: float
+    at_kp: float
+    at_kd: float
+    limiting_mode: str
+
+
+def default_grid(n: int = 200) -> tuple[np.ndarray, np.ndarray]:
+    """A (K_p, K_d) grid wide enough for Table 1: K_p log-spaced 0.05-1000, K_d 0-0.15 s."""
+    return np.geomspace(0.05, 1000.0, n), np.linspace(0.0, 0.15, n)
+
+
+def stability_bounds(p: Parameters, direction: Direction, ki: float | None = None,
+                     td: float | None = None, rtol: float = 1e-5,
+                     names: tuple[str, ...] = BOUND_NAMES, grid: int = 120,
+                     label: bool = True) -> dict[str, Bound]:
+    """K_p and K_d extremes of the stable region, each found by root-finding to `rtol`.
+
+    For a bound along one gain x (the other gain y free), h(x) = min_y alpha(x, y) is the best
+    largest real part reachable at x; the bound is the root of h between the last stable and
+    the first unstable grid line, found by brentq. The inner minimum is a scan of the bracketed
+    y range followed by a bounded Brent search.
+    """
+    q = _direction_gains(p, direction, ki, td)
+    kp_grid, kd_grid = default_grid(grid)
+    mask, _ = stability_map(q, direction, kp_grid, kd_grid)
+    if not mask.any():
+        raise ParameterError(f"stability: no stable gains found for the {direction} direction")
+    plane = GainPlane(q, direction)
+    rows, cols = np.nonzero(mask)
+    log_kp = np.log(kp_grid)
+    bounds: dict[str, Bound] = {}
+    for name in names:
+        along_kp = name.startswith("kp")
+        upper = name.endswith("max")
+        index = (cols if along_kp else rows)
+        edge = index.max() if upper else index.min()
+        line = kp_grid if along_kp else kd_grid
+        outside = edge + 1 if upper else edge - 1
+        inside_x = line[edge]
+        if outside < 0:
+            outside_x = 0.0
+        elif outside >= len(line):
+            raise ParameterError(f"stability: {name} lies beyond the searched grid")
+        else:
+            outside_x = line[outside]
+        # y range: the stable cells on the edge line, widened by two grid cells
+        others = (rows[cols == edge] if along_kp else cols[rows == edge])
+        y_line = log_kp if not along_kp else kd_grid
+        lo = y_line[max(others.min() - 2, 0)]
+        hi = y_line[min(others.max() + 2, len(y_line) - 1)]
+
+        def point(x: float, y: float, kp_axis: bool = along_kp) -> tuple[float, float]:
+            return (x, y) if kp_axis else (float(np.exp(y)), x)
+
+        def best(x: float, lo: float = lo, hi: float = hi) -> tuple[float, float]:
+            ys = np.linspace(lo, hi, 25)
+            vals = [plane.abscissa(*point(x, y)) for y in ys]
+            k = int(np.argmin(vals))
+            a, b = ys[max(k - 1, 0)], ys[min(k + 1, len(ys) - 1)]
+            res = minimize_scalar(lambda y: plane.abscissa(*point(x, y)), bounds=(a, b),
+                                  method="bounded", options={"xatol": 1e-9 * max(1.0, abs(b))})
+            return (float(res.fun), float(res.x)) if res.fun < vals[k] else (vals[k], float(ys[k]))
+
+        outside_x = max(outside_x, 1e-12)
+        for _ in range(60):  # the coarse grid can misjudge a cell: walk out until unstable
+            if best(outside_x)[0] >= 0 or outside_x <= 1e-12:
+                break
+            inside_x = outside_x
+            outside_x = outside_x * 1.1 if upper else outside_x / 1.1
+        if best(inside_x)[0] >= 0:
+            raise ParameterError(f"stability: could not bracket {name} (region too thin)")
+        if best(outside_x)[0] < 0:
+            value, y_at = 0.0, best(outside_x)[1]
+        else:
+            value = brentq(lambda x: best(x)[0], inside_x, outside_x,
+                           xtol=1e-15, rtol=rtol / 10)
+            y_at = best(value * (1 - rtol / 10) if upper else value * (1 + rtol / 10))[1]
+        kp_at, kd_at = point(value, y_at)
+        step = 1.0 + 1e-3 if upper else 1.0 - 1e-3
+        probe = point(value * step, y_at)
+        if not label:
+            mode = ""
+        elif value > 0:
+            mode = _limiting(plane.at(*probe))
+        else:
+            mode = "none (stable at zero)"
+        bounds[name] = Bound(name, float(value), kp_at, kd_at, mode)
+    return bounds
+
+
+def _limiting(p: Parameters) -> str:
+    """Label of the least stable non-structural mode of p's closed loop."""
+    modes = [m for m in mode_table(build_linear_model(p), p) if not m.structural]
+    return modes[0].label

@@ -1,0 +1,38 @@
+"""Options and helpers shared by the subcommands."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from collections.abc import Callable
+
+from ..model.parameters import Parameters, check_value, load_parameters, parameters_from_dict
+
+
+def positive_float(name: str, allow_zero: bool = False) -> Callable[[str], float]:
+    """argparse type: a finite float > 0 (>= 0 with allow_zero), error naming the option."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: not a number: {text!r}") from None
+        if not math.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
+            raise argparse.ArgumentTypeError(f"{name}: must be a finite number > 0, got {text}")
+        return value
+
+    return parse
+
+
+def add_parameter_options(cmd: argparse.ArgumentParser) -> None:
+    cmd.add_argument("--params", default=None, help="parameter TOML file (default: Table 1)")
+
+
+def parameters_from_args(args: argparse.Namespace, delta: float | None = None) -> Parameters:
+    """Parameters from --params (or the defaults), with an optional delta override."""
+    p = load_parameters(args.params) if args.params else Parameters()
+    if delta is not None:
+        check_value("--delta", delta, "finite")
+        p = parameters_from_dict({"geometry": {"delta": delta}}, base=p)
+    return p
+

@@ -1,0 +1,168 @@
+"""`maglev-twin compare SCENARIO`: the MuJoCo twin against the linear model (see compare.py)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..analysis.margins import sensitivity_map
+from ..analysis.stability import Direction, stability_map
+from ..controllers.controller import ControllerRate
+from ..io.files import atomic_write_json, staged_dir
+from ..io.recording import write_comparison_recording
+from ..io.region_plot import plot_region
+from ..io.scenario import load_scenario
+from ..model.parameters import ParameterError
+from ..sim import compare as cmp
+from ..sim.twin import run_scenario
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    cmd = sub.add_parser("compare", help="twin against the linear model: eigenvalues, small and "
+                                         "large signal, stability verdicts",
+                         description=__doc__)
+    cmd.add_argument("scenario", type=Path, help="scenario TOML (parameters, gains, dt)")
+    cmd.add_argument("--json", action="store_true", help="print one JSON object")
+    cmd.add_argument("--out", type=Path, default=None, metavar="DIR",
+                     help="write compare.json and the verdict maps (PNG) into DIR")
+    cmd.add_argument("--rrd", type=Path, default=None, metavar="FILE",
+                     help="write the scenario's twin run and the linear prediction into one "
+                          "Rerun recording, same panels")
+    cmd.add_argument("--quick", action="store_true",
+                     help="short lift-offs (0.05 s) and a 5 x 4 verdict grid (for smoke tests)")
+    cmd.set_defaults(run=run)
+
+
+def _finite(obj: Any) -> Any:
+    """JSON-safe: NaN -> None, inf -> 'inf', numpy scalars -> Python."""
+    if isinstance(obj, dict):
+        return {str(k): _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None if math.isnan(obj) else ("inf" if obj > 0 else "-inf")
+    return obj
+
+
+def run(args: argparse.Namespace) -> int:
+    scenario = load_scenario(args.scenario)
+    if scenario.simulation.controller_rate is not ControllerRate.CONTINUOUS:
+        raise ParameterError(f"{args.scenario}: simulation.controller_rate: compare needs "
+                             "'continuous' (the linearisation covers that rate only)")
+    if args.out is not None and args.out.exists() and not args.out.is_dir():
+        raise ParameterError(f"--out: {args.out} exists and is not a folder")
+    liftoff = 0.05 if args.quick else cmp.LIFTOFF_DURATION
+    grid = (5, 4) if args.quick else (8, 7)
+
+    eig = cmp.eigen_comparison(scenario)
+    small = cmp.small_signal(scenario)
+    large = cmp.large_signal(scenario, duration=liftoff)
+    sweeps = {}
+    for d in Direction:
+        kp, kd = cmp.sweep_grid(d, *grid)
+        sweeps[str(d)] = cmp.verdict_sweep(scenario, d, kp, kd)
+    own = run_scenario(scenario)
+    own_entry, linear = cmp.run_against_linear(own)
+    outside = sum(s["outside_band"] for s in sweeps.values())
+    agree = sum(s["agreement_pct"] * s["outside_band"] / 100 for s in sweeps.values()
+                if s["outside_band"])
+    report = {
+        "scenario": scenario.name, "source": scenario.source, "dt_s": eig["dt_s"],
+        "eig_max_rel_err": eig["eig_max_rel_err"], "eig_per_mode": eig["eig_per_mode"],
+        "eig_dt_sweep": eig["dt_sweep"], "eig_per_mode_detail": eig["per_mode_detail"],
+        "eigenvalues": eig["eigenvalues"],
+        "small_signal_nrmse": small["nrmse"], "small_signal": small,
+        "large_signal": large,
+        "liftoff_statements": {k: v["statement"] for k, v in large.items()},
+        "scenario_run": own_entry,
+        "verdict_agreement": {"percent": 100.0 * agree / outside if outside else None,
+                              "points_outside_band": outside,
+                              "per_direction": {k: v["agreement_pct"] for k, v in
+                                                sweeps.items()}},
+        "band": cmp.band_text(),
+        "verdict_sweep": sweeps,
+    }
+    report = _finite(report)
+    if args.out is not None:
+        with staged_dir(args.out) as tmp:
+            atomic_write_json(tmp / "compare.json", report)
+            for d in Direction:
+                _verdict_map(scenario, d, sweeps[str(d)], tmp / f"verdict_map_{d}.png")
+    if args.rrd is not None:
+        write_comparison_recording(own, linear, args.rrd, note=(
+            f"Gap NRMSE twin vs linear over this run: {own_entry['gap_nrmse']:.3g}."))
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    _print(report, args)
+    return 0
+
+
+def _verdict_map(scenario: Any, direction: Direction, sweep: dict[str, Any], path: Path) -> None:
+    p = scenario.params
+    kp = np.geomspace(0.1, 1000.0, 160)
+    kd = np.geomspace(5e-5, 0.2, 140)
+    mask, _ = stability_map(p, direction, kp, kd)
+    zkp, zkd = np.geomspace(0.3, 500.0, 28), np.geomspace(1e-4, 0.15, 26)
+    ms = sensitivity_map(p, direction, zkp, zkd)
+    # zone contours need the same grid: interpolate Ms onto the mask grid (NaN outside)
+    from scipy.interpolate import RegularGridInterpolator
+
+    interp = RegularGridInterpolator((np.log(zkd), np.log(zkp)), ms, bounds_error=False)
+    kdg, kpg = np.meshgrid(np.log(kd), np.log(kp), indexing="ij")
+    ms_fine = interp(np.stack([kdg, kpg], axis=-1))
+    plot_region(mask, kp, kd, path, title=(
+        f"{scenario.name}: {direction} (K_p, K_d), eigenvalues (shaded) vs twin runs "
+        f"(markers); ISO 14839-3 zone contours\nagreement outside the band "
+        f"{sweep['agreement_pct']:.1f} % of {sweep['outside_band']} points"),
+        zones=ms_fine, twin_points=sweep["points"])
+    import matplotlib.pyplot as plt
+
+    plt.close("all")
+
+
+def _print(r: dict[str, Any], args: argparse.Namespace) -> None:
+    print(f"{r['scenario']}: twin vs linear model (dt = {r['dt_s']:g} s)")
+    print(f"1. eigenvalues: largest relative error {r['eig_max_rel_err']:.3g} "
+          f"(structural warp zero excluded)")
+    for g, e in r["eig_per_mode"].items():
+        d = r["eig_per_mode_detail"][g]
+        extra = (f"  ({d['frequency_hz']:.4g} Hz: zeta {d['damping_analytic']:.4f} analytic, "
+                 f"{d['damping_twin']:.4f} twin)" if "frequency_hz" in d else "")
+        print(f"   {g:11s} {e:.3g}{extra}")
+    print("   dt (s)    max rel err  " + "  ".join(f"{g[:5]:>7s}" for g in r["eig_per_mode"]))
+    for row in r["eig_dt_sweep"]:
+        print(f"   {row['dt_s']:<9g} {row['max_rel_err']:<12.3g} " + "  ".join(
+            f"{row['per_mode'].get(g, float('nan')):7.2g}" for g in r["eig_per_mode"]))
+    print("2. small signal NRMSE: " + ", ".join(
+        f"{k} {v:.3g}" for k, v in r["small_signal_nrmse"].items()))
+    print("3. lift-off:")
+    for k, v in r["large_signal"].items():
+        lin = "stable" if v["linear_stable"] else "UNSTABLE"
+        print(f"   {k}: twin {v['verdict']}, linear {lin}, z1 NRMSE {v['z1_gap_nrmse']:.3g}, "
+              f"saturated {v['saturation_time_s'] * 1e3:.3g} ms"
+              f" (linear peak {v['linear_peak_current_A']:.3g} A), touchdowns "
+              f"{v['touchdowns_after_liftoff']}, force-law nonlinearity "
+              f"{v['force_nonlinearity_rel']:.2g}")
+    for k in ("C", "D"):
+        if k in r["liftoff_statements"]:
+            print("   " + r["liftoff_statements"][k])
+    va = r["verdict_agreement"]
+    print(f"4. verdict agreement outside the band: {va['percent']:.1f} % of "
+          f"{va['points_outside_band']} points ({r['band']})")
+    for name, s in r["verdict_sweep"].items():
+        for pt in s["disagreeing"]:
+            print(f"   disagree {name}: K_p {pt['kp']:.4g}, K_d {pt['kd']:.4g}: eig "
+                  f"{'stable' if pt['eig_stable'] else 'unstable'}, twin "
+                  f"{'stable' if pt['twin_stable'] else 'unstable'} ({pt['verdict']})"
+                  + (", in band" if pt["near_boundary"] else ""))
+    written = [str(p) for p in (args.out, args.rrd) if p is not None]
+    if written:
+        print("wrote " + ", ".join(written))

@@ -1,0 +1,62 @@
+"""`maglev-twin margins SCENARIO`: per-channel gain/phase margins, peak sensitivity, ISO zone."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..analysis.margins import ISO_ZONE_LIMITS, channel_margins, sensitivity_map, worst_zone
+from ..analysis.stability import Direction, stability_map
+from ..io.files import staged_dir
+from ..io.region_plot import plot_region
+from ..io.scenario import load_scenario
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    cmd = sub.add_parser("margins", help="gain and phase margins, peak sensitivity and "
+                                         "ISO 14839-3 zone of each channel",
+                         description=__doc__)
+    cmd.add_argument("scenario", type=Path, help="scenario TOML (its parameters and gains)")
+    cmd.add_argument("--json", action="store_true", help="print one JSON object")
+    cmd.add_argument("--maps", type=Path, default=None, metavar="DIR",
+                     help="write (K_p, K_d) stability maps with the zone contours into DIR")
+    cmd.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    scenario = load_scenario(args.scenario)
+    p = scenario.params
+    margins = channel_margins(p)
+    zone = worst_zone([m.zone for m in margins])
+    limits = {zone: limit for limit, zone in ISO_ZONE_LIMITS}
+    if args.maps is not None:
+        with staged_dir(args.maps) as tmp:
+            for d in Direction:
+                top = 0.06 if d is Direction.VERTICAL else 0.12
+                kp, kd = np.geomspace(0.2, 1000.0, 40), np.linspace(top / 60, top, 36)
+                mask, _ = stability_map(p, d, kp, kd, method="eig" if p.geometry.delta
+                                        else "auto")
+                ms = sensitivity_map(p, d, kp, kd)
+                g = getattr(p.control, d.gains_key)
+                plot_region(mask, kp, kd, tmp / f"zones_{d}.png", zones=ms,
+                            points={scenario.name: (g.kp, g.kd)},
+                            title=f"{scenario.name}: {d} stable region with ISO 14839-3 zone "
+                                  f"contours (peak sensitivity 3, 4, 5)")
+    if args.json:
+        print(json.dumps({"scenario": scenario.name, "zone": zone,
+                          "zone_limits": limits, "standard": "ISO 14839-3:2006",
+                          "channels": [m.as_dict() for m in margins]}))
+        return 0
+    print(f"{scenario.name}: loop at a time, broken at each amplifier input, others closed")
+    print(f"{'ch':4s} {'GM up':>9s} {'GM down':>9s} {'PM (deg)':>9s} {'at (Hz)':>9s} "
+          f"{'Ms':>7s} {'Ms dB':>7s} {'at (Hz)':>9s}  zone")
+    for m in margins:
+        print(f"{m.channel:4s} {m.gm_high:9.3g} {m.gm_low:9.3g} {m.pm_deg:9.2f} "
+              f"{m.pm_frequency_hz:9.4g} {m.ms:7.3f} {m.ms_db:7.2f} {m.ms_frequency_hz:9.4g}  "
+              f"{m.zone}")
+    print(f"worst zone {zone} (ISO 14839-3:2006: Ms < 3 A, < 4 B, < 5 C, else D)"
+          + (f"; maps in {args.maps}" if args.maps is not None else ""))
+    return 0

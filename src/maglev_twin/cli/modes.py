@@ -1,0 +1,45 @@
+"""`maglev-twin modes`: the closed-loop mode table of a scenario (or of Table 1)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from ..analysis.linear_model import build_linear_model
+from ..analysis.modes import mode_table
+from ..model.parameters import Parameters
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    cmd = sub.add_parser("modes", help="closed-loop eigenvalues, frequencies, damping, labels")
+    cmd.add_argument("scenario", nargs="?", default=None,
+                     help="scenario TOML (its parameters and gains); default: Table 1, gains B")
+    cmd.add_argument("--json", action="store_true", help="print one JSON object")
+    cmd.set_defaults(run=run)
+
+
+def scenario_parameters(path: str | None) -> Parameters:
+    """The parameters a scenario file defines, or the defaults."""
+    if path is None:
+        return Parameters()
+    from ..io.scenario import load_scenario
+
+    return load_scenario(path).params
+
+
+def run(args: argparse.Namespace) -> int:
+    p = scenario_parameters(args.scenario)
+    modes = mode_table(build_linear_model(p), p)
+    unstable = [m for m in modes if m.eigenvalue.real >= 0 and not m.structural]
+    if args.json:
+        print(json.dumps({"stable": not unstable, "modes": [m.as_dict() for m in modes]}))
+        return 0
+    print(f"{'real (1/s)':>14} {'imag (1/s)':>14} {'f (Hz)':>10} {'zeta':>8}  mode")
+    for m in modes:
+        if m.eigenvalue.imag < 0:
+            continue
+        print(f"{m.eigenvalue.real:14.5g} {m.eigenvalue.imag:14.5g} {m.frequency_hz:10.4g} "
+              f"{m.damping:8.4f}  {m.label}")
+    print("verdict:", "stable" if not unstable else
+          f"UNSTABLE ({', '.join(sorted({m.label for m in unstable}))})")
+    return 0

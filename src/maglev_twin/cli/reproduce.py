@@ -1,0 +1,130 @@
+"""`maglev-twin reproduce`: every number the paper states, against the twin's, with reasons."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from ..analysis.reproduction import (
+    PAPER_KI,
+    PAPER_LIFTOFF,
+    PAPER_RANGES,
+    liftoff_linear_rows,
+    liftoff_twin_verdicts,
+    range_rows,
+    weight_current_row,
+)
+from ..analysis.stability import Bound, Direction, default_grid, stability_bounds, stability_map
+from ..io.files import atomic_write_text, staged_dir
+from ..io.region_plot import plot_region
+from ..model.parameters import Parameters
+from .common import add_parameter_options, parameters_from_args
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    cmd = sub.add_parser("reproduce", help="the paper's numbers against the twin's: report")
+    cmd.add_argument("--out", default="runs/reproduce", help="output folder")
+    add_parameter_options(cmd)
+    cmd.set_defaults(run=run)
+
+
+FIGURE_KI = (0.1, PAPER_KI)
+"""The K_i of the paper's figs. 4 and 5 (1/s)."""
+
+
+def _region_figures(p: Parameters, folder: Path,
+                    bounds: Mapping[tuple[Direction, float], Mapping[str, Bound]]) -> list[str]:
+    """Figs. 4-5 analogues at K_i = 0.1 and 10, both directions, fig. 6 points on vertical."""
+    names = []
+    kp, kd = default_grid(200)
+    for direction in Direction:
+        stated = PAPER_RANGES[direction]
+        box = (stated["kp_min"], stated["kp_max"], stated["kd_min"], stated["kd_max"])
+        for ki in FIGURE_KI:
+            mask, method = stability_map(p, direction, kp, kd, ki=ki)
+            points = ({k: (v[0], v[1]) for k, v in PAPER_LIFTOFF.items()}
+                      if direction is Direction.VERTICAL else None)
+            td = getattr(p.control, direction.gains_key).td
+            name = f"region_{direction.value}_ki{ki:g}.png"
+            plot_region(mask, kp, kd, folder / name, bounds=bounds[direction, ki], points=points,
+                        paper_box=box,
+                        title=f"{direction.value} stable region (shaded), K_i = {ki:g} 1/s, "
+                              f"T_d = {td:g} s, delta = {p.geometry.delta:g} m [{method}]")
+            names.append(name)
+    return names
+
+
+def _fmt(value: Any) -> str:
+    if value is None:
+        return "n/a"
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return str(value)
+
+
+def render_report(data: dict[str, Any]) -> str:
+    """Markdown report: one row per stated number."""
+    lines = ["# maglev_twin: reproduction of Li et al. (2007)", "",
+             f"T_d = {data['td_vertical']:g} s (vertical), {data['td_lateral']:g} s (lateral), "
+             f"delta = {data['delta']:g} m, g = {data['gravity']:g} m/s^2, K_i = 10 1/s "
+             "for the ranges. The paper gives neither T_d nor delta.", "",
+             "## Stated ranges and i0", "",
+             "| quantity | paper | twin | rel. diff. | limiting mode | explanation |",
+             "|---|---|---|---|---|---|"]
+    for row in [*data["ranges"], data["weight_current"]]:
+        rel = row["relative_difference"]
+        rel_text = "n/a" if rel is None else f"{100 * rel:+.1f} %"
+        lines.append(f"| {row['quantity']} | {_fmt(row['paper'])} | {_fmt(row['twin'])} | "
+                     f"{rel_text} | {row['limiting_mode']} | {row['explanation']} |")
+    lines += ["", "## Fig. 6 lift-off gain sets (vertical channels)", "",
+              "| set | K_p | K_d (s) | paper | linear model | least stable mode "
+              "| least damped oscillation | twin lift-off |",
+              "|---|---|---|---|---|---|---|---|"]
+    for row in data["liftoff"]:
+        paper = "levitates" if row["paper_levitates"] else "fails"
+        linear = "stable" if row["linear_stable"] else "unstable"
+        re, im = row["least_stable_eigenvalue"]
+        osc = row["least_damped_mode"]
+        lines.append(f"| {row['gain_set']} | {row['kp']:g} | {row['kd']:g} | {paper} | {linear} "
+                     f"| {row['least_stable_mode']} ({re:.4g} {im:+.4g}j 1/s) "
+                     f"| {osc['label']}, {osc['frequency_hz']:.4g} Hz, zeta {osc['damping']:.3g} "
+                     f"| {row.get('twin_verdict', 'not run')} |")
+    lines += ["", "Verdicts of the twin are defined in the README. The paper says C and D fail; "
+              "here both the eigenvalues and the nonlinear twin say they levitate: C is well "
+              "inside the region, D sits just above its lower K_d edge at K_p = 20, so its "
+              "least damped mode has almost no damping and rings for a long time. Neither "
+              "saturation nor touchdown ends their lift-off. A is linearly unstable (heave); "
+              "in the twin the current clamp bounds the growing oscillation to a small limit "
+              "cycle with the current at its limits, reported as saturated."]
+    lines += ["", "## Figures", ""] + [f"![{n}]({n})" for n in data["figures"]]
+    return "\n".join(lines) + "\n"
+
+
+def run(args: argparse.Namespace) -> int:
+    p = parameters_from_args(args)
+    out = Path(args.out)
+    start = time.perf_counter()
+    bounds = {(d, ki): stability_bounds(p, d, ki=ki) for d in Direction for ki in FIGURE_KI}
+    data: dict[str, Any] = {
+        "td_vertical": p.control.vertical.td, "td_lateral": p.control.lateral.td,
+        "delta": p.geometry.delta, "gravity": p.table.gravity,
+        "ranges": range_rows(p, {d: bounds[d, PAPER_KI] for d in Direction}),
+        "weight_current": weight_current_row(p),
+        "liftoff": liftoff_linear_rows(p),
+    }
+    twin = liftoff_twin_verdicts(p)
+    for row in data["liftoff"]:
+        row["twin"] = twin[row["gain_set"]]
+        row["twin_verdict"] = twin[row["gain_set"]]["verdict"]
+    with staged_dir(out) as tmp:
+        data["figures"] = _region_figures(p, tmp, bounds)
+        data["seconds"] = round(time.perf_counter() - start, 2)
+        atomic_write_text(tmp / "reproduction.json", json.dumps(data, indent=2) + "\n")
+        atomic_write_text(tmp / "report.md", render_report(data))
+    print(f"reproduction written to {out}/report.md, {out}/reproduction.json and "
+          f"{len(data['figures'])} region figures ({data['seconds']} s)")
+    return 0

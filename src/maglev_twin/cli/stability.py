@@ -1,0 +1,63 @@
+"""`maglev-twin stability`: the stable (K_p, K_d) region of one direction and its bounds."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+from ..analysis.stability import Direction, default_grid, stability_bounds, stability_map
+from .common import add_parameter_options, parameters_from_args, positive_float
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    cmd = sub.add_parser("stability", help="stable (Kp, Kd) region and its bounding ranges")
+    cmd.add_argument("--direction", choices=[d.value for d in Direction], required=True)
+    cmd.add_argument("--ki", type=positive_float("--ki", allow_zero=True), default=None,
+                     help="integral gain K_i (1/s); default: the parameter set's")
+    cmd.add_argument("--td", type=positive_float("--td"), default=None,
+                     help="derivative filter time constant T_d (s)")
+    cmd.add_argument("--delta", type=float, default=None,
+                     help="CoM height above the magnet plane (m)")
+    cmd.add_argument("--json", action="store_true", help="print one JSON object")
+    cmd.add_argument("--plot", default=None, help="write the region figure to this PNG")
+    add_parameter_options(cmd)
+    cmd.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    p = parameters_from_args(args, delta=args.delta)
+    direction = Direction(args.direction)
+    gains = getattr(p.control, direction.gains_key)
+    ki = gains.ki if args.ki is None else args.ki
+    td = gains.td if args.td is None else args.td
+    start = time.perf_counter()
+    bounds = stability_bounds(p, direction, ki=ki, td=td)
+    elapsed = time.perf_counter() - start
+    result = {
+        "direction": direction.value, "ki": ki, "td": td, "delta": p.geometry.delta,
+        **{name: b.value for name, b in bounds.items()},
+        "limiting_mode": {name: b.limiting_mode for name, b in bounds.items()},
+        "at": {name: {"kp": b.at_kp, "kd": b.at_kd} for name, b in bounds.items()},
+        "seconds": round(elapsed, 3),
+    }
+    if args.plot:
+        from ..io.region_plot import plot_region
+
+        kp, kd = default_grid(200)
+        mask, method = stability_map(p, direction, kp, kd, ki=ki, td=td)
+        plot_region(mask, kp, kd, args.plot, bounds=bounds,
+                    title=f"{direction.value}: stable region, K_i = {ki:g} 1/s, "
+                          f"T_d = {td:g} s, delta = {p.geometry.delta:g} m ({method})")
+        result["plot"] = args.plot
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(f"{direction.value} direction, K_i = {ki:g} 1/s, T_d = {td:g} s, "
+              f"delta = {p.geometry.delta:g} m")
+        for name, b in bounds.items():
+            print(f"  {name:7s} = {b.value:10.5g}   at K_p = {b.at_kp:.5g}, K_d = {b.at_kd:.5g} s"
+                  f"   limited by {b.limiting_mode}")
+        if args.plot:
+            print(f"  figure: {args.plot}")
+    return 0

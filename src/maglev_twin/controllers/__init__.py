@@ -1,0 +1,1 @@
+"""Controllers as data: the linear laws between the sensors and the amplifiers."""

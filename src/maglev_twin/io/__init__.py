@@ -1,0 +1,1 @@
+"""Inputs and outputs: scenario and sweep formats, files, recordings, figures."""

@@ -1,0 +1,1 @@
+"""Physics of the machine: parameters, geometry, force law, motor (pure numpy)."""

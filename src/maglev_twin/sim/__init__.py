@@ -1,0 +1,1 @@
+"""The MuJoCo simulation: model, step kernel, faults, twin, batches, comparisons."""

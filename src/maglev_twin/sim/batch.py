@@ -1,0 +1,99 @@
+"""Many twins at once: compiled twins stepped in a thread pool (sweeps, Monte Carlo, maps).
+
+Each scenario runs as its own :class:`~maglev_twin.twin.Twin` on the compiled path
+(:mod:`maglev_twin.fast`): ``mj_step`` releases the GIL and the control callback needs none,
+so `nthread` threads keep `nthread` cores stepping. A run gives exactly the result it gives
+alone (the same kernel on its own MjData; tests check bit equality). Scenarios whose
+parameters differ only in gains (control, electronics) share one compiled MjModel, read-only.
+
+``run_batch`` returns full :class:`~maglev_twin.twin.RunResult` objects; ``run_summaries``
+returns only the summaries (the time series are dropped as each run ends, so a large grid does
+not hold every trace in memory).
+
+Why not ``mujoco.batch.Batch``: its callbacks must be C functions and it steps one model for
+all simulations; this twin needs a per-simulation controller state and lets scenarios differ
+in anything (timestep, geometry, events, motor). The thread pool meets the per-twin-step
+target (below one bare single mj_step on two cores, see the README's Performance table).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import threading
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+import mujoco
+
+from ..io.scenario import Engine, Scenario
+from ..model.parameters import Parameters
+from . import mjcf
+from .twin import RunResult, Twin
+
+
+class ModelCache:
+    """Compiled MjModels keyed by what the MJCF depends on (not the gains), thread-safe."""
+
+    def __init__(self) -> None:
+        self._models: dict[Any, mujoco.MjModel] = {}
+        self._lock = threading.Lock()
+
+    @staticmethod
+    def key(p: Parameters, timestep: float) -> Any:
+        """Parameters with the control and electronics sections reset: the MJCF ignores them."""
+        ref = Parameters()
+        return (repr(dataclasses.replace(p, control=ref.control, electronics=ref.electronics)),
+                timestep)
+
+    def get(self, p: Parameters, timestep: float) -> mujoco.MjModel:
+        key = self.key(p, timestep)
+        with self._lock:
+            model = self._models.get(key)
+        if model is None:
+            model = mjcf.build_model(p, timestep)
+            with self._lock:
+                model = self._models.setdefault(key, model)
+        return model
+
+
+def _compiled(sc: Scenario) -> Scenario:
+    if sc.simulation.engine is Engine.COMPILED:
+        return sc
+    return dataclasses.replace(
+        sc, simulation=dataclasses.replace(sc.simulation, engine=Engine.COMPILED))
+
+
+def _map(scenarios: Sequence[Scenario], nthread: int,
+         finish: Callable[[RunResult], Any]) -> list[Any]:
+    from .fast import compile_callback
+
+    compile_callback()  # once, before the threads start
+    cache = ModelCache()
+
+    def one(sc: Scenario) -> Any:
+        sc = _compiled(sc)
+        return finish(Twin(sc, cache.get(sc.params, sc.simulation.timestep)).run())
+
+    if nthread <= 1:
+        return [one(sc) for sc in scenarios]
+    with ThreadPoolExecutor(max_workers=nthread) as pool:
+        return list(pool.map(one, scenarios))
+
+
+def run_batch(scenarios: Sequence[Scenario], nthread: int | None = 2) -> list[RunResult]:
+    """Run every scenario on the compiled path, `nthread` at a time (None: all cores).
+
+    Results come back in the order of `scenarios`; each equals ``run_scenario(sc)`` with
+    ``simulation.engine = "compiled"`` (numpy-engine scenarios are switched to compiled).
+    """
+    return _map(scenarios, nthread or os.cpu_count() or 1, lambda r: r)
+
+
+def run_summaries(scenarios: Sequence[Scenario], nthread: int | None = 2) -> list[dict[str, Any]]:
+    """As run_batch, but keep only each run's summary dict (lean for large grids)."""
+    return _map(scenarios, nthread or os.cpu_count() or 1, lambda r: r.summary)
+
+
+__all__ = ["ModelCache", "run_batch", "run_summaries"]

@@ -1,0 +1,130 @@
+"""Verdict and metrics of a run, from its logged arrays (pure numpy).
+
+Definitions (u = displacement of a magnet point from nominal along its pair axis, so the gap
+error is -u; "contact" = any skid touching a pad; the final window is the last
+FINAL_WINDOW_FRACTION of the simulated time). Checked in this order:
+
+1. ``unstable``: the run was ended early by divergence detection (non-finite state, MuJoCo's
+   bad-acceleration warning, a skid more than mjcf.CONTACT_ALLOWANCE into a pad, or
+   MAX_STRIKES pad strikes after lift-off, i.e. an oscillation grown to the stops).
+2. ``touchdown``: contact in any sample of the final window (resting on the pads, never lifted,
+   or fell / struck again).
+3. ``saturated``: no contact, but some channel's control current is at its limit in at least
+   SATURATION_FRACTION of the final window's samples.
+4. ``levitated``: no contact, and every |u| <= LEVITATED_BAND x nominal gap over the final
+   window.
+5. otherwise ``unstable`` (free of the pads but outside the band: sustained oscillation/drift).
+
+Metrics: ``settling_time_s`` = earliest time after which every magnet's |u| stays within
+SETTLING_BAND x nominal gap to the end (null if not settled); ``overshoot`` per channel = the
+largest excursion past nominal, opposite to the initial offset, as a fraction of that offset
+(null for channels starting within 1 µm of nominal); ``steady_state_gap_error_m`` = mean gap
+minus nominal gap over the final window; ``peak_current_A`` = max |i|; ``peak_deviation_m`` =
+max |u|. All metrics are taken at the logged samples (every log_interval steps).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from ..model.parameters import CHANNELS
+
+FINAL_WINDOW_FRACTION = 0.2
+LEVITATED_BAND = 0.1
+SETTLING_BAND = 0.05
+SATURATION_FRACTION = 0.2
+MAX_STRIKES = 3
+OFFSET_FOR_OVERSHOOT = 1e-6
+
+
+def _by_channel(values: np.ndarray | list[float | None]) -> dict[str, float | None]:
+    return {c: (None if v is None else float(v)) for c, v in zip(CHANNELS, values, strict=True)}
+
+
+def contact_events(t: np.ndarray, contact: np.ndarray) -> tuple[float | None, list[float]]:
+    """(lift-off time, strike times): first sample free of the pads, later contact onsets (s)."""
+    free = np.flatnonzero(~contact)
+    if free.size == 0:
+        return None, []
+    first = free[0]
+    onsets = np.flatnonzero(contact[first + 1:] & ~contact[first:-1]) + first + 1
+    return float(t[first]) if first > 0 else None, [float(t[k]) for k in onsets]
+
+
+def summarize(t: np.ndarray, u_magnet: np.ndarray, current: np.ndarray, contact: np.ndarray,
+              limits: tuple[np.ndarray, np.ndarray], gap: np.ndarray,
+              divergence: tuple[float, str] | None = None) -> dict[str, Any]:
+    """Verdict, metrics and events (dict, JSON-ready) of a run.
+
+    t (n,) s; u_magnet (n, 6) m; current (n, 6) A; contact (n,) bool; limits (low, high) (6,)
+    A; gap (6,) nominal gaps m; divergence = (time s, reason) if the run was ended early.
+    """
+    n = t.size
+    start = t[0] + (1.0 - FINAL_WINDOW_FRACTION) * (t[-1] - t[0])
+    final = t >= start
+    low, high = limits
+    at_limit = (current >= high - 1e-12) | (current <= low + 1e-12)
+    sat_fraction = at_limit[final].mean(axis=0)
+    within = np.abs(u_magnet) <= LEVITATED_BAND * gap
+    settled = np.all(np.abs(u_magnet) <= SETTLING_BAND * gap, axis=1)
+    outside = np.flatnonzero(~settled)
+    if settled[-1] and divergence is None:
+        settling_time = float(t[outside[-1] + 1]) if outside.size else float(t[0])
+    else:
+        settling_time = None
+    lift, strikes = contact_events(t, contact)
+
+    if divergence is not None:
+        verdict = "unstable"
+    elif contact[final].any():
+        verdict = "touchdown"
+    elif np.any(sat_fraction >= SATURATION_FRACTION):
+        verdict = "saturated"
+    elif within[final].all():
+        verdict = "levitated"
+    else:
+        verdict = "unstable"
+
+    events: list[dict[str, Any]] = []
+    if lift is not None:
+        events.append({"time_s": lift, "kind": "lift_off", "detail": "all skids free"})
+    events += [{"time_s": s, "kind": "touchdown", "detail": "skid strikes a pad"}
+               for s in strikes]
+    for k, c in enumerate(CHANNELS):
+        hits = np.flatnonzero(at_limit[:, k])
+        if hits.size:
+            events.append({"time_s": float(t[hits[0]]), "kind": "saturation_onset",
+                           "detail": f"{c} current at its limit"})
+    if divergence is not None:
+        events.append({"time_s": divergence[0], "kind": "divergence", "detail": divergence[1]})
+    events.sort(key=lambda e: e["time_s"])
+
+    if divergence is not None:
+        event_time = divergence[0]
+    elif verdict == "touchdown" and strikes:
+        event_time = strikes[-1]
+    else:
+        event_time = None
+
+    u0 = u_magnet[0]
+    overshoot: list[float | None] = []
+    for k in range(u_magnet.shape[1]):
+        if abs(u0[k]) < OFFSET_FOR_OVERSHOOT:
+            overshoot.append(None)
+        else:
+            past = -np.sign(u0[k]) * u_magnet[:, k]
+            overshoot.append(max(0.0, float(past.max())) / abs(u0[k]))
+    return {
+        "verdict": verdict,
+        "settling_time_s": settling_time,
+        "overshoot": _by_channel(overshoot),
+        "steady_state_gap_error_m": _by_channel(-u_magnet[final].mean(axis=0)),
+        "peak_current_A": _by_channel(np.abs(current).max(axis=0)),
+        "peak_deviation_m": _by_channel(np.abs(u_magnet).max(axis=0)),
+        "saturation_fraction_final": _by_channel(sat_fraction),
+        "event_time_s": event_time,
+        "events": events,
+        "samples": int(n),
+    }
