@@ -1,9 +1,17 @@
-"""Closed-loop linear model of the levitated table with its six channels, about equilibrium.
+"""The closed loop about the levitated equilibrium: the open-loop plant with any controller.
 
-Rigid body (5 suspended DOF, x optional): M q'' = H^T (k_s * (H q) + k_i * i) + w_ext, where H is
-the geometry's pair map, i the channel currents and w_ext an external wrench. Each channel reads
-its sensor point, u_s = H_s q. State order: q (POSE names), q' ("v_" + name), then the channel
-states "<channel>.<state>" (controller.CHANNEL_STATES), channel-major.
+The plant (:mod:`maglev_twin.model.plant`) is interconnected with a
+:class:`~maglev_twin.controllers.Controller` by e = U_r - v_s (the sensor voltages) and
+u_amp = U_out. States: the plant's (pose, rates, ``<ch>.sensor_v``, ``<ch>.current``), then the
+controller's in block order (``<ch>.integral``, ``<ch>.dfilter`` for the PID). Inputs: the
+external wrench on each modelled DOF, the six reference voltages ``ref_<ch>`` (V), and with x
+the motor force ``f_motor`` (N). Outputs: pose, ``u_<ch>``, ``us_<ch>`` (m), ``i_<ch>`` (A),
+``uout_<ch>`` (V). This is python-control's ``interconnect`` of the two systems with those
+names, assembled in closed form (a test checks the two agree).
+
+Each state also carries a kind (``mechanical``, ``sensor lag``, ``amplifier``, ``integrator``,
+``derivative filter``, ``controller``) and the channel or mode it belongs to (or None), which the
+mode table uses to name the modes.
 """
 
 from __future__ import annotations
@@ -12,13 +20,17 @@ from dataclasses import dataclass
 
 import control
 import numpy as np
+import scipy.linalg
 
-from ..controllers.controller import CHANNEL_STATES, N_CH, N_CS, channel_matrices
-from ..model.geometry import POSE, build_geometry
-from ..model.parameters import CHANNELS, Parameters
+from ..controllers.controller import Controller, pid_from_parameters
+from ..controllers.modal import MODES
+from ..model.parameters import CHANNELS, ParameterError, Parameters
+from ..model.plant import Plant, build_plant, dof_indices
 
-WRENCH_INPUTS = {"x": "f_x", "y": "f_y", "z": "f_z", "alpha": "tau_alpha", "beta": "tau_beta",
-                 "omega": "tau_omega"}
+N_CH = len(CHANNELS)
+_KIND_OF_SUFFIX = {"integral": "integrator", "dfilter": "derivative filter"}
+
+__all__ = ["LinearModel", "build_linear_model", "dof_indices", "structural_zero_count"]
 
 
 @dataclass(frozen=True)
@@ -33,6 +45,9 @@ class LinearModel:
     inputs: tuple[str, ...]
     outputs: tuple[str, ...]
     dofs: tuple[str, ...]
+    state_kinds: tuple[str, ...]
+    state_keys: tuple[str | None, ...]
+    controller: Controller
 
     def ss(self) -> control.StateSpace:
         """python-control StateSpace with named states, inputs and outputs."""
@@ -40,85 +55,112 @@ class LinearModel:
                           inputs=list(self.inputs), outputs=list(self.outputs),
                           name="maglev_table")
 
+    def state_index(self, name: str) -> int:
+        return self.states.index(name)
 
-def dof_indices(include_x: bool) -> list[int]:
-    """Indices into POSE of the modelled DOF."""
-    return list(range(0 if include_x else 1, 6))
-
-
-def build_linear_model(p: Parameters, include_x: bool = False) -> LinearModel:
-    """Assemble the closed loop from geometry, force-law constants and channel matrices.
-
-    Inputs: the external wrench on each modelled DOF (N or N m), then the six reference
-    voltages U_r (V); with x, also the linear motor force f_motor (N), applied on its force line.
-    Outputs: pose, magnet displacements u_<ch>, sensor displacements us_<ch> (m), currents
-    i_<ch> (A) and PID outputs uout_<ch> (V).
-    """
-    geo = build_geometry(p)
-    idx = dof_indices(include_x)
-    n = len(idx)
-    h = geo.magnet_map[:, idx]
-    hs = geo.sensor_map[:, idx]
-    inertia = np.array([p.table.mass] * 3 + [p.table.inertia_x, p.table.inertia_y,
-                                              p.table.inertia_z])[idx]
-    consts = p.channel_arrays()
-    mats = channel_matrices(p)
-
-    nm = 2 * n
-    nx = nm + N_CH * N_CS
-    a = np.zeros((nx, nx))
-    a[:n, n:nm] = np.eye(n)
-    minv = 1.0 / inertia
-    a[n:nm, :n] = minv[:, None] * (h.T @ (consts["ks"][:, None] * h))
-    current_cols = nm + np.arange(N_CH) * N_CS + 3
-    a[n:nm, current_cols] = minv[:, None] * (h.T * consts["ki"][None, :])
-    for k in range(N_CH):
-        rows = slice(nm + k * N_CS, nm + (k + 1) * N_CS)
-        a[rows, rows] = mats.a[k]
-        a[rows, :n] += np.outer(mats.b[k][:, 0], hs[k])
-
-    n_in = n + N_CH + (1 if include_x else 0)
-    b = np.zeros((nx, n_in))
-    b[n:nm, :n] = np.diag(minv)
-    for k in range(N_CH):
-        b[nm + k * N_CS:nm + (k + 1) * N_CS, n + k] = mats.b[k][:, 1]
-    if include_x:
-        motor_wrench = np.zeros(6)
-        motor_wrench[0] = 1.0
-        motor_wrench[3:] = np.cross(geo.motor_position, [1.0, 0.0, 0.0])
-        b[n:nm, -1] = minv * motor_wrench[idx]
-
-    out_rows = [np.eye(n, nx)]
-    pad = np.zeros((N_CH, nx - n))
-    out_rows += [np.hstack([h, pad]), np.hstack([hs, pad])]
-    cur = np.zeros((N_CH, nx))
-    cur[np.arange(N_CH), current_cols] = 1.0
-    uout = np.zeros((N_CH, nx))
-    for k in range(N_CH):
-        uout[k, nm + k * N_CS:nm + (k + 1) * N_CS] = mats.c_out[k]
-    out_rows += [cur, uout]
-    c = np.vstack(out_rows)
-    d = np.zeros((c.shape[0], n_in))
-    d[-N_CH:, n:n + N_CH] = np.diag(mats.d_out[:, 1])
-
-    dofs = tuple(POSE[j] for j in idx)
-    states = dofs + tuple(f"v_{q}" for q in dofs) + tuple(
-        f"{ch}.{s}" for ch in CHANNELS for s in CHANNEL_STATES)
-    inputs = tuple(WRENCH_INPUTS[q] for q in dofs) + tuple(f"ref_{ch}" for ch in CHANNELS)
-    if include_x:
-        inputs += ("f_motor",)
-    outputs = dofs + tuple(f"u_{ch}" for ch in CHANNELS) + tuple(
-        f"us_{ch}" for ch in CHANNELS) + tuple(f"i_{ch}" for ch in CHANNELS) + tuple(
-        f"uout_{ch}" for ch in CHANNELS)
-    return LinearModel(a, b, c, d, states, inputs, outputs, dofs)
+    def output_row(self, name: str) -> np.ndarray:
+        return self.c[self.outputs.index(name)]
 
 
-def structural_zero_count(p: Parameters) -> int:
+def _controller_states(ctl: Controller) -> tuple[list[str], list[str], list[str | None]]:
+    """Names, kinds and channel/mode keys of the controller's stacked states."""
+    names, kinds, keys = [], [], []
+    for blk in ctl.blocks:
+        for label in blk.system.state_labels:
+            owner, _, suffix = label.partition(".")
+            key = owner if owner in CHANNELS or owner in MODES else None
+            if suffix in _KIND_OF_SUFFIX:
+                kind = _KIND_OF_SUFFIX[suffix]
+            elif suffix.startswith("int"):
+                kind = "integrator"
+            else:
+                kind = "controller"
+            names.append(label)
+            kinds.append(kind)
+            keys.append(key)
+    return names, kinds, keys
+
+
+def close_loop(plant: Plant, ctl: Controller) -> LinearModel:
+    """The plant with `ctl` in the loop, e = U_r - v_s, u_amp = U_out (closed form)."""
+    if ctl.digital:
+        raise ParameterError("linear model: a digital controller needs the discrete-time "
+                             "analysis (not available for this command yet)")
+    k = ctl.as_statespace()
+    ak, bk, ck, dk = (np.asarray(m, dtype=float) for m in (k.A, k.B, k.C, k.D))
+    ak = ak.reshape(k.nstates, k.nstates)
+    bk = bk.reshape(k.nstates, N_CH)
+    ck = ck.reshape(N_CH, k.nstates)
+    npl, nk = plant.a.shape[0], k.nstates
+    vs = plant.c[plant.rows([f"vs_{ch}" for ch in CHANNELS])]  # (6, npl)
+    bu = plant.b[:, plant.columns([f"uamp_{ch}" for ch in CHANNELS])]
+    wrench_cols = [j for j, name in enumerate(plant.inputs) if not name.startswith("uamp_")]
+    bw = plant.b[:, wrench_cols]
+    a = np.zeros((npl + nk, npl + nk))
+    a[:npl, :npl] = plant.a - bu @ dk @ vs
+    a[:npl, npl:] = bu @ ck
+    a[npl:, :npl] = -bk @ vs
+    a[npl:, npl:] = ak
+    n_w = len(wrench_cols)
+    wrench_names = [plant.inputs[j] for j in wrench_cols]
+    motor = [j for j, nm in enumerate(wrench_names) if nm == "f_motor"]
+    order = [j for j in range(n_w) if j not in motor]
+    b = np.zeros((npl + nk, n_w + N_CH))
+    b[:npl, :len(order)] = bw[:, order]
+    b[:npl, len(order):len(order) + N_CH] = bu @ dk
+    b[npl:, len(order):len(order) + N_CH] = bk
+    if motor:
+        b[:npl, -1] = bw[:, motor[0]]
+    dofs = plant.dofs
+    keep = [*dofs, *(f"u_{ch}" for ch in CHANNELS), *(f"us_{ch}" for ch in CHANNELS),
+            *(f"i_{ch}" for ch in CHANNELS)]
+    c_pl = plant.c[plant.rows(keep)]
+    c = np.vstack([np.hstack([c_pl, np.zeros((len(keep), nk))]),
+                   np.hstack([-dk @ vs, ck])])
+    d = np.zeros((c.shape[0], b.shape[1]))
+    d[-N_CH:, len(order):len(order) + N_CH] = dk
+    inputs = (*[wrench_names[j] for j in order], *(f"ref_{ch}" for ch in CHANNELS),
+              *(["f_motor"] if motor else []))
+    outputs = (*keep, *(f"uout_{ch}" for ch in CHANNELS))
+    names, kinds, keys = _controller_states(ctl)
+    plant_kinds, plant_keys = [], []
+    for s in plant.states:
+        owner, _, suffix = s.partition(".")
+        if suffix == "sensor_v":
+            plant_kinds.append("sensor lag")
+            plant_keys.append(owner)
+        elif suffix == "current":
+            plant_kinds.append("amplifier")
+            plant_keys.append(owner)
+        else:
+            plant_kinds.append("mechanical")
+            plant_keys.append(None)
+    return LinearModel(a, b, c, d, (*plant.states, *names), inputs, outputs, dofs,
+                       (*plant_kinds, *kinds), (*plant_keys, *keys), ctl)
+
+
+def build_linear_model(p: Parameters, include_x: bool = False,
+                       controller: Controller | None = None) -> LinearModel:
+    """Closed loop of parameters `p` with `controller` (default: the PID of p.control)."""
+    ctl = pid_from_parameters(p) if controller is None else controller
+    return close_loop(build_plant(p, include_x), ctl)
+
+
+def structural_zero_count(model: LinearModel) -> int:
     """How many exact zero eigenvalues the loop has by construction, not by instability.
 
-    One per channel with K_i = 0 (a disconnected integrator), plus one when all four vertical
-    channels integrate: the integrators' warp combination z1 - z2 - z3 + z4 drives currents that
-    make no net wrench and that no sensor sees (a force fight).
+    These are the integrators' force-fight directions: integrating controller states whose
+    combined command makes no wrench and that no sensor sees (for the decentralised PID with
+    integral action on all four vertical channels, the warp z1 - z2 - z3 + z4; none for a
+    modal controller). Counted as the zero eigenvalues (|lambda| below 1e-6 of the loop's
+    scale) in which the mechanical states take no part (participation factors).
     """
-    ki = p.control.arrays()["ki"]
-    return int(np.sum(ki == 0.0)) + int(np.all(ki[:4] > 0.0))
+    lam, w, v = scipy.linalg.eig(model.a, left=True, right=True)
+    scale = max(1.0, float(np.abs(lam).max())) ** 0.5
+    near = np.flatnonzero(np.abs(lam) < 1e-6 * scale)
+    if near.size == 0:
+        return 0
+    mech = np.array([k == "mechanical" for k in model.state_kinds])
+    part = np.abs(v[:, near] * w[:, near].conj())
+    part /= part.sum(axis=0, keepdims=True)
+    return int(np.sum(part[mech].sum(axis=0) < 1e-6))

@@ -1,316 +1,322 @@
-"""The six control channels: sensor lag, PID with filtered derivative, amplifier lag (eq. 12-14).
+"""Controllers as data: a linear law from the six error voltages to the six amplifier commands.
 
-Per channel, state [v_s, x_I, x_D, i] and inputs [u, U_r]:
+A :class:`Controller` maps e = U_r - U_s (V, the six channels' error voltages, CHANNELS order)
+to U_out (V, the six amplifier commands). It is made of :class:`Block` s, each a python-control
+``StateSpace`` reading some channels' errors and driving the same channels' commands: six SISO
+blocks for a decentralised law (the paper's PID, or any transfer function per channel), one
+6x6 block for a MIMO law (modal control, an LQG from python-control). A block is continuous
+(``dt = 0``) or discrete (its own sample time). The twin and every analysis take the same
+object, so a controller is written once and can be printed, plotted, discretised and reused
+with python-control.
 
-    T_s dv_s/dt = A_s u - v_s                    sensor voltage (V), u in m
-    e = U_r - v_s                                error voltage (V)
-    dx_I/dt = e                                  integrator (V s)
-    T_d dx_D/dt = e - x_D                        derivative filter (V)
-    U_out = K_p e + K_i x_I + (K_d/T_d)(e - x_D)  = G_c(s) e (V)
-    T_a di/dt = A_a U_out - i                    control current (A)
+How it is run: an analog (continuous) controller runs inside the channel electronics, exactly
+(see :mod:`maglev_twin.sim.realisation`); a digital one (``sample_time`` set) samples the
+sensor voltages every ``sample_time``, is discretised there (``"zoh"`` or ``"tustin"``; a
+discrete block is used as given), holds its output, and optionally delays it by one sample
+(computation delay). ``output_limit`` (V) clips a digital controller's output at each sample.
 
-The same matrices serve the linear model (continuous) and the twin (discretised exactly by
-zero-order hold of u over a step, so the discrete loop converges to the continuous one as dt
-shrinks). Over each step the twin applies the exact *mean* of the channel current over that
-step (given the state at the step's start and u held), not its start value, which would add
-about one step of delay. State order everywhere: channel-major, CHANNEL_STATES within a
-channel.
+Anti-windup (``"conditional"``): each block marks its *integrating* states (poles at s = 0,
+or z = 1, separated from the rest by :func:`separate_integrators`). Over a step in which a
+channel's current sits at its limit (the amplifier clamp) or its digital output is clipped,
+every integrating state whose change pushes that channel further into the limit (its weight in
+that channel's output times its change has the sign of the limit) keeps its previous value.
+For the PID this is conditional integration of the integrator alone. ``"none"`` never freezes.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from enum import StrEnum
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any
 
+import control
 import numpy as np
-from scipy.linalg import expm
+import scipy.linalg
 
-from ..model.parameters import CHANNELS, Parameters
+from ..model.parameters import CHANNELS, Gains, ParameterError, Parameters
 
-CHANNEL_STATES: tuple[str, ...] = ("sensor_v", "integral", "dfilter", "current")
 N_CH = len(CHANNELS)
-N_CS = len(CHANNEL_STATES)
-
-
-class ControllerRate(StrEnum):
-    """Continuous: the whole channel advances every physics step. Digital: the PID samples."""
-
-    CONTINUOUS = "continuous"
-    DIGITAL = "digital"
+KINDS = ("pid", "modal", "transfer_function", "state_space")
+DISCRETISATIONS = ("zoh", "tustin")
+ANTI_WINDUP = ("conditional", "none")
 
 
 @dataclass(frozen=True)
-class ChannelMatrices:
-    """Continuous per-channel matrices, stacked over the six channels.
+class Block:
+    """One LTI piece of a controller: it reads the errors of `channels` and drives their
+    commands. `integrating[j]` is True for state j that anti-windup may freeze."""
 
-    a: (6, 4, 4), b: (6, 4, 2) for inputs [u, U_r], c_out: (6, 4) and d_out: (6, 2) give U_out.
-    """
-
-    a: np.ndarray
-    b: np.ndarray
-    c_out: np.ndarray
-    d_out: np.ndarray
-
-
-def channel_matrices(p: Parameters) -> ChannelMatrices:
-    """The six channels' continuous state-space matrices from the parameters."""
-    e = p.electronics
-    g = p.control.arrays()
-    kp, ki, kd, td = g["kp"], g["ki"], g["kd"], g["td"]
-    a = np.zeros((N_CH, N_CS, N_CS))
-    b = np.zeros((N_CH, N_CS, 2))
-    c_out = np.zeros((N_CH, N_CS))
-    d_out = np.zeros((N_CH, 2))
-    # sensor
-    a[:, 0, 0] = -1.0 / e.sensor_time_constant
-    b[:, 0, 0] = e.sensor_gain / e.sensor_time_constant
-    # integrator of e = U_r - v_s
-    a[:, 1, 0] = -1.0
-    b[:, 1, 1] = 1.0
-    # derivative filter
-    a[:, 2, 0] = -1.0 / td
-    a[:, 2, 2] = -1.0 / td
-    b[:, 2, 1] = 1.0 / td
-    # PID output
-    c_out[:, 0] = -(kp + kd / td)
-    c_out[:, 1] = ki
-    c_out[:, 2] = -kd / td
-    d_out[:, 1] = kp + kd / td
-    # amplifier
-    gain = e.amplifier_gain / e.amplifier_time_constant
-    a[:, 3, :] = gain * c_out
-    a[:, 3, 3] -= 1.0 / e.amplifier_time_constant
-    b[:, 3, :] = gain * d_out
-    return ChannelMatrices(a, b, c_out, d_out)
-
-
-def zoh(a: np.ndarray, b: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Exact zero-order-hold discretisation of dx/dt = a x + b w over dt (stacked matrices)."""
-    n, m = a.shape[-1], b.shape[-1]
-    ad = np.empty_like(a)
-    bd = np.empty_like(b)
-    for k in range(a.shape[0]):
-        block = np.zeros((n + m, n + m))
-        block[:n, :n] = a[k] * dt
-        block[:n, n:] = b[k] * dt
-        phi = expm(block)
-        ad[k], bd[k] = phi[:n, :n], phi[:n, n:]
-    return ad, bd
-
-
-def zoh_mean(a: np.ndarray, b: np.ndarray, dt: float
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """ZOH transition (A_d, B_d) and the exact step mean (Phi_bar, Gamma_bar), stacked.
-
-    With w held over [0, dt], x(tau) = e^{a tau} x_0 + int_0^tau e^{a s} ds b w, and its mean
-    over the step is x_bar = Phi_bar x_0 + Gamma_bar w with Phi_bar = (1/dt) int_0^dt e^{a tau}
-    dtau and Gamma_bar = (1/dt) int_0^dt int_0^tau e^{a s} ds b dtau. All four come from one
-    expm of the augmented system z = [x; w; xi], dx/dt = a x + b w, dw/dt = 0, dxi/dt = x
-    (xi(dt) = int_0^dt x dtau).
-    """
-    n, m = a.shape[-1], b.shape[-1]
-    ad, bd = np.empty_like(a), np.empty_like(b)
-    phibar, gammabar = np.empty_like(a), np.empty_like(b)
-    for k in range(a.shape[0]):
-        block = np.zeros((2 * n + m, 2 * n + m))
-        block[:n, :n] = a[k] * dt
-        block[:n, n:n + m] = b[k] * dt
-        block[n + m:, :n] = np.eye(n) * dt
-        phi = expm(block)
-        ad[k], bd[k] = phi[:n, :n], phi[:n, n:n + m]
-        phibar[k], gammabar[k] = phi[n + m:, :n] / dt, phi[n + m:, n:n + m] / dt
-    return ad, bd, phibar, gammabar
-
-
-def amplifier_mean_weight(dt: float, time_constant: float) -> float:
-    """c of the exact step mean c i_0 + (1 - c) target of a first-order lag with its target
-    held: c = (T/dt)(1 - exp(-dt/T))."""
-    return float(-np.expm1(-dt / time_constant) * time_constant / dt)
-
-
-def block_diag_stack(blocks: np.ndarray) -> np.ndarray:
-    """(k, r, c) stack to a (k r, k c) block-diagonal matrix."""
-    k, r, c = blocks.shape
-    out = np.zeros((k * r, k * c))
-    for j in range(k):
-        out[j * r:(j + 1) * r, j * c:(j + 1) * c] = blocks[j]
-    return out
-
-
-@dataclass
-class DiscreteController:
-    """The six channels stepped at the physics rate dt (s), one instance per simulation.
-
-    `step(u_sensor)` returns the currents (A) to apply over the coming step, the exact mean of
-    the channel current over that step given the state now and the sensor displacements (m)
-    held over dt (clipped to the limits [low, high] (A) in force), then advances the channel
-    states. The current state is clamped to [low, high]; the integrator is frozen while the
-    clamp holds and the error would drive it further (conditional integration anti-windup).
-    """
-
-    params: Parameters
-    dt: float
-    rate: ControllerRate = ControllerRate.CONTINUOUS
-    sample_steps: int = 1
-    delay: bool = False
-    state: np.ndarray = field(init=False)
-
-    def __post_init__(self) -> None:
-        mats = channel_matrices(self.params)
-        self.low, self.high = self.params.current_limits()
-        # per-channel amplifier gain A_a (A/V): faults.py's amplifier_gain changes one entry
-        self.amp_gain = np.full(N_CH, self.params.electronics.amplifier_gain)
-        self.reference = np.zeros(N_CH)
-        self.state = np.zeros((N_CH, N_CS))
-        self._c_out, self._d_out = mats.c_out, mats.d_out
-        self._step_count = 0
-        if self.rate is ControllerRate.CONTINUOUS:
-            ad, bd, phibar, gammabar = zoh_mean(mats.a, mats.b, self.dt)
-            # per-channel blocks, summed in a fixed order that fast.py repeats bit for bit
-            self._ad, self._bu, self._br = ad, bd[:, :, 0], bd[:, :, 1]
-            # the current row of the step mean: i_bar = m x + m_u u + m_r U_r
-            self._m = phibar[:, 3, :].copy()
-            self._mu, self._mr = gammabar[:, 3, 0].copy(), gammabar[:, 3, 1].copy()
-        else:
-            self._build_digital(mats)
-        self.u_out = np.zeros(N_CH)
-        self._nominal = self._fault_state()
-
-    def _fault_state(self) -> tuple[np.ndarray, ...]:
-        return tuple(a.copy() for a in self._fault_arrays())
-
-    def _fault_arrays(self) -> list[np.ndarray]:
-        arrays = [self.low, self.high, self.amp_gain]
-        if self.rate is ControllerRate.CONTINUOUS:
-            arrays += [self._ad, self._bu, self._br, self._m, self._mu, self._mr]
-        return arrays
-
-    def restore_nominal(self) -> None:
-        """Undo fault changes (limits, amplifier gains and their ZOH and mean blocks)."""
-        for a, nominal in zip(self._fault_arrays(), self._nominal, strict=True):
-            a[...] = nominal
-
-    def channel_row(self, k: int, gain: float = 1.0) -> np.ndarray:
-        """[Ad (16), b_u (4), b_r (4), A_a, m (4), m_u, m_r] of channel k, amplifier gain x `gain`.
-
-        The gain scales the amplifier's commanded target: T_a di/dt = gain A_a U_out - i. For
-        gain 1 it is the nominal channel exactly (the nominal ZOH and mean blocks). m, m_u, m_r
-        is the current row of the step mean (Phi_bar, Gamma_bar of zoh_mean).
-        """
-        aa = self._nominal[2][k] * gain
-        if self.rate is not ControllerRate.CONTINUOUS:
-            return np.concatenate([np.zeros(24), [aa], np.zeros(6)])
-        if gain == 1.0:
-            ad, bu, br, m, mu, mr = (a[k] for a in self._nominal[3:9])
-        else:
-            mats = channel_matrices(self.params)
-            g = aa / self.params.electronics.amplifier_time_constant
-            a = mats.a[k:k + 1].copy()
-            b = mats.b[k:k + 1].copy()
-            a[0, 3, :] = g * mats.c_out[k]
-            a[0, 3, 3] -= 1.0 / self.params.electronics.amplifier_time_constant
-            b[0, 3, :] = g * mats.d_out[k]
-            ad_all, bd_all, pb, gb = zoh_mean(a, b, self.dt)
-            ad, bu, br = ad_all[0], bd_all[0, :, 0], bd_all[0, :, 1]
-            m, mu, mr = pb[0, 3], gb[0, 3, 0], gb[0, 3, 1]
-        return np.concatenate([ad.reshape(-1), bu, br, [aa], m, [mu, mr]])
-
-    def set_channel_row(self, k: int, row: np.ndarray) -> None:
-        """Install a channel_row for channel k."""
-        if self.rate is ControllerRate.CONTINUOUS:
-            self._ad[k] = row[:16].reshape(N_CS, N_CS)
-            self._bu[k] = row[16:20]
-            self._br[k] = row[20:24]
-            self._m[k] = row[25:29]
-            self._mu[k], self._mr[k] = row[29], row[30]
-        self.amp_gain[k] = row[24]
-
-    def _build_digital(self, mats: ChannelMatrices) -> None:
-        """Sensor and amplifier analog at dt, PID (x_I, x_D) sampled every sample_steps."""
-        if self.sample_steps < 1:
-            raise ValueError("sample_steps must be >= 1")
-        e = self.params.electronics
-        ts, ta = e.sensor_time_constant, e.amplifier_time_constant
-        self._sensor_decay = np.exp(-self.dt / ts)
-        self._amp_decay = np.exp(-self.dt / ta)
-        self._amp_mean = amplifier_mean_weight(self.dt, ta)  # step mean c i + (1 - c) target
-        period = self.dt * self.sample_steps
-        pid_a = mats.a[:, 1:3, 1:3]
-        pid_b = mats.b[:, 1:3, 1:2]  # (x_I, x_D) driven by the error e, as by U_r
-        self._pid_ad, self._pid_bd = zoh(pid_a, pid_b, period)
-        self._held = np.zeros(N_CH)
+    system: control.StateSpace
+    channels: tuple[int, ...]
+    integrating: tuple[bool, ...]
 
     @property
-    def current(self) -> np.ndarray:
-        """The control currents (A) now applied."""
-        return self.state[:, 3]
+    def discrete(self) -> bool:
+        return bool(self.system.dt)
 
-    def set_state(self, sensor_u: np.ndarray, current: np.ndarray | None = None) -> None:
-        """Start from sensors settled at displacements sensor_u (m), filters at rest."""
-        e = self.params.electronics
-        self.state[:] = 0.0
-        self.state[:, 0] = e.sensor_gain * np.asarray(sensor_u)
-        self.state[:, 2] = self.reference - self.state[:, 0]
-        if current is not None:
-            self.state[:, 3] = current
+    def matrices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(A, B, C, D) as float arrays."""
+        s = self.system
+        return tuple(np.asarray(m, dtype=float).reshape(shape) for m, shape in (
+            (s.A, (s.nstates, s.nstates)), (s.B, (s.nstates, s.ninputs)),
+            (s.C, (s.noutputs, s.nstates)), (s.D, (s.noutputs, s.ninputs))))
 
-    def output_voltage(self) -> np.ndarray:
-        """U_out (V) of each PID for the present state."""
-        c, s = self._c_out, self.state
-        out = c[:, 0] * s[:, 0]
-        for j in range(1, N_CS):  # fixed summation order (fast.py repeats it)
-            out = out + c[:, j] * s[:, j]
-        return out + self._d_out[:, 1] * self.reference
 
-    def step(self, sensor_u: np.ndarray) -> np.ndarray:
-        """Currents (A) for the coming step (the step mean); then advance the channels by dt."""
-        integral = self.state[:, 1].copy()
-        if self.rate is ControllerRate.CONTINUOUS:
-            s, ad, m = self.state, self._ad, self._m
-            mean = m[:, 0] * s[:, 0]
-            for j in range(1, N_CS):  # i_bar = m x + m_u u + m_r U_r, fixed summation order
-                mean = mean + m[:, j] * s[:, j]
-            mean = mean + self._mu * sensor_u
-            applied = mean + self._mr * self.reference
-            new = ad[:, :, 0] * s[:, None, 0]
-            for j in range(1, N_CS):  # x_new = A x + b_u u + b_r U_r, fixed summation order
-                new = new + ad[:, :, j] * s[:, None, j]
-            new = new + self._bu * sensor_u[:, None]
-            s[:] = new + self._br * self.reference[:, None]
-            self.u_out = self.output_voltage()
-        else:
-            applied = self._step_digital(sensor_u)
-        np.clip(applied, self.low, self.high, out=applied)
-        self._clamp(integral)
-        self._step_count += 1
-        return applied
+@dataclass(frozen=True)
+class ModalStructure:
+    """What a modal controller is made of: sensor voltages -> mode errors (T_in, 5 x 6), one
+    SISO law per mode, mode commands -> channel commands (T_out, 6 x 5). Modes in MODES order."""
 
-    def _step_digital(self, sensor_u: np.ndarray) -> np.ndarray:
-        """Advance the digital channels; return the amplifier's exact mean current over the
-        step (its target A_a U_out held)."""
-        e = self.params.electronics
-        s = self.state
-        if self._step_count % self.sample_steps == 0:
-            error = self.reference - s[:, 0]
-            u_now = (self._c_out[:, 1] * s[:, 1] + self._c_out[:, 2] * s[:, 2]
-                     + (self._d_out[:, 1]) * error)
-            pid = np.einsum("kij,kj->ki", self._pid_ad, s[:, 1:3])
-            s[:, 1:3] = pid + self._pid_bd[:, :, 0] * error[:, None]
-            self.u_out = self._held if self.delay else u_now
-            self._held = u_now
-        s[:, 0] = self._sensor_decay * s[:, 0] + (1 - self._sensor_decay) * e.sensor_gain * sensor_u
-        target = self.amp_gain * self.u_out
-        c = self._amp_mean
-        mean = c * s[:, 3] + (1 - c) * target
-        s[:, 3] = self._amp_decay * s[:, 3] + (1 - self._amp_decay) * target
-        return mean
+    sensor_to_mode: np.ndarray
+    mode_to_channel: np.ndarray
+    laws: tuple[Block, ...]
 
-    def _clamp(self, previous_integral: np.ndarray) -> None:
-        s = self.state
-        command = self.amp_gain * self.u_out
-        error = self.reference - s[:, 0]
-        over = (command > self.high) & (error > 0)
-        under = (command < self.low) & (error < 0)
-        frozen = over | under
-        s[frozen, 1] = previous_integral[frozen]
-        np.clip(s[:, 3], self.low, self.high, out=s[:, 3])
+
+@dataclass(frozen=True)
+class Controller:
+    """A controller between the six error voltages and the six amplifier commands (V).
+
+    kind: "pid" | "modal" | "transfer_function" | "state_space" (how it was made); blocks: the
+    LTI pieces; sample_time: None for an analog law, else the digital rate's period (s);
+    discretisation: "zoh" | "tustin" for continuous blocks run digitally; delay: one-sample
+    computation delay (digital only); output_limit: |U_out| (V) clip of a digital output;
+    anti_windup: "conditional" | "none"; gains: the per-channel PID gains (kind "pid") or per-mode
+    gains (kind "modal", where a mode law is a PID), for gain-plane maps; modal: the structure
+    of a modal controller.
+    """
+
+    kind: str
+    blocks: tuple[Block, ...]
+    sample_time: float | None = None
+    discretisation: str = "zoh"
+    delay: bool = False
+    output_limit: float = math.inf
+    anti_windup: str = "conditional"
+    gains: Mapping[str, Gains] = field(default_factory=dict)
+    modal: ModalStructure | None = None
+
+    def __post_init__(self) -> None:
+        seen = sorted(k for b in self.blocks for k in b.channels)
+        if seen != list(range(N_CH)):
+            raise ParameterError("controller: the blocks must cover each channel exactly once")
+        dts = {float(b.system.dt) for b in self.blocks if b.discrete}
+        if dts:
+            if len(dts) > 1 or any(not b.discrete for b in self.blocks):
+                raise ParameterError("controller: all blocks must share one sample time")
+            if self.sample_time is None or not math.isclose(dts.pop(), self.sample_time,
+                                                             rel_tol=1e-9):
+                raise ParameterError("controller: a discrete law needs sample_time = its dt")
+        if self.discretisation not in DISCRETISATIONS:
+            raise ParameterError(f"controller.discretisation: expected one of "
+                                 f"{', '.join(DISCRETISATIONS)}, got {self.discretisation!r}")
+        if self.anti_windup not in ANTI_WINDUP:
+            raise ParameterError(f"controller.anti_windup: expected one of "
+                                 f"{', '.join(ANTI_WINDUP)}, got {self.anti_windup!r}")
+        if self.delay and self.sample_time is None:
+            raise ParameterError("controller.delay: only for a digital controller "
+                                 "(set sample_time)")
+        if self.sample_time is not None and not self.sample_time > 0:
+            raise ParameterError(f"controller.sample_time: must be > 0, got {self.sample_time}")
+        if not self.output_limit > 0:
+            raise ParameterError(f"controller.output_limit: must be > 0, got "
+                                 f"{self.output_limit}")
+
+    @property
+    def digital(self) -> bool:
+        return self.sample_time is not None
+
+    @property
+    def decentralised(self) -> bool:
+        """True when every block is SISO (one channel)."""
+        return all(len(b.channels) == 1 for b in self.blocks)
+
+    @property
+    def nstates(self) -> int:
+        return sum(b.system.nstates for b in self.blocks)
+
+    def discretised(self) -> Controller:
+        """The digital controller with every block discrete at sample_time (as run)."""
+        if self.sample_time is None:
+            raise ParameterError("controller: an analog controller has no sample time")
+        method = "zoh" if self.discretisation == "zoh" else "bilinear"
+        blocks = tuple(b if b.discrete else replace(
+            b, system=control.c2d(b.system, self.sample_time, method=method))
+            for b in self.blocks)
+        return replace(self, blocks=blocks)
+
+    def as_statespace(self) -> control.StateSpace:
+        """The whole law as one 6 x 6 StateSpace, inputs e_<ch> (V), outputs uout_<ch> (V).
+
+        Block states are stacked in block order; a digital controller is returned discrete.
+        """
+        ctl = self.discretised() if self.digital else self
+        a_s, b_s, c_s, d_s, names = [], [], [], [], []
+        for n, blk in enumerate(ctl.blocks):
+            a, b, c, d = blk.matrices()
+            a_s.append(a)
+            pick = np.zeros((len(blk.channels), N_CH))
+            pick[np.arange(len(blk.channels)), list(blk.channels)] = 1.0
+            b_s.append(b @ pick)
+            c_s.append(pick.T @ c)
+            d_s.append(pick.T @ d @ pick)
+            names += [f"b{n}.{s}" for s in blk.system.state_labels]
+        a = scipy.linalg.block_diag(*a_s) if a_s else np.zeros((0, 0))
+        b = np.vstack(b_s)
+        c = np.hstack(c_s)
+        d = np.sum(d_s, axis=0)
+        dt = ctl.sample_time if ctl.digital else 0
+        return control.ss(a, b, c, d, dt, inputs=[f"e_{ch}" for ch in CHANNELS],
+                          outputs=[f"uout_{ch}" for ch in CHANNELS], states=names,
+                          name=f"controller_{self.kind}")
+
+    def integrating_mask(self) -> np.ndarray:
+        """Integrating flags of the stacked states of :meth:`as_statespace`."""
+        return np.array([f for b in self.blocks for f in b.integrating], dtype=bool)
+
+
+# ---------------------------------------------------------------------------- PID
+
+def pid_block(gains: Gains, channel: int | None, name: str) -> Block:
+    """G_c = kp + ki/s + kd s/(1 + td s) (eq. 14) as a Block, states (integral, dfilter).
+
+    The realisation is the paper's: dx_I/dt = e, td dx_D/dt = e - x_D, U_out = kp e + ki x_I
+    + (kd/td)(e - x_D). With ki = 0 there is no integrator state (PD control).
+    """
+    kp, ki, kd, td = gains.kp, gains.ki, gains.kd, gains.td
+    if ki > 0.0:
+        a = np.array([[0.0, 0.0], [0.0, -1.0 / td]])
+        b = np.array([[1.0], [1.0 / td]])
+        c = np.array([[ki, -kd / td]])
+        states = [f"{name}.integral", f"{name}.dfilter"]
+        integrating = (True, False)
+    else:
+        a = np.array([[-1.0 / td]])
+        b = np.array([[1.0 / td]])
+        c = np.array([[-kd / td]])
+        states = [f"{name}.dfilter"]
+        integrating = (False,)
+    d = np.array([[kp + kd / td]])
+    sys = control.ss(a, b, c, d, inputs=[f"e_{name}"], outputs=[f"uout_{name}"],
+                     states=states, name=f"pid_{name}")
+    return Block(sys, () if channel is None else (channel,), integrating)
+
+
+def pid(kp: float | Sequence[float], ki: float | Sequence[float],
+        kd: float | Sequence[float], td: float | Sequence[float] = 3e-6, **options: Any
+        ) -> Controller:
+    """The paper's decentralised PID: one law per channel. Each gain is a number (all
+    channels) or six numbers (CHANNELS order); kp (V/V), ki (1/s), kd (s), td (s).
+    `options` are Controller fields (sample_time, discretisation, delay, ...)."""
+    values = {}
+    for key, v in (("kp", kp), ("ki", ki), ("kd", kd), ("td", td)):
+        arr = np.broadcast_to(np.asarray(v, dtype=float), (N_CH,))
+        values[key] = arr
+    gains = {ch: Gains(**{k: float(values[k][n]) for k in values})
+             for n, ch in enumerate(CHANNELS)}
+    return pid_from_gains(gains, **options)
+
+
+def pid_from_gains(gains: Mapping[str, Gains], **options: Any) -> Controller:
+    """The decentralised PID from per-channel Gains (keys CHANNELS)."""
+    blocks = tuple(pid_block(gains[ch], n, ch) for n, ch in enumerate(CHANNELS))
+    return Controller("pid", blocks, gains=dict(gains), **options)
+
+
+def pid_from_parameters(p: Parameters, **options: Any) -> Controller:
+    """The decentralised PID of the parameter set's [control] gains (today's controller)."""
+    return pid_from_gains(dict(zip(CHANNELS, p.control.channel_gains(), strict=True)),
+                          **options)
+
+
+# ---------------------------------------------------------------------------- any LTI
+
+def separate_integrators(sys: control.StateSpace, rtol: float = 1e-9
+                         ) -> tuple[control.StateSpace, tuple[bool, ...]]:
+    """An equivalent realisation with the integrating modes (s = 0, or z = 1 if discrete)
+    decoupled into their own states, and the flags of those states.
+
+    Ordered real Schur form puts the integrating eigenvalues first; a Sylvester solve removes
+    the coupling block, so A becomes block diagonal and the integrating states are exactly the
+    ones conditional anti-windup may freeze.
+    """
+    a, b, c, d = (np.asarray(m, dtype=float) for m in (sys.A, sys.B, sys.C, sys.D))
+    n = a.shape[0]
+    if n == 0:
+        return sys, ()
+    scale = max(1.0, float(np.abs(a).max()))
+    discrete = bool(sys.dt)
+
+    def integrating(re: float, im: float = 0.0) -> bool:
+        lam = complex(re, im)
+        return abs(lam - (1.0 if discrete else 0.0)) <= rtol * scale
+
+    t, z, k = scipy.linalg.schur(a, output="real", sort=integrating)
+    if k == 0:
+        return sys, (False,) * n
+    if k < n:
+        x = scipy.linalg.solve_sylvester(t[:k, :k], -t[k:, k:], -t[:k, k:])
+        left = np.eye(n)
+        left[:k, k:] = -x  # T' = L T L^-1 with L = [[I, -X], [0, I]]
+        right = np.eye(n)
+        right[:k, k:] = x
+        t = left @ t @ right
+        t[:k, k:] = 0.0
+        z = z @ right  # states x = Z R x'
+    bn = np.linalg.solve(z, b)
+    cn = c @ z
+    names = [f"int{j}" for j in range(k)] + [f"x{j}" for j in range(n - k)]
+    out = control.ss(t, bn, cn, d, sys.dt, inputs=sys.input_labels, outputs=sys.output_labels,
+                     states=names, name=sys.name)
+    return out, (True,) * k + (False,) * (n - k)
+
+
+def lti_block(system: control.LTI, channels: Sequence[int], name: str) -> Block:
+    """A Block from any python-control LTI (TransferFunction or StateSpace) over `channels`,
+    with its integrating modes separated."""
+    sys = control.ss(system)
+    if sys.ninputs != len(channels) or sys.noutputs != len(channels):
+        raise ParameterError(f"controller {name}: expected {len(channels)} inputs and "
+                             f"outputs, got {sys.ninputs} and {sys.noutputs}")
+    if sys.nstates and not np.all(np.isfinite(np.asarray(sys.A, dtype=float))):
+        raise ParameterError(f"controller {name}: matrices must be finite")
+    sep, flags = separate_integrators(sys)
+    labels = [f"{name}.{s}" for s in sep.state_labels]
+    sep = control.ss(sep.A, sep.B, sep.C, sep.D, sep.dt, states=labels,
+                     inputs=[f"e_{CHANNELS[k]}" for k in channels],
+                     outputs=[f"uout_{CHANNELS[k]}" for k in channels], name=name)
+    return Block(sep, tuple(channels), flags)
+
+
+def from_lti(systems: control.LTI | Sequence[control.LTI] | Mapping[str, control.LTI],
+             kind: str = "transfer_function", **options: Any) -> Controller:
+    """A controller from python-control systems: one 6 x 6 system (MIMO), six SISO systems
+    (CHANNELS order), or a mapping by channel name or by "vertical"/"lateral" (SISO each)."""
+    if isinstance(systems, Mapping):
+        per = {}
+        for n, ch in enumerate(CHANNELS):
+            direction = "vertical" if n < 4 else "lateral"
+            if ch in systems:
+                per[n] = systems[ch]
+            elif direction in systems:
+                per[n] = systems[direction]
+            else:
+                raise ParameterError(f"controller: no law for channel {ch} (give it or "
+                                     f"'{direction}')")
+        blocks = tuple(lti_block(per[n], (n,), ch) for n, ch in enumerate(CHANNELS))
+    elif isinstance(systems, control.LTI) and systems.ninputs == N_CH:
+        blocks = (lti_block(systems, tuple(range(N_CH)), "mimo"),)
+    else:
+        seq = list(systems) if not isinstance(systems, control.LTI) else [systems] * N_CH
+        if len(seq) != N_CH:
+            raise ParameterError(f"controller: expected six SISO laws, got {len(seq)}")
+        blocks = tuple(lti_block(s, (n,), ch) for n, (s, ch) in enumerate(
+            zip(seq, CHANNELS, strict=True)))
+    dts = {float(b.system.dt) for b in blocks if b.discrete}
+    if dts and "sample_time" not in options:
+        options["sample_time"] = dts.pop()
+    return Controller(kind, blocks, **options)
+
+
+__all__ = ["Block", "Controller", "ModalStructure", "from_lti", "lti_block", "pid",
+           "pid_block", "pid_from_gains", "pid_from_parameters", "separate_integrators"]

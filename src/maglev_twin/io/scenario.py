@@ -8,8 +8,11 @@ A scenario file has these tables (every key optional unless stated; units SI)::
                     ("continuous" | "digital"), controller_sample_steps (physics steps per
                     controller sample, digital only), controller_delay (bool: one-sample
                     computation delay, digital only), log_interval (store every k-th step,
-                    default 5), engine ("compiled" numba step path, the default |
-                    "numpy" reference loop; same trajectories to 1e-12, see fast.py)
+                    default 5), memory_limit_mb (MB the run's logged samples may take,
+                    default 2048; a run that would need more is refused before it starts)
+    [controller]    which controller runs (io/controller_spec.py): kind "pid" (default, the
+                    [parameters.control] gains), "modal", "transfer_function", "state_space";
+                    sample_time, discretisation, delay, output_limit, anti_windup
     [parameters.<section>]  overrides of Parameters, same keys as parameters.py, e.g.
                     [parameters.control.vertical] kp = 20
     [initial]       on_pads (bool: table resting on the lower and centred between the side
@@ -43,8 +46,9 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
-from ..controllers.controller import ControllerRate
+from ..controllers.controller import Controller
 from ..model.forces import ForceLaw
+from .controller_spec import controller_from_dict, legacy_digital
 from ..model.motor import Trapezoid
 from ..model.parameters import (
     ParameterError,
@@ -59,11 +63,11 @@ from ..sim.mjcf import DEFAULT_TIMESTEP, PAD_SOLREF, RAIL_HALF_LENGTH
 MAX_STEPS = 200_000_000
 
 
-class Engine(StrEnum):
-    """Step path: the compiled callback (fast.py) or the plain numpy loop (the reference)."""
+class ControllerRate(StrEnum):
+    """[simulation] controller_rate (older form of [controller] sample_time)."""
 
-    COMPILED = "compiled"
-    NUMPY = "numpy"
+    CONTINUOUS = "continuous"
+    DIGITAL = "digital"
 
 
 EVENT_KINDS: dict[str, str] = {"force": "N", "torque": "N m", **FAULT_UNITS}
@@ -81,7 +85,7 @@ class Simulation:
     controller_sample_steps: int = 1
     controller_delay: bool = False
     log_interval: int = 5
-    engine: Engine = Engine.COMPILED
+    memory_limit_mb: float = 2048.0
 
     @property
     def steps(self) -> int:
@@ -138,13 +142,14 @@ class Scenario:
     initial: Initial
     motor: MotorSettings
     events: tuple[Event, ...]
+    controller: Controller
     data: Mapping[str, Any] = field(repr=False)
 
 
-_SECTIONS = ("scenario", "simulation", "parameters", "initial", "motor", "events")
+_SECTIONS = ("scenario", "simulation", "parameters", "controller", "initial", "motor", "events")
 _SIM_CHECKS = {"duration": "positive", "timestep": "positive", "controller_sample_steps": "int",
                "controller_delay": "bool", "log_interval": "int", "force_law": ForceLaw,
-               "controller_rate": ControllerRate, "engine": Engine}
+               "controller_rate": ControllerRate, "memory_limit_mb": "positive"}
 _MOTOR_CHECKS = {"distance": "finite", "vmax": "positive", "amax": "positive",
                  "start": "nonneg", "bandwidth_hz": "positive", "damping": "positive",
                  "force_limit": "positive"}
@@ -215,6 +220,9 @@ def _from_dict(data: Mapping[str, Any], name: str, source: str) -> Scenario:
     except ParameterError as exc:
         raise ParameterError(f"parameters.{exc}") from None
     _check_resolution(sim, params)
+    base_dir = Path(source).parent if not source.startswith("<") else Path.cwd()
+    controller = controller_from_dict(data.get("controller"), params, legacy_digital(sim),
+                                      base_dir)
     init_raw = _table(data, "initial", ("on_pads", "pose"))
     initial = Initial(
         on_pads=_check("initial.on_pads", init_raw.get("on_pads", False), "bool"),
@@ -232,7 +240,7 @@ def _from_dict(data: Mapping[str, Any], name: str, source: str) -> Scenario:
     return Scenario(
         name=head.get("name", name), description=head.get("description", ""),
         source=source, params=params, simulation=sim, initial=initial, motor=motor,
-        events=events, data=copy.deepcopy(dict(data)),
+        events=events, controller=controller, data=copy.deepcopy(dict(data)),
     )
 
 

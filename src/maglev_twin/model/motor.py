@@ -41,23 +41,33 @@ class Trapezoid:
         return 2.0 * self.accel_time + self.cruise_time
 
     def reference(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(x, v, a) reference (m, m/s, m/s^2) at times t (s), vectorised over t."""
-        sign = 1.0 if self.distance >= 0 else -1.0
-        ta, tc, a = self.accel_time, self.cruise_time, self.amax
-        tau = np.asarray(t, dtype=float) - self.start
-        vpeak = a * ta
-        x1 = 0.5 * a * ta * ta
-        tail = np.clip(tau - ta - tc, 0.0, ta)
-        x = np.select(
-            [tau <= 0.0, tau < ta, tau < ta + tc],
-            [0.0, 0.5 * a * tau**2, x1 + vpeak * (tau - ta)],
-            x1 + vpeak * tc + vpeak * tail - 0.5 * a * tail**2,
-        )
-        v = np.select([tau <= 0.0, tau < ta, tau < ta + tc], [0.0, a * tau, vpeak],
-                      vpeak - a * tail)
-        acc = np.select([tau <= 0.0, tau < ta, tau < ta + tc, tau < 2 * ta + tc],
-                        [0.0, a, 0.0, -a], 0.0)
-        return sign * x, sign * v, sign * acc
+        """(x, v, a) reference (m, m/s, m/s^2) at times t (s), elementwise over t."""
+        times = np.atleast_1d(np.asarray(t, dtype=float))
+        out = np.array([trapezoid_point(float(s), self.distance, self.accel_time,
+                                        self.cruise_time, self.amax, self.start)
+                        for s in times]).reshape(-1, 3)
+        return out[:, 0], out[:, 1], out[:, 2]
+
+
+def trapezoid_point(t: float, distance: float, accel_time: float, cruise_time: float,
+                    amax: float, start: float) -> tuple[float, float, float]:
+    """(x, v, a) of a trapezoidal move at time t (s); plain scalar math, so the compiled step
+    kernel compiles this same function (one definition of the profile)."""
+    sign = 1.0 if distance >= 0.0 else -1.0
+    ta, tc, a = accel_time, cruise_time, amax
+    tau = t - start
+    vpeak = a * ta
+    x1 = 0.5 * a * ta * ta
+    if tau <= 0.0:
+        return 0.0, 0.0, 0.0
+    if tau < ta:
+        return sign * (0.5 * a * (tau * tau)), sign * a * tau, sign * a
+    if tau < ta + tc:
+        return sign * (x1 + vpeak * (tau - ta)), sign * vpeak, 0.0
+    tail = min(tau - ta - tc, ta)
+    acc = -a if tau < 2.0 * ta + tc else 0.0
+    return (sign * (x1 + vpeak * tc + vpeak * tail - 0.5 * a * (tail * tail)),
+            sign * (vpeak - a * tail), sign * acc)
 
 
 @dataclass(frozen=True)

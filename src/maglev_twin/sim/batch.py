@@ -27,9 +27,10 @@ from typing import Any
 
 import mujoco
 
-from ..io.scenario import Engine, Scenario
+from ..io.scenario import Scenario
 from ..model.parameters import Parameters
 from . import mjcf
+from .kernel import compile_callback
 from .twin import RunResult, Twin
 
 
@@ -58,22 +59,12 @@ class ModelCache:
         return model
 
 
-def _compiled(sc: Scenario) -> Scenario:
-    if sc.simulation.engine is Engine.COMPILED:
-        return sc
-    return dataclasses.replace(
-        sc, simulation=dataclasses.replace(sc.simulation, engine=Engine.COMPILED))
-
-
 def _map(scenarios: Sequence[Scenario], nthread: int,
          finish: Callable[[RunResult], Any]) -> list[Any]:
-    from .fast import compile_callback
-
     compile_callback()  # once, before the threads start
     cache = ModelCache()
 
     def one(sc: Scenario) -> Any:
-        sc = _compiled(sc)
         return finish(Twin(sc, cache.get(sc.params, sc.simulation.timestep)).run())
 
     if nthread <= 1:
@@ -85,8 +76,7 @@ def _map(scenarios: Sequence[Scenario], nthread: int,
 def run_batch(scenarios: Sequence[Scenario], nthread: int | None = 2) -> list[RunResult]:
     """Run every scenario on the compiled path, `nthread` at a time (None: all cores).
 
-    Results come back in the order of `scenarios`; each equals ``run_scenario(sc)`` with
-    ``simulation.engine = "compiled"`` (numpy-engine scenarios are switched to compiled).
+    Results come back in the order of `scenarios`; each equals ``run_scenario(sc)``.
     """
     return _map(scenarios, nthread or os.cpu_count() or 1, lambda r: r)
 

@@ -42,8 +42,8 @@ means to the end of the run). Kinds, their value and what they model:
   feed-forward i_w stays at the nominal value (a real machine does not know the payload), so
   the integrators pick the extra weight up. With a duration the payload is removed again.
 
-Later events override earlier ones on the same modifier; an event's end restores that
-modifier's nominal value.
+Overlapping faults combine by the rules of :func:`fault_state`; when an event ends, the state
+is again the one the events still active make (nominal when none is).
 """
 
 from __future__ import annotations
@@ -61,7 +61,6 @@ from ..model.parameters import CHANNELS, LATERAL, VERTICAL, ParameterError, Para
 
 if TYPE_CHECKING:
     from ..io.scenario import Event
-    from .twin import Twin
 
 FAULT_UNITS: dict[str, str] = {
     "sensor_dropout": "", "sensor_stuck": "m", "sensor_bias": "m", "sensor_noise": "m RMS",
@@ -77,9 +76,8 @@ CHANNEL_GROUPS: dict[str, tuple[int, ...]] = {
     "lateral": tuple(range(len(CHANNELS)))[LATERAL], "all": tuple(range(len(CHANNELS))),
 }
 
-# schedule ops (column 1 of the change table); both step paths implement each the same way
-OP_S_MODE, OP_S_BIAS, OP_A_DEAD, OP_A_GAIN, OP_LIMIT, OP_POWER = range(6)
-S_NORMAL, S_VALUE, S_HOLD = 0.0, 1.0, 2.0  # sensor modes
+S_NORMAL, S_VALUE, S_HOLD = 0, 1, 2
+"""Sensor modes (kernel.S_*): read the displacement, report a fixed value, hold a reading."""
 
 
 def _suggest(name: str, options: Sequence[str]) -> str:
@@ -241,172 +239,201 @@ def payload_model(model: mujoco.MjModel, body: int, p: Parameters,
 
 # ---- the schedule
 
-
 @dataclass
-class FaultPlan:
-    """Everything both step paths need to apply a scenario's faults, built once per run.
+class FaultSchedule:
+    """A scenario's faults as the fault state in force over each interval of steps.
 
-    changes: (nc, 5) float64 rows [step, op, channel, a, b], in step order; gains: (ng, 31)
-    rows [Ad (16), b_u (4), b_r (4), amplifier gain A/V, step-mean current row m (4), m_u,
-    m_r] of one channel (DiscreteController.channel_row); noise: (nn, 6) added
-    to the readings of steps noise_start .. noise_start + nn - 1; payload: (step, variant)
-    with variant models (0 = nominal) and the model fields that differ between them.
+    The state from ``steps[j]`` on is ``power_on[j]``, ``amp_variant[j]`` (index into
+    ``amp_variants``, the amplifier-gain vectors A/V of the run; 0 = nominal) and per channel
+    ``sensor_mode``, ``sensor_value``, ``sensor_bias`` (m), ``hold_event`` (which event's
+    held reading a holding sensor reports), ``dead``, ``low``/``high`` (A), ``active`` (a sensor,
+    amplifier or limit fault on the channel). Every field comes from the set of events active
+    in the interval by the rules of :func:`fault_state`, so physics, flags and summary agree.
+    Noise events are drawn block by block (:meth:`noise_block`); payloads are model variants
+    patched in at their steps.
     """
 
-    changes: np.ndarray
-    gains: np.ndarray
-    noise: np.ndarray
-    noise_start: int
+    steps: np.ndarray
+    power_on: np.ndarray
+    amp_variant: np.ndarray
+    sensor_mode: np.ndarray
+    sensor_value: np.ndarray
+    sensor_bias: np.ndarray
+    hold_event: np.ndarray
+    dead: np.ndarray
+    low: np.ndarray
+    high: np.ndarray
+    active: np.ndarray
+    amp_variants: list[np.ndarray]
+    noise_events: list[tuple[int, int, tuple[int, ...], float, int]]
     payload_steps: list[tuple[int, int]]
     variants: list[mujoco.MjModel]
     fields: list[str]
     records: list[dict[str, Any]] = field(default_factory=list)
-    active: list[tuple[tuple[int, ...], int, int]] = field(default_factory=list)
-    power_off: list[tuple[int, int]] = field(default_factory=list)
-    limit_steps: list[tuple[int, int, float, float]] = field(default_factory=list)
+    n_hold_events: int = 0
 
-    @property
-    def any(self) -> bool:
-        return bool(len(self.changes) or len(self.noise) or self.payload_steps)
+    def index_at(self, steps: np.ndarray) -> np.ndarray:
+        """Index of the state in force at each of `steps`."""
+        return np.searchsorted(self.steps, steps, side="right") - 1
 
-    # -- rows for the time series and summary
+    def rows(self, steps_at_rows: np.ndarray) -> dict[str, np.ndarray]:
+        """fault_active (n, 6), power_on (n,) and the current limits low/high (n, 6) in
+        force at each logged step."""
+        j = self.index_at(steps_at_rows)
+        return {"fault_active": self.active[j], "power_on": self.power_on[j].astype(bool),
+                "low": self.low[j], "high": self.high[j]}
 
-    def rows(self, steps_at_rows: np.ndarray, nominal: tuple[np.ndarray, np.ndarray]
-             ) -> dict[str, np.ndarray]:
-        """fault_active (n, 6) bool, power_on (n,) bool and the current limits (n, 6) low/high
-        in force at each logged step."""
-        n = steps_at_rows.size
-        active = np.zeros((n, len(CHANNELS)), dtype=bool)
-        for chans, on, off in self.active:
-            rows = (steps_at_rows >= on) & (steps_at_rows < off)
-            active[np.ix_(rows, list(chans))] = True
-        power = np.ones(n, dtype=bool)
-        for on, off in self.power_off:
-            power[(steps_at_rows >= on) & (steps_at_rows < off)] = False
-        low = np.tile(nominal[0], (n, 1))
-        high = np.tile(nominal[1], (n, 1))
-        for step, k, lo, hi in self.limit_steps:  # in step order: later ones override
-            rows = steps_at_rows >= step
-            low[rows, k], high[rows, k] = lo, hi
-        return {"fault_active": active, "power_on": power, "low": low, "high": high}
+    def noise_block(self, start: int, stop: int) -> np.ndarray:
+        """The noise (m) added to the readings of steps start..stop-1, (stop - start, 6).
+
+        Each event's sequence is numpy's default_rng(seed) standard normals, one row per step
+        of the event, drawn in order; a block continues each event's stream where the previous
+        block left it, so the sum over blocks is the same as one draw.
+        """
+        out = np.zeros((stop - start, len(CHANNELS)))
+        for n, (on, off, chans, rms, seed) in enumerate(self.noise_events):
+            lo, hi = max(on, start), min(off, stop)
+            if hi <= lo:
+                continue
+            rng = self._rngs.setdefault(n, (np.random.default_rng(seed), [on]))
+            gen, drawn = rng
+            if drawn[0] < lo:  # skipped steps (not expected: blocks are contiguous)
+                gen.standard_normal((lo - drawn[0], len(chans)))
+            z = gen.standard_normal((hi - lo, len(chans)))
+            drawn[0] = hi
+            out[lo - start:hi - start][:, list(chans)] += rms * z
+        return out
+
+    def __post_init__(self) -> None:
+        self._rngs: dict[int, tuple[np.random.Generator, list[int]]] = {}
 
 
 def _step(t: float, dt: float) -> int:
     return round(t / dt)
 
 
-def build_plan(twin: Twin, steps: int) -> FaultPlan:
-    """The fault schedule of `twin`'s scenario over `steps` physics steps."""
-    sc = twin.scenario
-    dt = sc.simulation.timestep
-    ctl = twin.controller
-    events = [e for e in sc.events if e.kind in FAULT_KINDS]
-    changes: list[tuple[float, int, float, float, float, float]] = []  # (step, order, op, ...)
-    gains: list[np.ndarray] = []
-    nominal_gain_rows: dict[int, int] = {}
-    records: list[dict[str, Any]] = []
-    active: list[tuple[tuple[int, ...], int, int]] = []
-    power_off: list[tuple[int, int]] = []
-    limit_steps: list[tuple[int, int, float, float]] = []
-    low0, high0 = twin.params.current_limits()
-    noise_parts: list[tuple[int, int, tuple[int, ...], np.ndarray]] = []
-    end_of_run = steps + 1
-    power_lost_at: int | None = None
-    order = 0
+def _end_step(e: Event, dt: float, steps: int, restores: Sequence[int]) -> int:
+    """Last step (exclusive) of event e: its duration, or the end of the run; a power loss
+    also ends at the first power_restore after its start."""
+    on = _step(e.time, dt)
+    off = steps + 1 if e.duration is None else _step(e.time + e.duration, dt)
+    if e.kind == "power_loss":
+        off = min([off, *[r for r in restores if r > on]])
+    return max(off, on)
 
-    def add(step: int, op: int, k: int, a: float = 0.0, b: float = 0.0) -> None:
-        nonlocal order
-        changes.append((float(step), order, float(op), float(k), a, b))
-        order += 1
 
-    def gain_row(k: int, g: float) -> int:
-        if g == 1.0:
-            if k not in nominal_gain_rows:
-                nominal_gain_rows[k] = len(gains)
-                gains.append(ctl.channel_row(k))
-            return nominal_gain_rows[k]
-        gains.append(ctl.channel_row(k, g))
-        return len(gains) - 1
+def fault_state(active: Sequence[tuple[int, Event]], nominal: tuple[np.ndarray, np.ndarray],
+                amp_gain: float) -> dict[str, Any]:
+    """The machine's fault state while the events `active` ((index, event), in start order)
+    are in force. Rules for overlapping faults:
 
-    for e in events:
-        on = _step(e.time, dt)
-        off = end_of_run if e.duration is None else _step(e.time + e.duration, dt)
+    - power: off while any power_loss is active (a power_restore ends every earlier loss);
+    - amplifier_fail: the pair is dead while any is active on it;
+    - amplifier_gain: the active factors on a channel multiply;
+    - current_limit: the tightest active limit applies (with the pair's own limits);
+    - sensor_dropout / sensor_stuck: the most recently started active one decides the reading;
+      when it ends, the next most recent active one takes over again (a holding sensor reports
+      the reading it held when its own event began);
+    - sensor_bias: active biases add; sensor_noise: active noises add.
+    """
+    n = len(CHANNELS)
+    low0, high0 = nominal
+    state: dict[str, Any] = {
+        "power_on": 1, "gain": np.full(n, amp_gain), "sensor_mode": np.zeros(n, np.int64),
+        "sensor_value": np.zeros(n), "sensor_bias": np.zeros(n),
+        "hold_event": np.full(n, -1, np.int64), "dead": np.zeros(n, np.int64),
+        "low": low0.astype(float).copy(), "high": high0.astype(float).copy(),
+        "active": np.zeros(n, bool)}
+    for idx, e in active:
+        if e.kind == "power_loss":
+            state["power_on"] = 0
+        for k in e.channels:
+            state["active"][k] = True
+            if e.kind == "amplifier_fail":
+                state["dead"][k] = 1
+            elif e.kind == "amplifier_gain":
+                state["gain"][k] *= e.value[0]
+            elif e.kind == "current_limit":
+                state["low"][k] = max(state["low"][k], -e.value[0])
+                state["high"][k] = min(state["high"][k], e.value[0])
+            elif e.kind == "sensor_bias":
+                state["sensor_bias"][k] += e.value[0]
+            elif e.kind == "sensor_dropout":
+                hold = e.mode == "last"
+                state["sensor_mode"][k] = S_HOLD if hold else S_VALUE
+                state["sensor_value"][k] = 0.0
+                state["hold_event"][k] = idx if hold else -1
+            elif e.kind == "sensor_stuck":
+                hold = e.mode != "value"
+                state["sensor_mode"][k] = S_HOLD if hold else S_VALUE
+                state["sensor_value"][k] = 0.0 if hold else e.value[0]
+                state["hold_event"][k] = idx if hold else -1
+    return state
+
+
+def build_schedule(events: Sequence[Event], p: Parameters, dt: float, steps: int,
+                   model: mujoco.MjModel, body: int) -> FaultSchedule:
+    """The fault schedule of `events` over `steps` physics steps of dt (s)."""
+    faults = [(n, e) for n, e in enumerate(events) if e.kind in FAULT_KINDS]
+    nominal = p.current_limits()
+    restores = sorted(_step(e.time, dt) for _, e in faults if e.kind == "power_restore")
+    spans = [(n, e, _step(e.time, dt), _end_step(e, dt, steps, restores))
+             for n, e in faults if e.kind not in ("power_restore", "payload")]
+    edges = sorted({0, *(s for _, _, a, b in spans for s in (a, b) if s < steps)})
+    amp_variants: list[np.ndarray] = [np.full(len(CHANNELS), p.electronics.amplifier_gain)]
+    rows: dict[str, list[Any]] = {k: [] for k in (
+        "power_on", "amp_variant", "sensor_mode", "sensor_value", "sensor_bias", "hold_event",
+        "dead", "low", "high", "active")}
+    for s in edges:
+        active = sorted(((n, e) for n, e, a, b in spans if a <= s < b),
+                        key=lambda x: (x[1].time, x[0]))
+        st = fault_state(active, nominal, p.electronics.amplifier_gain)
+        for j, g in enumerate(amp_variants):
+            if np.array_equal(g, st["gain"]):
+                variant = j
+                break
+        else:
+            amp_variants.append(st["gain"])
+            variant = len(amp_variants) - 1
+        rows["amp_variant"].append(variant)
+        for key in rows:
+            if key != "amp_variant":
+                rows[key].append(st[key])
+    records = []
+    for n, e in faults:
         end_s = None if e.duration is None else e.time + e.duration
+        if e.kind == "power_loss" and e.duration is None:
+            on = _step(e.time, dt)
+            later = [r for r in restores if r > on]
+            end_s = later[0] * dt if later else None
         rec: dict[str, Any] = {"kind": e.kind, "time_s": e.time, "end_s": end_s,
                                "channels": [CHANNELS[k] for k in e.channels],
                                "value": list(e.value) if e.value else (e.mode or None)}
         if e.kind == "sensor_noise":
             rec["seed"] = e.seed
         records.append(rec)
-        if e.kind in CHANNEL_KINDS:
-            active.append((e.channels, on, off))
-        for k in e.channels:
-            if e.kind == "sensor_dropout":
-                add(on, OP_S_MODE, k, S_VALUE if e.mode == "zero" else S_HOLD, 0.0)
-                add(off, OP_S_MODE, k, S_NORMAL, 0.0)
-            elif e.kind == "sensor_stuck":
-                if e.mode == "value":
-                    add(on, OP_S_MODE, k, S_VALUE, e.value[0])
-                else:
-                    add(on, OP_S_MODE, k, S_HOLD, 0.0)
-                add(off, OP_S_MODE, k, S_NORMAL, 0.0)
-            elif e.kind == "sensor_bias":
-                add(on, OP_S_BIAS, k, e.value[0])
-                add(off, OP_S_BIAS, k, 0.0)
-            elif e.kind == "amplifier_fail":
-                add(on, OP_A_DEAD, k, 1.0)
-                add(off, OP_A_DEAD, k, 0.0)
-            elif e.kind == "amplifier_gain":
-                add(on, OP_A_GAIN, k, float(gain_row(k, e.value[0])))
-                add(off, OP_A_GAIN, k, float(gain_row(k, 1.0)))
-            elif e.kind == "current_limit":
-                lim = e.value[0]
-                lo, hi = max(-lim, float(low0[k])), min(lim, float(high0[k]))
-                add(on, OP_LIMIT, k, lo, hi)
-                add(off, OP_LIMIT, k, float(low0[k]), float(high0[k]))
-                limit_steps += [(on, k, lo, hi), (off, k, float(low0[k]), float(high0[k]))]
-        if e.kind == "sensor_noise" and e.value[0] > 0.0:
-            stop = min(off, steps)
-            if stop > on:
-                z = np.random.default_rng(e.seed).standard_normal((stop - on, len(e.channels)))
-                noise_parts.append((on, stop, e.channels, e.value[0] * z))
-        elif e.kind == "power_loss":
-            add(on, OP_POWER, 0, 1.0)
-            if e.duration is not None:
-                add(off, OP_POWER, 0, 0.0)
-            power_off.append((on, off))
-            power_lost_at = on
-        elif e.kind == "power_restore":
-            add(on, OP_POWER, 0, 0.0)
-            power_off = [(a, min(b, on)) if a <= on < b else (a, b) for a, b in power_off]
-    del power_lost_at
-    changes.sort(key=lambda c: (c[0], c[1]))
-    table = np.array([[c[0], c[2], c[3], c[4], c[5]] for c in changes if c[0] < steps]
-                     or np.zeros((0, 5)), dtype=float).reshape(-1, 5)
-    limit_steps.sort(key=lambda x: x[0])
-    if noise_parts:
-        start = min(p[0] for p in noise_parts)
-        stop = max(p[1] for p in noise_parts)
-        noise = np.zeros((stop - start, len(CHANNELS)))
-        for a, b, chans, z in noise_parts:
-            noise[a - start:b - start][:, list(chans)] += z
-    else:
-        start, noise = 0, np.zeros((0, len(CHANNELS)))
-    # payloads: a model variant per distinct load state
+    noise = [(a, min(b, steps), e.channels, e.value[0], e.seed) for n, e, a, b in spans
+             if e.kind == "sensor_noise" and e.value[0] > 0.0 and a < steps]
     payload_steps: list[tuple[int, int]] = []
     variants: list[mujoco.MjModel] = []
     fields: list[str] = []
-    states = _payload_states(sc.events, dt)
+    states = _payload_states(events, dt)
     if len(states) > 1:
-        base = twin._pristine if twin._pristine is not None else twin.model
-        variants.append(copy.deepcopy(base))
+        variants.append(copy.deepcopy(model))
         for when, loads in states[1:]:
-            variants.append(payload_model(base, twin.body, twin.params, loads))
+            variants.append(payload_model(model, body, p, loads))
             if int(when) < steps:
                 payload_steps.append((int(when), len(variants) - 1))
         fields = _changed_fields(variants)
-    return FaultPlan(table, np.array(gains or np.zeros((0, 31))).reshape(-1, 31), noise, start,
-                     payload_steps, variants, fields, records, active, power_off, limit_steps)
+    arr = {k: np.array(v) for k, v in rows.items()}
+    return FaultSchedule(
+        steps=np.array(edges, np.int64), power_on=arr["power_on"].astype(np.int64),
+        amp_variant=arr["amp_variant"].astype(np.int64), sensor_mode=arr["sensor_mode"],
+        sensor_value=arr["sensor_value"], sensor_bias=arr["sensor_bias"],
+        hold_event=arr["hold_event"], dead=arr["dead"], low=arr["low"], high=arr["high"],
+        active=arr["active"].astype(bool), amp_variants=amp_variants, noise_events=noise,
+        payload_steps=payload_steps, variants=variants, fields=fields, records=records,
+        n_hold_events=len(events))
 
 
 def _changed_fields(variants: Sequence[mujoco.MjModel]) -> list[str]:
@@ -424,69 +451,13 @@ def _changed_fields(variants: Sequence[mujoco.MjModel]) -> list[str]:
     return out
 
 
-class NumpyFaults:
-    """The plan applied in the numpy reference loop, operation for operation as in fast.py."""
-
-    def __init__(self, plan: FaultPlan, twin: Twin) -> None:
-        self.plan, self.twin = plan, twin
-        n = len(CHANNELS)
-        self.gain = np.ones(n)
-        self.bias = np.zeros(n)
-        self.mode = np.zeros(n)
-        self.value = np.zeros(n)
-        self.dead = np.zeros(n, dtype=bool)
-        self.off = False
-        self.last = np.zeros(n)
-        self.ci = 0
-        self.pi = 0
-
-    def apply(self, n: int) -> None:
-        """The schedule's changes at step n."""
-        plan, ctl = self.plan, self.twin.controller
-        ch = plan.changes
-        while self.ci < len(ch) and ch[self.ci, 0] == n:
-            _, op, k, a, b = ch[self.ci]
-            k = int(k)
-            if op == OP_S_MODE:
-                self.mode[k], self.value[k] = a, b
-            elif op == OP_S_BIAS:
-                self.bias[k] = a
-            elif op == OP_A_DEAD:
-                self.dead[k] = a != 0.0
-            elif op == OP_A_GAIN:
-                ctl.set_channel_row(k, plan.gains[int(a)])
-            elif op == OP_LIMIT:
-                ctl.low[k], ctl.high[k] = a, b
-            elif op == OP_POWER:
-                self.off = a != 0.0
-            self.ci += 1
-        while self.pi < len(plan.payload_steps) and plan.payload_steps[self.pi][0] == n:
-            copy_fields(self.twin.model, plan.variants[plan.payload_steps[self.pi][1]],
-                        plan.fields)
-            self.pi += 1
-
-    def read(self, us: np.ndarray, n: int) -> np.ndarray:
-        """The displacements (m) the sensors report at step n."""
-        seen = self.gain * us + self.bias
-        k = n - self.plan.noise_start
-        if 0 <= k < len(self.plan.noise):
-            seen = seen + self.plan.noise[k]
-        seen = np.where(self.mode == S_VALUE, self.value,
-                        np.where(self.mode == S_HOLD, self.last, seen))
-        self.last = seen
-        return seen
-
-    def dead_mask(self) -> np.ndarray:
-        return self.dead | self.off
-
-
 def copy_fields(dst: mujoco.MjModel, src: mujoco.MjModel, names: Sequence[str]) -> None:
     """Copy the named model arrays of `src` into `dst` (same shapes)."""
     for name in names:
         getattr(dst, name)[...] = getattr(src, name)
 
 
-def summarize_faults(plan: FaultPlan, t: np.ndarray, u_magnet: np.ndarray,
+def summarize_faults(plan: FaultSchedule, t: np.ndarray, u_magnet: np.ndarray,
                      contact: np.ndarray, power_on: np.ndarray, dt: float, gap0: np.ndarray
                      ) -> list[dict[str, Any]]:
     """Fault records for summary.json; power_loss ones get touchdown time, impact speed and,
@@ -560,5 +531,5 @@ def fault_event_details(e: Event) -> str:
     return what if e.kind == "power_restore" else f"{what}, {until}"
 
 
-__all__ = ["FAULT_KINDS", "FAULT_UNITS", "FaultPlan", "NumpyFaults", "build_plan",
-           "check_fault_event", "loaded_body", "summarize_faults"]
+__all__ = ["FAULT_KINDS", "FAULT_UNITS", "FaultSchedule", "build_schedule", "check_fault_event",
+           "fault_state", "loaded_body", "summarize_faults"]

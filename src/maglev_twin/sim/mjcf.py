@@ -70,6 +70,7 @@ def build_spec(p: Parameters, timestep: float = DEFAULT_TIMESTEP,
     body = spec.body(TABLE_BODY)
     body.pos = [0.0, 0.0, STATOR_HEIGHT]
     body.explicitinertial = True
+    body.simple = 1  # TEMP not 'simple': payload faults move the CoM off the body frame
     body.mass = t.mass
     body.ipos = [0.0, 0.0, p.geometry.delta]
     body.inertia = [t.inertia_x, t.inertia_y, t.inertia_z]

@@ -1,20 +1,20 @@
-"""The MuJoCo twin: one table, its six magnet channels and the linear motor, stepped together.
+"""The MuJoCo twin: one table, its controller and electronics, and the linear motor.
 
-Each physics step: ``mj_step1`` (kinematics, contacts) -> read the sensor and magnet sites'
-displacements along their pair axes -> the :class:`DiscreteController` gives the currents for
-the coming step -> the force law gives each pair's force, written into the ctrl of the six site
-actuators (gear along the pair axis, so MuJoCo applies it at the magnet point and the moments
-follow from geometry) and the motor's force into its own actuator -> ``mj_step2``. No
-``mjcb_control``: all state lives in the :class:`Twin`, so twins in one process are
-independent.
+MuJoCo steps the rigid body (``mujoco.mj_step(m, d, nstep)``, GIL released); inside every step
+the compiled kernel (:mod:`maglev_twin.sim.kernel`) reads the sensor and magnet sites, runs the
+controller and electronics, and writes the six pair forces into site actuators (gear along the
+pair axis, so MuJoCo applies each at its magnet point and the moments follow from geometry)
+and the motor force into its own actuator. Python runs only between blocks of
+:data:`CHECK_STEPS` steps (divergence checks, noise blocks).
 
 Logged samples are taken at the start of a step (every `log_interval` steps): the state at t,
-the currents and forces applied over [t, t + dt).
+and the currents and forces applied over [t, t + dt).
 """
 
 from __future__ import annotations
 
 import copy
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,15 +23,17 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from ..controllers.controller import ControllerRate, DiscreteController
+from ..controllers.controller import Controller
 from ..io.files import atomic_write_json, staged_dir
-from ..io.scenario import Engine, Scenario
-from ..model.forces import PairForces
+from ..io.scenario import Scenario
+from ..model.forces import ForceLaw, PairForces
 from ..model.geometry import POSE, build_geometry
 from ..model.motor import MotorController
-from ..model.parameters import CHANNELS, VERTICAL, Parameters
+from ..model.parameters import CHANNELS, VERTICAL, ParameterError, Parameters
 from . import faults as fl
+from . import kernel as kn
 from . import mjcf
+from .realisation import Realisation, realise
 from .summary import MAX_STRIKES, summarize
 
 CHECK_STEPS = 500
@@ -39,6 +41,11 @@ CHECK_STEPS = 500
 SEAT_DEPTH = 1e-7
 """Depth (m) a table starting on its pads is placed into them (about its static sink), so
 that the contact exists from t = 0."""
+ROW_BYTES = 8 * (kn.N_LOG + 70) + 8
+"""Memory (bytes) one logged sample costs: the kernel's log row and the time-series arrays
+derived from it (pose, position, gaps, fault rows)."""
+_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS,
+             mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADCTRL)
 
 
 @dataclass
@@ -74,8 +81,30 @@ def quat_to_zaxis(q: np.ndarray) -> np.ndarray:
     return np.column_stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])
 
 
+def memory_estimate(scenario: Scenario) -> int:
+    """Bytes a run of `scenario` keeps: its logged samples (the only per-step cost)."""
+    sim = scenario.simulation
+    rows = (sim.steps + sim.log_interval - 1) // sim.log_interval
+    return rows * ROW_BYTES
+
+
+def settled_state(a: np.ndarray, b: np.ndarray, integrating: np.ndarray, e0: np.ndarray,
+                  discrete: bool) -> np.ndarray:
+    """Controller state at rest under a constant error e0: integrators 0, the rest at their
+    steady state (zero where that is not defined)."""
+    x = np.zeros(a.shape[0])
+    rest = ~integrating
+    if rest.any():
+        a_rr = a[np.ix_(rest, rest)] - (np.eye(int(rest.sum())) if discrete else 0.0)
+        try:
+            x[rest] = -np.linalg.solve(a_rr, b[rest] @ e0)
+        except np.linalg.LinAlgError:
+            pass
+    return x
+
+
 class Twin:
-    """One simulated table: MjModel/MjData, controller, force law and motor of a scenario."""
+    """One simulated table: MjModel/MjData, controller, electronics and motor of a scenario."""
 
     def __init__(self, scenario: Scenario, model: mujoco.MjModel | None = None) -> None:
         """`model`: a prebuilt mjcf.build_model of the same parameters and timestep (shared
@@ -83,6 +112,7 @@ class Twin:
         self.scenario = scenario
         sim = scenario.simulation
         p = self.params = scenario.params
+        self.controller: Controller = scenario.controller
         self.model = mjcf.build_model(p, sim.timestep) if model is None else model
         self._pristine: mujoco.MjModel | None = None
         if any(e.kind == "payload" for e in scenario.events):
@@ -92,9 +122,6 @@ class Twin:
         self.data = mujoco.MjData(self.model)
         self.geometry = build_geometry(p)
         self.forces = PairForces.from_parameters(p, sim.force_law)
-        rate = sim.controller_rate
-        self.controller = DiscreteController(p, sim.timestep, rate,
-                                             sim.controller_sample_steps, sim.controller_delay)
         m = self.model
         self.body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, mjcf.TABLE_BODY)
         site = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, n) for n in mjcf.MAGNET_SITES]
@@ -106,14 +133,14 @@ class Twin:
         if act != list(range(len(CHANNELS))):
             raise RuntimeError("pair actuators must come first, in CHANNELS order")
         axis = np.argmax(np.abs(self.geometry.axes), axis=1)  # world axis index of each pair
-        self._magnet_index = np.array(site) * 3 + axis
-        self._sensor_index = np.array(sens) * 3 + axis
+        self.magnet_index = np.array(site) * 3 + axis
+        self.sensor_index = np.array(sens) * 3 + axis
         self.com_nominal = np.array([0.0, 0.0, mjcf.STATOR_HEIGHT + p.geometry.delta])
         self.set_pose(np.zeros(6))
         mujoco.mj_kinematics(m, self.data)
         flat = self.data.site_xpos.reshape(-1)
-        self._magnet_nominal = flat[self._magnet_index].copy()
-        self._sensor_nominal = flat[self._sensor_index].copy()
+        self.magnet_nominal = flat[self.magnet_index].copy()
+        self.sensor_nominal = flat[self.sensor_index].copy()
         self.stop = mjcf.stop_distance(p)
         mc = scenario.motor
         self.trajectory = mc.move
@@ -137,174 +164,79 @@ class Twin:
         return pose
 
     def reset(self) -> None:
-        """Initial state, controllers on with sensors settled to the initial gaps."""
-        self.controller.restore_nominal()
+        """The initial state: table at its initial pose, at rest."""
         if self._pristine is not None:
             fl.copy_fields(self.model, self._pristine, self._payload_fields())
         mujoco.mj_resetData(self.model, self.data)
         self.set_pose(self.initial_pose())
         mujoco.mj_kinematics(self.model, self.data)
-        self.controller.set_state(self.sensor_displacement())
-        if self.controller.rate is ControllerRate.CONTINUOUS:
-            self.controller.u_out = self.controller.output_voltage()
 
     def _payload_fields(self) -> list[str]:
         if not hasattr(self, "_pfields"):
-            self._pfields = self.fault_plan(1).fields
+            self._pfields = self.schedule(1).fields
         return self._pfields
 
-    def fault_plan(self, steps: int) -> fl.FaultPlan:
+    def schedule(self, steps: int) -> fl.FaultSchedule:
         """The scenario's fault schedule over `steps` physics steps."""
-        return fl.build_plan(self, steps)
-
-    def magnet_displacement(self) -> np.ndarray:
-        """u (m) of each magnet point along its pair axis, from site positions."""
-        return self.data.site_xpos.reshape(-1)[self._magnet_index] - self._magnet_nominal
+        base = self._pristine if self._pristine is not None else self.model
+        return fl.build_schedule(self.scenario.events, self.params,
+                                 self.scenario.simulation.timestep, steps, base, self.body)
 
     def sensor_displacement(self) -> np.ndarray:
         """u (m) of each sensor point along its pair axis, from site positions."""
-        return self.data.site_xpos.reshape(-1)[self._sensor_index] - self._sensor_nominal
+        return self.data.site_xpos.reshape(-1)[self.sensor_index] - self.sensor_nominal
+
+    def magnet_displacement(self) -> np.ndarray:
+        """u (m) of each magnet point along its pair axis, from site positions."""
+        return self.data.site_xpos.reshape(-1)[self.magnet_index] - self.magnet_nominal
+
+    def realisation(self, amp_variants: list[np.ndarray] | None = None) -> Realisation:
+        """The controller and electronics as this twin steps them (its timestep)."""
+        return realise(self.params, self.controller, self.scenario.simulation.timestep,
+                       amp_variants)
 
     def run(self) -> RunResult:
         """Step the scenario to its end (or to divergence) and summarise it."""
-        if self.scenario.simulation.engine is Engine.COMPILED:
-            return self._run_compiled()
-        return self._run_numpy()
-
-    def _run_compiled(self) -> RunResult:
-        """The same run as _run_numpy, stepped by mj_step(nstep) with the fast.py callback."""
-        from .fast import CompiledStepper, compile_callback, mj_step_nogil
-
         sim = self.scenario.simulation
-        m, d = self.model, self.data
-        steps, dt, every = sim.steps, sim.timestep, sim.log_interval
+        budget = sim.memory_limit_mb * 2**20
+        need = memory_estimate(self.scenario)
+        if need > budget:
+            raise ParameterError(
+                f"simulation: this run would keep {need / 2**20:.0f} MB of samples, over the "
+                f"memory limit of {sim.memory_limit_mb:g} MB (raise simulation.log_interval, "
+                f"shorten simulation.duration, or raise simulation.memory_limit_mb)")
+        steps, every = sim.steps, sim.log_interval
         rows = (steps + every - 1) // every
-        t_log = np.arange(rows) * every * dt
-        ref = np.stack(self.trajectory.reference(np.arange(steps) * dt))
-        plan = self.fault_plan(steps)
-        stepper = CompiledStepper(self, steps, every, rows, ref, self._event_changes(dt), plan)
-        log = stepper.views()
-        contact_log = stepper.contact.view(bool)
-        fault_rows = plan.rows(np.arange(rows) * every, self.params.current_limits())
-        monitor = _Monitor(self.stop + mjcf.CONTACT_ALLOWANCE, fault_rows["power_on"])
+        sched = self.schedule(steps)
+        arrays = StepArrays(self, sched, rows)
+        monitor = _Monitor(self.stop + mjcf.CONTACT_ALLOWANCE,
+                           sched.rows(np.arange(rows) * every)["power_on"])
+        t_log = np.arange(rows) * every * sim.timestep
+        u_log = arrays.log[:, kn.L_UM:kn.L_UM + 6]
+        contact = arrays.contact.view(bool)
         divergence: tuple[float, str] | None = None
         checked, done = 0, 0
-        compile_callback()  # once per process (~1 s); wall_time_s times the stepping alone
+        m, d = self.model, self.data
+        kn.compile_callback()  # once per process; wall_time_s times the stepping alone
         wall = time.perf_counter()
-        with stepper:
-            block = CHECK_STEPS + 1  # the numpy loop checks after steps 500, 1000, ...
+        with kn.Installed(d, arrays.run):
+            block = CHECK_STEPS + 1  # checks after steps 500, 1000, ...
             while done < steps:
                 k = min(block, steps - done)
-                mj_step_nogil(m, d, k)
-                done = stepper.steps_done
+                arrays.fill_noise(done, k)
+                mujoco.mj_step(m, d, nstep=k)
+                done = int(arrays.run[0]["n"])
                 block = CHECK_STEPS
-                checkpoint = done - 1 >= CHECK_STEPS and (done - 1) % CHECK_STEPS == 0
-                if not checkpoint:  # only the last block can end off a checkpoint
-                    break
-                row = stepper.rows
-                divergence = monitor.check(d, t_log, log["u_magnet"], contact_log, checked, row)
+                row = int(arrays.run[0]["row"])
+                divergence = monitor.check(d, t_log, u_log, contact, checked, row)
                 checked = row
                 if divergence is not None:
                     break
-            if divergence is None:
-                divergence = monitor.check(d, t_log, log["u_magnet"], contact_log, checked,
-                                           stepper.rows)
         wall = time.perf_counter() - wall
-        stepper.sync_controller()
-        row = stepper.rows
+        row = int(arrays.run[0]["row"])
         if divergence is not None:
             row = min(row, monitor.first_bad_row)
-        from .fast import L_MOTOR
-
-        return self._result(log, stepper.log[:, L_MOTOR], contact_log, ref[0], row, every,
-                            divergence, done, wall, plan, fault_rows)
-
-    def _run_numpy(self) -> RunResult:
-        """The reference loop: mj_step1, numpy controller and force law, mj_step2."""
-        sc = self.scenario
-        sim = sc.simulation
-        m, d = self.model, self.data
-        steps, dt, every = sim.steps, sim.timestep, sim.log_interval
-        rows = (steps + every - 1) // every
-        t_log = np.arange(rows) * every * dt
-        xr_all, vr_all, ar_all = self.trajectory.reference(np.arange(steps) * dt)
-        log = {k: np.zeros((rows, w)) for k, w in
-               (("qpos", 7), ("u_magnet", 6), ("u_sensor", 6), ("sensor_voltage", 6),
-                ("controller_output", 6), ("current", 6), ("force", 6), ("u_read", 6))}
-        motor_log = np.zeros(rows)
-        contact_log = np.zeros(rows, dtype=bool)
-        changes = self._event_changes(dt)
-        next_change = changes[0][0] if changes else -1
-        ci = 0
-        plan = self.fault_plan(steps)
-        faults = fl.NumpyFaults(plan, self)
-        fault_rows = plan.rows(np.arange(rows) * every, self.params.current_limits())
-        lur = log["u_read"]
-
-        ctl, law = self.controller, self.forces
-        state = ctl.state
-        flat = d.site_xpos.reshape(-1)
-        ctrl, qpos, qvel, xfrc = d.ctrl, d.qpos, d.qvel, d.xfrc_applied
-        com = d.xipos[self.body]
-        midx, mnom = self._magnet_index, self._magnet_nominal
-        sidx, snom = self._sensor_index, self._sensor_nominal
-        motor, ma = self.motor, self.motor_actuator
-        lq, lum, lus, lv, lo, li, lf = (log[k] for k in (
-            "qpos", "u_magnet", "u_sensor", "sensor_voltage", "controller_output", "current",
-            "force"))
-        step1, step2 = mujoco.mj_step1, mujoco.mj_step2
-        divergence: tuple[float, str] | None = None
-        monitor = _Monitor(self.stop + mjcf.CONTACT_ALLOWANCE, fault_rows["power_on"])
-        row, next_log, next_check, checked = 0, 0, CHECK_STEPS, 0
-        n = 0
-        wall = time.perf_counter()
-        for n in range(steps):
-            step1(m, d)
-            faults.apply(n)
-            us = flat[sidx] - snom
-            um = flat[midx] - mnom
-            logging = n == next_log
-            if logging:
-                lq[row] = qpos
-                lus[row] = us
-                lum[row] = um
-                lv[row] = state[:, 0]
-                lo[row] = ctl.u_out
-                contact_log[row] = d.ncon > 0
-            seen = faults.read(us, n)
-            if logging:
-                lur[row] = seen
-            i = ctl.step(seen)
-            dead = faults.dead_mask()
-            state[dead, 3] = 0.0  # a dead pair's amplifier holds 0 A
-            i = np.where(dead, 0.0, i)
-            force = np.where(dead, 0.0, law(um, i))
-            ctrl[:6] = force
-            ctrl[ma] = motor.force(xr_all[n], vr_all[n], ar_all[n], com[0], qvel[0])
-            if n == next_change:
-                xfrc[self.body] = changes[ci][1]
-                ci += 1
-                next_change = changes[ci][0] if ci < len(changes) else -1
-            if logging:
-                li[row] = i
-                lf[row] = force
-                motor_log[row] = ctrl[ma]
-                row += 1
-                next_log += every
-            step2(m, d)
-            if n == next_check:
-                divergence = monitor.check(d, t_log, lum, contact_log, checked, row)
-                checked, next_check = row, next_check + CHECK_STEPS
-                if divergence is not None:
-                    break
-        else:
-            divergence = monitor.check(d, t_log, lum, contact_log, checked, row)
-        wall = time.perf_counter() - wall
-        if divergence is not None:
-            row = min(row, monitor.first_bad_row)
-        done = n + 1
-        return self._result(log, motor_log, contact_log, xr_all, row, every, divergence,
-                            done, wall, plan, fault_rows)
+        return self._result(arrays, row, divergence, done, wall, sched)
 
     def _event_changes(self, dt: float) -> list[tuple[int, np.ndarray]]:
         """(step, xfrc row) at each start and end of a force/torque event, summed if overlapping."""
@@ -325,60 +257,202 @@ class Twin:
             out.append((step, total.copy()))
         return out
 
-    def _result(self, log: dict[str, np.ndarray], motor_log: np.ndarray,
-                contact_log: np.ndarray, x_ref: np.ndarray, rows: int, every: int,
-                divergence: tuple[float, str] | None, steps_done: int,
-                wall: float, plan: fl.FaultPlan, fault_rows: dict[str, np.ndarray]
-                ) -> RunResult:
+    def _result(self, arrays: StepArrays, rows: int, divergence: tuple[float, str] | None,
+                steps_done: int, wall: float, sched: fl.FaultSchedule) -> RunResult:
         sc, p = self.scenario, self.params
-        dt = sc.simulation.timestep
+        dt, every = sc.simulation.timestep, sc.simulation.log_interval
         t = np.arange(rows) * every * dt
-        qpos = log["qpos"][:rows]
+        log = {name: arrays.log[:rows, c:c + w] for name, c, w in kn.LOG_FIELDS}
+        qpos = log["qpos"]
         quat = qpos[:, 3:7] / np.linalg.norm(qpos[:, 3:7], axis=1, keepdims=True)
         position = qpos[:, :3] + p.geometry.delta * quat_to_zaxis(quat)
         pose = np.hstack([position - self.com_nominal, quat_to_rotvec(quat)])
         gap = p.channel_arrays()["gap"]
-        u_m, u_s = log["u_magnet"][:rows], log["u_sensor"][:rows]
+        u_m, u_s = log["u_magnet"], log["u_sensor"]
+        fault_rows = sched.rows(np.arange(rows) * every)
         ts = {
             "t": t, "pose": pose, "position": position, "quaternion": quat,
             "u_magnet": u_m, "u_sensor": u_s, "gap_magnet": gap - u_m, "gap_sensor": gap - u_s,
-            "sensor_voltage": log["sensor_voltage"][:rows],
-            "controller_output": log["controller_output"][:rows],
-            "current": log["current"][:rows], "force": log["force"][:rows],
-            "motor_force": motor_log[:rows], "x_reference": x_ref[::every][:rows],
-            "contact": contact_log[:rows],
-            "u_read": log["u_read"][:rows], "gap_read": gap - log["u_read"][:rows],
-            "fault_active": fault_rows["fault_active"][:rows],
-            "power_on": fault_rows["power_on"][:rows],
+            "sensor_voltage": log["sensor_voltage"],
+            "controller_output": log["controller_output"],
+            "current": log["current"], "force": log["force"],
+            "motor_force": log["motor_force"][:, 0], "x_reference": log["x_reference"][:, 0],
+            "contact": arrays.contact[:rows].astype(bool),
+            "u_read": log["u_read"], "gap_read": gap - log["u_read"],
+            "fault_active": fault_rows["fault_active"], "power_on": fault_rows["power_on"],
             "channels": np.array(CHANNELS), "pose_names": np.array(POSE),
         }
-        limits = (fault_rows["low"][:rows], fault_rows["high"][:rows])
-        summary = summarize(t, u_m, ts["current"], ts["contact"], limits, gap, divergence)
+        summary = summarize(t, u_m, ts["current"], ts["contact"],
+                            (fault_rows["low"], fault_rows["high"]), gap, divergence)
         end = steps_done * dt
         summary["events"] += [
             {"time_s": e.time, "kind": e.kind, "detail": e.detail or _detail(e)}
             for e in sc.events if e.time <= end
         ]
         summary["events"] += [
-            {"time_s": e.time + e.duration,
-             "kind": "power_restore" if e.kind == "power_loss" else "fault_cleared",
-             "detail": f"{e.kind} ends" + (f" ({e.detail})" if e.detail else "")}
-            for e in sc.events if e.kind in fl.FAULT_KINDS and e.duration is not None
-            and e.time + e.duration <= end
+            {"time_s": rec["end_s"],
+             "kind": "power_restore" if rec["kind"] == "power_loss" else "fault_cleared",
+             "detail": f"{rec['kind']} ends"}
+            for rec in sched.records if rec["kind"] != "power_restore"
+            and rec["end_s"] is not None and rec["end_s"] <= end
         ]
-        if plan.records:
-            summary["faults"] = fl.summarize_faults(plan, t, u_m, ts["contact"],
+        if sched.records:
+            summary["faults"] = fl.summarize_faults(sched, t, u_m, ts["contact"],
                                                     ts["power_on"], dt, gap)
         summary["events"].sort(key=lambda e: e["time_s"])
+        ctl = self.controller
         summary.update({
             "scenario": sc.name, "source": sc.source,
             "force_law": str(sc.simulation.force_law),
-            "controller_rate": str(sc.simulation.controller_rate),
+            "controller": ctl.kind,
+            "controller_rate": "digital" if ctl.digital else "continuous",
             "steps": steps_done, "sim_time_s": steps_done * dt, "wall_time_s": wall,
             "us_per_step": 1e6 * wall / max(steps_done, 1), "dt_s": dt,
             "log_interval_steps": every, "weight_current_A": p.weight_current,
         })
         return RunResult(summary, ts, sc, p)
+
+
+class StepArrays:
+    """The arrays of one run that the kernel reads and writes, and its RUN record."""
+
+    def __init__(self, twin: Twin, sched: fl.FaultSchedule, rows: int) -> None:
+        sc, p = twin.scenario, twin.params
+        sim = sc.simulation
+        m, d = twin.model, twin.data
+        real = twin.realisation(sched.amp_variants)
+        self.real = real
+        ch = self.channels = np.zeros(len(CHANNELS), kn.CHANNEL)
+        consts = p.channel_arrays()
+        ch["sen_index"], ch["mag_index"] = twin.sensor_index, twin.magnet_index
+        ch["sen_nominal"], ch["mag_nominal"] = twin.sensor_nominal, twin.magnet_nominal
+        ch["stop"], ch["gap"] = twin.stop, consts["gap"]
+        ch["ks"], ch["ki"], ch["i_weight"] = consts["ks"], consts["ki"], consts["i_weight"]
+        ch["hold_event"] = -1
+        self.z = np.zeros(real.ad.shape[1:3])
+        self.z_new = np.zeros_like(self.z)
+        self.xd = np.zeros(real.cad.shape[:2])
+        self.xd_new = np.zeros_like(self.xd)
+        self._settle(twin, real)
+        self.int_prev = np.zeros(max(len(real.int_at), 1))
+        nf = len(sched.steps)
+        self.fault_state = np.zeros(nf, kn.FAULT_STATE)
+        self.fault_state["step"] = sched.steps
+        self.fault_state["power_on"] = sched.power_on
+        self.fault_state["amp_variant"] = sched.amp_variant
+        fc = self.fault_channel = np.zeros((nf, len(CHANNELS)), kn.FAULT_CHANNEL)
+        fc["s_mode"], fc["s_value"] = sched.sensor_mode, sched.sensor_value
+        fc["s_bias"], fc["hold_event"] = sched.sensor_bias, sched.hold_event
+        fc["dead"], fc["low"], fc["high"] = sched.dead, sched.low, sched.high
+        self.held = np.full(max(sched.n_hold_events, 1), np.nan)
+        changes = twin._event_changes(sim.timestep)
+        self.ev_step = np.array([c[0] for c in changes] or [-1], dtype=np.int64)
+        self.ev_value = np.array([c[1] for c in changes] or [np.zeros(6)], dtype=float)
+        self.log = np.zeros((max(rows, 1), kn.N_LOG))
+        self.contact = np.zeros(max(rows, 1), dtype=np.uint8)
+        self.noise = np.zeros((CHECK_STEPS + 1, len(CHANNELS)))
+        self.amp_gain = np.array(sched.amp_variants, dtype=float)
+        self.sched = sched
+        self._payload(m, sched)
+        self.run = np.zeros(1, kn.RUN)
+        r = self.run[0]
+        arrays = {
+            "site": d.site_xpos, "ctrl": d.ctrl, "qpos": d.qpos, "qvel": d.qvel,
+            "xipos": d.xipos, "xfrc": d.xfrc_applied, "channels": ch, "ad": real.ad,
+            "bd": real.bd, "mx": real.mx, "mw": real.mw, "ux": real.ux, "uw": real.uw,
+            "nx": real.nx, "nw": real.nw, "no": real.no, "w_index": real.w_index,
+            "out_channel": real.out_channel, "z": self.z, "z_new": self.z_new,
+            "cad": real.cad, "cbd": real.cbd, "ccd": real.ccd, "cdd": real.cdd, "dx": real.dx,
+            "dn": real.dn, "d_channel": real.d_channel, "xd": self.xd, "xd_new": self.xd_new,
+            "int_at": real.int_at if len(real.int_at) else np.zeros((1, 2), np.int64),
+            "int_weight": real.int_weight if len(real.int_at) else np.zeros((1, 6)),
+            "int_prev": self.int_prev, "fault_state": self.fault_state,
+            "fault_channel": self.fault_channel, "ev_step": self.ev_step,
+            "ev_value": self.ev_value, "held": self.held, "log": self.log,
+            "contact": self.contact, "noise": self.noise, "amp_gain": self.amp_gain,
+            "vs_at": real.vs_at, "cur_at": real.cur_at, "p_step": self.p_step,
+            "p_addr": self.p_addr, "p_value": self.p_value,
+        }
+        self._keep = arrays  # the kernel holds raw addresses: keep every array alive
+        for name, arr in arrays.items():
+            if not arr.flags.c_contiguous:
+                raise RuntimeError(f"kernel array {name} is not contiguous")
+            r[f"a_{name}"] = arr.ctypes.data
+        law, mot, mv = twin.forces, twin.motor, twin.trajectory
+        sizes = {
+            "steps": sim.steps, "rows": max(rows, 1), "every": sim.log_interval,
+            "sample_steps": real.sample_steps, "delay": int(twin.controller.delay),
+            "law": 0 if law.law is ForceLaw.LINEAR else 1, "body": twin.body,
+            "motor_actuator": twin.motor_actuator, "nsite": m.nsite, "nu": m.nu, "nq": m.nq,
+            "nv": m.nv, "nbody": m.nbody, "nb": real.ad.shape[1], "nxmax": real.ad.shape[2],
+            "nwmax": real.bd.shape[3], "nomax": real.mx.shape[2],
+            "nvariant": real.ad.shape[0], "nd": real.cad.shape[0], "dxmax": real.cad.shape[1],
+            "dnmax": real.cbd.shape[2], "ni": len(real.int_at),
+            "int_digital": int(real.int_digital), "legacy_windup": 1,
+            "n_faults": nf, "n_events": len(changes), "n_held": len(self.held),
+            "power_on": 1, "n_payload": len(sched.payload_steps),
+            "n_pfields": len(sched.fields), "p_total": self.p_value.shape[1],
+            "n_pvariants": self.p_value.shape[0],
+            "dt": sim.timestep, "bias": law.bias, "k": law.k, "motor_mass": mot.mass,
+            "motor_kp": mot.kp, "motor_kd": mot.kd, "motor_limit": mot.force_limit,
+            "move_distance": mv.distance, "move_accel_time": mv.accel_time,
+            "move_cruise_time": mv.cruise_time, "move_amax": mv.amax, "move_start": mv.start,
+            "output_limit": twin.controller.output_limit if math.isfinite(
+                twin.controller.output_limit) else 1e300,
+        }
+        for key, value in sizes.items():
+            r[key] = value
+
+    def _settle(self, twin: Twin, real: Realisation) -> None:
+        """Sensors settled to the initial gaps, controller states at rest, currents 0 A."""
+        e = twin.params.electronics
+        vs = e.sensor_gain * twin.sensor_displacement()
+        ch = self.channels
+        for b, s in enumerate(real.systems):
+            for j, k in enumerate(s.channels):
+                self.z[b, s.vs[j]] = vs[k]
+        ctl = twin.controller
+        if real.sample_steps:
+            for b, blk in enumerate(ctl.discretised().blocks):
+                a, bm, _, _ = blk.matrices()
+                x = settled_state(a, bm, np.array(blk.integrating, bool),
+                                  -vs[list(blk.channels)], True)
+                self.xd[b, :x.size] = x
+            return
+        for b, (blk, s) in enumerate(zip(ctl.blocks, real.systems, strict=True)):
+            a, bm, _, _ = blk.matrices()
+            x = settled_state(a, bm, np.array(blk.integrating, bool), -vs[list(blk.channels)],
+                              False)
+            self.z[b, s.ctrl] = x
+            for j, k in enumerate(s.channels):
+                ch[k]["u_out"] = float(s.cu[j] @ self.z[b, :s.a.shape[0]])
+
+    def _payload(self, m: mujoco.MjModel, sched: fl.FaultSchedule) -> None:
+        """Payload model patches: (step, variant), field addresses and the variants' bytes."""
+        self.p_step = np.array(sched.payload_steps or [(-1, 0)], dtype=np.int64).reshape(-1, 2)
+        addr, blocks, off = [], [], 0
+        for name in sched.fields:
+            live = getattr(m, name)
+            if not live.flags.c_contiguous:
+                raise RuntimeError(f"model field {name} is not contiguous")
+            addr.append((live.ctypes.data, live.nbytes, off))
+            off += live.nbytes
+        for v in sched.variants:
+            blocks.append(np.concatenate([np.frombuffer(np.ascontiguousarray(getattr(v, name))
+                                                        .tobytes(), dtype=np.uint8)
+                                          for name in sched.fields] or [np.zeros(0, np.uint8)]))
+        self.p_addr = np.array(addr or [(0, 0, 0)], dtype=np.int64).reshape(-1, 3)
+        self.p_value = np.ascontiguousarray(np.stack(blocks) if blocks else
+                                            np.zeros((1, 1), np.uint8))
+
+    def fill_noise(self, start: int, count: int) -> None:
+        """Put the sensor noise of steps start..start+count-1 into the kernel's buffer."""
+        r = self.run[0]
+        if not self.sched.noise_events:
+            r["noise_rows"] = 0
+            return
+        self.noise[:count] = self.sched.noise_block(start, start + count)
+        r["noise_start"], r["noise_rows"] = start, count
 
 
 def _detail(e: Any) -> str:
@@ -405,8 +479,8 @@ class _Monitor:
         """(time s, reason) if rows start..stop (or the live state) show divergence."""
         block = u[start:stop]
         bad = ~np.isfinite(block).all(axis=1)
-        if bad.any() or not np.isfinite(d.qpos).all() or \
-                d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0:
+        warned = any(d.warning[w].number > 0 for w in _WARNINGS)
+        if bad.any() or not np.isfinite(d.qpos).all() or warned:
             k = start + int(np.argmax(bad)) if bad.any() else start
             self.first_bad_row = k
             return float(t[k]) if k < t.size else float(d.time), "non-finite state"
@@ -441,4 +515,4 @@ def write_run(result: RunResult, out_dir: str | Path) -> Path:
     return out_dir
 
 
-__all__ = ["RunResult", "Twin", "run_scenario", "write_run"]
+__all__ = ["RunResult", "Twin", "memory_estimate", "run_scenario", "write_run"]

@@ -1,0 +1,238 @@
+"""The scenario's ``[controller]`` table: which controller the twin and the analyses run.
+
+::
+
+    [controller]
+    kind = "pid"              # "pid" (default) | "modal" | "transfer_function" | "state_space"
+    sample_time = 5e-5        # s: a digital controller at this period (absent: analog)
+    discretisation = "zoh"    # "zoh" | "tustin": how a continuous law is run digitally
+    delay = false             # one-sample computation delay (digital only)
+    output_limit = 10.0       # V: |U_out| clip of a digital controller's output
+    anti_windup = "conditional"  # | "none"
+
+- ``pid``: the gains are the parameter set's ``[parameters.control.vertical|lateral]`` and
+  ``[parameters.control.channels.<ch>]`` keys, exactly as before.
+- ``modal``: ``[controller.modes.<mode>]`` for heave, roll, pitch, lateral, yaw: PID gains
+  (``kp`` V/V, ``ki`` 1/s, ``kd`` s, ``td`` s) or a transfer function (``num``, ``den``); modes
+  not given use their direction's PID.
+- ``transfer_function``: ``[controller.vertical]``, ``[controller.lateral]`` and
+  ``[controller.channels.<ch>]`` tables with ``num`` and ``den`` (coefficients in descending
+  powers of s, or of z with ``dt`` = the sample time in s); a channel table overrides its
+  direction's.
+- ``state_space``: one 6 x 6 MIMO law from the six error voltages (e_z1..e_y2, V) to the six
+  commands (V): ``A``, ``B``, ``C``, ``D`` as nested lists, or ``file = "law.npz"`` holding
+  arrays A, B, C, D (and optionally dt), relative to the scenario file; ``dt`` (s) makes it
+  discrete.
+
+The older ``[simulation]`` keys ``controller_rate = "digital"``, ``controller_sample_steps`` and
+``controller_delay`` still work: they set sample_time = steps x timestep and delay.
+"""
+
+from __future__ import annotations
+
+import difflib
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import control
+import numpy as np
+
+from ..controllers.controller import (
+    ANTI_WINDUP,
+    DISCRETISATIONS,
+    KINDS,
+    Controller,
+    from_lti,
+    pid_from_parameters,
+)
+from ..controllers.modal import MODES, modal
+from ..model.parameters import CHANNELS, Gains, ParameterError, Parameters, check_value
+
+_COMMON = ("kind", "sample_time", "discretisation", "delay", "output_limit", "anti_windup")
+_BY_KIND = {"pid": (), "modal": ("modes",),
+            "transfer_function": ("vertical", "lateral", "channels"),
+            "state_space": ("A", "B", "C", "D", "file", "dt")}
+_GAIN_KEYS = ("kp", "ki", "kd", "td")
+
+
+def _suggest(name: str, options: Sequence[str]) -> str:
+    close = difflib.get_close_matches(name, list(options), n=1)
+    return f" (did you mean '{close[0]}'?)" if close else f" (valid: {', '.join(options)})"
+
+
+def _keys(key: str, table: Mapping[str, Any], allowed: Sequence[str]) -> None:
+    if not isinstance(table, Mapping):
+        raise ParameterError(f"{key}: expected a table, got {table!r}")
+    for k in table:
+        if k not in allowed:
+            raise ParameterError(f"{key}.{k}: unknown key{_suggest(k, allowed)}")
+
+
+def _coefficients(key: str, raw: Any) -> list[float]:
+    if not isinstance(raw, list) or not raw:
+        raise ParameterError(f"{key}: expected a non-empty list of numbers, got {raw!r}")
+    return [check_value(f"{key}[{n}]", v, "finite") for n, v in enumerate(raw)]
+
+
+def _dt(key: str, raw: Any) -> float:
+    return check_value(key, raw, "positive") if raw is not None else 0.0
+
+
+def transfer_function(key: str, table: Mapping[str, Any]) -> control.TransferFunction:
+    """num/den (and optional dt, s) of `table` as a python-control TransferFunction."""
+    _keys(key, table, ("num", "den", "dt"))
+    for k in ("num", "den"):
+        if k not in table:
+            raise ParameterError(f"{key}.{k}: missing")
+    num = _coefficients(f"{key}.num", table["num"])
+    den = _coefficients(f"{key}.den", table["den"])
+    if den[0] == 0.0:
+        raise ParameterError(f"{key}.den: the leading coefficient must not be 0")
+    if len(np.trim_zeros(num, "f")) > len(den):
+        raise ParameterError(f"{key}: improper (num of higher degree than den)")
+    return control.tf(num, den, _dt(f"{key}.dt", table.get("dt")))
+
+
+def _gains(key: str, table: Mapping[str, Any], base: Gains) -> Gains:
+    _keys(key, table, _GAIN_KEYS)
+    values = {k: check_value(f"{key}.{k}", v, "positive" if k == "td" else "nonneg")
+              for k, v in table.items()}
+    return Gains(**{**{k: getattr(base, k) for k in _GAIN_KEYS}, **values})
+
+
+def _matrix(key: str, raw: Any) -> np.ndarray:
+    try:
+        arr = np.array(raw, dtype=float)
+    except (TypeError, ValueError):
+        raise ParameterError(f"{key}: expected a matrix (list of rows of numbers)") from None
+    if arr.ndim == 1 and arr.size == 0:
+        arr = arr.reshape(0, 0)
+    if arr.ndim != 2:
+        raise ParameterError(f"{key}: expected a matrix (list of rows), got {arr.ndim} "
+                             f"dimensions")
+    if not np.all(np.isfinite(arr)):
+        raise ParameterError(f"{key}: must be finite")
+    return arr
+
+
+def _state_space(table: Mapping[str, Any], base_dir: Path) -> control.StateSpace:
+    if "file" in table:
+        if any(k in table for k in ("A", "B", "C", "D")):
+            raise ParameterError("controller.file: give either file or A, B, C, D inline")
+        path = base_dir / str(table["file"])
+        try:
+            with np.load(path) as data:
+                raw = {k: data[k] for k in data.files}
+        except (OSError, ValueError) as exc:
+            raise ParameterError(f"controller.file: cannot read {path} ({exc})") from None
+        for k in ("A", "B", "C", "D"):
+            if k not in raw:
+                raise ParameterError(f"controller.file: {path} has no array {k!r}")
+        mats = {k: _matrix(f"controller.file[{k}]", raw[k]) for k in ("A", "B", "C", "D")}
+        dt = float(raw["dt"]) if "dt" in raw else table.get("dt")
+    else:
+        for k in ("A", "B", "C", "D"):
+            if k not in table:
+                raise ParameterError(f"controller.{k}: missing (or give file)")
+        mats = {k: _matrix(f"controller.{k}", table[k]) for k in ("A", "B", "C", "D")}
+        dt = table.get("dt")
+    a, b, c, d = mats["A"], mats["B"], mats["C"], mats["D"]
+    n, nch = a.shape[0], len(CHANNELS)
+    want = {"A": (n, n), "B": (n, nch), "C": (nch, n), "D": (nch, nch)}
+    for k, shape in want.items():
+        if mats[k].size == 0 and shape[0] * shape[1] == 0:
+            continue
+        if mats[k].shape != shape:
+            raise ParameterError(f"controller.{k}: expected shape {shape} (6 error inputs, 6 "
+                                 f"command outputs, {n} states), got {mats[k].shape}")
+    if n == 0:
+        a, b, c = np.zeros((0, 0)), np.zeros((0, nch)), np.zeros((nch, 0))
+    return control.ss(a, b, c, d, _dt("controller.dt", dt))
+
+
+def controller_from_dict(raw: Any, params: Parameters, legacy: Mapping[str, Any],
+                         base_dir: Path) -> Controller:
+    """The Controller of a scenario's [controller] table (validated; errors name the key).
+
+    legacy: sample_time and delay from the older [simulation] digital keys, if set.
+    """
+    table = {} if raw is None else raw
+    if not isinstance(table, Mapping):
+        raise ParameterError(f"controller: expected a table, got {table!r}")
+    kind = table.get("kind", "pid")
+    if kind not in KINDS:
+        raise ParameterError(f"controller.kind: unknown kind {kind!r}{_suggest(str(kind), KINDS)}")
+    _keys("controller", table, _COMMON + _BY_KIND[kind])
+    options: dict[str, Any] = {}
+    if "sample_time" in table:
+        if legacy:
+            raise ParameterError("controller.sample_time: also set by [simulation] "
+                                 "controller_rate = \"digital\"; give one of them")
+        options["sample_time"] = check_value("controller.sample_time", table["sample_time"],
+                                              "positive")
+    options.update(legacy)
+    if "discretisation" in table:
+        value = table["discretisation"]
+        if value not in DISCRETISATIONS:
+            raise ParameterError(f"controller.discretisation: expected one of "
+                                 f"{', '.join(DISCRETISATIONS)}, got {value!r}")
+        options["discretisation"] = value
+    if "delay" in table:
+        if not isinstance(table["delay"], bool):
+            raise ParameterError(f"controller.delay: expected true or false, got "
+                                 f"{table['delay']!r}")
+        options["delay"] = table["delay"]
+    if "output_limit" in table:
+        options["output_limit"] = check_value("controller.output_limit",
+                                               table["output_limit"], "positive")
+    if "anti_windup" in table:
+        value = table["anti_windup"]
+        if value not in ANTI_WINDUP:
+            raise ParameterError(f"controller.anti_windup: expected one of "
+                                 f"{', '.join(ANTI_WINDUP)}, got {value!r}")
+        options["anti_windup"] = value
+    if options.get("delay") and "sample_time" not in options:
+        raise ParameterError("controller.delay: only for a digital controller (set "
+                             "controller.sample_time)")
+    if kind == "pid":
+        return pid_from_parameters(params, **options)
+    if kind == "modal":
+        modes = table.get("modes", {})
+        _keys("controller.modes", modes, MODES)
+        laws: dict[str, Any] = {}
+        for m, law in modes.items():
+            key = f"controller.modes.{m}"
+            _keys(key, law, (*_GAIN_KEYS, "num", "den", "dt"))
+            if "num" in law or "den" in law:
+                laws[m] = transfer_function(key, law)
+            else:
+                direction = "vertical" if m in ("heave", "roll", "pitch") else "lateral"
+                laws[m] = _gains(key, law, getattr(params.control, direction))
+        return modal(params, laws, **options)
+    if kind == "transfer_function":
+        systems: dict[str, control.TransferFunction] = {}
+        for direction in ("vertical", "lateral"):
+            if direction in table:
+                systems[direction] = transfer_function(f"controller.{direction}",
+                                                       table[direction])
+        channels = table.get("channels", {})
+        _keys("controller.channels", channels, CHANNELS)
+        for ch, law in channels.items():
+            systems[ch] = transfer_function(f"controller.channels.{ch}", law)
+        return from_lti(systems, "transfer_function", **options)
+    sys = _state_space(table, base_dir)
+    return from_lti(sys, "state_space", **options)
+
+
+def legacy_digital(sim: Any) -> dict[str, Any]:
+    """sample_time/delay from the older [simulation] controller_rate keys ({} if analog)."""
+    if str(sim.controller_rate) != "digital":
+        return {}
+    out: dict[str, Any] = {"sample_time": sim.controller_sample_steps * sim.timestep}
+    if sim.controller_delay:
+        out["delay"] = True
+    return out
+
+
+__all__ = ["controller_from_dict", "legacy_digital", "transfer_function"]

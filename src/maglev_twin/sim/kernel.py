@@ -1,0 +1,547 @@
+"""The compiled step kernel: what happens to the table's electronics in one physics step.
+
+MuJoCo calls :func:`callback` as its ``mjcb_control`` inside ``mujoco.mj_step(m, d, nstep)``,
+after the position and velocity stages and before actuation, so the kernel sees the step's
+``site_xpos``, ``qvel`` and ``xipos``. Per step, in this order, each stage a small compiled
+function with one job (all of them read named record fields, no offsets):
+
+1. :func:`apply_faults`: the fault state scheduled for this step (sim/faults.py);
+2. :func:`read_points`: sensor and magnet displacements along the pair axes, pad contact;
+3. :func:`log_state`: every `every` steps, a row of the state at the step's start;
+4. :func:`read_sensors`: what the sensors report (fault modes, bias, noise);
+5. :func:`sample_controller`: a digital controller's update every `sample_steps` steps;
+6. :func:`advance_analog`: the analog blocks (sensor and amplifier lags, an analog controller)
+   by one exact step, and the mean current over the step;
+7. :func:`clamp_currents`: the current limits, and conditional anti-windup;
+8. :func:`pair_forces`: the force law of each pair into its actuator;
+9. :func:`motor_force`: the linear motor's tracking law on the trapezoid reference;
+10. :func:`external_loads`: timed forces and torques.
+
+Per-simulation state only. ``mjcb_control`` is process-global, so the callback looks up the
+calling ``mjData`` address in a registry (:data:`_table`) and does nothing for any other data
+(``mj_forward``, ``mjd_transitionFD``, other simulations). It is installed while at least one
+twin is stepping, and a run refuses to start if a foreign callback is installed. The bindings'
+``mujoco.mj_step(m, d, nstep)`` releases the GIL and the callback needs none, so twins step in
+parallel threads (measured: see the README's Performance section).
+
+Pad contact is read from the pad distances, not from ``mjData.ncon`` (the bindings give no
+address for it): each skid sphere is centred on its magnet point and each pad face lies
+``stop`` (= nominal gap - landing clearance) along the pair axis from it, so a skid touches a pad
+exactly when its magnet point's displacement reaches +-stop, the test MuJoCo's collision makes
+(a test checks this against ``d.ncon`` over many poses).
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import namedtuple
+
+import mujoco
+import numpy as np
+from numba import carray, cfunc, njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
+
+from ..model.motor import trapezoid_point
+
+MAX_SLOTS = 256
+"""Most twins stepping at once in one process."""
+
+N_CH = 6
+S_NORMAL, S_VALUE, S_HOLD = 0, 1, 2
+"""Sensor modes: read the displacement, report a fixed value, hold the last reading."""
+
+CHANNEL = np.dtype([
+    ("sen_index", "i8"), ("mag_index", "i8"), ("sen_nominal", "f8"), ("mag_nominal", "f8"),
+    ("stop", "f8"), ("gap", "f8"), ("ks", "f8"), ("ki", "f8"), ("i_weight", "f8"),
+    ("low", "f8"), ("high", "f8"), ("s_mode", "i8"), ("s_value", "f8"), ("s_bias", "f8"),
+    ("dead", "i8"), ("hold_event", "i8"), ("last", "f8"), ("us", "f8"), ("um", "f8"), ("seen", "f8"),
+    ("vs", "f8"), ("u_out", "f8"), ("held", "f8"), ("applied", "f8"), ("over", "i8"),
+    ("under", "i8"),
+], align=True)
+"""One channel (pair): site indices, nominal coordinates, force-law constants, limits and
+fault modifiers in force, and the step's working values."""
+
+FAULT_STATE = np.dtype([("step", "i8"), ("power_on", "i8"), ("amp_variant", "i8")], align=True)
+FAULT_CHANNEL = np.dtype([("s_mode", "i8"), ("s_value", "f8"), ("s_bias", "f8"),
+                          ("hold_event", "i8"), ("dead", "i8"), ("low", "f8"), ("high", "f8")],
+                         align=True)
+"""A scheduled fault state from `step` on: global fields, and per channel (sim/faults.py)."""
+
+_ADDRESSES = ("site", "ctrl", "qpos", "qvel", "xipos", "xfrc", "channels", "ad", "bd", "mx",
+              "mw", "ux", "uw", "nx", "nw", "no", "w_index", "out_channel", "z", "z_new",
+              "cad", "cbd", "ccd", "cdd", "dx", "dn", "d_channel", "xd", "xd_new", "int_at",
+              "int_weight", "int_prev", "fault_state", "fault_channel", "ev_step", "ev_value",
+              "held", "log", "contact", "noise", "amp_gain", "vs_at", "cur_at", "p_step", "p_addr",
+              "p_value")
+RUN = np.dtype(
+    [(f"a_{name}", "i8") for name in _ADDRESSES]
+    + [(name, "i8") for name in (
+        "n", "steps", "row", "rows", "every", "next_log", "count", "sample_steps", "delay",
+        "law", "body", "motor_actuator", "nsite", "nu", "nq", "nv", "nbody", "nb", "nxmax",
+        "nwmax", "nomax", "nvariant", "nd", "dxmax", "dnmax", "ni", "int_digital",
+        "legacy_windup", "fault_i", "n_faults", "event_i", "n_events", "noise_start",
+        "noise_rows", "n_held", "power_on", "amp_variant", "payload_i", "n_payload", "n_pfields",
+        "p_total", "n_pvariants")]
+    + [(name, "f8") for name in (
+        "dt", "bias", "k", "motor_mass", "motor_kp", "motor_kd", "motor_limit",
+        "move_distance", "move_accel_time", "move_cruise_time", "move_amax", "move_start",
+        "output_limit")],
+    align=True)
+"""Everything scalar of one run (counters, sizes, constants) and the addresses of its arrays."""
+
+# log columns
+L_QPOS, L_UM, L_US, L_V, L_OUT, L_I, L_F, L_MOTOR, L_UR, L_XREF = (0, 7, 13, 19, 25, 31, 37,
+                                                                   43, 44, 50)
+N_LOG = 51
+LOG_FIELDS = (("qpos", L_QPOS, 7), ("u_magnet", L_UM, 6), ("u_sensor", L_US, 6),
+              ("sensor_voltage", L_V, 6), ("controller_output", L_OUT, 6),
+              ("current", L_I, 6), ("force", L_F, 6), ("motor_force", L_MOTOR, 1),
+              ("u_read", L_UR, 6), ("x_reference", L_XREF, 1))
+
+Mj = namedtuple("Mj", "site ctrl qpos qvel xipos xfrc")
+Analog = namedtuple("Analog", "ad bd mx mw ux uw nx nw no w_index out_channel z z_new amp_gain "
+                    "vs_at cur_at")
+Digital = namedtuple("Digital", "cad cbd ccd cdd dx dn d_channel xd xd_new")
+Windup = namedtuple("Windup", "int_at int_weight int_prev")
+Schedule = namedtuple("Schedule", "fault_state fault_channel ev_step ev_value noise held")
+Log = namedtuple("Log", "log contact")
+
+_jit = njit(cache=True, nogil=True, error_model="numpy")
+_trapezoid = _jit(trapezoid_point)
+
+
+@_jit
+def apply_faults(c, ch, sched):
+    """Switch to the fault state scheduled for this step, if any (faults.py builds them)."""
+    while c.fault_i < c.n_faults and sched.fault_state[c.fault_i].step == c.n:
+        f = sched.fault_state[c.fault_i]
+        c.power_on = f.power_on
+        c.amp_variant = f.amp_variant
+        for k in range(N_CH):
+            fc = sched.fault_channel[c.fault_i, k]
+            ch[k].s_mode = fc.s_mode
+            ch[k].s_value = fc.s_value
+            ch[k].s_bias = fc.s_bias
+            ch[k].hold_event = fc.hold_event
+            ch[k].dead = fc.dead
+            ch[k].low = fc.low
+            ch[k].high = fc.high
+        c.fault_i += 1
+
+
+@_jit
+def read_points(ch, site):
+    """Sensor and magnet displacements (m) along their pair axes; True if a skid is on a pad."""
+    touching = False
+    for k in range(N_CH):
+        ch[k].us = site[ch[k].sen_index] - ch[k].sen_nominal
+        um = site[ch[k].mag_index] - ch[k].mag_nominal
+        ch[k].um = um
+        if um >= ch[k].stop or um <= -ch[k].stop:
+            touching = True
+    return touching
+
+
+@_jit
+def sensor_voltages(ch, an):
+    """Each channel's sensor voltage (V), from its state in the analog blocks."""
+    for k in range(N_CH):
+        ch[k].vs = an.z[an.vs_at[k, 0], an.vs_at[k, 1]]
+
+
+@_jit
+def log_state(c, ch, mj, lg, touching):
+    """A log row of the state at the step's start (pose, displacements, sensor voltages, the
+    controller output in force, contact)."""
+    r = c.row
+    for j in range(7):
+        lg.log[r, L_QPOS + j] = mj.qpos[j]
+    for k in range(N_CH):
+        lg.log[r, L_US + k] = ch[k].us
+        lg.log[r, L_UM + k] = ch[k].um
+        lg.log[r, L_V + k] = ch[k].vs
+        lg.log[r, L_OUT + k] = ch[k].u_out
+    lg.contact[r] = 1 if touching else 0
+
+
+@_jit
+def read_sensors(c, ch, sched):
+    """What each sensor reports (m of displacement): a fixed value, the reading held since its
+    hold event began, or the displacement plus bias and noise."""
+    nz = c.n - c.noise_start
+    noisy = nz >= 0 and nz < c.noise_rows
+    for k in range(N_CH):
+        mode = ch[k].s_mode
+        if mode == S_VALUE:
+            r = ch[k].s_value
+        elif mode == S_HOLD:
+            e = ch[k].hold_event
+            if np.isnan(sched.held[e]):
+                sched.held[e] = ch[k].last  # the reading when this hold began
+            r = sched.held[e]
+        else:
+            r = ch[k].us + ch[k].s_bias
+            if noisy:
+                r = r + sched.noise[nz, k]
+        ch[k].seen = r
+        ch[k].last = r
+
+
+@_jit
+def sample_controller(c, ch, dg):
+    """A digital controller's sample: e = -v_s, y = C x + D e, x <- A x + B e, the output
+    clipped to +-output_limit and held (or delayed by one sample)."""
+    for b in range(dg.dx.shape[0]):
+        n, m = dg.dx[b], dg.dn[b]
+        for i in range(m):
+            k = dg.d_channel[b, i]
+            y = 0.0
+            for j in range(n):
+                y += dg.ccd[b, i, j] * dg.xd[b, j]
+            for j in range(m):
+                y -= dg.cdd[b, i, j] * ch[dg.d_channel[b, j]].vs
+            lim = c.output_limit
+            ch[k].over = 1 if y > lim else 0
+            ch[k].under = 1 if y < -lim else 0
+            y = lim if y > lim else (-lim if y < -lim else y)
+            ch[k].u_out = ch[k].held if c.delay else y
+            ch[k].held = y
+        for i in range(n):
+            acc = 0.0
+            for j in range(n):
+                acc += dg.cad[b, i, j] * dg.xd[b, j]
+            for j in range(m):
+                acc -= dg.cbd[b, i, j] * ch[dg.d_channel[b, j]].vs
+            dg.xd_new[b, i] = acc
+        for i in range(n):
+            dg.xd[b, i] = dg.xd_new[b, i]
+
+
+@_jit
+def _input(ch, idx):
+    """Kernel input idx: the sensor reading of channel idx (< 6) or its held output."""
+    return ch[idx].seen if idx < N_CH else ch[idx - N_CH].u_out
+
+
+@_jit
+def advance_analog(c, ch, an):
+    """Each analog block by one exact step: the mean current over the step into `applied`,
+    z <- A_d z + B_d w, and (analog controller) the new U_out."""
+    v = c.amp_variant
+    for b in range(an.nx.shape[0]):
+        n, nw, no = an.nx[b], an.nw[b], an.no[b]
+        for i in range(no):
+            mean = 0.0
+            for j in range(n):
+                mean += an.mx[v, b, i, j] * an.z[b, j]
+            for j in range(nw):
+                mean += an.mw[v, b, i, j] * _input(ch, an.w_index[b, j])
+            ch[an.out_channel[b, i]].applied = mean
+        for i in range(n):
+            acc = 0.0
+            for j in range(n):
+                acc += an.ad[v, b, i, j] * an.z[b, j]
+            for j in range(nw):
+                acc += an.bd[v, b, i, j] * _input(ch, an.w_index[b, j])
+            an.z_new[b, i] = acc
+        for i in range(n):
+            an.z[b, i] = an.z_new[b, i]
+        if c.sample_steps == 0:
+            for i in range(no):
+                out = 0.0
+                for j in range(n):
+                    out += an.ux[b, i, j] * an.z[b, j]
+                ch[an.out_channel[b, i]].u_out = out
+
+
+@_jit
+def save_integrators(c, an, dg, aw):
+    """Keep the integrating states' values at the step's start (for anti-windup)."""
+    for j in range(c.ni):
+        b, s = aw.int_at[j, 0], aw.int_at[j, 1]
+        aw.int_prev[j] = dg.xd[b, s] if c.int_digital else an.z[b, s]
+
+
+@_jit
+def clamp_currents(c, ch, an, dg, aw):
+    """Clip each applied and state current to its limits (0 A for a dead or unpowered pair),
+    then freeze every integrating state whose change pushes a limited channel further."""
+    for k in range(N_CH):
+        b, s = an.cur_at[k, 0], an.cur_at[k, 1]
+        low, high = ch[k].low, ch[k].high
+        i = an.z[b, s]
+        if c.legacy_windup:
+            command = an.amp_gain[c.amp_variant, k] * ch[k].u_out
+            err = -ch[k].vs
+            over = command > high and err > 0.0
+            under = command < low and err < 0.0
+        else:
+            over = i > high
+            under = i < low
+        if over:
+            ch[k].over = 1
+        if under:
+            ch[k].under = 1
+        a = ch[k].applied
+        ch[k].applied = low if a < low else (high if a > high else a)
+        an.z[b, s] = low if i < low else (high if i > high else i)
+        if ch[k].dead != 0 or c.power_on == 0:
+            an.z[b, s] = 0.0
+    for j in range(c.ni):
+        b, s = aw.int_at[j, 0], aw.int_at[j, 1]
+        now = dg.xd[b, s] if c.int_digital else an.z[b, s]
+        freeze = False
+        for k in range(N_CH):
+            w = aw.int_weight[j, k]
+            if w == 0.0:
+                continue
+            if c.legacy_windup:
+                push = w * -ch[k].vs
+            else:
+                push = w * (now - aw.int_prev[j])
+            if (ch[k].over != 0 and push > 0.0) or (ch[k].under != 0 and push < 0.0):
+                freeze = True
+        if freeze:
+            if c.int_digital:
+                dg.xd[b, s] = aw.int_prev[j]
+            else:
+                an.z[b, s] = aw.int_prev[j]
+    for k in range(N_CH):
+        ch[k].over = 0
+        ch[k].under = 0
+
+
+@_jit
+def pair_forces(c, ch, ctrl):
+    """Each pair's force (N) along its axis into its actuator: the linear law (eq. 10) or the
+    differential 1/gap^2 law; 0 for a dead or unpowered pair."""
+    for k in range(N_CH):
+        dead = ch[k].dead != 0 or c.power_on == 0
+        i = 0.0 if dead else ch[k].applied
+        ch[k].applied = i
+        um = ch[k].um
+        if dead:
+            f = 0.0
+        elif c.law == 0:
+            f = ch[k].ki * (ch[k].i_weight + i) + ch[k].ks * um
+        else:
+            offset = ch[k].i_weight + i
+            upper = max(c.bias + offset, 0.0)
+            lower = max(c.bias - offset, 0.0)
+            gap = ch[k].gap
+            floor = 0.01 * gap
+            up_gap = max(gap - um, floor)
+            lo_gap = max(gap + um, floor)
+            f = c.k * (upper * upper / (up_gap * up_gap) - lower * lower / (lo_gap * lo_gap))
+        ctrl[k] = f
+
+
+@_jit
+def motor_force(c, mj):
+    """The linear motor: feedforward m a_ref + PD on the x tracking error, clipped (N)."""
+    x, v, a = _trapezoid(c.n * c.dt, c.move_distance, c.move_accel_time, c.move_cruise_time,
+                         c.move_amax, c.move_start)
+    f = (c.motor_mass * a + c.motor_kp * (x - mj.xipos[c.body, 0])
+         + c.motor_kd * (v - mj.qvel[0]))
+    lim = c.motor_limit
+    f = max(-lim, min(lim, f))
+    mj.ctrl[c.motor_actuator] = f
+    return x
+
+
+@_jit
+def external_loads(c, mj, sched):
+    """Timed external wrenches (world frame, at the CoM) switched at their edges."""
+    if c.event_i < c.n_events and c.n == sched.ev_step[c.event_i]:
+        for j in range(6):
+            mj.xfrc[c.body, j] = sched.ev_value[c.event_i, j]
+        c.event_i += 1
+
+
+@_jit
+def step(c, ch, mj, an, dg, aw, sched, lg):
+    """One physics step of the electronics, in the order of the module docstring."""
+    apply_faults(c, ch, sched)
+    touching = read_points(ch, mj.site)
+    sensor_voltages(ch, an)
+    logging = c.n == c.next_log
+    if logging:
+        log_state(c, ch, mj, lg, touching)
+    read_sensors(c, ch, sched)
+    save_integrators(c, an, dg, aw)
+    if c.sample_steps > 0 and c.count % c.sample_steps == 0:
+        sample_controller(c, ch, dg)
+    advance_analog(c, ch, an)
+    sensor_voltages(ch, an)
+    clamp_currents(c, ch, an, dg, aw)
+    c.count += 1
+    pair_forces(c, ch, mj.ctrl)
+    x_ref = motor_force(c, mj)
+    external_loads(c, mj, sched)
+    if logging:
+        r = c.row
+        for k in range(N_CH):
+            lg.log[r, L_UR + k] = ch[k].seen
+            lg.log[r, L_I + k] = ch[k].applied
+            lg.log[r, L_F + k] = mj.ctrl[k]
+        lg.log[r, L_MOTOR] = mj.ctrl[c.motor_actuator]
+        lg.log[r, L_XREF] = x_ref
+        c.row = r + 1
+        c.next_log += c.every
+    c.n += 1
+
+
+# ---------------------------------------------------------------------------- the callback
+
+@intrinsic
+def _as_ptr(typingctx, addr):
+    def codegen(context, builder, signature, args):
+        return builder.inttoptr(args[0], cgutils.voidptr_t)
+    return types.voidptr(types.int64), codegen
+
+
+@intrinsic
+def _as_int(typingctx, ptr):
+    def codegen(context, builder, signature, args):
+        return builder.ptrtoint(args[0], cgutils.intp_t)
+    return types.int64(types.voidptr), codegen
+
+
+_table = np.zeros((MAX_SLOTS, 2), dtype=np.int64)
+"""Registry: (mjData address, RUN record address) of each stepping twin; 0 = free."""
+_lock = threading.Lock()
+_users = 0
+_callback = None
+
+
+@_jit
+def _f64(addr, shape):
+    return carray(_as_ptr(addr), shape, dtype=np.float64)
+
+
+@_jit
+def _i64(addr, shape):
+    return carray(_as_ptr(addr), shape, dtype=np.int64)
+
+
+@_jit
+def patch_payload(c):
+    """Copy a payload state's model bytes into the live MjModel at its step (faults.py)."""
+    if c.payload_i >= c.n_payload:
+        return
+    p_step = _i64(c.a_p_step, (c.n_payload, 2))
+    p_addr = _i64(c.a_p_addr, (c.n_pfields, 3))
+    p_value = carray(_as_ptr(c.a_p_value), (c.n_pvariants, c.p_total), dtype=np.uint8)
+    while c.payload_i < c.n_payload and p_step[c.payload_i, 0] == c.n:
+        var = p_step[c.payload_i, 1]
+        for f in range(c.n_pfields):
+            dst = carray(_as_ptr(p_addr[f, 0]), (p_addr[f, 1],), dtype=np.uint8)
+            off = p_addr[f, 2]
+            for j in range(p_addr[f, 1]):
+                dst[j] = p_value[var, off + j]
+        c.payload_i += 1
+
+
+@_jit
+def run_step(addr):
+    """Rebuild the views of one run from its RUN record at `addr`, and step it."""
+    c = carray(_as_ptr(addr), (1,), dtype=RUN)[0]
+    if c.n >= c.steps:
+        return
+    ch = carray(_as_ptr(c.a_channels), (N_CH,), dtype=CHANNEL)
+    mj = Mj(_f64(c.a_site, (c.nsite * 3,)), _f64(c.a_ctrl, (c.nu,)), _f64(c.a_qpos, (c.nq,)),
+            _f64(c.a_qvel, (c.nv,)), _f64(c.a_xipos, (c.nbody, 3)),
+            _f64(c.a_xfrc, (c.nbody, 6)))
+    nb, nx, nw, no, nv = c.nb, c.nxmax, c.nwmax, c.nomax, c.nvariant
+    an = Analog(_f64(c.a_ad, (nv, nb, nx, nx)), _f64(c.a_bd, (nv, nb, nx, nw)),
+                _f64(c.a_mx, (nv, nb, no, nx)), _f64(c.a_mw, (nv, nb, no, nw)),
+                _f64(c.a_ux, (nb, no, nx)), _f64(c.a_uw, (nb, no, nw)),
+                _i64(c.a_nx, (nb,)), _i64(c.a_nw, (nb,)), _i64(c.a_no, (nb,)),
+                _i64(c.a_w_index, (nb, nw)), _i64(c.a_out_channel, (nb, no)),
+                _f64(c.a_z, (nb, nx)), _f64(c.a_z_new, (nb, nx)),
+                _f64(c.a_amp_gain, (nv, N_CH)), _i64(c.a_vs_at, (N_CH, 2)),
+                _i64(c.a_cur_at, (N_CH, 2)))
+    nd, dx, dn = c.nd, c.dxmax, c.dnmax
+    dg = Digital(_f64(c.a_cad, (nd, dx, dx)), _f64(c.a_cbd, (nd, dx, dn)),
+                 _f64(c.a_ccd, (nd, dn, dx)), _f64(c.a_cdd, (nd, dn, dn)),
+                 _i64(c.a_dx, (nd,)), _i64(c.a_dn, (nd,)), _i64(c.a_d_channel, (nd, dn)),
+                 _f64(c.a_xd, (nd, dx)), _f64(c.a_xd_new, (nd, dx)))
+    ni = max(c.ni, 1)
+    aw = Windup(_i64(c.a_int_at, (ni, 2)), _f64(c.a_int_weight, (ni, N_CH)),
+                _f64(c.a_int_prev, (ni,)))
+    nf = max(c.n_faults, 1)
+    ne = max(c.n_events, 1)
+    sched = Schedule(carray(_as_ptr(c.a_fault_state), (nf,), dtype=FAULT_STATE),
+                     carray(_as_ptr(c.a_fault_channel), (nf, N_CH), dtype=FAULT_CHANNEL),
+                     _i64(c.a_ev_step, (ne,)), _f64(c.a_ev_value, (ne, 6)),
+                     _f64(c.a_noise, (max(c.noise_rows, 1), N_CH)),
+                     _f64(c.a_held, (max(c.n_held, 1),)))
+    lg = Log(_f64(c.a_log, (c.rows, N_LOG)),
+             carray(_as_ptr(c.a_contact), (c.rows,), dtype=np.uint8))
+    patch_payload(c)
+    step(c, ch, mj, an, dg, aw, sched, lg)
+
+
+def _build_callback():
+    """The mjcb_control cfunc (compiled once per process: the registry address is baked in)."""
+    table_addr = _table.ctypes.data
+
+    @cfunc(types.void(types.voidptr, types.voidptr), nogil=True, error_model="numpy")
+    def callback(m, d):
+        daddr = _as_int(d)
+        table = carray(_as_ptr(table_addr), (MAX_SLOTS, 2), dtype=np.int64)
+        for s in range(MAX_SLOTS):
+            if table[s, 0] == daddr:
+                run_step(table[s, 1])
+                return
+
+    return callback
+
+
+def compile_callback() -> None:
+    """Compile the callback once per process (the kernel itself is cached on disk)."""
+    global _callback
+    with _lock:
+        if _callback is None:
+            _callback = _build_callback()
+
+
+class Installed:
+    """Context manager: `run` (a RUN record array) is registered for `data` while stepping."""
+
+    def __init__(self, data: mujoco.MjData, run: np.ndarray) -> None:
+        self.data, self.run = data, run
+        self.slot: int | None = None
+
+    def __enter__(self) -> Installed:
+        global _users
+        compile_callback()
+        with _lock:
+            free = np.flatnonzero(_table[:, 0] == 0)
+            if free.size == 0:
+                raise RuntimeError(f"more than {MAX_SLOTS} twins stepping at once")
+            if _users == 0:
+                if mujoco.get_mjcb_control() is not None:
+                    raise RuntimeError("another mjcb_control callback is installed; the twin "
+                                       "will not overwrite it")
+                mujoco.set_mjcb_control(_callback.ctypes)
+            _users += 1
+            self.slot = int(free[0])
+            _table[self.slot, 1] = self.run.ctypes.data
+            _table[self.slot, 0] = self.data._address
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        global _users
+        with _lock:
+            if self.slot is not None:
+                _table[self.slot] = 0
+                self.slot = None
+            _users -= 1
+            if _users == 0:
+                mujoco.set_mjcb_control(None)
+
+
+__all__ = ["CHANNEL", "FAULT_CHANNEL", "FAULT_STATE", "LOG_FIELDS", "N_LOG", "RUN",
+           "Installed", "compile_callback", "step"]

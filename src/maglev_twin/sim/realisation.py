@@ -1,0 +1,277 @@
+"""The controller and channel electronics as the twin steps them: exact per-step matrices.
+
+Analog parts advance every physics step dt by exact zero-order hold of their inputs (the sensor
+reading, and a digital controller's held output), and the current applied over the step is the
+exact *mean* of the channel current over that step (:func:`zoh_mean`), not its start value,
+which would add about half a step of delay. With an analog controller the whole chain (sensor
+lag, controller, amplifier lag) of each controller block is one such system, so the twin's loop
+converges to the continuous one with no delay error. With a digital controller the analog
+blocks are each channel's sensor and amplifier lags, and the controller runs as a discrete
+system every `sample_steps` physics steps, reading the sensor voltages.
+
+Blocks are padded to common sizes so that the kernel reads ``ad[variant, block, i, j]`` rather
+than offsets. Variants: one set of analog matrices per amplifier-gain configuration the run
+needs (0 = nominal; ``amplifier_gain`` faults switch between them).
+
+State of an analog block, for a controller block over channels K (analog controller):
+[v_s (K), controller states, i (K)]; inputs w = [u_seen (K)]. Digital: one block per channel,
+[v_s, i], inputs [u_seen, U_out].
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import expm
+
+from ..controllers.controller import Block, Controller
+from ..model.parameters import CHANNELS, ParameterError, Parameters
+
+N_CH = len(CHANNELS)
+
+
+def zoh_mean(a: np.ndarray, b: np.ndarray, dt: float
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """ZOH transition (A_d, B_d) and the exact step mean (Phi_bar, Gamma_bar) of dx/dt = a x + b w.
+
+    With w held over [0, dt], x(tau) = e^{a tau} x_0 + int_0^tau e^{a s} ds b w, and its mean
+    over the step is x_bar = Phi_bar x_0 + Gamma_bar w. All four come from one expm of the
+    augmented system z = [x; w; xi], dx/dt = a x + b w, dw/dt = 0, dxi/dt = x.
+    """
+    n, m = a.shape[0], b.shape[1]
+    block = np.zeros((2 * n + m, 2 * n + m))
+    block[:n, :n] = a * dt
+    block[:n, n:n + m] = b * dt
+    block[n + m:, :n] = np.eye(n) * dt
+    phi = expm(block)
+    return (phi[:n, :n], phi[:n, n:n + m], phi[n + m:, :n] / dt, phi[n + m:, n:n + m] / dt)
+
+
+@dataclass(frozen=True)
+class ChannelSystem:
+    """One analog block in continuous time: dz/dt = a z + b w; U_out = cu z + du w (V).
+
+    channels: the channels whose sensor and amplifier it holds; vs, cur: state index of each
+    one's sensor voltage and current; ctrl: slice of the controller states (analog controller);
+    inputs: index of each input in the kernel's input vector [u_seen (6), U_held (6)].
+    """
+
+    a: np.ndarray
+    b: np.ndarray
+    cu: np.ndarray
+    du: np.ndarray
+    channels: tuple[int, ...]
+    vs: tuple[int, ...]
+    cur: tuple[int, ...]
+    ctrl: slice
+    inputs: tuple[int, ...]
+
+
+def channel_system(p: Parameters, block: Block | None, channels: Sequence[int],
+                   amp_gain: np.ndarray) -> ChannelSystem:
+    """The analog chain of `channels`: sensor lags, the analog controller `block` (None: the
+    controller is digital and U_out is an input), amplifier lags with gains amp_gain (A/V)."""
+    e = p.electronics
+    ts, ta = e.sensor_time_constant, e.amplifier_time_constant
+    nk = len(channels)
+    gain = np.asarray(amp_gain, dtype=float)[list(channels)]
+    if block is None:
+        nc = 0
+        ac = np.zeros((0, 0))
+        bc = np.zeros((0, nk))
+        cc = np.zeros((nk, 0))
+        dc = np.zeros((nk, nk))
+    else:
+        ac, bc, cc, dc = block.matrices()
+        nc = ac.shape[0]
+    n = 2 * nk + nc
+    vs = slice(0, nk)
+    xc = slice(nk, nk + nc)
+    cur = slice(nk + nc, n)
+    a = np.zeros((n, n))
+    a[vs, vs] = -np.eye(nk) / ts
+    # U_out = Cc x - Dc v (analog controller: e = -v, U_r = 0)
+    cu = np.zeros((nk, n))
+    cu[:, xc] = cc
+    cu[:, vs] = -dc
+    a[xc, vs] = -bc
+    a[xc, xc] = ac
+    a[cur, :] = (gain / ta)[:, None] * cu
+    a[cur, cur] -= np.eye(nk) / ta
+    if block is None:  # inputs [u_seen, U_held]
+        b = np.zeros((n, 2 * nk))
+        b[vs, :nk] = np.eye(nk) * e.sensor_gain / ts
+        b[cur, nk:] = np.diag(gain / ta)
+        du = np.hstack([np.zeros((nk, nk)), np.eye(nk)])
+        inputs = (*channels, *(N_CH + k for k in channels))
+    else:
+        b = np.zeros((n, nk))
+        b[vs, :] = np.eye(nk) * e.sensor_gain / ts
+        du = np.zeros((nk, nk))
+        inputs = tuple(channels)
+    return ChannelSystem(a, b, cu, du, tuple(channels), tuple(range(nk)),
+                         tuple(range(nk + nc, n)), xc, inputs)
+
+
+@dataclass(frozen=True)
+class Realisation:
+    """Everything the kernel needs of the controller and electronics, as padded arrays.
+
+    Analog blocks (nb): ad (V, nb, nx, nx), bd (V, nb, nx, nw), mean current rows mx (V, nb, no,
+    nx) and mw (V, nb, no, nw), U_out rows ux (nb, no, nx) and uw (nb, no, nw) (analog
+    controller), sizes nx/nw/no (nb,), input indices w_index (nb, nw), output channels
+    out_channel (nb, no). Per channel (6): vs_at and cur_at = (block, state) of its sensor
+    voltage and current. Integrating states (ni): int_at (ni, 2) = (block, state), in the analog
+    blocks (analog controller) or the digital ones, int_weight (ni, 6): their weight in each
+    channel's U_out (the sign that anti-windup tests). Digital controller blocks (nd): cad, cbd,
+    ccd, cdd, sizes dx/dn (nd,), channel lists d_channel (nd, dn); sample_steps (0: analog).
+    """
+
+    ad: np.ndarray
+    bd: np.ndarray
+    mx: np.ndarray
+    mw: np.ndarray
+    ux: np.ndarray
+    uw: np.ndarray
+    nx: np.ndarray
+    nw: np.ndarray
+    no: np.ndarray
+    w_index: np.ndarray
+    out_channel: np.ndarray
+    vs_at: np.ndarray
+    cur_at: np.ndarray
+    int_at: np.ndarray
+    int_weight: np.ndarray
+    int_digital: bool
+    cad: np.ndarray
+    cbd: np.ndarray
+    ccd: np.ndarray
+    cdd: np.ndarray
+    dx: np.ndarray
+    dn: np.ndarray
+    d_channel: np.ndarray
+    sample_steps: int
+    systems: tuple[ChannelSystem, ...]
+
+    @property
+    def n_blocks(self) -> int:
+        return int(self.nx.size)
+
+
+def sample_steps_of(ctl: Controller, dt: float) -> int:
+    """Physics steps per controller sample (0 for an analog controller)."""
+    if not ctl.digital:
+        return 0
+    ratio = ctl.sample_time / dt
+    steps = round(ratio)
+    if steps < 1 or abs(ratio - steps) > 1e-6 * ratio:
+        raise ParameterError(f"controller.sample_time: {ctl.sample_time:g} s is not a whole "
+                             f"number of physics steps ({dt:g} s)")
+    return steps
+
+
+def _ref_column(s):  # PARITY
+    col = np.zeros((s.a.shape[0], 1))
+    col[s.ctrl] = -s.a[s.ctrl, :1]
+    col[list(s.cur)] = -s.a[list(s.cur), :1] + 0.0
+    col[list(s.cur), 0] = -(s.a[list(s.cur)][:, 0] * 1.0)
+    return col
+
+
+def _pad(arrays: list[np.ndarray], shape: tuple[int, ...]) -> np.ndarray:
+    out = np.zeros((len(arrays), *shape))
+    for k, a in enumerate(arrays):
+        out[(k, *(slice(0, s) for s in a.shape))] = a
+    return out
+
+
+def realise(p: Parameters, ctl: Controller, dt: float,
+            amp_variants: Sequence[np.ndarray] | None = None) -> Realisation:
+    """The per-step realisation of controller `ctl` with the electronics of `p` at step dt.
+
+    amp_variants: the amplifier-gain vectors (A/V per channel) the run switches between; the
+    first is the nominal one (default: A_a on every channel).
+    """
+    nominal = np.full(N_CH, p.electronics.amplifier_gain)
+    variants = [nominal] if amp_variants is None else [np.asarray(g, float) for g in amp_variants]
+    steps = sample_steps_of(ctl, dt)
+    if steps:
+        groups: list[tuple[Block | None, tuple[int, ...]]] = [(None, (k,)) for k in range(N_CH)]
+    else:
+        groups = [(b, b.channels) for b in ctl.blocks]
+    per_variant = [[channel_system(p, blk, chans, g) for blk, chans in groups]
+                   for g in variants]
+    systems = per_variant[0]
+    nx = np.array([s.a.shape[0] for s in systems])
+    nw = np.array([s.b.shape[1] for s in systems])
+    no = np.array([len(s.channels) for s in systems])
+    mx_, nw_, no_ = int(nx.max()), int(nw.max()), int(no.max())
+    ad, bd, mx, mw = [], [], [], []
+    for sys_list in per_variant:
+        mats = [zoh_mean(s.a, np.hstack([s.b, _ref_column(s)]), dt) for s in sys_list]  # PARITY
+        mats = [(m[0], m[1][:, :s.b.shape[1]], m[2], m[3][:, :s.b.shape[1]]) for m, s in zip(mats, sys_list)]
+        ad.append(_pad([m[0] for m in mats], (mx_, mx_)))
+        bd.append(_pad([m[1] for m in mats], (mx_, nw_)))
+        mx.append(_pad([m[2][list(s.cur)] for m, s in zip(mats, sys_list, strict=True)],
+                       (no_, mx_)))
+        mw.append(_pad([m[3][list(s.cur)] for m, s in zip(mats, sys_list, strict=True)],
+                       (no_, nw_)))
+    w_index = _pad([np.array(s.inputs, float) for s in systems], (nw_,)).astype(np.int64)
+    out_channel = _pad([np.array(s.channels, float) for s in systems], (no_,)).astype(np.int64)
+    vs_at = np.zeros((N_CH, 2), np.int64)
+    cur_at = np.zeros((N_CH, 2), np.int64)
+    for b, s in enumerate(systems):
+        for j, k in enumerate(s.channels):
+            vs_at[k] = (b, s.vs[j])
+            cur_at[k] = (b, s.cur[j])
+    int_at, int_weight = [], []
+    if steps:
+        dctl = ctl.discretised()
+        dblocks = dctl.blocks
+        dm = [b.matrices() for b in dblocks]
+        dx = np.array([m[0].shape[0] for m in dm])
+        dn = np.array([len(b.channels) for b in dblocks])
+        sx, sn = max(1, int(dx.max())), int(dn.max())
+        cad = _pad([m[0] for m in dm], (sx, sx))
+        cbd = _pad([m[1] for m in dm], (sx, sn))
+        ccd = _pad([m[2] for m in dm], (sn, sx))
+        cdd = _pad([m[3] for m in dm], (sn, sn))
+        d_channel = _pad([np.array(b.channels, float) for b in dblocks], (sn,)).astype(np.int64)
+        for b, blk in enumerate(dblocks):
+            for j, flag in enumerate(blk.integrating):
+                if flag:
+                    w = np.zeros(N_CH)
+                    w[list(blk.channels)] = dm[b][2][:, j]
+                    int_at.append((b, j))
+                    int_weight.append(w)
+    else:
+        cad = cbd = ccd = cdd = np.zeros((1, 1, 1))
+        dx = dn = np.zeros(1, np.int64)
+        d_channel = np.zeros((1, 1), np.int64)
+        for b, (blk, s) in enumerate(zip(ctl.blocks, systems, strict=True)):
+            _, _, cc, _ = blk.matrices()
+            for j, flag in enumerate(blk.integrating):
+                if flag:
+                    w = np.zeros(N_CH)
+                    w[list(blk.channels)] = cc[:, j]
+                    int_at.append((b, s.ctrl.start + j))
+                    int_weight.append(w)
+    if ctl.anti_windup == "none":
+        int_at, int_weight = [], []
+    return Realisation(
+        ad=np.stack(ad), bd=np.stack(bd), mx=np.stack(mx), mw=np.stack(mw),
+        ux=_pad([s.cu for s in systems], (no_, mx_)), uw=_pad([s.du for s in systems],
+                                                               (no_, nw_)),
+        nx=nx.astype(np.int64), nw=nw.astype(np.int64), no=no.astype(np.int64),
+        w_index=w_index, out_channel=out_channel, vs_at=vs_at, cur_at=cur_at,
+        int_at=np.array(int_at, np.int64).reshape(-1, 2),
+        int_weight=np.array(int_weight, float).reshape(-1, N_CH), int_digital=bool(steps),
+        cad=cad, cbd=cbd, ccd=ccd, cdd=cdd, dx=np.asarray(dx, np.int64),
+        dn=np.asarray(dn, np.int64), d_channel=d_channel, sample_steps=steps,
+        systems=tuple(systems))
+
+
+__all__ = ["ChannelSystem", "Realisation", "channel_system", "realise", "sample_steps_of",
+           "zoh_mean"]
