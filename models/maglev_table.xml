@@ -14,7 +14,7 @@
     <geom name="pad_side_pos" size="0.5 0.003 0.003" pos="0 0.0052 0.25" type="box" contype="0" solref="0.0001" rgba="0.8 0.4 0.1 1"/>
     <geom name="pad_side_neg" size="0.5 0.003 0.003" pos="0 -0.0052 0.25" type="box" contype="0" solref="0.0001" rgba="0.8 0.4 0.1 1"/>
     <light name="sun" pos="0 0 1.5"/>
-    <body name="table" pos="0 0 0.25">
+    <body name="table" pos="0 0 0.25" simple="false">
       <inertial pos="0 0 0" mass="11.4985" diaginertia="0.053 0.066 0.066"/>
       <joint name="table_free" type="free"/>
       <geom name="table_box" size="0.101517 0.08315 0.08315" type="box" contype="0" conaffinity="0" rgba="0.2 0.4 0.8 0.6"/>

@@ -13,7 +13,7 @@ SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 
 def grid() -> list:
     sets = [["parameters.control.vertical.kp=20"], ["parameters.control.vertical.kp=40"],
-            ["parameters.control.vertical.kd=0.005"], ["simulation.engine=numpy"],
+            ["parameters.control.vertical.kd=0.005"], ["controller.sample_time=4e-6"],
             ["parameters.control.vertical.kd=0.0"]]  # the last one diverges
     return [load_scenario(SCENARIOS / "liftoff_B.toml", s, duration=0.01 if k < 4 else 0.04)
             for k, s in enumerate(sets)]
@@ -24,15 +24,11 @@ def test_batch_results_equal_single_runs_in_order() -> None:
     batch = run_batch(scenarios, nthread=2)
     assert len(batch) == len(scenarios)
     for sc, got in zip(scenarios, batch, strict=True):
-        solo = run_scenario(sc)  # the numpy-engine one: the reference path (same to 1e-12)
+        solo = run_scenario(sc)
         assert got.scenario.params == sc.params
         for key in ("u_magnet", "current", "contact"):
             ref = solo.timeseries[key]
-            if ref.dtype.kind == "f":
-                np.testing.assert_allclose(got.timeseries[key], ref, rtol=0,
-                                           atol=1e-12 * np.abs(ref).max())
-            else:
-                np.testing.assert_array_equal(got.timeseries[key], ref)
+            np.testing.assert_array_equal(got.timeseries[key], ref)
         assert got.summary["verdict"] == solo.summary["verdict"]
         assert got.summary["steps"] == solo.summary["steps"]
     assert batch[-1].summary["verdict"] == "unstable"

@@ -55,9 +55,9 @@ def test_linearised_twin_eigenvalues_match_and_tighten_with_dt(scenario_b: Scena
 def test_small_signal_run_matches_linear_response(scenario_b: Scenario) -> None:
     small = cmp.small_signal(scenario_b, duration=0.005)
     assert set(small["nrmse"]) == set(cmp.SUSPENDED)
-    assert small["max_nrmse"] < 0.002, small["nrmse"]  # measured 0.0008 (z)
+    assert small["max_nrmse"] < 2e-5, small["nrmse"]  # measured 6.8e-6 (y)
     assert all(r["verdict"] == "levitated" for r in small["runs"].values())
-    assert small["runs"]["impulse"]["nrmse"] < 0.001  # measured 4e-5: heave damping matches
+    assert small["runs"]["impulse"]["nrmse"] < 1e-6  # measured 2.9e-7: heave damping matches
 
 
 def test_far_inside_and_far_outside_get_the_right_verdict(scenario_b: Scenario) -> None:
@@ -132,7 +132,7 @@ def test_compare_cli_json_keys(tmp_path: Path, capsys: pytest.CaptureFixture[str
 
 
 @pytest.mark.parametrize("text, needle", [
-    ("[simulation]\ncontroller_rate = \"digital\"\n", "continuous"),
+    ("[simulation]\ncontroller_rate = \"digital\"\n", "analog controller"),
     ("[simulation]\nduration = -1\n", "duration"),
 ])
 def test_compare_bad_input_one_line_nothing_written(tmp_path: Path, text: str, needle: str,

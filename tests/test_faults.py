@@ -195,7 +195,8 @@ def test_power_loss_lands_on_the_pads_and_power_restore_relifts(tmp_path: Path) 
     ki = P.control.vertical.ki
     tw = Twin(load_scenario(FAULTS / "power_loss.toml", [], 0.049))
     tw.run()
-    assert np.abs(ki * tw.controller.state[:4, 1]).max() < 0.01
+    state = tw.electronics_state()
+    assert max(abs(ki * state[f"{c}.integral"]) for c in ("z1", "z2", "z3", "z4")) < 0.01
     # the CLI writes the numbers to summary.json
     assert main(["simulate", str(FAULTS / "power_loss.toml"), "--out", str(tmp_path / "o"),
                  "--duration", "0.03"]) == 0

@@ -48,7 +48,8 @@ def test_structural_zero_is_the_warp_integrator():
     structural = [m for m in modes if m.structural]
     assert [m.label for m in structural] == ["warp integrator (structural)"]
     assert abs(structural[0].eigenvalue) < 1e-8
-    assert structural_zero_count(p.with_gains("vertical", ki=0.0)) == 4
+    # PD on the vertical channels: no integrator states, no structural zero at all
+    assert structural_zero_count(build_linear_model(p.with_gains("vertical", ki=0.0))) == 0
 
 
 def test_labels_name_the_rigid_body_modes():

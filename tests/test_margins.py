@@ -13,7 +13,7 @@ from maglev_twin import Parameters
 from maglev_twin.analysis.linear_model import build_linear_model
 from maglev_twin.analysis.margins import (
     OMEGA,
-    broken_loop,
+    channel_loop,
     channel_margins,
     frequency_response,
     iso_zone,
@@ -62,7 +62,7 @@ def test_gain_set_b_zones_and_gain_window_by_eigenvalues(margins_b: list) -> Non
     model = build_linear_model(Parameters())
     for k, name, factor in ((0, "z1", by["z1"].gm_high), (4, "y1", by["y1"].gm_high),
                             (4, "y1", by["y1"].gm_low)):
-        loop = broken_loop(model, k)
+        loop = channel_loop(model, k)
         direction = 1 if factor > 1 else -1
         for scale, stable in ((1 - 0.02 * direction, True), (1 + 0.02 * direction, False)):
             poles = control.poles(control.feedback(loop * (factor * scale), 1))
@@ -74,7 +74,7 @@ def test_gain_set_b_zones_and_gain_window_by_eigenvalues(margins_b: list) -> Non
 
 def test_broken_loop_closes_to_the_closed_loop_poles() -> None:
     model = build_linear_model(Parameters())
-    closed = control.poles(control.feedback(broken_loop(model, 2), 1))
+    closed = control.poles(control.feedback(channel_loop(model, 2), 1))
     np.testing.assert_allclose(np.sort_complex(closed), np.sort_complex(
         np.linalg.eigvals(model.a)), rtol=1e-6, atol=1e-6)
 
@@ -83,7 +83,7 @@ def test_fast_sensitivity_and_python_control_agree(margins_b: list) -> None:
     model = build_linear_model(Parameters())
     fast = sensitivity_peaks(model.a, model, [0, 4], OMEGA, n_structural=1)
     assert fast == pytest.approx([margins_b[0].ms, margins_b[4].ms], rel=1e-2)
-    r = frequency_response(broken_loop(model, 4), OMEGA)
+    r = frequency_response(channel_loop(model, 4), OMEGA)
     _, pm, sm, *_ = control.stability_margins(
         (np.abs(r), np.degrees(np.unwrap(np.angle(r))), OMEGA))
     assert pm == pytest.approx(margins_b[4].pm_deg, abs=0.05)

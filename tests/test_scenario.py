@@ -1,16 +1,16 @@
 """Scenario files: validation, --set overrides, CLI errors (one line, exit 2, nothing written)."""
 
+import importlib
 from pathlib import Path
 
 import pytest
 
-from maglev_twin import cli
-from maglev_twin.controllers.controller import ControllerRate
-from maglev_twin.io.scenario import load_scenario, scenario_from_dict
+from maglev_twin.io.scenario import ControllerRate, load_scenario, scenario_from_dict
 from maglev_twin.model.forces import ForceLaw
 from maglev_twin.model.parameters import ParameterError
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
+cli = importlib.import_module("maglev_twin.cli.main")  # the module (the package exports main)
 
 
 @pytest.mark.parametrize("path", sorted(SCENARIOS.glob("*.toml")), ids=lambda p: p.stem)

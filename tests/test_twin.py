@@ -123,11 +123,9 @@ def test_delta_couples_lateral_motion_into_roll() -> None:
     assert roll[0.01] > 1e-3 * np.abs(r.timeseries["pose"][:, 1]).max() / 0.01
 
 
-@pytest.mark.parametrize("engine", ["numpy", "compiled"])
-def test_two_twins_in_one_process_match_each_alone(engine: str) -> None:
-    sets = [f"simulation.engine={engine}"]
-    sa = load_scenario(SCENARIOS / "liftoff_B.toml", sets, duration=0.01)
-    sb = load_scenario(SCENARIOS / "liftoff_A.toml", sets, duration=0.01)
+def test_two_twins_in_threads_match_each_alone() -> None:
+    sa = load_scenario(SCENARIOS / "liftoff_B.toml", duration=0.01)
+    sb = load_scenario(SCENARIOS / "liftoff_A.toml", duration=0.01)
     alone = [run_scenario(sa).timeseries, run_scenario(sb).timeseries]
     twins = [Twin(sa), Twin(sb)]
     results: list = [None, None]
@@ -182,27 +180,38 @@ def test_digital_controller_lifts_off_and_sampling_delay_costs_damping() -> None
 
 def test_step_mean_matrices_are_the_exact_mean_over_the_step() -> None:
     """zoh_mean's Phi_bar, Gamma_bar against the mean of the exact solution over the step
-    (Simpson, 2000 intervals), and the digital amplifier's closed-form mean weight."""
+    (Simpson, 2000 intervals), for the PID channel chain the twin steps."""
     from scipy.integrate import simpson
     from scipy.linalg import expm
 
-    from maglev_twin.controllers.controller import amplifier_mean_weight, channel_matrices, zoh_mean
+    from maglev_twin.controllers.controller import pid_from_parameters
+    from maglev_twin.sim.realisation import channel_system, zoh_mean
 
     p = Parameters()
-    mats = channel_matrices(p)
+    ctl = pid_from_parameters(p)
+    s = channel_system(p, ctl.blocks[0], (0,), np.ones(6))
+    a, b = s.a, s.b
     dt = 4e-6
-    ad, bd, phibar, gammabar = zoh_mean(mats.a[:1], mats.b[:1], dt)
-    a, b = mats.a[0], mats.b[0]
+    ad, bd, phibar, gammabar = zoh_mean(a, b, dt)
+    n, m = a.shape[0], b.shape[1]
     tau = np.linspace(0.0, dt, 2001)
-    blocks = [expm(np.block([[a * t, b * t], [np.zeros((2, 6))]])) for t in tau]
-    x_state = np.stack([blk[:4, :4] for blk in blocks])  # e^{a t}
-    x_input = np.stack([blk[:4, 4:] for blk in blocks])  # int_0^t e^{a s} ds b
-    np.testing.assert_allclose(ad[0], x_state[-1], rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(bd[0], x_input[-1], rtol=1e-12, atol=1e-15)
-    for got, want in ((phibar[0], simpson(x_state, x=tau, axis=0) / dt),
-                      (gammabar[0], simpson(x_input, x=tau, axis=0) / dt)):
+    blocks = [expm(np.block([[a * t, b * t], [np.zeros((m, n + m))]])) for t in tau]
+    x_state = np.stack([blk[:n, :n] for blk in blocks])  # e^{a t}
+    x_input = np.stack([blk[:n, n:] for blk in blocks])  # int_0^t e^{a s} ds b
+    np.testing.assert_allclose(ad, x_state[-1], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(bd, x_input[-1], rtol=1e-12, atol=1e-15)
+    for got, want in ((phibar, simpson(x_state, x=tau, axis=0) / dt),
+                      (gammabar, simpson(x_input, x=tau, axis=0) / dt)):
         np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9 * np.abs(want).max())
-    ta = p.electronics.amplifier_time_constant
-    c = amplifier_mean_weight(dt, ta)
-    t = np.linspace(0.0, dt, 2001)
-    assert c == pytest.approx(simpson(np.exp(-t / ta), x=t) / dt, rel=1e-12)
+
+
+def test_logged_pose_belongs_to_its_time_stamp() -> None:
+    """Free fall from rest (power off at t = 0): semi-implicit Euler's q_n sit half a step
+    ahead of t_n; the logged pose (their midpoint) is the exact -g t^2 / 2 at each stamp."""
+    sc = scenario({"events": [{"time": 0.0, "kind": "power_loss"}],
+                   "simulation": {"log_interval": 1}}, 0.002)
+    r = run_scenario(sc)
+    t, z = r.timeseries["t"], r.timeseries["pose"][:, 2]
+    g = sc.params.table.gravity
+    free = ~r.timeseries["contact"]
+    np.testing.assert_allclose(z[free], -0.5 * g * t[free] ** 2, rtol=0, atol=1e-15)

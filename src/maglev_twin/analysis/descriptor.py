@@ -109,10 +109,13 @@ def descriptor_eigenvalues(sys: DescriptorSystem) -> tuple[np.ndarray, int, int]
     """Finite eigenvalues (1/s) of det(sA + B) = 0 after deflating the singular part.
 
     Returns (finite eigenvalues, number of infinite ones, dimension removed by deflation).
-    Each block row is scaled to unit norm first (the rows mix kg, A and V).
+    Each row and then each column is scaled to unit norm first (rows and unknowns mix kg, m,
+    A and V); diagonal scalings leave the eigenvalues of the pencil unchanged.
     """
     scale = 1.0 / np.maximum(np.linalg.norm(np.hstack([sys.a, sys.b]), axis=1), 1e-300)
     a, b = scale[:, None] * sys.a, scale[:, None] * sys.b
+    cols = 1.0 / np.maximum(np.linalg.norm(np.vstack([a, b]), axis=0), 1e-300)
+    a, b = a * cols[None, :], b * cols[None, :]
     right = _null(np.vstack([a, b]))
     left = _null(np.hstack([a, b]).T)
     z = scipy.linalg.null_space(right.T) if right.size else np.eye(a.shape[1])

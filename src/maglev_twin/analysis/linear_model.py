@@ -48,6 +48,8 @@ class LinearModel:
     state_kinds: tuple[str, ...]
     state_keys: tuple[str | None, ...]
     controller: Controller
+    b_amp: np.ndarray
+    """(n, 6): where a voltage added at each amplifier input enters the closed loop."""
 
     def ss(self) -> control.StateSpace:
         """python-control StateSpace with named states, inputs and outputs."""
@@ -135,8 +137,9 @@ def close_loop(plant: Plant, ctl: Controller) -> LinearModel:
         else:
             plant_kinds.append("mechanical")
             plant_keys.append(None)
+    b_amp = np.vstack([bu, np.zeros((nk, N_CH))])
     return LinearModel(a, b, c, d, (*plant.states, *names), inputs, outputs, dofs,
-                       (*plant_kinds, *kinds), (*plant_keys, *keys), ctl)
+                       (*plant_kinds, *kinds), (*plant_keys, *keys), ctl, b_amp)
 
 
 def build_linear_model(p: Parameters, include_x: bool = False,

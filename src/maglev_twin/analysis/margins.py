@@ -1,12 +1,14 @@
 """Loop-at-a-time margins of the six channels, and their ISO 14839-3 sensitivity zones.
 
-Each channel's loop is broken at its amplifier input (the PID output U_out, V) with the other
-five channels closed. The injected voltage w drives that amplifier and the channel's own PID
-computes y from its sensor; the loop transfer is L(s) = -y/w, so the closed loop is 1 + L = 0
+Each channel's loop is broken at its amplifier input (the controller output U_out, V) with the
+other five channels closed. The injected voltage w drives that amplifier and the controller
+computes y from the sensors; the loop transfer is L(s) = -y/w, so the closed loop is 1 + L = 0
 and the sensitivity S = 1/(1 + L) is the transfer from a voltage added at the amplifier input
-to the total amplifier input. Gain margins are the factors on L at its phase crossovers: the
-open loop has the magnets' unstable poles, so the loop is stable for a gain *window*,
-(gm_low, gm_high) with gm_low < 1 < gm_high. Phase margin: 180 deg + angle L at the gain
+to the total amplifier input. This works for any controller (a MIMO law's other outputs stay
+connected). For a modal controller each mode loop is broken the same way at its mode command
+(between the mode's law and the magnet map). Gain margins are the factors on L at its phase
+crossovers: the open loop has the magnets' unstable poles, so the loop is stable for a gain
+*window*, (gm_low, gm_high) with gm_low < 1 < gm_high. Phase margin: 180 deg + angle L at the gain
 crossovers (the smallest). Peak sensitivity Ms = max over frequency of |S(j omega)|.
 
 Zones of ISO 14839-3:2006 (Mechanical vibration - Vibration of rotating machinery equipped
@@ -26,7 +28,8 @@ import control
 import numpy as np
 from scipy.optimize import minimize_scalar
 
-from ..controllers.controller import N_CS
+from ..controllers.controller import Controller
+from ..controllers.modal import MODES
 from ..model.parameters import CHANNELS, Parameters
 from .linear_model import LinearModel, build_linear_model, structural_zero_count
 
@@ -80,31 +83,34 @@ def _db(x: float) -> float | str:
     return float(20 * np.log10(x))
 
 
-def broken_loop(model: LinearModel, channel: int) -> control.StateSpace:
-    """L(s) = -y/w with channel `channel`'s loop cut at its amplifier input, others closed."""
-    nm = 2 * len(model.dofs)
-    rows = slice(nm + channel * N_CS, nm + (channel + 1) * N_CS)
-    r = nm + channel * N_CS + 3  # that channel's amplifier (current) state
-    a = model.a.copy()
-    out_row = model.c[model.outputs.index(f"uout_{CHANNELS[channel]}")]
-    amp = _amp_gain(model, channel)
-    # the amplifier row is (A_a/T_a) U_out - i/T_a: drop the PID part, keep the lag
-    decay = a[r, r] - amp * out_row[r]
-    a[r, rows] = 0.0
-    a[r, r] = decay
-    b = np.zeros((a.shape[0], 1))
-    b[r, 0] = amp
-    return control.ss(a, b, -out_row[None, :], 0.0)
+def broken_at(model: LinearModel, inject: np.ndarray, command: np.ndarray
+              ) -> control.StateSpace:
+    """L(s) = -y/w with the loop cut where command row `command` (y = command @ x) is added
+    to the plant through `inject` (n,): the closed loop less that one feedback path."""
+    a = model.a - np.outer(inject, command)
+    return control.ss(a, inject[:, None], -command[None, :], 0.0)
 
 
-def _amp_gain(model: LinearModel, channel: int) -> float:
-    """A_a / T_a of the channel's amplifier, read off the closed-loop matrix: the ratio of the
-    current row to the PID output row on the channel's derivative-filter state."""
-    nm = 2 * len(model.dofs)
-    r = nm + channel * N_CS + 3
-    j = nm + channel * N_CS + 2
-    out_row = model.c[model.outputs.index(f"uout_{CHANNELS[channel]}")]
-    return float(model.a[r, j] / out_row[j])
+def channel_loop(model: LinearModel, channel: int) -> control.StateSpace:
+    """L(s) of channel `channel`, cut at its amplifier input, the others closed."""
+    return broken_at(model, model.b_amp[:, channel],
+                     model.output_row(f"uout_{CHANNELS[channel]}"))
+
+
+def mode_loop(model: LinearModel, mode: int) -> control.StateSpace:
+    """L(s) of mode `mode` (MODES order) of a modal controller, cut at its mode command."""
+    ctl = model.controller
+    if ctl.modal is None:
+        raise ValueError("mode loops need a modal controller")
+    st = ctl.modal
+    law = st.laws[mode]
+    _, _, lc, ld = law.matrices()
+    first = model.states.index(law.system.state_labels[0]) if law.system.nstates else 0
+    vs = np.vstack([np.eye(1, model.a.shape[0], model.states.index(f"{ch}.sensor_v"))[0]
+                    for ch in CHANNELS])
+    command = -float(ld[0, 0]) * (st.sensor_to_mode[mode] @ vs)
+    command[first:first + lc.shape[1]] += lc[0]
+    return broken_at(model, model.b_amp @ st.mode_to_channel[:, mode], command)
 
 
 def frequency_response(sys: control.StateSpace, omega: np.ndarray) -> np.ndarray:
@@ -174,15 +180,28 @@ def loop_margins(loop: control.LTI, channel: str = "", omega: np.ndarray = OMEGA
                    closed_loop_stable)
 
 
-def channel_margins(p: Parameters) -> list[Margins]:
-    """Margins of each of the six channels with the other five closed."""
-    model = build_linear_model(p)
+def closed_loop_stable(model: LinearModel) -> bool:
+    """True if every eigenvalue but the structural zeros has a negative real part."""
     lam = np.linalg.eigvals(model.a)
-    n_struct = structural_zero_count(p)
+    n_struct = structural_zero_count(model)
     lam = np.delete(lam, np.argsort(np.abs(lam))[:n_struct]) if n_struct else lam
-    stable = bool(lam.real.max() < 0)
-    return [loop_margins(broken_loop(model, k), c, closed_loop_stable=stable)
+    return bool(lam.real.max() < 0)
+
+
+def channel_margins(p: Parameters, controller: Controller | None = None) -> list[Margins]:
+    """Margins of each of the six channels with the other five closed."""
+    model = build_linear_model(p, controller=controller)
+    stable = closed_loop_stable(model)
+    return [loop_margins(channel_loop(model, k), c, closed_loop_stable=stable)
             for k, c in enumerate(CHANNELS)]
+
+
+def mode_margins(p: Parameters, controller: Controller) -> list[Margins]:
+    """Margins of each mode loop of a modal controller, the other modes closed."""
+    model = build_linear_model(p, controller=controller)
+    stable = closed_loop_stable(model)
+    return [loop_margins(mode_loop(model, m), name, closed_loop_stable=stable)
+            for m, name in enumerate(MODES)]
 
 
 def worst_zone(zones: list[str]) -> str:
@@ -193,12 +212,11 @@ def sensitivity_peaks(a_cl: np.ndarray, model: LinearModel, channels: list[int],
                       omega: np.ndarray, n_structural: int = 0) -> np.ndarray:
     """Peak |S| of each listed channel from the closed-loop matrix, by modal decomposition.
 
-    S_k(s) = 1 + c_k (sI - A)^-1 b_k with b_k the channel's amplifier input and c_k its PID
-    output: the transfer from a voltage added at the amplifier input to the amplifier input.
-    Fast (one eigendecomposition for all channels and frequencies) for maps; the structural
-    modes (uncontrollable from any amplifier input) are dropped.
+    S_k(s) = 1 + c_k (sI - A)^-1 b_k with b_k the channel's amplifier input and c_k its
+    controller output: the transfer from a voltage added at the amplifier input to the
+    amplifier input. Fast (one eigendecomposition for all channels and frequencies) for maps;
+    the structural modes (uncontrollable from any amplifier input) are dropped.
     """
-    nm = 2 * len(model.dofs)
     lam, v = np.linalg.eig(a_cl)
     vinv = np.linalg.inv(v)
     keep = np.ones(lam.size, bool)
@@ -206,11 +224,9 @@ def sensitivity_peaks(a_cl: np.ndarray, model: LinearModel, channels: list[int],
         keep[np.argsort(np.abs(lam))[:n_structural]] = False
     out = np.empty(len(channels))
     for j, k in enumerate(channels):
-        r = nm + k * N_CS + 3
-        amp = _amp_gain(model, k)
-        c = model.c[model.outputs.index(f"uout_{CHANNELS[k]}")]
+        c = model.output_row(f"uout_{CHANNELS[k]}")
         left = (c @ v)[keep]
-        right = (vinv[:, r] * amp)[keep]
+        right = (vinv @ model.b_amp[:, k])[keep]
         s = 1.0 + (left * right) @ (1.0 / (1j * omega[None, :] - lam[keep, None]))
         out[j] = float(np.max(np.abs(s)))
     return out
@@ -228,7 +244,7 @@ def sensitivity_map(p: Parameters, direction: Any, kp: np.ndarray, kd: np.ndarra
     from .stability import Direction
 
     chans = list(range(6))[VERTICAL if direction is Direction.VERTICAL else LATERAL]
-    n_struct = structural_zero_count(p)
+    n_struct = structural_zero_count(build_linear_model(p))
     out = np.full((len(kd), len(kp)), np.nan)
     for i, b in enumerate(kd):
         for j, a in enumerate(kp):

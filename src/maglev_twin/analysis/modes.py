@@ -18,15 +18,15 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-from ..controllers.controller import CHANNEL_STATES, N_CS
-from ..model.parameters import Parameters
+from ..controllers.modal import MODES
+from ..model.parameters import CHANNELS, Parameters
 from .linear_model import LinearModel, structural_zero_count
 
 SHAPES: tuple[str, ...] = ("heave", "roll", "pitch", "warp", "lateral", "yaw")
 DOF_SHAPE = {"x": "travel", "y": "lateral", "z": "heave", "alpha": "roll", "beta": "pitch",
              "omega": "yaw"}
-KIND_NAMES = {"sensor_v": "sensor lag", "integral": "integrator", "dfilter": "derivative filter",
-              "current": "amplifier"}
+KINDS: tuple[str, ...] = ("mechanical", "sensor lag", "integrator", "derivative filter",
+                         "controller", "amplifier")
 # rows: channel patterns of each shape (z1, z2, z3, z4, y1, y2), orthonormal
 SHAPE_PATTERNS = np.array([
     [0.5, 0.5, 0.5, 0.5, 0, 0],
@@ -62,76 +62,105 @@ class Mode:
                 "structural": self.structural}
 
 
-def modal_transform(model: LinearModel) -> np.ndarray:
-    """Orthogonal T: modal coordinates = T @ state (mechanical states unchanged)."""
-    nm = 2 * len(model.dofs)
+def modal_transform(model: LinearModel) -> tuple[np.ndarray, list[str | None], list[str]]:
+    """Orthogonal T (modal coordinates = T @ state), and the shape and kind of each coordinate.
+
+    Mechanical states keep their DOF's shape. Each kind of per-channel state (sensor lag,
+    amplifier, a decentralised controller's integrator or filter) present on all six channels
+    is rotated by SHAPE_PATTERNS into heave, roll, pitch, warp, lateral, yaw; a modal
+    controller's states already belong to a mode; other controller states have no shape.
+    """
     n = model.a.shape[0]
-    t = np.eye(n)
-    rot = np.kron(SHAPE_PATTERNS, np.eye(N_CS))  # channel-major states -> shape-major
-    t[nm:, nm:] = rot
-    return t
-
-
-def _groups(model: LinearModel) -> tuple[np.ndarray, np.ndarray, list[str], list[str]]:
-    """Shape index and kind index of each modal coordinate."""
-    dof_shapes = [DOF_SHAPE[q] for q in model.dofs]
-    shape_names = list(dict.fromkeys([*dof_shapes, *SHAPES]))
-    kind_names = ["mechanical", *[KIND_NAMES[s] for s in CHANNEL_STATES]]
-    shape_of = [shape_names.index(s) for s in dof_shapes] * 2
-    kind_of = [0] * (2 * len(model.dofs))
-    for shape in SHAPES:
-        for k in range(N_CS):
-            shape_of.append(shape_names.index(shape))
-            kind_of.append(1 + k)
-    return np.array(shape_of), np.array(kind_of), shape_names, kind_names
+    t = np.zeros((n, n))
+    shapes: list[str | None] = [None] * n
+    kinds = list(model.state_kinds)
+    row = 0
+    done = np.zeros(n, bool)
+    for j, kind in enumerate(model.state_kinds):
+        if kind == "mechanical":
+            t[row, j] = 1.0
+            shapes[row] = DOF_SHAPE.get(model.states[j])
+            kinds[row] = kind
+            done[j] = True
+            row += 1
+    groups: dict[tuple[str, str], list[int]] = {}
+    for j, (kind, key) in enumerate(zip(model.state_kinds, model.state_keys, strict=True)):
+        if not done[j] and key in CHANNELS:
+            suffix = model.states[j].partition(".")[2]
+            groups.setdefault((kind, suffix), []).append(j)
+    for (kind, _), idx in groups.items():
+        chans = [CHANNELS.index(model.state_keys[j]) for j in idx]
+        if sorted(chans) != list(range(len(CHANNELS))):
+            continue
+        order = np.array(idx)[np.argsort(chans)]
+        for s, pattern in enumerate(SHAPE_PATTERNS):
+            t[row, order] = pattern
+            shapes[row] = SHAPES[s]
+            kinds[row] = kind
+            row += 1
+        done[order] = True
+    for j in np.flatnonzero(~done):
+        t[row, j] = 1.0
+        key = model.state_keys[j]
+        shapes[row] = key if key in MODES else None
+        kinds[row] = model.state_kinds[j]
+        row += 1
+    return t, shapes, kinds
 
 
 def mode_table(model: LinearModel, p: Parameters) -> list[Mode]:
     """All eigenvalues of the closed loop, sorted by descending real part, labelled.
 
-    The `structural_zero_count(p)` eigenvalues nearest zero are flagged structural (warp
-    integrator force fight, or disconnected integrators with K_i = 0): they are exact zeros
-    of the model, not instabilities.
+    The `structural_zero_count(model)` eigenvalues nearest zero are flagged structural (the
+    integrators' warp force fight of a decentralised PID): exact zeros of the model, not
+    instabilities.
     """
     lam, w, v = scipy.linalg.eig(model.a, left=True, right=True)
-    t = modal_transform(model)
+    t, shapes, kinds = modal_transform(model)
     vm = t @ v
     wm = t @ w  # T orthogonal: left vectors transform the same way
     part = np.abs(vm * wm.conj())
     part /= part.sum(axis=0, keepdims=True)
-    shape_of, kind_of, shape_names, kind_names = _groups(model)
-    n_struct = structural_zero_count(p)
+    shape_names = list(dict.fromkeys([s for s in shapes if s is not None]))
+    shape_of = np.array([shape_names.index(s) if s is not None else -1 for s in shapes])
+    kind_of = np.array([KINDS.index(k) for k in kinds])
+    n_struct = structural_zero_count(model)
     structural = np.zeros(lam.size, dtype=bool)
     if n_struct:
         nearest = np.argsort(np.abs(lam))[:n_struct]
-        structural[nearest] = np.abs(lam[nearest]) < 1e-6 * max(1.0, np.abs(lam).max()) ** 0.5
-    lag_rates = _lag_rates(p)
+        structural[nearest] = True
+    lag_rates = _lag_rates(p, model)
+    has_shape = shape_of >= 0
     modes = []
     for j in np.argsort(-lam.real, kind="stable"):
-        shape_p = np.bincount(shape_of, part[:, j], minlength=len(shape_names))
-        kind_p = np.bincount(kind_of, part[:, j], minlength=len(kind_names))
+        shape_p = np.bincount(shape_of[has_shape], part[has_shape, j],
+                              minlength=len(shape_names))
+        kind_p = np.bincount(kind_of, part[:, j], minlength=len(KINDS))
         ev = complex(lam[j])
         mag = abs(ev)
-        kind = kind_names[int(np.argmax(kind_p))]
+        kind = KINDS[int(np.argmax(kind_p))]
         if kind in lag_rates and mag < lag_rates[kind] / 3.0:
             kind = "mechanical"
         modes.append(Mode(
             eigenvalue=ev,
             frequency_hz=mag / (2 * np.pi) if abs(ev.imag) > 0 else 0.0,
             damping=-ev.real / mag if mag > 0 else 0.0,
-            shape=shape_names[int(np.argmax(shape_p))],
+            shape=shape_names[int(np.argmax(shape_p))] if shape_names else "controller",
             kind=kind,
             structural=bool(structural[j]),
         ))
     return modes
 
 
-def _lag_rates(p: Parameters) -> dict[str, float]:
-    """Open-loop pole magnitude (1/s) of each lag kind; the slowest channel's for T_d."""
+def _lag_rates(p: Parameters, model: LinearModel) -> dict[str, float]:
+    """Open-loop pole magnitude (1/s) of each lag kind; the slowest derivative filter's."""
     e = p.electronics
-    return {"sensor lag": 1.0 / e.sensor_time_constant,
-            "amplifier": 1.0 / e.amplifier_time_constant,
-            "derivative filter": 1.0 / float(p.control.arrays()["td"].max())}
+    rates = {"sensor lag": 1.0 / e.sensor_time_constant,
+             "amplifier": 1.0 / e.amplifier_time_constant}
+    filters = [g.td for g in model.controller.gains.values()]
+    if filters:
+        rates["derivative filter"] = 1.0 / max(filters)
+    return rates
 
 
 def spectral_abscissa(a: np.ndarray, n_structural: int) -> float:

@@ -26,7 +26,9 @@ from enum import StrEnum
 import numpy as np
 from scipy.optimize import brentq, minimize_scalar
 
-from ..model.parameters import ParameterError, Parameters
+from ..controllers.controller import Controller
+from ..controllers.modal import MODES, modal
+from ..model.parameters import Gains, ParameterError, Parameters
 from .linear_model import build_linear_model, structural_zero_count
 from .modes import mode_table, spectral_abscissa
 
@@ -71,7 +73,8 @@ def modal_loops(p: Parameters, direction: Direction) -> list[ModalLoop]:
 
 def characteristic_coefficients(loop: ModalLoop, p: Parameters, kp: np.ndarray,
                                 kd: np.ndarray, ki: float, td: float) -> np.ndarray:
-    """Coefficients of P(s), highest power first, shape broadcast(kp, kd) + (7,)."""
+    """Coefficients of P(s), highest power first, shape broadcast(kp, kd) + (7,) (+ (6,) for
+    K_i = 0, where the PID has no integrator and P(s)/s is the loop's polynomial)."""
     e = p.electronics
     ts, ta = e.sensor_time_constant, e.amplifier_time_constant
     lags = np.polymul(np.polymul([td, 1.0], [ta, 1.0]), [ts, 1.0])
@@ -82,6 +85,8 @@ def characteristic_coefficients(loop: ModalLoop, p: Parameters, kp: np.ndarray,
     coeffs[..., 4] += c * (kd + kp * td)
     coeffs[..., 5] += c * (kp + ki * td)
     coeffs[..., 6] += c * ki
+    if ki == 0.0:  # PD: no integrator state, so the factor s is not a root of the loop
+        return coeffs[..., :6]
     return coeffs
 
 
@@ -124,24 +129,45 @@ def _direction_gains(p: Parameters, direction: Direction, ki: float | None,
 
 
 class GainPlane:
-    """Closed-loop A as an exact affine function of one direction's (K_p, K_d).
+    """Closed-loop A as an exact affine function of one (K_p, K_d) pair.
 
-    A(K_p, K_d) = A0 + K_p A_p + K_d A_d: the channel matrices are affine in both gains for a
-    fixed T_d, so three assemblies give every point of the plane.
+    A(K_p, K_d) = A0 + K_p A_p + K_d A_d: the controller matrices are affine in both gains for a
+    fixed T_d, so three assemblies give every point of the plane. The pair is one direction's
+    PID gains (decentralised PID), or with `controller` and `mode`, one mode's PID of a modal
+    controller (its other mode laws kept).
     """
 
-    def __init__(self, p: Parameters, direction: Direction) -> None:
+    def __init__(self, p: Parameters, direction: Direction,
+                 controller: Controller | None = None, mode: str | None = None) -> None:
         self.params = p
         self.direction = direction
-        key = direction.gains_key
+        self.controller = controller
+        self.mode = mode
+        if mode is not None and (controller is None or controller.modal is None):
+            raise ParameterError("stability: a mode plane needs a modal controller")
+        self.n_structural = structural_zero_count(build_linear_model(p, controller=controller))
+        self.a0 = self._a(0.0, 0.0)
+        self.a_kp = self._a(1.0, 0.0) - self.a0
+        self.a_kd = self._a(0.0, 1.0) - self.a0
 
-        def a_at(kp: float, kd: float) -> np.ndarray:
-            return build_linear_model(p.with_gains(key, kp=kp, kd=kd)).a
+    def controller_at(self, kp: float, kd: float) -> Controller | None:
+        """The controller at (kp, kd) of a mode plane (None for a direction plane)."""
+        if self.mode is None:
+            return None
+        ctl = self.controller
+        base = ctl.gains.get(self.mode, getattr(self.params.control,
+                                                 "vertical" if self.direction is
+                                                 Direction.VERTICAL else "lateral"))
+        laws: dict[str, object] = {}
+        for m, blk in zip(MODES, ctl.modal.laws, strict=True):
+            laws[m] = ctl.gains.get(m, blk.system)
+        laws[self.mode] = Gains(kp=kp, ki=base.ki, kd=kd, td=base.td)
+        return modal(self.params, laws, sample_time=ctl.sample_time,
+                     discretisation=ctl.discretisation, delay=ctl.delay,
+                     output_limit=ctl.output_limit, anti_windup=ctl.anti_windup)
 
-        self.a0 = a_at(0.0, 0.0)
-        self.a_kp = a_at(1.0, 0.0) - self.a0
-        self.a_kd = a_at(0.0, 1.0) - self.a0
-        self.n_structural = structural_zero_count(p)
+    def _a(self, kp: float, kd: float) -> np.ndarray:
+        return build_linear_model(self.at(kp, kd), controller=self.controller_at(kp, kd)).a
 
     def matrix(self, kp: float, kd: float) -> np.ndarray:
         return self.a0 + kp * self.a_kp + kd * self.a_kd
@@ -151,18 +177,26 @@ class GainPlane:
         return spectral_abscissa(self.matrix(kp, kd), self.n_structural)
 
     def at(self, kp: float, kd: float) -> Parameters:
+        """The parameters at (kp, kd) (a mode plane keeps p: its gains are the controller's)."""
+        if self.mode is not None:
+            return self.params
         return self.params.with_gains(self.direction.gains_key, kp=kp, kd=kd)
 
 
 def stability_map(p: Parameters, direction: Direction, kp: np.ndarray, kd: np.ndarray,
                   ki: float | None = None, td: float | None = None,
-                  method: str = "auto") -> tuple[np.ndarray, str]:
+                  method: str = "auto", controller: Controller | None = None,
+                  mode: str | None = None) -> tuple[np.ndarray, str]:
     """Stable mask (len(kd), len(kp)) over the grid; the other direction keeps p's gains.
 
     method: "routh" (structured only), "eig" (full eigenvalues, two threads) or "auto".
+    With a modal `controller` and `mode`, the plane is that mode's PID (eigenvalues).
     Returns the mask and the method used.
     """
     kp, kd = np.asarray(kp, float), np.asarray(kd, float)
+    if mode is not None:
+        plane = GainPlane(p, direction, controller, mode)
+        return _eig_mask(plane, kp, kd), "eig"
     q = _direction_gains(p, direction, ki, td)
     if method == "routh" and not structured(q):
         raise ParameterError("stability: the Routh route needs delta = 0 and equal gains")
@@ -178,14 +212,17 @@ def stability_map(p: Parameters, direction: Direction, kp: np.ndarray, kd: np.nd
             if not routh_stable(characteristic_coefficients(loop, q, og.kp, og.kd, og.ki, og.td)):
                 mask[:] = False
         return mask, "routh"
-    plane = GainPlane(q, direction)
+    return _eig_mask(GainPlane(q, direction), kp, kd), "eig"
 
+
+def _eig_mask(plane: GainPlane, kp: np.ndarray, kd: np.ndarray) -> np.ndarray:
+    """Stable mask over the grid by eigenvalues of the affine closed loop, two threads."""
     def row(kd_value: float) -> np.ndarray:
         return np.array([plane.abscissa(k, kd_value) < 0 for k in kp])
 
     with ThreadPoolExecutor(max_workers=2) as pool:
         rows = list(pool.map(row, kd))
-    return np.array(rows), "eig"
+    return np.array(rows)
 
 
 @dataclass(frozen=True)
@@ -276,14 +313,15 @@ def stability_bounds(p: Parameters, direction: Direction, ki: float | None = Non
         if not label:
             mode = ""
         elif value > 0:
-            mode = _limiting(plane.at(*probe))
+            mode = _limiting(plane.at(*probe), plane.controller_at(*probe))
         else:
             mode = "none (stable at zero)"
         bounds[name] = Bound(name, float(value), kp_at, kd_at, mode)
     return bounds
 
 
-def _limiting(p: Parameters) -> str:
-    """Label of the least stable non-structural mode of p's closed loop."""
-    modes = [m for m in mode_table(build_linear_model(p), p) if not m.structural]
+def _limiting(p: Parameters, controller: Controller | None = None) -> str:
+    """Label of the least stable non-structural mode of the closed loop."""
+    modes = [m for m in mode_table(build_linear_model(p, controller=controller), p)
+             if not m.structural]
     return modes[0].label

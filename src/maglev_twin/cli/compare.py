@@ -12,7 +12,6 @@ import numpy as np
 
 from ..analysis.margins import sensitivity_map
 from ..analysis.stability import Direction, stability_map
-from ..controllers.controller import ControllerRate
 from ..io.files import atomic_write_json, staged_dir
 from ..io.recording import write_comparison_recording
 from ..io.region_plot import plot_region
@@ -53,9 +52,9 @@ def _finite(obj: Any) -> Any:
 
 def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
-    if scenario.simulation.controller_rate is not ControllerRate.CONTINUOUS:
-        raise ParameterError(f"{args.scenario}: simulation.controller_rate: compare needs "
-                             "'continuous' (the linearisation covers that rate only)")
+    if scenario.controller.digital:
+        raise ParameterError(f"{args.scenario}: controller: compare needs an analog "
+                             "controller (the linearisation covers that rate only)")
     if args.out is not None and args.out.exists() and not args.out.is_dir():
         raise ParameterError(f"--out: {args.out} exists and is not a folder")
     liftoff = 0.05 if args.quick else cmp.LIFTOFF_DURATION

@@ -8,11 +8,18 @@ from pathlib import Path
 
 import numpy as np
 
-from ..analysis.margins import ISO_ZONE_LIMITS, channel_margins, sensitivity_map, worst_zone
+from ..analysis.margins import (
+    ISO_ZONE_LIMITS,
+    channel_margins,
+    mode_margins,
+    sensitivity_map,
+    worst_zone,
+)
 from ..analysis.stability import Direction, stability_map
 from ..io.files import staged_dir
 from ..io.region_plot import plot_region
 from ..io.scenario import load_scenario
+from ..model.parameters import ParameterError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -29,9 +36,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     p = scenario.params
-    margins = channel_margins(p)
-    zone = worst_zone([m.zone for m in margins])
+    controller = scenario.controller
+    margins = channel_margins(p, controller)
+    modal_margins = mode_margins(p, controller) if controller.modal is not None else []
+    zone = worst_zone([m.zone for m in margins + modal_margins])
     limits = {zone: limit for limit, zone in ISO_ZONE_LIMITS}
+    if args.maps is not None and controller.kind != "pid":
+        raise ParameterError(f"--maps: (K_p, K_d) zone maps are drawn for the PID controller "
+                             f"only; {args.scenario} has a {controller.kind} controller")
     if args.maps is not None:
         with staged_dir(args.maps) as tmp:
             for d in Direction:
@@ -48,12 +60,13 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"scenario": scenario.name, "zone": zone,
                           "zone_limits": limits, "standard": "ISO 14839-3:2006",
-                          "channels": [m.as_dict() for m in margins]}))
+                          "channels": [m.as_dict() for m in margins],
+                          "modes": [m.as_dict() for m in modal_margins]}))
         return 0
     print(f"{scenario.name}: loop at a time, broken at each amplifier input, others closed")
     print(f"{'ch':4s} {'GM up':>9s} {'GM down':>9s} {'PM (deg)':>9s} {'at (Hz)':>9s} "
           f"{'Ms':>7s} {'Ms dB':>7s} {'at (Hz)':>9s}  zone")
-    for m in margins:
+    for m in margins + modal_margins:
         print(f"{m.channel:4s} {m.gm_high:9.3g} {m.gm_low:9.3g} {m.pm_deg:9.2f} "
               f"{m.pm_frequency_hz:9.4g} {m.ms:7.3f} {m.ms_db:7.2f} {m.ms_frequency_hz:9.4g}  "
               f"{m.zone}")

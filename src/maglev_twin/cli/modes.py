@@ -7,6 +7,7 @@ import json
 
 from ..analysis.linear_model import build_linear_model
 from ..analysis.modes import mode_table
+from ..controllers.controller import Controller
 from ..model.parameters import Parameters
 
 
@@ -18,18 +19,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     cmd.set_defaults(run=run)
 
 
-def scenario_parameters(path: str | None) -> Parameters:
-    """The parameters a scenario file defines, or the defaults."""
+def scenario_system(path: str | None) -> tuple[Parameters, Controller | None]:
+    """The parameters and controller a scenario file defines, or the defaults."""
     if path is None:
-        return Parameters()
+        return Parameters(), None
     from ..io.scenario import load_scenario
 
-    return load_scenario(path).params
+    scenario = load_scenario(path)
+    return scenario.params, scenario.controller
 
 
 def run(args: argparse.Namespace) -> int:
-    p = scenario_parameters(args.scenario)
-    modes = mode_table(build_linear_model(p), p)
+    p, controller = scenario_system(args.scenario)
+    modes = mode_table(build_linear_model(p, controller=controller), p)
     unstable = [m for m in modes if m.eigenvalue.real >= 0 and not m.structural]
     if args.json:
         print(json.dumps({"stable": not unstable, "modes": [m.as_dict() for m in modes]}))

@@ -25,6 +25,7 @@ For the PID this is conditional integration of the integrator alone. ``"none"`` 
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -54,6 +55,18 @@ class Block:
     @property
     def discrete(self) -> bool:
         return bool(self.system.dt)
+
+    def settled_state(self, e0: np.ndarray) -> np.ndarray:
+        """The state at rest under a constant error e0 (V): integrating states 0, the others
+        at their steady state (0 where the rest has no unique one)."""
+        a, b, _, _ = self.matrices()
+        x = np.zeros(a.shape[0])
+        rest = ~np.array(self.integrating, dtype=bool)
+        if rest.any():
+            a_rr = a[np.ix_(rest, rest)] - (np.eye(int(rest.sum())) if self.discrete else 0.0)
+            with contextlib.suppress(np.linalg.LinAlgError):
+                x[rest] = -np.linalg.solve(a_rr, b[rest] @ np.asarray(e0, dtype=float))
+        return x
 
     def matrices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(A, B, C, D) as float arrays."""

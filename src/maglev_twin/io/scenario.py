@@ -48,7 +48,6 @@ from typing import Any
 
 from ..controllers.controller import Controller
 from ..model.forces import ForceLaw
-from .controller_spec import controller_from_dict, legacy_digital
 from ..model.motor import Trapezoid
 from ..model.parameters import (
     ParameterError,
@@ -59,6 +58,8 @@ from ..model.parameters import (
 )
 from ..sim.faults import FAULT_KINDS, FAULT_UNITS, check_fault_event
 from ..sim.mjcf import DEFAULT_TIMESTEP, PAD_SOLREF, RAIL_HALF_LENGTH
+from ..sim.realisation import sample_steps_of
+from .controller_spec import controller_from_dict, legacy_digital
 
 MAX_STEPS = 200_000_000
 
@@ -223,6 +224,7 @@ def _from_dict(data: Mapping[str, Any], name: str, source: str) -> Scenario:
     base_dir = Path(source).parent if not source.startswith("<") else Path.cwd()
     controller = controller_from_dict(data.get("controller"), params, legacy_digital(sim),
                                       base_dir)
+    sample_steps_of(controller, sim.timestep)
     init_raw = _table(data, "initial", ("on_pads", "pose"))
     initial = Initial(
         on_pads=_check("initial.on_pads", init_raw.get("on_pads", False), "bool"),

@@ -4,14 +4,14 @@ Four comparisons (`maglev-twin compare`):
 
 1. **Eigenvalues.** MuJoCo's ``mjd_transitionFD`` at the levitated equilibrium gives the
    mechanical transition x+ = A x + B F (tangent space, ctrl = the six pair forces). The twin's
-   controller runs outside MuJoCo, so the loop is closed here exactly as
-   :meth:`maglev_twin.twin.Twin.run` orders one step (the position rows of A, B are those of
-   semi-implicit Euler, q+ = q + dt v+, since differencing loses them to round-off): the sensor
-   and magnet displacements are read at x_n (site Jacobians), the force over the step uses the
-   exact mean current over the step from the channel state c_n and the reading held (the current
-   rows M, M_u of the step mean of :func:`~maglev_twin.controller.zoh_mean`), and the channels
-   advance with the ZOH matrices of the twin's own
-   :class:`~maglev_twin.controller.DiscreteController`::
+   controller runs in its step kernel, so the loop is closed here exactly as the kernel orders
+   one step (the position rows of A, B are those of semi-implicit Euler, q+ = q + dt v+,
+   since differencing loses them to round-off): the sensor and magnet displacements are read
+   at x_n (site Jacobians), the force over the step uses the exact mean current over the step
+   from the electronics state c_n and the reading held (the current rows M, M_u of the step
+   mean of :func:`~maglev_twin.sim.realisation.zoh_mean`), and the electronics (with any
+   analog controller) advance with the twin's own matrices
+   (:meth:`~maglev_twin.sim.realisation.Realisation.stacked`)::
 
        x_{n+1} = (A + B K_u H_m + B K_i M_u H_s) x_n + B K_i M c_n,
        c_{n+1} = A_d c_n + B_u H_s x_n
@@ -44,14 +44,16 @@ import mujoco
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from ..analysis.linear_model import build_linear_model, structural_zero_count
+from ..analysis.linear_model import LinearModel, build_linear_model, structural_zero_count
 from ..analysis.modes import mode_table
 from ..analysis.reproduction import PAPER_LIFTOFF
 from ..analysis.stability import Direction, GainPlane
-from ..controllers.controller import N_CS, block_diag_stack, channel_matrices, zoh_mean
+from ..controllers.controller import Controller, pid_from_parameters
 from ..io.scenario import Scenario, scenario_from_dict
 from ..model.geometry import POSE, build_geometry
 from ..model.parameters import CHANNELS, ParameterError, Parameters
+from .batch import run_batch
+from .realisation import realise
 from .twin import RunResult, Twin, run_scenario
 
 MODE_GROUPS: tuple[str, ...] = ("heave", "roll", "pitch", "lateral", "yaw", "electrical")
@@ -171,7 +173,7 @@ def twin_mechanics(twin: Twin) -> TwinMechanics:
             out[k, :nv] = jp[axis]
         return out
 
-    h_m, h_s = jac(twin._magnet_index), jac(twin._sensor_index)
+    h_m, h_s = jac(twin.magnet_index), jac(twin.sensor_index)
     eps_u, eps_i = 1e-9, 1e-6
     du = (twin.forces(zero + eps_u, zero) - twin.forces(zero - eps_u, zero)) / (2 * eps_u)
     di = (twin.forces(zero, zero + eps_i) - twin.forces(zero, zero - eps_i)) / (2 * eps_i)
@@ -184,29 +186,14 @@ def twin_mechanics(twin: Twin) -> TwinMechanics:
                          float(m.opt.timestep))
 
 
-def channel_transition(p: Parameters, dt: float
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The twin's continuous-rate channel step: (A_d (24, 24), B_u (24, 6), M (6, 24), M_u (6,)).
-
-    The same ZOH and step mean of the same channel matrices that DiscreteController applies,
-    block-diagonal over the channels (states channel-major): c_{n+1} = A_d c_n + B_u u_n, and
-    the current applied over the step is M c_n + M_u u_n (the current rows of Phi_bar and
-    Gamma_bar).
-    """
-    mats = channel_matrices(p)
-    ad, bd, phibar, gammabar = zoh_mean(mats.a, mats.b, dt)
-    return (block_diag_stack(ad), block_diag_stack(bd[:, :, :1]),
-            block_diag_stack(phibar[:, 3:4, :]), gammabar[:, 3, 0].copy())
-
-
-def twin_transition(mech: TwinMechanics, p: Parameters) -> np.ndarray:
-    """Closed-loop one-step matrix of [mechanical state (10), channel states (24)]."""
-    ad, bu, mean, mean_u = channel_transition(p, mech.dt)
+def twin_transition(mech: TwinMechanics, p: Parameters, controller: Controller) -> np.ndarray:
+    """Closed-loop one-step matrix of [mechanical state (10), electronics states]."""
+    ad, bu, mean, mean_u = realise(p, controller, mech.dt).stacked()
     n = mech.a.shape[0]
-    nc = len(CHANNELS) * N_CS
+    nc = ad.shape[0]
     z = np.zeros((n + nc, n + nc))
     z[:n, :n] = mech.a + mech.b @ (mech.du[:, None] * mech.h_magnet
-                                   + (mech.di * mean_u)[:, None] * mech.h_sensor)
+                                   + (mech.di[:, None] * mean_u) @ mech.h_sensor)
     z[:n, n:] = mech.b @ (mech.di[:, None] * mean)
     z[n:, :n] = bu @ mech.h_sensor
     z[n:, n:] = ad
@@ -220,20 +207,19 @@ def discrete_to_continuous(z: np.ndarray, dt: float) -> np.ndarray:
     return np.log(mu) / dt
 
 
-def twin_eigenvalues(scenario: Scenario, params: Parameters | None = None,
+def twin_eigenvalues(scenario: Scenario, controller: Controller | None = None,
                      mech: TwinMechanics | None = None) -> np.ndarray:
     """Continuous-time closed-loop eigenvalues (1/s) of the twin at its physics step."""
     sim = scenario.simulation
-    twin = None
+    ctl = scenario.controller if controller is None else controller
+    if ctl.digital:
+        raise ParameterError("compare: the twin's linearisation covers analog controllers "
+                             "only (this scenario's controller is digital)")
     if mech is None:
         twin = Twin(scenario_variant(scenario, pose=[0.0] * 6, on_pads=False, events=[],
                                      duration=max(sim.timestep * 10, 1e-4)))
         mech = twin_mechanics(twin)
-    p = params or scenario.params
-    if sim.controller_rate != "continuous":
-        raise ParameterError("compare: the twin's linearisation covers "
-                             "simulation.controller_rate = 'continuous' only")
-    return discrete_to_continuous(twin_transition(mech, p), mech.dt)
+    return discrete_to_continuous(twin_transition(mech, scenario.params, ctl), mech.dt)
 
 
 def mode_group(shape: str, kind: str) -> str:
@@ -241,13 +227,14 @@ def mode_group(shape: str, kind: str) -> str:
     return shape if kind == "mechanical" and shape in MODE_GROUPS else "electrical"
 
 
-def match_eigenvalues(p: Parameters, lam_twin: np.ndarray) -> list[dict[str, Any]]:
+def match_eigenvalues(p: Parameters, controller: Controller, lam_twin: np.ndarray
+                      ) -> list[dict[str, Any]]:
     """One-to-one match of twin eigenvalues to the analytic model's modes.
 
     Cost |lambda_twin - lambda_analytic| / max(|lambda_analytic|, 1 /s); the structural zeros
     of the analytic model (and their partners) are flagged and carry no error.
     """
-    modes = mode_table(build_linear_model(p), p)
+    modes = mode_table(build_linear_model(p, controller=controller), p)
     lam = np.array([md.eigenvalue for md in modes])
     cost = np.abs(lam[:, None] - lam_twin[None, :]) / np.maximum(np.abs(lam), 1.0)[:, None]
     rows, cols = linear_sum_assignment(cost)
@@ -298,7 +285,7 @@ def eigen_comparison(scenario: Scenario, dts: Sequence[float] = DT_SWEEP
     at_dt = {}
     for dt in sorted({*dts, scenario.simulation.timestep}, reverse=True):
         lam = twin_eigenvalues(scenario_variant(scenario, timestep=dt, keep_motor=False))
-        matches = match_eigenvalues(p, lam)
+        matches = match_eigenvalues(p, scenario.controller, lam)
         at_dt[dt] = (eigen_summary(matches), matches)
     own, matches = at_dt[scenario.simulation.timestep]
     return {
@@ -310,56 +297,62 @@ def eigen_comparison(scenario: Scenario, dts: Sequence[float] = DT_SWEEP
         "dt_sweep": [{"dt_s": dt, "max_rel_err": s["max_rel_err"],
                       "per_mode": {g: v["max_rel_err"] for g, v in s["per_mode"].items()}}
                      for dt, (s, _) in at_dt.items()],
-        "structural_excluded": structural_zero_count(p),
+        "structural_excluded": structural_zero_count(
+            build_linear_model(p, controller=scenario.controller)),
     }
 
 
 # ---------------------------------------------------------------------------- linear runs
 
-def linear_initial_state(p: Parameters, pose: np.ndarray) -> np.ndarray:
-    """Linear-model state for a table at rest at `pose`, channels settled as Twin.reset does."""
-    model = build_linear_model(p)
+def linear_initial_state(model: LinearModel, p: Parameters, pose: np.ndarray) -> np.ndarray:
+    """Linear-model state for a table at rest at `pose`, the electronics settled as the twin
+    starts them (sensors at their readings, controller states at rest, currents 0)."""
     geo = build_geometry(p)
-    idx = [POSE.index(q) for q in model.dofs]
     q = np.asarray(pose, float)
     x0 = np.zeros(model.a.shape[0])
-    x0[:len(idx)] = q[idx]
-    us = geo.sensor_map @ q
-    nm = 2 * len(idx)
-    gain = p.electronics.sensor_gain
-    for k in range(len(CHANNELS)):
-        x0[nm + k * N_CS + 0] = gain * us[k]
-        x0[nm + k * N_CS + 2] = -gain * us[k]
+    for name in model.dofs:
+        x0[model.state_index(name)] = q[POSE.index(name)]
+    vs = p.electronics.sensor_gain * (geo.sensor_map @ q)
+    for k, ch in enumerate(CHANNELS):
+        x0[model.state_index(f"{ch}.sensor_v")] = vs[k]
+    for blk in model.controller.blocks:
+        x = blk.settled_state(-vs[list(blk.channels)])
+        for label, value in zip(blk.system.state_labels, x, strict=True):
+            x0[model.state_index(label)] = value
     return x0
 
 
 def linear_response(scenario: Scenario, t: np.ndarray, pose0: np.ndarray
                     ) -> dict[str, np.ndarray]:
-    """python-control forced_response of the linear model over times t (s), as time series.
+    """The linear model's response at the twin's logged times t (s), as time series.
 
-    Inputs are the scenario's force/torque events (held piecewise constant as the twin does),
-    the initial state that of :func:`linear_initial_state`. Keys follow the twin's time series
-    (pose with x = NaN: the linear model has no travel DOF).
+    Inputs are the scenario's force/torque events, held piecewise constant over whole physics
+    steps as the twin holds them, so the model is discretised exactly (zero-order hold) at the
+    physics step and stepped through them (python-control ``c2d`` and ``forced_response``);
+    the initial state is that of :func:`linear_initial_state`. Keys follow the twin's time
+    series (pose with x = NaN: the linear model has no travel DOF).
     """
     p = scenario.params
-    model = build_linear_model(p)
-    sys = model.ss()
+    model = build_linear_model(p, controller=scenario.controller)
     dt = scenario.simulation.timestep
-    u = np.zeros((len(model.inputs), t.size))
+    every = max(round((t[1] - t[0]) / dt), 1) if t.size > 1 else 1
+    n_steps = round(t[-1] / dt) + 1 if t.size else 1
+    u = np.zeros((len(model.inputs), n_steps))
     for e in scenario.events:
         if e.kind not in ("force", "torque"):
             raise ParameterError(f"{scenario.source}: events: the linear model has no "
                                  f"{e.kind!r} fault (compare takes force/torque events only)")
         names = ("f_x", "f_y", "f_z") if e.kind == "force" else ("tau_alpha", "tau_beta",
                                                                  "tau_omega")
-        on = (t >= round(e.time / dt) * dt - dt / 4) & (
-            t < round((e.time + e.duration) / dt) * dt - dt / 4)
+        on, off = round(e.time / dt), round((e.time + e.duration) / dt)
         for name, value in zip(names, e.value, strict=True):
             if name in model.inputs:
-                u[model.inputs.index(name)] += value * on
-    resp = control.forced_response(sys, timepts=t, inputs=u,
-                                   initial_state=linear_initial_state(p, pose0))
-    y = np.atleast_2d(resp.outputs)
+                u[model.inputs.index(name), on:off] += value
+    sysd = control.c2d(model.ss(), dt, method="zoh")
+    resp = control.forced_response(sysd, timepts=np.arange(n_steps) * dt, inputs=u,
+                                   initial_state=linear_initial_state(model, p, pose0))
+    rows = np.arange(t.size) * every
+    y = np.atleast_2d(resp.outputs)[:, rows]
     col = {name: y[k] for k, name in enumerate(model.outputs)}
     pose = np.full((t.size, 6), np.nan)
     for q in model.dofs:
@@ -369,12 +362,12 @@ def linear_response(scenario: Scenario, t: np.ndarray, pose0: np.ndarray
     cur = np.column_stack([col[f"i_{c}"] for c in CHANNELS])
     consts = p.channel_arrays()
     gap = consts["gap"]
-    states = np.atleast_2d(resp.states)
-    nm = 2 * len(model.dofs)
+    states = np.atleast_2d(resp.states)[:, rows]
     return {
         "t": t, "pose": pose, "u_magnet": u_m, "u_sensor": u_s,
         "gap_magnet": gap - u_m, "gap_sensor": gap - u_s,
-        "sensor_voltage": states[nm::N_CS][:len(CHANNELS)].T,
+        "sensor_voltage": np.column_stack([states[model.state_index(f"{c}.sensor_v")]
+                                           for c in CHANNELS]),
         "controller_output": np.column_stack([col[f"uout_{c}"] for c in CHANNELS]),
         "current": cur, "force": consts["ki"] * (consts["i_weight"] + cur) + consts["ks"] * u_m,
         "pose_names": np.array(POSE), "channels": np.array(CHANNELS),
@@ -435,9 +428,10 @@ def small_signal(scenario: Scenario, duration: float = SMALL_DURATION,
 
 # ---------------------------------------------------------------------------- 3. large signal
 
-def spectral_abscissa_of(p: Parameters) -> float:
+def spectral_abscissa_of(p: Parameters, controller: Controller) -> float:
     """Largest real part (1/s) of the analytic closed loop, structural zeros excluded."""
-    modes = [m for m in mode_table(build_linear_model(p), p) if not m.structural]
+    modes = [m for m in mode_table(build_linear_model(p, controller=controller), p)
+             if not m.structural]
     return float(modes[0].eigenvalue.real)
 
 
@@ -474,8 +468,8 @@ def run_against_linear(result: RunResult) -> dict[str, Any]:
         "force_law": str(sc.simulation.force_law),
         "saturation_fraction_final_window": float(max(
             result.summary["saturation_fraction_final"].values())),
-        "linear_abscissa_per_s": spectral_abscissa_of(p),
-        "linear_stable": spectral_abscissa_of(p) < 0,
+        "linear_abscissa_per_s": spectral_abscissa_of(p, sc.controller),
+        "linear_stable": spectral_abscissa_of(p, sc.controller) < 0,
         "z1_gap_nrmse": nrmse(ts["u_magnet"][:, 0], lin["u_magnet"][:, 0]),
         "gap_nrmse": nrmse(ts["u_magnet"], lin["u_magnet"]),
         "saturation_time_s": float(at_limit.any(axis=1).sum() * dt_log),
@@ -567,14 +561,6 @@ def twin_stable(result: RunResult) -> bool:
     return bool(u[-k:].max() < u[:k].max())
 
 
-def _run_many(scenarios: list[Scenario]) -> list[RunResult]:
-    try:
-        from .batch import run_batch  # another engineer's batched runner, if present
-    except ImportError:
-        return [run_scenario(sc) for sc in scenarios]
-    return list(run_batch(scenarios, nthread=2))
-
-
 def verdict_sweep(scenario: Scenario, direction: Direction, kp: np.ndarray, kd: np.ndarray,
                   duration: float = SWEEP_DURATION) -> dict[str, Any]:
     """Twin runs over the grid against the eigenvalue verdict (analytic and linearised twin)."""
@@ -592,7 +578,7 @@ def verdict_sweep(scenario: Scenario, direction: Direction, kp: np.ndarray, kd: 
                 on_pads=False, events=[], duration=duration, log_interval=5, keep_motor=False,
                 gains={key: {"kp": a, "kd": b}}))
             points.append((float(a), float(b)))
-    results = _run_many(scenarios)
+    results = run_batch(scenarios, nthread=2)
     rows = []
     for (a, b), res in zip(points, results, strict=True):
         alpha = plane.abscissa(a, b)
@@ -601,7 +587,7 @@ def verdict_sweep(scenario: Scenario, direction: Direction, kp: np.ndarray, kd: 
         near = slow or any((plane.abscissa(a * fa, b * fb) < 0) != eig
                    for fa in (1 / BAND_FACTOR, 1.0, BAND_FACTOR)
                    for fb in (1 / BAND_FACTOR, 1.0, BAND_FACTOR))
-        lam = twin_eigenvalues(scenario, plane.at(a, b), mech)
+        lam = twin_eigenvalues(scenario, pid_from_parameters(plane.at(a, b)), mech)
         n_struct = plane.n_structural
         order = np.argsort(np.abs(lam))
         lam_ns = np.delete(lam, order[:n_struct])

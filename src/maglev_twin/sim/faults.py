@@ -400,7 +400,7 @@ def build_schedule(events: Sequence[Event], p: Parameters, dt: float, steps: int
             if key != "amp_variant":
                 rows[key].append(st[key])
     records = []
-    for n, e in faults:
+    for _, e in faults:
         end_s = None if e.duration is None else e.time + e.duration
         if e.kind == "power_loss" and e.duration is None:
             on = _step(e.time, dt)
@@ -412,7 +412,7 @@ def build_schedule(events: Sequence[Event], p: Parameters, dt: float, steps: int
         if e.kind == "sensor_noise":
             rec["seed"] = e.seed
         records.append(rec)
-    noise = [(a, min(b, steps), e.channels, e.value[0], e.seed) for n, e, a, b in spans
+    noise = [(a, min(b, steps), e.channels, e.value[0], e.seed) for _, e, a, b in spans
              if e.kind == "sensor_noise" and e.value[0] > 0.0 and a < steps]
     payload_steps: list[tuple[int, int]] = []
     variants: list[mujoco.MjModel] = []

@@ -7,7 +7,7 @@ function with one job (all of them read named record fields, no offsets):
 
 1. :func:`apply_faults`: the fault state scheduled for this step (sim/faults.py);
 2. :func:`read_points`: sensor and magnet displacements along the pair axes, pad contact;
-3. :func:`log_state`: every `every` steps, a row of the state at the step's start;
+3. :func:`log_state`: every `every` steps, a row of the state at the step's start time;
 4. :func:`read_sensors`: what the sensors report (fault modes, bias, noise);
 5. :func:`sample_controller`: a digital controller's update every `sample_steps` steps;
 6. :func:`advance_analog`: the analog blocks (sensor and amplifier lags, an analog controller)
@@ -55,7 +55,8 @@ CHANNEL = np.dtype([
     ("sen_index", "i8"), ("mag_index", "i8"), ("sen_nominal", "f8"), ("mag_nominal", "f8"),
     ("stop", "f8"), ("gap", "f8"), ("ks", "f8"), ("ki", "f8"), ("i_weight", "f8"),
     ("low", "f8"), ("high", "f8"), ("s_mode", "i8"), ("s_value", "f8"), ("s_bias", "f8"),
-    ("dead", "i8"), ("hold_event", "i8"), ("last", "f8"), ("us", "f8"), ("um", "f8"), ("seen", "f8"),
+    ("dead", "i8"), ("hold_event", "i8"), ("last", "f8"), ("us", "f8"), ("um", "f8"),
+    ("us_prev", "f8"), ("um_prev", "f8"), ("seen", "f8"),
     ("vs", "f8"), ("u_out", "f8"), ("held", "f8"), ("applied", "f8"), ("over", "i8"),
     ("under", "i8"),
 ], align=True)
@@ -68,8 +69,9 @@ FAULT_CHANNEL = np.dtype([("s_mode", "i8"), ("s_value", "f8"), ("s_bias", "f8"),
                          align=True)
 """A scheduled fault state from `step` on: global fields, and per channel (sim/faults.py)."""
 
-_ADDRESSES = ("site", "ctrl", "qpos", "qvel", "xipos", "xfrc", "channels", "ad", "bd", "mx",
-              "mw", "ux", "uw", "nx", "nw", "no", "w_index", "out_channel", "z", "z_new",
+_ADDRESSES = ("site", "ctrl", "qpos", "qprev", "qvel", "xipos", "xfrc", "channels", "ad",
+              "bd", "mx", "mw", "ux", "uw", "nx", "nw", "no", "w_index", "out_channel", "z",
+              "z_new",
               "cad", "cbd", "ccd", "cdd", "dx", "dn", "d_channel", "xd", "xd_new", "int_at",
               "int_weight", "int_prev", "fault_state", "fault_channel", "ev_step", "ev_value",
               "held", "log", "contact", "noise", "amp_gain", "vs_at", "cur_at", "p_step", "p_addr",
@@ -80,7 +82,7 @@ RUN = np.dtype(
         "n", "steps", "row", "rows", "every", "next_log", "count", "sample_steps", "delay",
         "law", "body", "motor_actuator", "nsite", "nu", "nq", "nv", "nbody", "nb", "nxmax",
         "nwmax", "nomax", "nvariant", "nd", "dxmax", "dnmax", "ni", "int_digital",
-        "legacy_windup", "fault_i", "n_faults", "event_i", "n_events", "noise_start",
+        "fault_i", "n_faults", "event_i", "n_events", "noise_start",
         "noise_rows", "n_held", "power_on", "amp_variant", "payload_i", "n_payload", "n_pfields",
         "p_total", "n_pvariants")]
     + [(name, "f8") for name in (
@@ -99,7 +101,7 @@ LOG_FIELDS = (("qpos", L_QPOS, 7), ("u_magnet", L_UM, 6), ("u_sensor", L_US, 6),
               ("current", L_I, 6), ("force", L_F, 6), ("motor_force", L_MOTOR, 1),
               ("u_read", L_UR, 6), ("x_reference", L_XREF, 1))
 
-Mj = namedtuple("Mj", "site ctrl qpos qvel xipos xfrc")
+Mj = namedtuple("Mj", "site ctrl qpos qprev qvel xipos xfrc")
 Analog = namedtuple("Analog", "ad bd mx mw ux uw nx nw no w_index out_channel z z_new amp_gain "
                     "vs_at cur_at")
 Digital = namedtuple("Digital", "cad cbd ccd cdd dx dn d_channel xd xd_new")
@@ -108,10 +110,12 @@ Schedule = namedtuple("Schedule", "fault_state fault_channel ev_step ev_value no
 Log = namedtuple("Log", "log contact")
 
 _jit = njit(cache=True, nogil=True, error_model="numpy")
-_trapezoid = _jit(trapezoid_point)
+_stage = njit(cache=True, nogil=True, error_model="numpy", inline="always")
+"""Stages are inlined into :func:`step` (numba IR inlining): no call passes the array tuples."""
+_trapezoid = _stage(trapezoid_point)
 
 
-@_jit
+@_stage
 def apply_faults(c, ch, sched):
     """Switch to the fault state scheduled for this step, if any (faults.py builds them)."""
     while c.fault_i < c.n_faults and sched.fault_state[c.fault_i].step == c.n:
@@ -130,7 +134,7 @@ def apply_faults(c, ch, sched):
         c.fault_i += 1
 
 
-@_jit
+@_stage
 def read_points(ch, site):
     """Sensor and magnet displacements (m) along their pair axes; True if a skid is on a pad."""
     touching = False
@@ -143,29 +147,49 @@ def read_points(ch, site):
     return touching
 
 
-@_jit
+@_stage
 def sensor_voltages(ch, an):
     """Each channel's sensor voltage (V), from its state in the analog blocks."""
     for k in range(N_CH):
         ch[k].vs = an.z[an.vs_at[k, 0], an.vs_at[k, 1]]
 
 
-@_jit
-def log_state(c, ch, mj, lg, touching):
-    """A log row of the state at the step's start (pose, displacements, sensor voltages, the
-    controller output in force, contact)."""
+@_stage
+def log_state(c, ch, mj, an, lg, touching):
+    """A log row of the state at the step's start time t_n: the pose and displacements, the
+    electronics states (sensor voltages, controller output, currents) and the force law at
+    them, and pad contact.
+
+    Semi-implicit Euler's positions q_n lie half a step ahead of t_n (q_n = q(t_n + dt/2) to
+    second order, and the electronics read them as the midpoint of their exact step), so the
+    pose and displacements are logged as the midpoint (q_{n-1} + q_n)/2, which is q(t_n).
+    """
     r = c.row
-    for j in range(7):
-        lg.log[r, L_QPOS + j] = mj.qpos[j]
+    for j in range(mj.qpos.shape[0]):
+        lg.log[r, L_QPOS + j] = 0.5 * (mj.qprev[j] + mj.qpos[j])
     for k in range(N_CH):
-        lg.log[r, L_US + k] = ch[k].us
-        lg.log[r, L_UM + k] = ch[k].um
+        um = 0.5 * (ch[k].um_prev + ch[k].um)
+        i = an.z[an.cur_at[k, 0], an.cur_at[k, 1]]
+        lg.log[r, L_US + k] = 0.5 * (ch[k].us_prev + ch[k].us)
+        lg.log[r, L_UM + k] = um
         lg.log[r, L_V + k] = ch[k].vs
         lg.log[r, L_OUT + k] = ch[k].u_out
+        lg.log[r, L_I + k] = i
+        lg.log[r, L_F + k] = pair_force(c, ch, k, um, i)
     lg.contact[r] = 1 if touching else 0
 
 
-@_jit
+@_stage
+def keep_previous(ch, mj):
+    """This step's positions, for the next step's log midpoint."""
+    for j in range(mj.qpos.shape[0]):
+        mj.qprev[j] = mj.qpos[j]
+    for k in range(N_CH):
+        ch[k].us_prev = ch[k].us
+        ch[k].um_prev = ch[k].um
+
+
+@_stage
 def read_sensors(c, ch, sched):
     """What each sensor reports (m of displacement): a fixed value, the reading held since its
     hold event began, or the displacement plus bias and noise."""
@@ -188,7 +212,7 @@ def read_sensors(c, ch, sched):
         ch[k].last = r
 
 
-@_jit
+@_stage
 def sample_controller(c, ch, dg):
     """A digital controller's sample: e = -v_s, y = C x + D e, x <- A x + B e, the output
     clipped to +-output_limit and held (or delayed by one sample)."""
@@ -218,13 +242,13 @@ def sample_controller(c, ch, dg):
             dg.xd[b, i] = dg.xd_new[b, i]
 
 
-@_jit
+@_stage
 def _input(ch, idx):
     """Kernel input idx: the sensor reading of channel idx (< 6) or its held output."""
     return ch[idx].seen if idx < N_CH else ch[idx - N_CH].u_out
 
 
-@_jit
+@_stage
 def advance_analog(c, ch, an):
     """Each analog block by one exact step: the mean current over the step into `applied`,
     z <- A_d z + B_d w, and (analog controller) the new U_out."""
@@ -255,7 +279,7 @@ def advance_analog(c, ch, an):
                 ch[an.out_channel[b, i]].u_out = out
 
 
-@_jit
+@_stage
 def save_integrators(c, an, dg, aw):
     """Keep the integrating states' values at the step's start (for anti-windup)."""
     for j in range(c.ni):
@@ -263,31 +287,27 @@ def save_integrators(c, an, dg, aw):
         aw.int_prev[j] = dg.xd[b, s] if c.int_digital else an.z[b, s]
 
 
-@_jit
+@_stage
 def clamp_currents(c, ch, an, dg, aw):
     """Clip each applied and state current to its limits (0 A for a dead or unpowered pair),
-    then freeze every integrating state whose change pushes a limited channel further."""
+    then freeze every integrating state whose change over the step pushes a limited channel
+    (its current state clipped, its digital output clipped, or its pair dead or unpowered)
+    further into its limit."""
     for k in range(N_CH):
         b, s = an.cur_at[k, 0], an.cur_at[k, 1]
         low, high = ch[k].low, ch[k].high
         i = an.z[b, s]
-        if c.legacy_windup:
-            command = an.amp_gain[c.amp_variant, k] * ch[k].u_out
-            err = -ch[k].vs
-            over = command > high and err > 0.0
-            under = command < low and err < 0.0
-        else:
-            over = i > high
-            under = i < low
-        if over:
+        if i > high:
             ch[k].over = 1
-        if under:
+        if i < low:
             ch[k].under = 1
         a = ch[k].applied
         ch[k].applied = low if a < low else (high if a > high else a)
         an.z[b, s] = low if i < low else (high if i > high else i)
-        if ch[k].dead != 0 or c.power_on == 0:
+        if ch[k].dead != 0 or c.power_on == 0:  # no current can follow: limited both ways
             an.z[b, s] = 0.0
+            ch[k].over = 1
+            ch[k].under = 1
     for j in range(c.ni):
         b, s = aw.int_at[j, 0], aw.int_at[j, 1]
         now = dg.xd[b, s] if c.int_digital else an.z[b, s]
@@ -296,10 +316,7 @@ def clamp_currents(c, ch, an, dg, aw):
             w = aw.int_weight[j, k]
             if w == 0.0:
                 continue
-            if c.legacy_windup:
-                push = w * -ch[k].vs
-            else:
-                push = w * (now - aw.int_prev[j])
+            push = w * (now - aw.int_prev[j])
             if (ch[k].over != 0 and push > 0.0) or (ch[k].under != 0 and push < 0.0):
                 freeze = True
         if freeze:
@@ -312,32 +329,34 @@ def clamp_currents(c, ch, an, dg, aw):
         ch[k].under = 0
 
 
-@_jit
+@_stage
+def pair_force(c, ch, k, um, i):
+    """Force (N) of pair k at displacement um (m) and control current i (A): the linear law
+    (eq. 10) or the differential 1/gap^2 law; 0 for a dead or unpowered pair."""
+    if ch[k].dead != 0 or c.power_on == 0:
+        return 0.0
+    if c.law == 0:
+        return ch[k].ki * (ch[k].i_weight + i) + ch[k].ks * um
+    offset = ch[k].i_weight + i
+    upper = max(c.bias + offset, 0.0)
+    lower = max(c.bias - offset, 0.0)
+    gap = ch[k].gap
+    floor = 0.01 * gap
+    up_gap = max(gap - um, floor)
+    lo_gap = max(gap + um, floor)
+    return c.k * (upper * upper / (up_gap * up_gap) - lower * lower / (lo_gap * lo_gap))
+
+
+@_stage
 def pair_forces(c, ch, ctrl):
-    """Each pair's force (N) along its axis into its actuator: the linear law (eq. 10) or the
-    differential 1/gap^2 law; 0 for a dead or unpowered pair."""
+    """Each pair's force over the step into its actuator, at the mean current of the step."""
     for k in range(N_CH):
-        dead = ch[k].dead != 0 or c.power_on == 0
-        i = 0.0 if dead else ch[k].applied
-        ch[k].applied = i
-        um = ch[k].um
-        if dead:
-            f = 0.0
-        elif c.law == 0:
-            f = ch[k].ki * (ch[k].i_weight + i) + ch[k].ks * um
-        else:
-            offset = ch[k].i_weight + i
-            upper = max(c.bias + offset, 0.0)
-            lower = max(c.bias - offset, 0.0)
-            gap = ch[k].gap
-            floor = 0.01 * gap
-            up_gap = max(gap - um, floor)
-            lo_gap = max(gap + um, floor)
-            f = c.k * (upper * upper / (up_gap * up_gap) - lower * lower / (lo_gap * lo_gap))
-        ctrl[k] = f
+        if ch[k].dead != 0 or c.power_on == 0:
+            ch[k].applied = 0.0
+        ctrl[k] = pair_force(c, ch, k, ch[k].um, ch[k].applied)
 
 
-@_jit
+@_stage
 def motor_force(c, mj):
     """The linear motor: feedforward m a_ref + PD on the x tracking error, clipped (N)."""
     x, v, a = _trapezoid(c.n * c.dt, c.move_distance, c.move_accel_time, c.move_cruise_time,
@@ -350,7 +369,7 @@ def motor_force(c, mj):
     return x
 
 
-@_jit
+@_stage
 def external_loads(c, mj, sched):
     """Timed external wrenches (world frame, at the CoM) switched at their edges."""
     if c.event_i < c.n_events and c.n == sched.ev_step[c.event_i]:
@@ -367,7 +386,8 @@ def step(c, ch, mj, an, dg, aw, sched, lg):
     sensor_voltages(ch, an)
     logging = c.n == c.next_log
     if logging:
-        log_state(c, ch, mj, lg, touching)
+        log_state(c, ch, mj, an, lg, touching)
+    keep_previous(ch, mj)
     read_sensors(c, ch, sched)
     save_integrators(c, an, dg, aw)
     if c.sample_steps > 0 and c.count % c.sample_steps == 0:
@@ -383,8 +403,6 @@ def step(c, ch, mj, an, dg, aw, sched, lg):
         r = c.row
         for k in range(N_CH):
             lg.log[r, L_UR + k] = ch[k].seen
-            lg.log[r, L_I + k] = ch[k].applied
-            lg.log[r, L_F + k] = mj.ctrl[k]
         lg.log[r, L_MOTOR] = mj.ctrl[c.motor_actuator]
         lg.log[r, L_XREF] = x_ref
         c.row = r + 1
@@ -451,7 +469,7 @@ def run_step(addr):
         return
     ch = carray(_as_ptr(c.a_channels), (N_CH,), dtype=CHANNEL)
     mj = Mj(_f64(c.a_site, (c.nsite * 3,)), _f64(c.a_ctrl, (c.nu,)), _f64(c.a_qpos, (c.nq,)),
-            _f64(c.a_qvel, (c.nv,)), _f64(c.a_xipos, (c.nbody, 3)),
+            _f64(c.a_qprev, (c.nq,)), _f64(c.a_qvel, (c.nv,)), _f64(c.a_xipos, (c.nbody, 3)),
             _f64(c.a_xfrc, (c.nbody, 6)))
     nb, nx, nw, no, nv = c.nb, c.nxmax, c.nwmax, c.nomax, c.nvariant
     an = Analog(_f64(c.a_ad, (nv, nb, nx, nx)), _f64(c.a_bd, (nv, nb, nx, nw)),

@@ -159,6 +159,30 @@ class Realisation:
     def n_blocks(self) -> int:
         return int(self.nx.size)
 
+    def stacked(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The nominal analog step as stacked matrices over all blocks (analog controller):
+        z+ = A_d z + B_u u_s and the mean current over the step M z + M_u u_s, with z the
+        blocks' states in block order and u_s the six sensor readings."""
+        if self.sample_steps:
+            raise ValueError("stacked(): analog controllers only")
+        sizes = [int(n) for n in self.nx]
+        off = np.concatenate([[0], np.cumsum(sizes)])
+        nz = int(off[-1])
+        ad, bu = np.zeros((nz, nz)), np.zeros((nz, N_CH))
+        m, mu = np.zeros((N_CH, nz)), np.zeros((N_CH, N_CH))
+        for b, n in enumerate(sizes):
+            rows = slice(off[b], off[b] + n)
+            ad[rows, rows] = self.ad[0, b, :n, :n]
+            for j in range(int(self.nw[b])):
+                k = int(self.w_index[b, j])
+                bu[rows, k] += self.bd[0, b, :n, j]
+            for i in range(int(self.no[b])):
+                k = int(self.out_channel[b, i])
+                m[k, rows] = self.mx[0, b, i, :n]
+                for j in range(int(self.nw[b])):
+                    mu[k, int(self.w_index[b, j])] += self.mw[0, b, i, j]
+        return ad, bu, m, mu
+
 
 def sample_steps_of(ctl: Controller, dt: float) -> int:
     """Physics steps per controller sample (0 for an analog controller)."""
@@ -170,14 +194,6 @@ def sample_steps_of(ctl: Controller, dt: float) -> int:
         raise ParameterError(f"controller.sample_time: {ctl.sample_time:g} s is not a whole "
                              f"number of physics steps ({dt:g} s)")
     return steps
-
-
-def _ref_column(s):  # PARITY
-    col = np.zeros((s.a.shape[0], 1))
-    col[s.ctrl] = -s.a[s.ctrl, :1]
-    col[list(s.cur)] = -s.a[list(s.cur), :1] + 0.0
-    col[list(s.cur), 0] = -(s.a[list(s.cur)][:, 0] * 1.0)
-    return col
 
 
 def _pad(arrays: list[np.ndarray], shape: tuple[int, ...]) -> np.ndarray:
@@ -210,8 +226,7 @@ def realise(p: Parameters, ctl: Controller, dt: float,
     mx_, nw_, no_ = int(nx.max()), int(nw.max()), int(no.max())
     ad, bd, mx, mw = [], [], [], []
     for sys_list in per_variant:
-        mats = [zoh_mean(s.a, np.hstack([s.b, _ref_column(s)]), dt) for s in sys_list]  # PARITY
-        mats = [(m[0], m[1][:, :s.b.shape[1]], m[2], m[3][:, :s.b.shape[1]]) for m, s in zip(mats, sys_list)]
+        mats = [zoh_mean(s.a, s.b, dt) for s in sys_list]
         ad.append(_pad([m[0] for m in mats], (mx_, mx_)))
         bd.append(_pad([m[1] for m in mats], (mx_, nw_)))
         mx.append(_pad([m[2][list(s.cur)] for m, s in zip(mats, sys_list, strict=True)],

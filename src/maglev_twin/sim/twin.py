@@ -7,8 +7,10 @@ pair axis, so MuJoCo applies each at its magnet point and the moments follow fro
 and the motor force into its own actuator. Python runs only between blocks of
 :data:`CHECK_STEPS` steps (divergence checks, noise blocks).
 
-Logged samples are taken at the start of a step (every `log_interval` steps): the state at t,
-and the currents and forces applied over [t, t + dt).
+Logged samples are taken at the start of a step (every `log_interval` steps) and belong to
+that time t: pose and displacements (the midpoint of semi-implicit Euler's positions, which
+run half a step ahead), electronics states, currents and the force law at them
+(:func:`maglev_twin.sim.kernel.log_state`).
 """
 
 from __future__ import annotations
@@ -86,21 +88,6 @@ def memory_estimate(scenario: Scenario) -> int:
     sim = scenario.simulation
     rows = (sim.steps + sim.log_interval - 1) // sim.log_interval
     return rows * ROW_BYTES
-
-
-def settled_state(a: np.ndarray, b: np.ndarray, integrating: np.ndarray, e0: np.ndarray,
-                  discrete: bool) -> np.ndarray:
-    """Controller state at rest under a constant error e0: integrators 0, the rest at their
-    steady state (zero where that is not defined)."""
-    x = np.zeros(a.shape[0])
-    rest = ~integrating
-    if rest.any():
-        a_rr = a[np.ix_(rest, rest)] - (np.eye(int(rest.sum())) if discrete else 0.0)
-        try:
-            x[rest] = -np.linalg.solve(a_rr, b[rest] @ e0)
-        except np.linalg.LinAlgError:
-            pass
-    return x
 
 
 class Twin:
@@ -208,7 +195,7 @@ class Twin:
         steps, every = sim.steps, sim.log_interval
         rows = (steps + every - 1) // every
         sched = self.schedule(steps)
-        arrays = StepArrays(self, sched, rows)
+        arrays = self._arrays = StepArrays(self, sched, rows)
         monitor = _Monitor(self.stop + mjcf.CONTACT_ALLOWANCE,
                            sched.rows(np.arange(rows) * every)["power_on"])
         t_log = np.arange(rows) * every * sim.timestep
@@ -237,6 +224,25 @@ class Twin:
         if divergence is not None:
             row = min(row, monitor.first_bad_row)
         return self._result(arrays, row, divergence, done, wall, sched)
+
+    def electronics_state(self) -> dict[str, float]:
+        """The electronics and controller states (V, A, V s) after the last run, by name
+        (``<ch>.sensor_v``, ``<ch>.current``, the controller's state labels)."""
+        arrays = self._arrays
+        out: dict[str, float] = {}
+        ctl = self.controller
+        for b, s in enumerate(arrays.real.systems):
+            for j, k in enumerate(s.channels):
+                out[f"{CHANNELS[k]}.sensor_v"] = float(arrays.z[b, s.vs[j]])
+                out[f"{CHANNELS[k]}.current"] = float(arrays.z[b, s.cur[j]])
+            if not arrays.real.sample_steps:
+                labels = ctl.blocks[b].system.state_labels
+                out.update(zip(labels, map(float, arrays.z[b, s.ctrl]), strict=True))
+        if arrays.real.sample_steps:
+            for b, blk in enumerate(ctl.blocks):
+                labels = blk.system.state_labels
+                out.update(zip(labels, map(float, arrays.xd[b, :len(labels)]), strict=True))
+        return out
 
     def _event_changes(self, dt: float) -> list[tuple[int, np.ndarray]]:
         """(step, xfrc row) at each start and end of a force/torque event, summed if overlapping."""
@@ -356,8 +362,11 @@ class StepArrays:
         self._payload(m, sched)
         self.run = np.zeros(1, kn.RUN)
         r = self.run[0]
+        self.qprev = d.qpos.copy()
+        ch["us_prev"], ch["um_prev"] = twin.sensor_displacement(), twin.magnet_displacement()
         arrays = {
-            "site": d.site_xpos, "ctrl": d.ctrl, "qpos": d.qpos, "qvel": d.qvel,
+            "site": d.site_xpos, "ctrl": d.ctrl, "qpos": d.qpos, "qprev": self.qprev,
+            "qvel": d.qvel,
             "xipos": d.xipos, "xfrc": d.xfrc_applied, "channels": ch, "ad": real.ad,
             "bd": real.bd, "mx": real.mx, "mw": real.mw, "ux": real.ux, "uw": real.uw,
             "nx": real.nx, "nw": real.nw, "no": real.no, "w_index": real.w_index,
@@ -388,7 +397,7 @@ class StepArrays:
             "nwmax": real.bd.shape[3], "nomax": real.mx.shape[2],
             "nvariant": real.ad.shape[0], "nd": real.cad.shape[0], "dxmax": real.cad.shape[1],
             "dnmax": real.cbd.shape[2], "ni": len(real.int_at),
-            "int_digital": int(real.int_digital), "legacy_windup": 1,
+            "int_digital": int(real.int_digital),
             "n_faults": nf, "n_events": len(changes), "n_held": len(self.held),
             "power_on": 1, "n_payload": len(sched.payload_steps),
             "n_pfields": len(sched.fields), "p_total": self.p_value.shape[1],
@@ -414,16 +423,11 @@ class StepArrays:
         ctl = twin.controller
         if real.sample_steps:
             for b, blk in enumerate(ctl.discretised().blocks):
-                a, bm, _, _ = blk.matrices()
-                x = settled_state(a, bm, np.array(blk.integrating, bool),
-                                  -vs[list(blk.channels)], True)
+                x = blk.settled_state(-vs[list(blk.channels)])
                 self.xd[b, :x.size] = x
             return
         for b, (blk, s) in enumerate(zip(ctl.blocks, real.systems, strict=True)):
-            a, bm, _, _ = blk.matrices()
-            x = settled_state(a, bm, np.array(blk.integrating, bool), -vs[list(blk.channels)],
-                              False)
-            self.z[b, s.ctrl] = x
+            self.z[b, s.ctrl] = blk.settled_state(-vs[list(blk.channels)])
             for j, k in enumerate(s.channels):
                 ch[k]["u_out"] = float(s.cu[j] @ self.z[b, :s.a.shape[0]])
 
@@ -481,8 +485,8 @@ class _Monitor:
         bad = ~np.isfinite(block).all(axis=1)
         warned = any(d.warning[w].number > 0 for w in _WARNINGS)
         if bad.any() or not np.isfinite(d.qpos).all() or warned:
-            k = start + int(np.argmax(bad)) if bad.any() else start
-            self.first_bad_row = k
+            k = start + int(np.argmax(bad)) if bad.any() else stop
+            self.first_bad_row = max(k, 1)  # row 0 is the initial state, always finite
             return float(t[k]) if k < t.size else float(d.time), "non-finite state"
         deep = np.flatnonzero((np.abs(block) > self.bound).any(axis=1))
         if deep.size:

@@ -1,0 +1,99 @@
+"""The compiled step kernel and its callback plumbing, on real MuJoCo."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+from maglev_twin.io.scenario import load_scenario
+from maglev_twin.model.parameters import ParameterError
+from maglev_twin.sim import kernel as kn
+from maglev_twin.sim import mjcf
+from maglev_twin.sim.twin import Twin, memory_estimate, run_scenario
+
+SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
+
+
+def test_contact_from_pad_distances_is_mujocos_contact() -> None:
+    """The kernel's contact test (a magnet point at +-stop along its axis) against MuJoCo's
+    own collision (d.ncon) over random poses across every pad, both sides of contact."""
+    tw = Twin(load_scenario(SCENARIOS / "liftoff_B.toml", duration=0.001))
+    m, d = tw.model, tw.data
+    stop = tw.stop
+    rng = np.random.default_rng(3)
+    agree = both = 0
+    for _ in range(400):
+        pose = np.zeros(6)
+        pose[1:3] = rng.uniform(-1.05, 1.05, 2) * stop[[4, 0]]
+        pose[3:] = rng.uniform(-1, 1, 3) * 3e-3
+        tw.set_pose(pose)
+        mujoco.mj_forward(m, d)
+        u = tw.magnet_displacement()
+        touching = bool(np.any((u >= stop) | (u <= -stop)))
+        agree += touching == (d.ncon > 0)
+        both += touching
+    assert agree == 400
+    assert 50 < both < 350  # the sample covers both sides of contact
+
+
+def test_callback_is_removed_after_a_run_and_ignores_other_data() -> None:
+    sc = load_scenario(SCENARIOS / "liftoff_B.toml", duration=0.002)
+    run_scenario(sc)
+    assert mujoco.get_mjcb_control() is None
+    kn.compile_callback()
+    tw = Twin(sc)
+    mujoco.set_mjcb_control(kn._callback.ctypes)  # installed, but tw.data is not registered
+    try:
+        ctrl = tw.data.ctrl.copy()
+        mujoco.mj_step(tw.model, tw.data, nstep=10)
+        np.testing.assert_array_equal(tw.data.ctrl, ctrl)
+    finally:
+        mujoco.set_mjcb_control(None)
+
+
+def test_run_refuses_to_overwrite_a_foreign_callback() -> None:
+    sc = load_scenario(SCENARIOS / "liftoff_B.toml", duration=0.002)
+    kn.compile_callback()
+    mujoco.set_mjcb_control(kn._callback.ctypes)
+    try:
+        with pytest.raises(RuntimeError, match="another mjcb_control"):
+            run_scenario(sc)
+    finally:
+        mujoco.set_mjcb_control(None)
+
+
+def test_memory_scales_with_logged_samples_and_is_refused_over_the_limit() -> None:
+    sc = load_scenario(SCENARIOS / "liftoff.toml", ["simulation.log_interval=1000000"],
+                       duration=400.0)
+    assert memory_estimate(sc) < 2**20  # 200 samples of a 2e8-step run
+    big = load_scenario(SCENARIOS / "liftoff.toml", ["simulation.log_interval=1"],
+                        duration=20.0)
+    assert memory_estimate(big) > 1e9
+    with pytest.raises(ParameterError, match=r"memory limit of 2048 MB"):
+        Twin(big).run()
+    small = load_scenario(SCENARIOS / "liftoff.toml", ["simulation.memory_limit_mb=1"],
+                          duration=0.02)
+    with pytest.raises(ParameterError, match=r"simulation\.memory_limit_mb"):
+        Twin(small).run()
+
+
+def test_run_stops_on_mujoco_warnings_with_a_verdict() -> None:
+    """A 1e12 N force: MuJoCo flags the state; the run ends 'unstable' with finite logs."""
+    sc = load_scenario(SCENARIOS / "liftoff_B.toml",
+                       ['events=[{time=0.001,kind="force",value=[0,0,1e12],duration=1e-3}]'],
+                       duration=0.01)
+    r = run_scenario(sc)
+    assert r.summary["verdict"] == "unstable"
+    assert all(np.isfinite(v).all() for v in r.timeseries.values() if v.dtype.kind == "f")
+
+
+def test_record_layouts_are_the_kernels() -> None:
+    """The Python side fills the same record fields the kernel reads (a renamed field fails)."""
+    for name in kn._ADDRESSES:
+        assert f"a_{name}" in kn.RUN.names
+    assert set(kn.FAULT_CHANNEL.names) <= set(kn.CHANNEL.names)
+    assert max(c + w for _, c, w in kn.LOG_FIELDS) == kn.N_LOG
+    assert mjcf.CONTACT_ALLOWANCE > 0
