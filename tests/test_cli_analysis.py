@@ -51,7 +51,8 @@ def test_bad_parameter_file_names_key(tmp_path):
     bad.write_text("[table]\nmass = -3\n")
     proc = run_cli("stability", "--direction", "vertical", "--params", str(bad))
     assert proc.returncode == 2
-    assert proc.stderr.strip() == "maglev-twin: error: table.mass: must be > 0, got -3"
+    assert proc.stderr.strip() == ("maglev-twin: error: table.mass: must be in "
+                                   "[0.1, 1000] kg, got -3")
 
 
 def test_reproduce_writes_report_json_and_figures(tmp_path):

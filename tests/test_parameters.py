@@ -79,18 +79,54 @@ def test_toml_round_trip():
     ({"table": {"mas": 1.0}}, "table.mas: unknown key (did you mean 'mass'?)"),
     ({"table": {"mass": "heavy"}}, "table.mass: expected a number"),
     ({"table": {"mass": float("nan")}}, "table.mass: must be finite"),
-    ({"table": {"mass": -1.0}}, "table.mass: must be > 0"),
-    ({"table": {"inertia_y": 0.0}}, "table.inertia_y: must be > 0"),
-    ({"magnet": {"vertical_gap": 0.0}}, "magnet.vertical_gap: must be > 0"),
+    ({"table": {"mass": -1.0}}, "table.mass: must be in [0.1, 1000] kg, got -1.0"),
+    ({"table": {"inertia_y": 0.0}}, "table.inertia_y: must be in [1e-05, 1000] kg m^2"),
+    ({"magnet": {"vertical_gap": 0.0}}, "magnet.vertical_gap: must be in [1e-05, 0.01] m"),
     ({"electronics": {"sensor_time_constant": -1e-5}}, "electronics.sensor_time_constant"),
-    ({"control": {"vertical": {"kp": -2.0}}}, "control.vertical.kp: must be >= 0"),
+    ({"control": {"vertical": {"kp": -2.0}}}, "control.vertical.kp: must be in [0, 10000] V/V"),
     ({"control": {"channels": {"z9": {"kp": 1.0}}}}, "control.channels.z9: unknown channel"),
     ({"geometry": {"a1": 0.5}}, "geometry.a1: sensor at x = 0.5 m lies outside the table"),
-    ({"geometry": {"landing_clearance": 0.4e-3}}, "geometry.landing_clearance"),
-    ({"table": {"inertia_x": 1.0}}, "table.inertia_*: violate the triangle inequality"),
+    ({"geometry": {"landing_clearance": 0.4e-3}}, "geometry.landing_clearance: landing "
+                                                  "clearance 0.0004 m must be smaller"),
+    ({"table": {"inertia_x": 1.0}}, "table.inertia_x: inertias J = (1, 0.066, 0.066) kg m^2 "
+                                    "violate the triangle inequality"),
     ({"table": 3}, "table: expected a table"),
 ])
 def test_bad_values_name_the_key(data, message):
     with pytest.raises(ParameterError) as err:
         parameters_from_dict(data)
     assert message in str(err.value)
+
+
+@pytest.mark.parametrize(("data", "message"), [
+    # the equivalent box shrinks as the mass grows: name the mass, not the geometry it hits
+    ({"table": {"mass": 30.0}}, "table.mass: magnet at y = 0.0623 m lies outside the table "
+                                "(half-width 0.05148 m: the uniform box of mass 30 kg"),
+    ({"table": {"mass": 500.0}}, "table.mass: sensor at x = 0.02 m lies outside the table"),
+    ({"table": {"inertia_y": 0.027, "inertia_z": 0.027}}, "table.inertia_y/table.inertia_z: "
+                                                        "sensor at x = 0.02 m"),
+    ({"geometry": {"b": 0.5}}, "geometry.b: magnet at y = 0.5 m lies outside the table "
+                               "(half-width 0.08315 m"),
+    ({"geometry": {"b": 0.07}, "table": {"mass": 30.0}}, "geometry.b/table.mass: magnet at y"),
+    ({"geometry": {"delta": 0.2}}, "geometry.delta: magnet plane at z = -0.2 m lies outside"),
+    ({"geometry": {"motor_height": -0.1}}, "geometry.motor_height: motor force line at z = "
+                                           "-0.1 m lies outside the table (half-height"),
+    ({"magnet": {"vertical_gap": 1e-4}}, "magnet.vertical_gap: landing clearance 0.0001 m "
+                                         "must be smaller than the nominal gap 0.0001 m"),
+    ({"magnet": {"turns": 80.0}}, "magnet.turns: the weight current i0 = m g / (4 k_i) = "
+                                  "1.332 A"),
+    ({"magnet": {"bias_current": 0.05}}, "magnet.bias_current: the weight current"),
+    ({"table": {"gravity": 60.0}, "magnet": {"pole_area": 1e-4}},
+     "table.gravity/magnet.pole_area: the weight current"),
+])
+def test_derived_failures_name_the_key_the_user_set(data, message):
+    with pytest.raises(ParameterError) as err:
+        parameters_from_dict(data)
+    assert message in str(err.value)
+
+
+def test_prefix_names_keys_as_the_scenario_spells_them():
+    with pytest.raises(ParameterError, match=r"^parameters\.table\.mass: magnet at y"):
+        parameters_from_dict({"table": {"mass": 30.0}}, prefix="parameters.")
+    with pytest.raises(ParameterError, match=r"^parameters: expected a table, got 5"):
+        parameters_from_dict(5, prefix="parameters.")  # type: ignore[arg-type]

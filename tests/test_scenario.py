@@ -38,7 +38,7 @@ def test_set_overrides_are_applied_and_validated() -> None:
     assert sc.simulation.duration == 0.01
     with pytest.raises(ParameterError, match=r"simulation\.timstep: unknown key.*'timestep'"):
         load_scenario(SCENARIOS / "liftoff.toml", ["simulation.timstep=1e-6"])
-    with pytest.raises(ParameterError, match=r"parameters\.control\.vertical\.kp: must be >= 0"):
+    with pytest.raises(ParameterError, match=r"parameters\.control\.vertical\.kp: must be in"):
         load_scenario(SCENARIOS / "liftoff.toml", ["parameters.control.vertical.kp=-1"])
 
 
@@ -46,7 +46,7 @@ def test_set_overrides_are_applied_and_validated() -> None:
     ({"simulaton": {}}, r"simulaton: unknown section.*'simulation'"),
     ({"simulation": {"duration": "long"}}, r"simulation\.duration: expected a number"),
     ({"simulation": {"force_law": "cubic"}}, r"simulation\.force_law: expected one of"),
-    ({"simulation": {"timestep": 1e-3}}, r"simulation\.timestep: .*too coarse"),
+    ({"simulation": {"timestep": 1e-3}}, r"simulation\.timestep: must be in \[1e-08, 5e-05\] s"),
     ({"initial": {"pose": [0, 0]}}, r"initial\.pose: expected a list of 6"),
     ({"events": [{"time": 0.1, "kind": "kick", "value": [0, 0, 1]}]}, r"events\[0\]\.kind"),
     ({"parameters": {"table": {"mas": 3}}}, r"parameters\.table\.mas: unknown key.*'mass'"),

@@ -115,7 +115,7 @@ def test_other_sweep_in_same_folder_is_refused(tmp_path):
     ("[sweep]\nscenario = 'S'\n", "give exactly one"),
     ("[sweep]\nscenario = 'S'\n[grid]\n'parameters.table.mas' = [1.0]\n",
      "table.mas: unknown key (did you mean 'mass'?)"),
-    ("[sweep]\nscenario = 'S'\n[grid]\n'parameters.table.mass' = [-1.0]\n", "must be > 0"),
+    ("[sweep]\nscenario = 'S'\n[grid]\n'parameters.table.mass' = [-1.0]\n", "must be in [0.1"),
     ("[sweep]\nscenario = 'S'\n[montecarlo]\nsamples = 3\n"
      "[montecarlo.keys.'parameters.table.mass']\ndistribution = 'gamma'\n", "distribution"),
 ])

@@ -7,8 +7,8 @@ from pathlib import Path
 
 from ..io.recording import write_recording
 from ..io.scenario import load_scenario
-from ..model.parameters import ParameterError
 from ..sim.twin import run_scenario, write_run
+from .common import positive_float
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -24,7 +24,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     # Rerun recording (maglev_twin.recording)
     sp.add_argument("--rrd", type=Path, default=None, metavar="FILE",
                     help="also write a Rerun recording of the run to FILE (.rrd)")
-    sp.add_argument("--rrd-rate", type=float, default=None, metavar="HZ",
+    sp.add_argument("--rrd-rate", type=positive_float("--rrd-rate"), default=None, metavar="HZ",
                     help="decimate the recording to HZ samples per simulated second "
                          "(default: every logged sample)")
     sp.set_defaults(run=run)
@@ -32,8 +32,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the scenario; print the verdict line; exit status 0 whatever the verdict."""
-    if args.rrd_rate is not None and not args.rrd_rate > 0:
-        raise ParameterError(f"--rrd-rate: must be a positive number (Hz), got {args.rrd_rate}")
     scenario = load_scenario(args.scenario, args.sets, args.duration)
     out = args.out or Path("runs") / args.scenario.stem
     result = run_scenario(scenario)

@@ -16,7 +16,9 @@ A scenario file has these tables (every key optional unless stated; units SI)::
                     pads), pose = [x, y, z, alpha, beta, omega] offsets from the nominal
                     levitated pose (m, rad; added after on_pads)
     [motor]         distance (m), vmax (m/s), amax (m/s^2), start (s) of a trapezoidal move;
-                    bandwidth_hz, damping, force_limit (N) of the motor's tracking law
+                    bandwidth_hz, damping, force_limit (N) of the motor's tracking law; a
+                    move whose m amax exceeds FEEDFORWARD_SHARE (80 %) of force_limit is
+                    refused
     [[events]]      time (s), kind, value, duration (s), detail, channel, seed. Kinds: "force"
                     (value = world [Fx, Fy, Fz] N at the CoM) and "torque" (value = world
                     [Tx, Ty, Tz] N m about the CoM), held for `duration` (default one step;
@@ -26,6 +28,11 @@ A scenario file has these tables (every key optional unless stated; units SI)::
                     unless a duration is given. `channel` (z1..z4, y1, y2, "vertical",
                     "lateral", "all" or a list of names) selects the channels of the sensor,
                     amplifier and current-limit faults; `seed` (int) seeds sensor_noise.
+
+Every value has a physical range, stated once in a Spec (unit, meaning, bounds): the
+Parameters fields' metadata and the check tables below (_SIM_CHECKS, _MOTOR_CHECKS,
+_INITIAL_CHECKS, _EVENT_CHECKS, EVENT_VALUES); io/schema.py publishes them as a JSON Schema.
+Cross-field checks name the keys the user set and the derived quantity that failed.
 
 Command-line overrides `--set dotted.key=value` (value in TOML syntax, bare words are strings)
 are applied to the file's data and validated the same way.
@@ -43,20 +50,36 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from ..controllers.controller import ControllerRate
 from ..model.forces import ForceLaw
-from ..model.motor import Trapezoid
+from ..model.geometry import build_geometry
+from ..model.motor import FEEDFORWARD_SHARE, Trapezoid
 from ..model.parameters import (
+    CHANNELS,
     ParameterError,
     Parameters,
+    Spec,
+    blame,
     check_value,
+    given_keys,
     parameters_from_dict,
     read_toml,
 )
 from ..sim.faults import FAULT_KINDS, FAULT_UNITS, check_fault_event
-from ..sim.mjcf import DEFAULT_TIMESTEP, PAD_SOLREF, RAIL_HALF_LENGTH
+from ..sim.mjcf import DEFAULT_TIMESTEP, PAD_SOLREF, RAIL_HALF_LENGTH, stop_distance
 
 MAX_STEPS = 200_000_000
+MAX_TIMESTEP = PAD_SOLREF[0] / 2
+"""s: the coarsest physics step the pad contacts allow (half their time constant)."""
+MAX_TIME = MAX_STEPS * MAX_TIMESTEP
+"""s: the longest run (MAX_STEPS at MAX_TIMESTEP); also bounds event and move times."""
+MAX_TRAVEL = 0.8 * RAIL_HALF_LENGTH
+"""m: how far the table may be from x = 0 and stay on its pads."""
+TD_RESOLUTION = 10
+"""The derivative filter T_d may not be shorter than timestep/TD_RESOLUTION: a faster filter
+is already a one-step difference and only raises the high-frequency gain K_d/T_d."""
 
 
 class Engine(StrEnum):
@@ -68,6 +91,49 @@ class Engine(StrEnum):
 
 EVENT_KINDS: dict[str, str] = {"force": "N", "torque": "N m", **FAULT_UNITS}
 """Timed event kinds and the unit of their value (fault kinds: faults.FAULT_KINDS)."""
+
+
+@dataclass(frozen=True)
+class EventValue:
+    """The `value` of one event kind: one Spec per element (a bare value when `scalar`, else a
+    list), and whether it must be given. No specs: the kind takes no value."""
+
+    specs: tuple[Spec, ...] = ()
+    scalar: bool = True
+    required: bool = True
+
+
+def _world(unit: str, what: str, limit: float, bound: str) -> tuple[Spec, ...]:
+    return tuple(Spec(unit, f"{what} {axis} (world frame; {bound})", -limit, limit)
+                 for axis in "xyz")
+
+
+_PAYLOAD_POSITION = "payload position {} in the table frame (origin at the unloaded CoM)"
+EVENT_VALUES: dict[str, EventValue] = {
+    "force": EventValue(_world("N", "force at the CoM along", 1e4,
+                               "the bound is about 90 times Table 1's weight"), scalar=False),
+    "torque": EventValue(_world("N m", "torque about the CoM about", 1e3,
+                                "the bound is the force bound times 0.1 m"), scalar=False),
+    "sensor_dropout": EventValue((Spec("", "what the dead sensor reads: 0 V (the nominal gap) "
+                                       "or its last reading", kind="choice",
+                                       choices=("zero", "last")),), required=False),
+    "sensor_stuck": EventValue((Spec("m", "displacement the stuck sensor reads (default: its "
+                                     "last reading)", -1e-2, 1e-2),), required=False),
+    "sensor_bias": EventValue((Spec("m", "bias b added to the displacement read",
+                                    -1e-2, 1e-2),)),
+    "sensor_noise": EventValue((Spec("m", "RMS of white noise on the displacement read",
+                                     0.0, 1e-3),)),
+    "amplifier_fail": EventValue(),
+    "amplifier_gain": EventValue((Spec("1", "factor g on the amplifier gain A_a", 0.0, 100.0),)),
+    "current_limit": EventValue((Spec("A", "amplifier limit L on |control current|",
+                                      0.0, 100.0, low_open=True),)),
+    "power_loss": EventValue(),
+    "power_restore": EventValue(),
+    "payload": EventValue((Spec("kg", "payload mass (negative removes)", -1e3, 1e3),
+                           *(Spec("m", _PAYLOAD_POSITION.format(axis), -1.0, 1.0)
+                             for axis in "xyz")), scalar=False),
+}
+"""The value of each event kind (EVENT_KINDS), with its unit and physical range."""
 
 
 @dataclass(frozen=True)
@@ -142,13 +208,64 @@ class Scenario:
 
 
 _SECTIONS = ("scenario", "simulation", "parameters", "initial", "motor", "events")
-_SIM_CHECKS = {"duration": "positive", "timestep": "positive", "controller_sample_steps": "int",
-               "controller_delay": "bool", "log_interval": "int", "force_law": ForceLaw,
-               "controller_rate": ControllerRate, "engine": Engine}
-_MOTOR_CHECKS = {"distance": "finite", "vmax": "positive", "amax": "positive",
-                 "start": "nonneg", "bandwidth_hz": "positive", "damping": "positive",
-                 "force_limit": "positive"}
+_SIM_CHECKS = {
+    "duration": Spec("s", f"simulated time, at most {MAX_STEPS:,} steps", 0.0, MAX_TIME,
+                     low_open=True),
+    "timestep": Spec("s", "physics step: at most half the pad contact time constant, and "
+                     "small enough to resolve the sensor and amplifier lags, "
+                     "dt <= min(T_s, T_a)/5", 1e-8, MAX_TIMESTEP),
+    "force_law": Spec("", "pair force law: linear (eq. 10) or nonlinear (differential "
+                      "1/gap^2)", kind="choice", choices=ForceLaw),
+    "controller_rate": Spec("", "continuous, or digital (the PID samples every "
+                            "controller_sample_steps steps)", kind="choice",
+                            choices=ControllerRate),
+    "controller_sample_steps": Spec("1", "physics steps per controller sample (digital only)",
+                                    1, 1e6, kind="integer"),
+    "controller_delay": Spec("", "one-sample computation delay (digital only)",
+                             kind="boolean"),
+    "log_interval": Spec("1", "store every k-th step in timeseries.npz", 1, MAX_STEPS,
+                         kind="integer"),
+    "engine": Spec("", "step path: compiled (numba, the default) or numpy (the reference "
+                   "loop)", kind="choice", choices=Engine),
+}
+_MOTOR_CHECKS = {
+    "distance": Spec("m", "signed length of the trapezoidal x move (the table must stay on "
+                     "its pads)", -MAX_TRAVEL, MAX_TRAVEL),
+    "vmax": Spec("m/s", "cruise speed of the move", 0.0, 10.0, low_open=True),
+    "amax": Spec("m/s^2", "acceleration of the move (the table mass times amax must stay "
+                 f"within {FEEDFORWARD_SHARE:.0%} of force_limit)", 0.0, 1e3, low_open=True),
+    "start": Spec("s", "start time of the move", 0.0, MAX_TIME),
+    "bandwidth_hz": Spec("Hz", "bandwidth of the motor's x tracking loop", 0.0, 1e3,
+                         low_open=True),
+    "damping": Spec("1", "damping ratio of the motor's x tracking loop", 0.0, 10.0,
+                    low_open=True),
+    "force_limit": Spec("N", "motor force limit: the force is clipped to +-force_limit",
+                        0.0, 1e4, low_open=True),
+}
+_POSE_CHECKS = (
+    Spec("m", "x offset of the CoM (the table must stay on its pads)", -MAX_TRAVEL,
+         MAX_TRAVEL),
+    *(Spec("m", f"{axis} offset of the CoM (every magnet must stay within its pad travel)",
+           -1e-2, 1e-2) for axis in "yz"),
+    *(Spec("rad", f"small rotation {name} about {axis}", -0.1, 0.1)
+      for name, axis in (("alpha", "x"), ("beta", "y"), ("omega", "z"))),
+)
+_INITIAL_CHECKS: dict[str, Spec | tuple[Spec, ...]] = {
+    "on_pads": Spec("", "start resting on the lower pads, centred between the side pads",
+                    kind="boolean"),
+    "pose": _POSE_CHECKS,
+}
+_EVENT_CHECKS = {
+    "time": Spec("s", "start time of the event", 0.0, MAX_TIME),
+    "duration": Spec("s", "how long it lasts, at least one timestep (default: one step for "
+                     "force and torque, to the end of the run for faults)", 0.0, MAX_TIME,
+                     low_open=True),
+    "seed": Spec("1", "seed of the sensor_noise generator", 0, 2**63 - 1, kind="integer"),
+}
 _EVENT_KEYS = ("time", "kind", "value", "duration", "detail", "channel", "seed")
+_EVENT_REQUIRED = ("time", "kind")
+_HEAD_KEYS = {"name": "scenario name (default: the file stem)",
+              "description": "what the scenario shows (free text)"}
 
 
 def _suggest(name: str, options: Sequence[str]) -> str:
@@ -166,27 +283,12 @@ def _table(data: Mapping[str, Any], key: str, allowed: Sequence[str]) -> dict[st
     return dict(value)
 
 
-def _check(key: str, value: Any, check: Any) -> Any:
-    if check == "bool":
-        if not isinstance(value, bool):
-            raise ParameterError(f"{key}: expected true or false, got {value!r}")
-        return value
-    if check == "int":
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ParameterError(f"{key}: expected an integer >= 1, got {value!r}")
-        return value
-    if isinstance(check, type):
-        options = [m.value for m in check]
-        if value not in options:
-            raise ParameterError(f"{key}: expected one of {', '.join(options)}, got {value!r}")
-        return check(value)
-    return check_value(key, value, check)
-
-
-def _vector(key: str, value: Any, n: int) -> tuple[float, ...]:
-    if not isinstance(value, list) or len(value) != n:
-        raise ParameterError(f"{key}: expected a list of {n} numbers, got {value!r}")
-    return tuple(check_value(f"{key}[{k}]", v, "finite") for k, v in enumerate(value))
+def _vector(key: str, value: Any, specs: Sequence[Spec]) -> tuple[float, ...]:
+    """A list of len(specs) numbers, each checked against its Spec."""
+    if not isinstance(value, list) or len(value) != len(specs):
+        raise ParameterError(f"{key}: expected a list of {len(specs)} numbers, got {value!r}")
+    return tuple(check_value(f"{key}[{k}]", v, spec)
+                 for k, (v, spec) in enumerate(zip(value, specs, strict=True)))
 
 
 def scenario_from_dict(data: Mapping[str, Any], source: str = "<scenario>",
@@ -202,33 +304,31 @@ def _from_dict(data: Mapping[str, Any], name: str, source: str) -> Scenario:
     for key in data:
         if key not in _SECTIONS:
             raise ParameterError(f"{key}: unknown section{_suggest(key, _SECTIONS)}")
-    head = _table(data, "scenario", ("name", "description"))
+    head = _table(data, "scenario", tuple(_HEAD_KEYS))
     for key in head:
         if not isinstance(head[key], str):
             raise ParameterError(f"scenario.{key}: expected a string, got {head[key]!r}")
+    given = given_keys(data)
     sim_raw = _table(data, "simulation", tuple(_SIM_CHECKS))
-    sim = Simulation(**{k: _check(f"simulation.{k}", v, _SIM_CHECKS[k])
+    sim = Simulation(**{k: check_value(f"simulation.{k}", v, _SIM_CHECKS[k])
                         for k, v in sim_raw.items()})
-    _check_simulation(sim)
-    try:
-        params = parameters_from_dict(data.get("parameters", {}))
-    except ParameterError as exc:
-        raise ParameterError(f"parameters.{exc}") from None
-    _check_resolution(sim, params)
-    init_raw = _table(data, "initial", ("on_pads", "pose"))
+    _check_simulation(sim, given)
+    params = parameters_from_dict(data.get("parameters", {}), prefix="parameters.")
+    _check_resolution(sim, params, given)
+    init_raw = _table(data, "initial", tuple(_INITIAL_CHECKS))
     initial = Initial(
-        on_pads=_check("initial.on_pads", init_raw.get("on_pads", False), "bool"),
-        pose=_vector("initial.pose", init_raw.get("pose", [0.0] * 6), 6),
+        on_pads=check_value("initial.on_pads", init_raw.get("on_pads", False),
+                            _INITIAL_CHECKS["on_pads"]),
+        pose=_vector("initial.pose", init_raw.get("pose", [0.0] * 6), _POSE_CHECKS),
     )
+    _check_initial(initial, params, given)
     motor_raw = _table(data, "motor", tuple(_MOTOR_CHECKS))
     checked = {k: check_value(f"motor.{k}", v, _MOTOR_CHECKS[k]) for k, v in motor_raw.items()}
     move_keys = {f.name for f in fields(Trapezoid)}
     motor = MotorSettings(move=Trapezoid(**{k: v for k, v in checked.items() if k in move_keys}),
                           **{k: v for k, v in checked.items() if k not in move_keys})
-    if abs(motor.move.distance) > 0.8 * RAIL_HALF_LENGTH:
-        raise ParameterError(f"motor.distance: {motor.move.distance} m leaves the pads "
-                             f"(|distance| <= {0.8 * RAIL_HALF_LENGTH} m)")
     events = _events(data.get("events", []), sim, params)
+    _check_motor(motor, initial, params, events, given)
     return Scenario(
         name=head.get("name", name), description=head.get("description", ""),
         source=source, params=params, simulation=sim, initial=initial, motor=motor,
@@ -240,8 +340,9 @@ LAG_RESOLUTION = 5
 """Physics steps required per sensor or amplifier time constant."""
 
 
-def _check_resolution(sim: Simulation, p: Parameters) -> None:
-    """The timestep must resolve the sensor and amplifier lags (LAG_RESOLUTION steps each).
+def _check_resolution(sim: Simulation, p: Parameters, given: set[str]) -> None:
+    """The timestep must resolve the sensor and amplifier lags (LAG_RESOLUTION steps each),
+    and no derivative filter may be faster than timestep/TD_RESOLUTION.
 
     The channels are discretised exactly, but the pair force is held over a step, so a step
     that is not small against T_s and T_a adds a delay the loop does not have.
@@ -249,22 +350,64 @@ def _check_resolution(sim: Simulation, p: Parameters) -> None:
     e = p.electronics
     limit = min(e.sensor_time_constant, e.amplifier_time_constant) / LAG_RESOLUTION
     if sim.timestep > limit:
-        raise ParameterError(f"simulation.timestep: {sim.timestep} s does not resolve the "
-                             f"sensor/amplifier lags (<= min(T_s, T_a)/{LAG_RESOLUTION} = "
-                             f"{limit:.3g} s)")
+        keys = ("simulation.timestep", "parameters.electronics.sensor_time_constant",
+                "parameters.electronics.amplifier_time_constant")
+        raise ParameterError(f"{blame(keys, given)}: timestep {sim.timestep:g} s does not "
+                             f"resolve the sensor/amplifier lags (<= min(T_s, T_a)/"
+                             f"{LAG_RESOLUTION} = {limit:.3g} s)")
+    floor = sim.timestep / TD_RESOLUTION
+    for channel, gains in zip(CHANNELS, p.control.channel_gains(), strict=True):
+        if gains.td < floor:
+            keys = (f"parameters.control.channels.{channel}.td",
+                    f"parameters.control.{'vertical' if channel[0] == 'z' else 'lateral'}.td",
+                    "simulation.timestep")
+            raise ParameterError(f"{blame(keys, given)}: T_d = {gains.td:g} s on channel "
+                                 f"{channel} is shorter than timestep/{TD_RESOLUTION} = "
+                                 f"{floor:.3g} s")
 
 
-def _check_simulation(sim: Simulation) -> None:
-    if sim.timestep > PAD_SOLREF[0] / 2:
-        raise ParameterError(f"simulation.timestep: {sim.timestep} s is too coarse for the pad "
-                             f"contacts (<= {PAD_SOLREF[0] / 2} s)")
+def _check_simulation(sim: Simulation, given: set[str]) -> None:
     if sim.steps < 1 or sim.steps > MAX_STEPS:
-        raise ParameterError(f"simulation.duration: {sim.duration} s is {sim.steps} steps "
-                             f"(1..{MAX_STEPS})")
+        keys = ("simulation.duration", "simulation.timestep")
+        raise ParameterError(f"{blame(keys, given)}: {sim.duration:g} s at {sim.timestep:g} s "
+                             f"is {sim.steps} steps (1..{MAX_STEPS})")
     digital = sim.controller_rate is ControllerRate.DIGITAL
     if not digital and (sim.controller_sample_steps != 1 or sim.controller_delay):
         raise ParameterError("simulation.controller_sample_steps/controller_delay: only "
                              "with controller_rate = \"digital\"")
+
+
+def _check_initial(initial: Initial, p: Parameters, given: set[str]) -> None:
+    """The pose offset may not move any magnet point beyond its pad stop (g0 - clearance)."""
+    travel = build_geometry(p).magnet_map @ np.array(initial.pose)
+    stop = stop_distance(p)
+    worst = int(np.argmax(np.abs(travel) - stop))
+    if abs(travel[worst]) > stop[worst]:
+        keys = ("initial.pose", "parameters.magnet.vertical_gap",
+                "parameters.magnet.lateral_gap", "parameters.geometry.landing_clearance")
+        raise ParameterError(f"{blame(keys, given)}: the offset moves magnet {CHANNELS[worst]} "
+                             f"{travel[worst]:.3g} m, beyond its pad stop at "
+                             f"{stop[worst]:.3g} m (gap - landing clearance)")
+
+
+def _check_motor(motor: MotorSettings, initial: Initial, p: Parameters,
+                 events: Sequence[Event], given: set[str]) -> None:
+    """The move must stay on the pads, and its feedforward m amax within FEEDFORWARD_SHARE of
+    the force limit, m being the table plus every payload added (the heaviest it can be)."""
+    move = motor.move
+    end = initial.pose[0] + move.distance
+    if abs(end) > MAX_TRAVEL:
+        raise ParameterError(f"{blame(('motor.distance', 'initial.pose'), given)}: the move "
+                             f"ends at x = {end:g} m, off the pads (|x| <= {MAX_TRAVEL:g} m)")
+    mass = p.table.mass + sum(e.value[0] for e in events if e.kind == "payload"
+                              and e.value[0] > 0.0)
+    needed, allowed = move.feedforward_force(mass), FEEDFORWARD_SHARE * motor.force_limit
+    if needed > allowed:
+        keys = ("motor.amax", "motor.force_limit", "parameters.table.mass")
+        raise ParameterError(f"{blame(keys, given)}: the move needs m amax = {mass:g} kg x "
+                             f"{move.amax:g} m/s^2 = {needed:.4g} N of motor force, more than "
+                             f"{FEEDFORWARD_SHARE:.0%} of the force limit {motor.force_limit:g} N "
+                             f"({allowed:.4g} N; the rest is left to the tracking loop)")
 
 
 def _events(raw: Any, sim: Simulation, params: Parameters) -> tuple[Event, ...]:
@@ -278,27 +421,34 @@ def _events(raw: Any, sim: Simulation, params: Parameters) -> tuple[Event, ...]:
         for k in item:
             if k not in _EVENT_KEYS:
                 raise ParameterError(f"{key}.{k}: unknown key{_suggest(k, _EVENT_KEYS)}")
-        for k in ("time", "kind"):
+        for k in _EVENT_REQUIRED:
             if k not in item:
                 raise ParameterError(f"{key}.{k}: missing")
         kind = item["kind"]
         if kind not in EVENT_KINDS:
             raise ParameterError(f"{key}.kind: unknown kind {kind!r}"
                                  f"{_suggest(str(kind), tuple(EVENT_KINDS))}")
-        time = check_value(f"{key}.time", item["time"], "nonneg")
+        time = check_value(f"{key}.time", item["time"], _EVENT_CHECKS["time"])
         fault = kind in FAULT_KINDS
         default = None if fault else sim.timestep
         duration = item.get("duration", default)
         if duration is not None:
-            duration = check_value(f"{key}.duration", duration, "positive")
+            duration = check_value(f"{key}.duration", duration, _EVENT_CHECKS["duration"])
             if duration < sim.timestep * (1 - 1e-9):
                 raise ParameterError(f"{key}.duration: {duration} s is shorter than one "
                                      f"timestep")
         detail = item.get("detail", "")
         if not isinstance(detail, str):
             raise ParameterError(f"{key}.detail: expected a string, got {detail!r}")
+        form = EVENT_VALUES[kind]
         if fault:
+            if "seed" in item:
+                check_value(f"{key}.seed", item["seed"], _EVENT_CHECKS["seed"])
             value, channels, mode, seed = check_fault_event(key, kind, item, duration)
+            names = [f"{key}.value"] if form.scalar else [f"{key}.value[{k}]"
+                                                          for k in range(len(value))]
+            for name, number, spec in zip(names, value, form.specs, strict=False):  # ranges
+                check_value(name, number, spec)
             out.append(Event(time, kind, value, duration, detail, channels, mode, seed))
             continue
         for k in ("channel", "seed"):
@@ -306,8 +456,8 @@ def _events(raw: Any, sim: Simulation, params: Parameters) -> tuple[Event, ...]:
                 raise ParameterError(f"{key}.{k}: not used by kind {kind!r}")
         if "value" not in item:
             raise ParameterError(f"{key}.value: missing")
-        out.append(Event(time, kind, _vector(f"{key}.value", item["value"], 3), duration,
-                         detail))
+        out.append(Event(time, kind, _vector(f"{key}.value", item["value"], form.specs),
+                         duration, detail))
     events = tuple(sorted(out, key=lambda e: e.time))
     from ..sim.faults import check_payloads
 
@@ -363,5 +513,7 @@ def load_scenario(path: str | Path, sets: Sequence[str] = (),
     if duration is not None:
         if not math.isfinite(duration) or duration <= 0:
             raise ParameterError(f"--duration: must be a positive number, got {duration}")
-        merged.setdefault("simulation", {})["duration"] = duration
+        simulation = merged.setdefault("simulation", {})
+        if isinstance(simulation, dict):  # else scenario_from_dict names the bad table
+            simulation["duration"] = duration
     return scenario_from_dict(merged, f"{path} (with --set/--duration)", path.stem)

@@ -3,7 +3,9 @@
 The reference is a trapezoidal velocity profile (accelerate at amax, cruise at vmax, decelerate)
 covering `distance` (m, signed) from `start` (s); a move too short to reach vmax becomes a
 triangle. The motor force is feedforward m a_ref plus a PD on the x tracking error, with
-gains from a bandwidth (Hz) and damping ratio, clipped to +-force_limit (N).
+gains from a bandwidth (Hz) and damping ratio, clipped to +-force_limit (N). A move whose
+feedforward m amax needs more than FEEDFORWARD_SHARE of the force limit is refused by the
+scenario validator: the rest of the limit is the tracking loop's.
 """
 
 from __future__ import annotations
@@ -12,6 +14,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
+FEEDFORWARD_SHARE = 0.8
+"""Share of the motor's force limit the move's feedforward m amax may use."""
 
 
 @dataclass(frozen=True)
@@ -39,6 +44,10 @@ class Trapezoid:
     def duration(self) -> float:
         """Total move time (s)."""
         return 2.0 * self.accel_time + self.cruise_time
+
+    def feedforward_force(self, mass: float) -> float:
+        """Peak feedforward force (N) of the move for a moving mass (kg): m amax, 0 if no move."""
+        return mass * self.amax if self.distance else 0.0
 
     def reference(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(x, v, a) reference (m, m/s, m/s^2) at times t (s), vectorised over t."""

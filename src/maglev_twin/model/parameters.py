@@ -11,8 +11,9 @@ import dataclasses
 import difflib
 import math
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, fields, replace
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -28,9 +29,85 @@ class ParameterError(ValueError):
     """A parameter or scenario value is invalid; the message names the key."""
 
 
-def _spec(unit: str, doc: str, check: str = "finite") -> dict[str, str]:
-    """Field metadata: unit, one-line meaning and the check applied (finite|positive|nonneg)."""
-    return {"unit": unit, "doc": doc, "check": check}
+@dataclass(frozen=True)
+class Spec:
+    """What one value may be: its unit, meaning, type and physical range.
+
+    Numbers and integers must lie in [low, high] (the low end excluded when `low_open`);
+    `doc` says what the value is and, where it is not obvious, where a bound comes from. `kind` is
+    "number", "integer", "boolean" or "choice" (one of `choices`; a StrEnum class gives its
+    members). The validators and the JSON Schema (io/schema.py) both read these.
+    """
+
+    unit: str
+    doc: str
+    low: float = -math.inf
+    high: float = math.inf
+    low_open: bool = False
+    kind: str = "number"
+    choices: type[StrEnum] | tuple[str, ...] = ()
+
+    def range_text(self) -> str:
+        """The range in interval notation with its unit, e.g. '(0, 1000] kg'."""
+        if self.kind == "choice":
+            return " | ".join(str(c) for c in self.choices)
+        if self.kind == "boolean":
+            return "true | false"
+        unit = f" {self.unit}" if self.unit not in ("", "1") else ""
+        low, high = (str(int(x)) if self.kind == "integer" else f"{x:g}"
+                     for x in (self.low, self.high))
+        if math.isinf(self.high):
+            return f"{'>' if self.low_open else '>='} {low}{unit}"
+        return f"{'(' if self.low_open else '['}{low}, {high}]{unit}"
+
+    def check(self, key: str, value: Any) -> Any:
+        """`value` validated (a float for numbers, an enum member for enum choices), or a
+        ParameterError naming `key`."""
+        if self.kind == "boolean":
+            if not isinstance(value, bool):
+                raise ParameterError(f"{key}: expected true or false, got {value!r}")
+            return value
+        if self.kind == "choice":
+            for choice in self.choices:
+                if value == choice:
+                    return choice
+            raise ParameterError(f"{key}: expected one of {', '.join(map(str, self.choices))}, "
+                                 f"got {value!r}")
+        if self.kind == "integer":
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ParameterError(f"{key}: expected an integer in {self.range_text()}, "
+                                     f"got {value!r}")
+            number: float = value
+        else:
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise ParameterError(f"{key}: expected a number, got {type(value).__name__} "
+                                     f"{value!r}")
+            number = float(value)
+            if not math.isfinite(number):
+                raise ParameterError(f"{key}: must be finite, got {value!r}")
+        below = number <= self.low if self.low_open else number < self.low
+        if below or number > self.high:
+            raise ParameterError(f"{key}: must be {_must_be(self)}, got {value!r}")
+        return number
+
+
+def _must_be(spec: Spec) -> str:
+    text = spec.range_text()
+    return text if text[0] in "<>" else f"in {text}"
+
+
+_GENERIC: dict[str, Spec] = {
+    "finite": Spec("", "any finite number"),
+    "positive": Spec("", "a number > 0", low=0.0, low_open=True),
+    "nonneg": Spec("", "a number >= 0", low=0.0),
+}
+"""The unit-less checks callers may name by string ("finite" | "positive" | "nonneg")."""
+
+
+def _spec(unit: str, doc: str, low: float, high: float, low_open: bool = False
+          ) -> dict[str, Spec]:
+    """Field metadata: the field's Spec (unit, meaning, physical range [low, high])."""
+    return {"spec": Spec(unit, doc, low, high, low_open)}
 
 
 @dataclass(frozen=True)
@@ -38,28 +115,35 @@ class Magnet:
     """Electromagnet pairs (Table 1). Both coils of a pair carry the bias current I0."""
 
     permeability: float = field(
-        default=4e-7 * math.pi, metadata=_spec("H/m", "vacuum permeability mu0", "positive")
+        default=4e-7 * math.pi,
+        metadata=_spec("H/m", "vacuum permeability mu0 (an effective value may absorb "
+                       "fringing; the range is a decade either side of mu0)", 1e-7, 1e-5),
     )
-    pole_area: float = field(default=2.37e-4, metadata=_spec("m^2", "pole area A", "positive"))
-    turns: float = field(default=300.0, metadata=_spec("1", "coil turns N", "positive"))
+    pole_area: float = field(default=2.37e-4,
+                             metadata=_spec("m^2", "pole area A", 1e-6, 1e-2))
+    turns: float = field(default=300.0, metadata=_spec("1", "coil turns N", 1.0, 1e5))
     coil_resistance: float = field(
-        default=5.0, metadata=_spec("ohm", "coil resistance R (reported only)", "positive")
+        default=5.0,
+        metadata=_spec("ohm", "coil resistance R (reported only)", 0.0, 1e4, low_open=True),
     )
-    bias_current: float = field(default=1.0, metadata=_spec("A", "bias current I0", "positive"))
+    bias_current: float = field(
+        default=1.0, metadata=_spec("A", "bias current I0", 0.0, 100.0, low_open=True)
+    )
     vertical_gap: float = field(
-        default=0.3e-3, metadata=_spec("m", "nominal vertical gap z0", "positive")
+        default=0.3e-3, metadata=_spec("m", "nominal vertical gap z0", 1e-5, 1e-2)
     )
     lateral_gap: float = field(
-        default=0.3e-3, metadata=_spec("m", "nominal lateral gap y0", "positive")
+        default=0.3e-3, metadata=_spec("m", "nominal lateral gap y0", 1e-5, 1e-2)
     )
     paper_weight_current: float = field(
         default=0.09657,
-        metadata=_spec("A", "i0 as printed in Table 1 (reported, never used)", "positive"),
+        metadata=_spec("A", "i0 as printed in Table 1 (reported, never used)", 0.0, 100.0,
+                       low_open=True),
     )
     current_limit: float = field(
         default=1.0,
         metadata=_spec("A", "amplifier limit on |control current| (the pair's own limit, "
-                       "coil currents >= 0, also applies)", "positive"),
+                       "coil currents >= 0, also applies)", 0.0, 100.0, low_open=True),
     )
 
 
@@ -67,43 +151,56 @@ class Magnet:
 class Table:
     """The levitated table (the mover)."""
 
-    mass: float = field(default=11.49855, metadata=_spec("kg", "table mass m", "positive"))
+    mass: float = field(
+        default=11.49855,
+        metadata=_spec("kg", "table mass m", 0.1, 1000.0),
+    )
     inertia_x: float = field(
-        default=0.053, metadata=_spec("kg m^2", "J_alpha, about x through the CoM", "positive")
+        default=0.053,
+        metadata=_spec("kg m^2", "J_alpha, about x through the CoM", 1e-5, 1e3),
     )
     inertia_y: float = field(
-        default=0.066, metadata=_spec("kg m^2", "J_beta, about y through the CoM", "positive")
+        default=0.066,
+        metadata=_spec("kg m^2", "J_beta, about y through the CoM", 1e-5, 1e3),
     )
     inertia_z: float = field(
-        default=0.066, metadata=_spec("kg m^2", "J_omega, about z through the CoM", "positive")
+        default=0.066,
+        metadata=_spec("kg m^2", "J_omega, about z through the CoM", 1e-5, 1e3),
     )
     gravity: float = field(
-        default=9.81, metadata=_spec("m/s^2", "gravitational acceleration g", "positive")
+        default=9.81,
+        metadata=_spec("m/s^2", "gravitational acceleration g", 0.0, 100.0, low_open=True),
     )
 
 
 @dataclass(frozen=True)
 class Geometry:
-    """Where the pairs and sensors sit, in the table frame with its origin at the CoM."""
+    """Where the pairs and sensors sit, in the table frame with its origin at the CoM.
 
-    a: float = field(default=33.15e-3, metadata=_spec("m", "magnet x position +-a", "positive"))
-    a1: float = field(default=20e-3, metadata=_spec("m", "sensor x position +-a1", "positive"))
+    Every position must also lie within the table's equivalent box (see half_extents).
+    """
+
+    a: float = field(default=33.15e-3,
+                     metadata=_spec("m", "magnet x position +-a", 0.0, 1.0, low_open=True))
+    a1: float = field(default=20e-3,
+                      metadata=_spec("m", "sensor x position +-a1", 0.0, 1.0, low_open=True))
     b: float = field(default=62.3e-3, metadata=_spec("m", "vertical pair y position +-b",
-                                                     "positive"))
+                                                     0.0, 1.0, low_open=True))
     delta: float = field(
         default=0.0,
         metadata=_spec("m", "height of the CoM above the plane of magnets and sensors "
-                       "(paper's delta; not given by the paper)"),
+                       "(paper's delta; not given by the paper)", -1.0, 1.0),
     )
     motor_height: float = field(
         default=0.0,
         metadata=_spec("m", "height of the linear motor's force line above the CoM "
-                       "(not given by the paper)"),
+                       "(not given by the paper)", -1.0, 1.0),
     )
     landing_clearance: float = field(
         default=0.1e-3,
         metadata=_spec("m", "gap left at each magnet when the table sits on its backup pads "
-                       "(not given by the paper)", "positive"),
+                       "(not given by the paper; below the nominal gaps)", 0.0, 1e-2,
+                       low_open=True),
     )
 
 
@@ -111,11 +208,17 @@ class Geometry:
 class Electronics:
     """Gap sensors and power amplifiers (paper §5), first-order lags."""
 
-    sensor_gain: float = field(default=1.0e4, metadata=_spec("V/m", "A_s", "positive"))
-    sensor_time_constant: float = field(default=3.1e-5, metadata=_spec("s", "T_s", "positive"))
-    amplifier_gain: float = field(default=1.0, metadata=_spec("A/V", "A_a", "positive"))
+    sensor_gain: float = field(
+        default=1.0e4, metadata=_spec("V/m", "sensor gain A_s", 0.0, 1e7, low_open=True)
+    )
+    sensor_time_constant: float = field(
+        default=3.1e-5, metadata=_spec("s", "sensor lag T_s", 1e-7, 1.0)
+    )
+    amplifier_gain: float = field(
+        default=1.0, metadata=_spec("A/V", "amplifier gain A_a", 0.0, 1e3, low_open=True)
+    )
     amplifier_time_constant: float = field(
-        default=6.3e-5, metadata=_spec("s", "T_a", "positive")
+        default=6.3e-5, metadata=_spec("s", "amplifier lag T_a", 1e-7, 1.0)
     )
 
 
@@ -123,14 +226,20 @@ class Electronics:
 class Gains:
     """PID gains of one channel: G_c = kp + ki/s + kd s/(1 + td s) (eq. 14)."""
 
-    kp: float = field(default=20.0, metadata=_spec("V/V", "proportional gain K_p", "nonneg"))
-    ki: float = field(default=10.0, metadata=_spec("1/s", "integral gain K_i", "nonneg"))
-    kd: float = field(default=0.03, metadata=_spec("s", "derivative gain K_d", "nonneg"))
+    kp: float = field(
+        default=20.0,
+        metadata=_spec("V/V", "proportional gain K_p (the bound is 67 times gain set A's "
+                       "150)", 0.0, 1e4),
+    )
+    ki: float = field(default=10.0,
+                      metadata=_spec("1/s", "integral gain K_i", 0.0, 1e5))
+    kd: float = field(default=0.03,
+                      metadata=_spec("s", "derivative gain K_d", 0.0, 10.0))
     td: float = field(
         default=3.0e-6,
         metadata=_spec("s", "derivative filter time constant T_d (not given by the paper; "
-                       "default about a decade faster than the sensor lag)",
-                       "positive"),
+                       "default about a decade faster than the sensor lag; a scenario also "
+                       "needs T_d >= timestep/10)", 1e-8, 1.0),
     )
 
 
@@ -263,24 +372,33 @@ def _suggest(name: str, options: list[str]) -> str:
     return f" (did you mean '{close[0]}'?)" if close else f" (valid: {', '.join(options)})"
 
 
-def check_value(key: str, value: Any, check: str) -> float:
-    """Validate one numeric value; returns it as float or raises ParameterError naming `key`."""
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ParameterError(f"{key}: expected a number, got {type(value).__name__} {value!r}")
-    number = float(value)
-    if not math.isfinite(number):
-        raise ParameterError(f"{key}: must be finite, got {value!r}")
-    if check == "positive" and number <= 0.0:
-        raise ParameterError(f"{key}: must be > 0, got {value!r}")
-    if check == "nonneg" and number < 0.0:
-        raise ParameterError(f"{key}: must be >= 0, got {value!r}")
-    return number
+def check_value(key: str, value: Any, check: Spec | str) -> Any:
+    """Validate one value against a Spec (or "finite" | "positive" | "nonneg"); returns it
+    (numbers as float) or raises ParameterError naming `key`."""
+    return (_GENERIC[check] if isinstance(check, str) else check).check(key, value)
+
+
+def given_keys(data: Any, prefix: str = "") -> set[str]:
+    """The dotted keys set in nested mapping `data` (leaves only), each prefixed."""
+    if not isinstance(data, Mapping):
+        return {prefix.rstrip(".")} if prefix else set()
+    out: set[str] = set()
+    for key, value in data.items():
+        out |= given_keys(value, f"{prefix}{key}.")
+    return out
+
+
+def blame(keys: Iterable[str], given: set[str]) -> str:
+    """The keys among `keys` that the user set (all of `keys` if none), joined by '/'."""
+    keys = list(keys)
+    return "/".join([k for k in keys if k in given] or keys)
 
 
 def _build(cls: type, data: Mapping[str, Any], prefix: str, base: Any) -> Any:
     """Build dataclass `cls` from `data`, starting from instance `base`, validating each key."""
     if not isinstance(data, Mapping):
-        raise ParameterError(f"{prefix.rstrip('.')}: expected a table, got {data!r}")
+        raise ParameterError(f"{prefix.rstrip('.') or 'parameters'}: expected a table, "
+                             f"got {data!r}")
     known = {f.name: f for f in fields(cls)}
     changes: dict[str, Any] = {}
     for key, value in data.items():
@@ -305,55 +423,83 @@ def _build(cls: type, data: Mapping[str, Any], prefix: str, base: Any) -> Any:
                 overrides[channel] = _build(Gains, gains, f"{full}.{channel}.", start)
             changes[key] = overrides
         else:
-            changes[key] = check_value(full, value, f.metadata["check"])
+            changes[key] = check_value(full, value, f.metadata["spec"])
     return replace(base, **changes)
 
 
-def _validate(p: Parameters) -> None:
-    """Cross-field checks: sensors on the table, pads inside the gaps."""
-    g, m = p.geometry, p.magnet
-    if g.a1 > half_extents(p)[0]:
-        raise ParameterError(
-            f"geometry.a1: sensor at x = {g.a1} m lies outside the table "
-            f"(half-length {half_extents(p)[0]:.4f} m)"
-        )
-    for key, value, limit in (("a", g.a, half_extents(p)[0]), ("b", g.b, half_extents(p)[1])):
-        if value > limit:
-            raise ParameterError(
-                f"geometry.{key}: magnet at {value} m lies outside the table "
-                f"(half-extent {limit:.4f} m)"
-            )
-    if abs(g.delta) > half_extents(p)[2] or abs(g.motor_height) > half_extents(p)[2]:
-        raise ParameterError("geometry.delta/motor_height: outside the table's height")
+_INERTIAS = ("table.mass", "table.inertia_x", "table.inertia_y", "table.inertia_z")
+_FORCE_CONSTANT = ("magnet.permeability", "magnet.pole_area", "magnet.turns",
+                   "magnet.vertical_gap")
+
+
+def _validate(p: Parameters, given: set[str], prefix: str) -> None:
+    """Cross-field checks, each naming the keys the user set and the derived quantity."""
+
+    def fail(keys: Iterable[str], problem: str) -> None:
+        raise ParameterError(f"{blame((prefix + k for k in keys), given)}: {problem}")
+
+    t, g, m = p.table, p.geometry, p.magnet
+    j = (t.inertia_x, t.inertia_y, t.inertia_z)
+    squares = box_squares(p)
+    if np.any(squares <= 0.0):
+        fail(_INERTIAS[1:], f"inertias J = ({j[0]:g}, {j[1]:g}, {j[2]:g}) kg m^2 violate the "
+                            f"triangle inequality of a rigid body (each J must be below the "
+                            f"sum of the other two)")
+    half = 0.5 * np.sqrt(squares)
+    box = (f"the uniform box of mass {t.mass:g} kg and inertias ({j[0]:g}, {j[1]:g}, "
+           f"{j[2]:g}) kg m^2 is {2 * half[0]:.4g} x {2 * half[1]:.4g} x {2 * half[2]:.4g} m")
+    inside = (("geometry.a1", "sensor at x", g.a1, 0, "half-length"),
+              ("geometry.a", "magnet at x", g.a, 0, "half-length"),
+              ("geometry.b", "magnet at y", g.b, 1, "half-width"),
+              ("geometry.delta", "magnet plane at z", -g.delta, 2, "half-height"),
+              ("geometry.motor_height", "motor force line at z", g.motor_height, 2,
+               "half-height"))
+    for key, what, value, axis, extent in inside:
+        if abs(value) > half[axis]:
+            fail((key, *_INERTIAS), f"{what} = {value:g} m lies outside the table ({extent} "
+                                    f"{half[axis]:.4g} m: {box})")
     smallest_gap = min(m.vertical_gap, m.lateral_gap)
     if g.landing_clearance >= smallest_gap:
-        raise ParameterError(
-            f"geometry.landing_clearance: {g.landing_clearance} m must be smaller than the "
-            f"nominal gap {smallest_gap} m"
-        )
-    low, high = p.current_limits()
-    if np.any(high <= 0.0) or np.any(low >= 0.0):
-        raise ParameterError("magnet.bias_current: too small to carry the weight current i0")
+        fail(("geometry.landing_clearance", "magnet.vertical_gap", "magnet.lateral_gap"),
+             f"landing clearance {g.landing_clearance:g} m must be smaller than the nominal "
+             f"gap {smallest_gap:g} m")
+    if p.weight_current >= m.bias_current:
+        fail(("table.mass", "table.gravity", "magnet.bias_current", *_FORCE_CONSTANT),
+             f"the weight current i0 = m g / (4 k_i) = {p.weight_current:.4g} A (k_i = "
+             f"{p.current_stiffness:.4g} N/A) must be below the bias current I0 = "
+             f"{m.bias_current:g} A, or the lower coils would need a negative current")
+
+
+def box_squares(p: Parameters) -> np.ndarray:
+    """(L^2, W^2, H^2) (m^2) of the uniform box with the table's mass and three inertias.
+
+    From J_x = m (W^2 + H^2)/12 etc.; a rigid body makes all three positive.
+    """
+    t = p.table
+    j = np.array([t.inertia_x, t.inertia_y, t.inertia_z])
+    return 12.0 / t.mass * (j.sum() / 2.0 - j)
 
 
 def half_extents(p: Parameters) -> np.ndarray:
     """Half-sizes (m) of the uniform box with the table's mass and three inertias.
 
-    From J_x = m (W^2 + H^2)/12 etc.; this box is used for drawing, pads and the check that
-    sensors lie on the table. Table 1 gives W = H = 0.166 m, L = 0.203 m.
+    This box is used for drawing, pads and the check that magnets and sensors lie on the
+    table. Table 1 gives W = H = 0.166 m, L = 0.203 m.
     """
-    t = p.table
-    j = np.array([t.inertia_x, t.inertia_y, t.inertia_z])
-    squares = 12.0 / t.mass * (j.sum() / 2.0 - j)  # (L^2, W^2, H^2)
+    squares = box_squares(p)
     if np.any(squares <= 0.0):
         raise ParameterError("table.inertia_*: violate the triangle inequality of a rigid body")
     return 0.5 * np.sqrt(squares)
 
 
-def parameters_from_dict(data: Mapping[str, Any], base: Parameters | None = None) -> Parameters:
-    """Parameters from a nested mapping (as read from TOML), validated; unknown keys rejected."""
-    params = _build(Parameters, data, "", base or Parameters())
-    _validate(params)
+def parameters_from_dict(data: Mapping[str, Any], base: Parameters | None = None,
+                         prefix: str = "") -> Parameters:
+    """Parameters from a nested mapping (as read from TOML), validated; unknown keys rejected.
+
+    Error messages name keys with `prefix` (e.g. "parameters." inside a scenario).
+    """
+    params = _build(Parameters, data, prefix, base or Parameters())
+    _validate(params, given_keys(data, prefix), prefix)
     return params
 
 
