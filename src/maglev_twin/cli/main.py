@@ -23,6 +23,7 @@ COMMANDS: tuple[str, ...] = (
     "sweep",
     "compare",
     "margins",
+    "schema",
 )
 
 
