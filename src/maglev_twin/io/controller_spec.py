@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import difflib
 from collections.abc import Mapping, Sequence
+from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
@@ -96,8 +97,8 @@ def transfer_function(key: str, table: Mapping[str, Any]) -> control.TransferFun
 
 def _gains(key: str, table: Mapping[str, Any], base: Gains) -> Gains:
     _keys(key, table, _GAIN_KEYS)
-    values = {k: check_value(f"{key}.{k}", v, "positive" if k == "td" else "nonneg")
-              for k, v in table.items()}
+    specs = {f.name: f.metadata["spec"] for f in fields(Gains)}
+    values = {k: check_value(f"{key}.{k}", v, specs[k]) for k, v in table.items()}
     return Gains(**{**{k: getattr(base, k) for k in _GAIN_KEYS}, **values})
 
 
@@ -163,7 +164,7 @@ def controller_from_dict(raw: Any, params: Parameters, legacy: Mapping[str, Any]
     kind = table.get("kind", "pid")
     if kind not in KINDS:
         raise ParameterError(f"controller.kind: unknown kind {kind!r}{_suggest(str(kind), KINDS)}")
-    _keys("controller", table, _COMMON + _BY_KIND[kind])
+    _keys("controller", table, _COMMON + tuple(k for keys in _BY_KIND.values() for k in keys))
     options: dict[str, Any] = {}
     if "sample_time" in table:
         if legacy:
@@ -195,34 +196,50 @@ def controller_from_dict(raw: Any, params: Parameters, legacy: Mapping[str, Any]
     if options.get("delay") and "sample_time" not in options:
         raise ParameterError("controller.delay: only for a digital controller (set "
                              "controller.sample_time)")
+    laws = _mode_laws(table, params) if "modes" in table else {}
+    systems = _transfer_functions(table)
+    mimo = _state_space(table, base_dir) if kind == "state_space" else None
+    for key in table:
+        owner = next((k for k, keys in _BY_KIND.items() if key in keys), kind)
+        if owner != kind and not (owner == "state_space" and kind == "state_space"):
+            raise ParameterError(f"controller.{key}: only for kind {owner!r} (this controller "
+                                 f"is {kind!r})")
     if kind == "pid":
         return pid_from_parameters(params, **options)
     if kind == "modal":
-        modes = table.get("modes", {})
-        _keys("controller.modes", modes, MODES)
-        laws: dict[str, Any] = {}
-        for m, law in modes.items():
-            key = f"controller.modes.{m}"
-            _keys(key, law, (*_GAIN_KEYS, "num", "den", "dt"))
-            if "num" in law or "den" in law:
-                laws[m] = transfer_function(key, law)
-            else:
-                direction = "vertical" if m in ("heave", "roll", "pitch") else "lateral"
-                laws[m] = _gains(key, law, getattr(params.control, direction))
         return modal(params, laws, **options)
     if kind == "transfer_function":
-        systems: dict[str, control.TransferFunction] = {}
-        for direction in ("vertical", "lateral"):
-            if direction in table:
-                systems[direction] = transfer_function(f"controller.{direction}",
-                                                       table[direction])
-        channels = table.get("channels", {})
-        _keys("controller.channels", channels, CHANNELS)
-        for ch, law in channels.items():
-            systems[ch] = transfer_function(f"controller.channels.{ch}", law)
         return from_lti(systems, "transfer_function", **options)
-    sys = _state_space(table, base_dir)
-    return from_lti(sys, "state_space", **options)
+    return from_lti(mimo, "state_space", **options)
+
+
+def _mode_laws(table: Mapping[str, Any], params: Parameters) -> dict[str, Any]:
+    """[controller.modes.<mode>]: a PID (Gains) or a transfer function per mode."""
+    modes = table["modes"]
+    _keys("controller.modes", modes, MODES)
+    laws: dict[str, Any] = {}
+    for m, law in modes.items():
+        key = f"controller.modes.{m}"
+        _keys(key, law, (*_GAIN_KEYS, "num", "den", "dt"))
+        if "num" in law or "den" in law:
+            laws[m] = transfer_function(key, law)
+        else:
+            direction = "vertical" if m in ("heave", "roll", "pitch") else "lateral"
+            laws[m] = _gains(key, law, getattr(params.control, direction))
+    return laws
+
+
+def _transfer_functions(table: Mapping[str, Any]) -> dict[str, control.TransferFunction]:
+    """[controller.vertical|lateral] and [controller.channels.<ch>] transfer functions."""
+    systems: dict[str, control.TransferFunction] = {}
+    for direction in ("vertical", "lateral"):
+        if direction in table:
+            systems[direction] = transfer_function(f"controller.{direction}", table[direction])
+    channels = table.get("channels", {})
+    _keys("controller.channels", channels, CHANNELS)
+    for ch, law in channels.items():
+        systems[ch] = transfer_function(f"controller.channels.{ch}", law)
+    return systems
 
 
 def legacy_digital(sim: Any) -> dict[str, Any]:
