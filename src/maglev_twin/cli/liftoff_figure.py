@@ -6,34 +6,45 @@ import argparse
 from pathlib import Path
 
 from ..model.parameters import CHANNELS, ParameterError
+from .plot import check_png_path
 
 GAIN_SETS: tuple[str, ...] = ("A", "B", "C", "D")
+SHIPPED_SCENARIOS = Path(__file__).resolve().parents[3] / "scenarios"
+"""The repository's scenarios/ folder (the package is installed editable from src/)."""
+DEFAULT_OUT = Path("runs") / "liftoff_figure"
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the `liftoff-figure` subcommand."""
     parser = subparsers.add_parser(
         "liftoff-figure", help=__doc__.splitlines()[0],
-        description="Run scenarios/liftoff_[A-D].toml and write liftoff_<channel>.png.")
-    parser.add_argument("--out", type=Path, required=True, help="output folder")
-    parser.add_argument("--scenarios", type=Path, default=Path("scenarios"),
-                        help="folder holding liftoff_A.toml .. liftoff_D.toml")
+        description="Run liftoff_[A-D].toml and write liftoff_<channel>.png: per gain set the "
+                    "channel's gap, its current against the limits, and the run's last ms.")
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT,
+                        help=f"output folder (default: {DEFAULT_OUT})")
+    parser.add_argument("--scenarios", type=Path, default=SHIPPED_SCENARIOS,
+                        help="folder holding liftoff_A.toml .. liftoff_D.toml "
+                             "(default: the shipped scenarios/)")
     parser.add_argument("--channel", choices=CHANNELS, default="z1", help="channel to plot")
     parser.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the four gain sets and write the figure; prints its path."""
+    """Check inputs and output, run the four gain sets, write the figure; prints its path."""
     from ..io.figures import plot_liftoff
     from ..io.scenario import load_scenario
     from ..sim.twin import run_scenario
 
-    results = {}
+    if args.out.exists() and not args.out.is_dir():
+        raise ParameterError(f"{args.out}: not a folder")
+    out = args.out / f"liftoff_{args.channel}.png"
+    check_png_path(out)
+    scenarios = {}
     for name in GAIN_SETS:
         path = args.scenarios / f"liftoff_{name}.toml"
         if not path.is_file():
             raise ParameterError(f"{path}: lift-off scenario not found")
-        results[name] = run_scenario(load_scenario(path))
-    out = plot_liftoff(results, args.out / f"liftoff_{args.channel}.png", channel=args.channel)
-    print(out)
+        scenarios[name] = load_scenario(path)
+    results = {name: run_scenario(sc) for name, sc in scenarios.items()}
+    print(plot_liftoff(results, out, channel=args.channel))
     return 0

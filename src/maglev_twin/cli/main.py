@@ -19,6 +19,7 @@ COMMANDS: tuple[str, ...] = (
     "modes",
     "reproduce",
     "simulate",
+    "plot",
     "liftoff_figure",
     "sweep",
     "compare",

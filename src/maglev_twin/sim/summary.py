@@ -21,6 +21,8 @@ largest excursion past nominal, opposite to the initial offset, as a fraction of
 (null for channels starting within 1 µm of nominal); ``steady_state_gap_error_m`` = mean gap
 minus nominal gap over the final window; ``peak_current_A`` = max |i|; ``peak_deviation_m`` =
 max |u|. All metrics are taken at the logged samples (every log_interval steps).
+``current_limits_A`` holds the current limits in force, per channel, as
+[[from s, low A, high A], ...] (they change only with a current_limit fault).
 """
 
 from __future__ import annotations
@@ -127,4 +129,22 @@ def summarize(t: np.ndarray, u_magnet: np.ndarray, current: np.ndarray, contact:
         "event_time_s": event_time,
         "events": events,
         "samples": int(n),
+        "current_limits_A": current_limit_schedule(t, low, high),
     }
+
+
+def current_limit_schedule(t: np.ndarray, low: np.ndarray, high: np.ndarray
+                           ) -> dict[str, list[list[float]]]:
+    """Each channel's current limits as a step schedule: [[from s, low A, high A], ...].
+
+    low, high: (6,) or (n, 6) A at the samples t (n,) s; one entry per change (the first at
+    t[0]), so a run without a current_limit fault has one entry per channel.
+    """
+    low = np.broadcast_to(low, (t.size, len(CHANNELS)))
+    high = np.broadcast_to(high, (t.size, len(CHANNELS)))
+    out = {}
+    for k, c in enumerate(CHANNELS):
+        changed = np.flatnonzero((np.diff(low[:, k]) != 0) | (np.diff(high[:, k]) != 0)) + 1
+        out[c] = [[float(t[j]), float(low[j, k]), float(high[j, k])]
+                  for j in np.concatenate([[0], changed])]
+    return out

@@ -1,0 +1,89 @@
+"""`maglev-twin plot RUN_DIR`: a PNG of a `simulate` folder (summary.json, timeseries.npz)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..model.parameters import ParameterError
+
+REQUIRED_SERIES: tuple[str, ...] = ("t", "pose", "pose_names", "u_magnet", "gap_magnet",
+                                    "current", "force", "motor_force", "x_reference")
+"""timeseries.npz keys the figure needs (see the README's time-series list)."""
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the `plot` subcommand."""
+    parser = subparsers.add_parser(
+        "plot", help=__doc__.splitlines()[0],
+        description="Plot a run folder written by `maglev-twin simulate`: gaps (µm), currents "
+                    "against their limits, pair forces, the motor, events and faults.")
+    parser.add_argument("run_dir", type=Path, metavar="RUN_DIR",
+                        help="folder holding summary.json and timeseries.npz")
+    parser.add_argument("--out", type=Path, default=None, metavar="FILE",
+                        help="PNG to write (default: RUN_DIR/plot.png)")
+    parser.set_defaults(run=run)
+
+
+def check_png_path(path: Path) -> None:
+    """Refuse an output path that cannot become a PNG file, before any work is done."""
+    if path.suffix.lower() != ".png":
+        raise ParameterError(f"{path}: the figure is a PNG; give a .png file name")
+    if path.is_dir():
+        raise ParameterError(f"{path}: is a folder; give a .png file name")
+    parent = next((p for p in path.absolute().parents if p.exists()), None)
+    if parent is not None and not parent.is_dir():
+        raise ParameterError(f"{path}: {parent} is not a folder")
+
+
+def read_summary(path: Path) -> dict[str, Any]:
+    """summary.json of a run, as a dict."""
+    if not path.is_file():
+        raise ParameterError(f"{path}: not found (is this a `maglev-twin simulate` folder?)")
+    try:
+        summary = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ParameterError(f"{path}: not readable JSON ({exc})") from None
+    if not isinstance(summary, dict):
+        raise ParameterError(f"{path}: expected a JSON object")
+    return summary
+
+
+def read_timeseries(path: Path) -> dict[str, np.ndarray]:
+    """timeseries.npz of a run, with the REQUIRED_SERIES present and one row per sample."""
+    if not path.is_file():
+        raise ParameterError(f"{path}: not found (is this a `maglev-twin simulate` folder?)")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            ts = {k: data[k] for k in data.files}
+    except (OSError, ValueError, zipfile.BadZipFile) as exc:
+        raise ParameterError(f"{path}: not a readable .npz file ({exc})") from None
+    missing = [k for k in REQUIRED_SERIES if k not in ts]
+    if missing:
+        raise ParameterError(f"{path}: missing time series {', '.join(missing)}")
+    n = ts["t"].shape[0] if ts["t"].ndim == 1 else -1
+    short = [k for k in REQUIRED_SERIES if k != "pose_names" and ts[k].shape[:1] != (n,)]
+    if n < 2 or short:
+        raise ParameterError(f"{path}: time series of different lengths or fewer than two "
+                             f"samples ({', '.join(short) or 't'})")
+    return ts
+
+
+def run(args: argparse.Namespace) -> int:
+    """Check the folder and the output path, draw the figure, print its path."""
+    from ..io.figures import plot_run
+
+    run_dir: Path = args.run_dir
+    if not run_dir.is_dir():
+        raise ParameterError(f"{run_dir}: not a folder")
+    out: Path = args.out or run_dir / "plot.png"
+    check_png_path(out)
+    summary = read_summary(run_dir / "summary.json")
+    ts = read_timeseries(run_dir / "timeseries.npz")
+    print(plot_run(summary, ts, out))
+    return 0
