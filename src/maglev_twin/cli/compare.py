@@ -109,23 +109,14 @@ def _verdict_map(scenario: Any, direction: Direction, sweep: dict[str, Any], pat
     p = scenario.params
     kp = np.geomspace(0.1, 1000.0, 160)
     kd = np.geomspace(5e-5, 0.2, 140)
-    mask, _ = stability_map(p, direction, kp, kd)
+    mask, method = stability_map(p, direction, kp, kd)
     zkp, zkd = np.geomspace(0.3, 500.0, 28), np.geomspace(1e-4, 0.15, 26)
     ms = sensitivity_map(p, direction, zkp, zkd)
-    # zone contours need the same grid: interpolate Ms onto the mask grid (NaN outside)
-    from scipy.interpolate import RegularGridInterpolator
-
-    interp = RegularGridInterpolator((np.log(zkd), np.log(zkp)), ms, bounds_error=False)
-    kdg, kpg = np.meshgrid(np.log(kd), np.log(kp), indexing="ij")
-    ms_fine = interp(np.stack([kdg, kpg], axis=-1))
-    plot_region(mask, kp, kd, path, title=(
-        f"{scenario.name}: {direction} (K_p, K_d), eigenvalues (shaded) vs twin runs "
+    plot_region(mask, kp, kd, path, method=method, title=(
+        f"{scenario.name}: {direction} (K_p, K_d), linear verdict (shaded) vs twin runs "
         f"(markers); ISO 14839-3 zone contours\nagreement outside the band "
         f"{sweep['agreement_pct']:.1f} % of {sweep['outside_band']} points"),
-        zones=ms_fine, twin_points=sweep["points"])
-    import matplotlib.pyplot as plt
-
-    plt.close("all")
+        zones=(zkp, zkd, ms), twin_points=sweep["points"])
 
 
 def _print(r: dict[str, Any], args: argparse.Namespace) -> None:

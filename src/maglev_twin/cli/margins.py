@@ -11,7 +11,7 @@ import numpy as np
 from ..analysis.margins import ISO_ZONE_LIMITS, channel_margins, sensitivity_map, worst_zone
 from ..analysis.stability import Direction, stability_map
 from ..io.files import staged_dir
-from ..io.region_plot import plot_region
+from ..io.region_plot import plot_region, region_grid
 from ..io.scenario import load_scenario
 
 
@@ -36,13 +36,14 @@ def run(args: argparse.Namespace) -> int:
         with staged_dir(args.maps) as tmp:
             for d in Direction:
                 top = 0.06 if d is Direction.VERTICAL else 0.12
-                kp, kd = np.geomspace(0.2, 1000.0, 40), np.linspace(top / 60, top, 36)
-                mask, _ = stability_map(p, d, kp, kd, method="eig" if p.geometry.delta
-                                        else "auto")
-                ms = sensitivity_map(p, d, kp, kd)
+                kp, kd = region_grid(p)
+                mask, method = stability_map(p, d, kp, kd, method="eig" if p.geometry.delta
+                                             else "auto")
+                zkp, zkd = np.geomspace(0.3, 300.0, 32), np.geomspace(5e-5, top, 30)
+                ms = sensitivity_map(p, d, zkp, zkd)
                 g = getattr(p.control, d.gains_key)
-                plot_region(mask, kp, kd, tmp / f"zones_{d}.png", zones=ms,
-                            points={scenario.name: (g.kp, g.kd)},
+                plot_region(mask, kp, kd, tmp / f"zones_{d}.png", zones=(zkp, zkd, ms),
+                            method=method, points={scenario.name: (g.kp, g.kd)},
                             title=f"{scenario.name}: {d} stable region with ISO 14839-3 zone "
                                   f"contours (peak sensitivity 3, 4, 5)")
     if args.json:

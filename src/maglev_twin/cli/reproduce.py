@@ -18,9 +18,9 @@ from ..analysis.reproduction import (
     range_rows,
     weight_current_row,
 )
-from ..analysis.stability import Bound, Direction, default_grid, stability_bounds, stability_map
+from ..analysis.stability import Bound, Direction, stability_bounds, stability_map
 from ..io.files import atomic_write_text, staged_dir
-from ..io.region_plot import plot_region
+from ..io.region_plot import plot_region, region_grid
 from ..model.parameters import Parameters
 from .common import add_parameter_options, parameters_from_args
 
@@ -40,7 +40,7 @@ def _region_figures(p: Parameters, folder: Path,
                     bounds: Mapping[tuple[Direction, float], Mapping[str, Bound]]) -> list[str]:
     """Figs. 4-5 analogues at K_i = 0.1 and 10, both directions, fig. 6 points on vertical."""
     names = []
-    kp, kd = default_grid(200)
+    kp, kd = region_grid(p)
     for direction in Direction:
         stated = PAPER_RANGES[direction]
         box = (stated["kp_min"], stated["kp_max"], stated["kd_min"], stated["kd_max"])
@@ -51,9 +51,9 @@ def _region_figures(p: Parameters, folder: Path,
             td = getattr(p.control, direction.gains_key).td
             name = f"region_{direction.value}_ki{ki:g}.png"
             plot_region(mask, kp, kd, folder / name, bounds=bounds[direction, ki], points=points,
-                        paper_box=box,
+                        paper_box=box, method=method,
                         title=f"{direction.value} stable region (shaded), K_i = {ki:g} 1/s, "
-                              f"T_d = {td:g} s, delta = {p.geometry.delta:g} m [{method}]")
+                              f"T_d = {td:g} s, delta = {p.geometry.delta:g} m")
             names.append(name)
     return names
 

@@ -6,7 +6,7 @@ import argparse
 import json
 import time
 
-from ..analysis.stability import Direction, default_grid, stability_bounds, stability_map
+from ..analysis.stability import Direction, stability_bounds, stability_map
 from .common import add_parameter_options, parameters_from_args, positive_float
 
 
@@ -42,13 +42,13 @@ def run(args: argparse.Namespace) -> int:
         "seconds": round(elapsed, 3),
     }
     if args.plot:
-        from ..io.region_plot import plot_region
+        from ..io.region_plot import plot_region, region_grid
 
-        kp, kd = default_grid(200)
+        kp, kd = region_grid(p)
         mask, method = stability_map(p, direction, kp, kd, ki=ki, td=td)
-        plot_region(mask, kp, kd, args.plot, bounds=bounds,
+        plot_region(mask, kp, kd, args.plot, bounds=bounds, method=method,
                     title=f"{direction.value}: stable region, K_i = {ki:g} 1/s, "
-                          f"T_d = {td:g} s, delta = {p.geometry.delta:g} m ({method})")
+                          f"T_d = {td:g} s, delta = {p.geometry.delta:g} m")
         result["plot"] = args.plot
     if args.json:
         print(json.dumps(result))
