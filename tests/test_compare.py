@@ -4,6 +4,7 @@ and the comparison recording read back with Rerun's reader."""
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -101,12 +102,12 @@ def test_comparison_recording_holds_twin_and_linear_on_same_panels(tmp_path: Pat
                     "duration": 5e-4}]}, name="kick")
     result = run_scenario(sc)
     entry, linear = cmp.run_against_linear(result)
-    path = write_comparison_recording(result, linear, tmp_path / "cmp.rrd")
+    path = write_comparison_recording(result, linear, tmp_path / "cmp.rrd", rate_hz=math.inf)
     t_twin, twin = _read(path, "/signals/gap_magnet")
     t_lin, lin = _read(path, "/signals/gap_magnet" + LINEAR_SUFFIX)
     np.testing.assert_array_equal(t_twin, t_lin)
-    np.testing.assert_allclose(twin, result.timeseries["gap_magnet"], rtol=1e-12)
-    np.testing.assert_allclose(lin, linear["gap_magnet"], rtol=1e-12)
+    np.testing.assert_allclose(twin, result.timeseries["gap_magnet"] * 1e6, rtol=1e-12)  # µm
+    np.testing.assert_allclose(lin, linear["gap_magnet"] * 1e6, rtol=1e-12)
     assert np.abs(lin - twin).max() > 0  # two different curves ...
     assert entry["gap_nrmse"] < 0.1  # ... that agree for a small push
     # the gap panel's origin covers the linear child entity

@@ -32,13 +32,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def check_png_path(path: Path) -> None:
     """Refuse an output path that cannot become a PNG file, before any work is done."""
-    if path.suffix.lower() != ".png":
-        raise ParameterError(f"{path}: the figure is a PNG; give a .png file name")
     if path.is_dir():
         raise ParameterError(f"{path}: is a folder; give a .png file name")
+    if path.suffix.lower() != ".png":
+        raise ParameterError(f"{path}: the figure is a PNG; give a .png file name")
     parent = next((p for p in path.absolute().parents if p.exists()), None)
     if parent is not None and not parent.is_dir():
         raise ParameterError(f"{path}: {parent} is not a folder")
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
 
 
 def read_summary(path: Path) -> dict[str, Any]:
@@ -51,6 +55,20 @@ def read_summary(path: Path) -> dict[str, Any]:
         raise ParameterError(f"{path}: not readable JSON ({exc})") from None
     if not isinstance(summary, dict):
         raise ParameterError(f"{path}: expected a JSON object")
+    for key in ("events", "faults"):
+        entries = summary.get(key, [])
+        if not (isinstance(entries, list) and all(
+                isinstance(e, dict) and _is_number(e.get("time_s")) and "kind" in e
+                for e in entries)):
+            raise ParameterError(f"{path}: {key}: expected a list of objects with a time_s "
+                                 f"(s) and a kind")
+    limits = summary.get("current_limits_A", {})
+    if not (isinstance(limits, dict) and all(
+            isinstance(v, list) and v and all(
+                isinstance(r, list) and len(r) == 3 and all(map(_is_number, r)) for r in v)
+            for v in limits.values())):
+        raise ParameterError(f"{path}: current_limits_A: expected, per channel, a list of "
+                             f"[from s, low A, high A]")
     return summary
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ..io.recording import write_recording
+from ..io.recording import RECORDING_RATE_HZ, write_recording
 from ..io.scenario import load_scenario
 from ..model.parameters import ParameterError
 from ..sim.twin import run_scenario, write_run
@@ -25,8 +25,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sp.add_argument("--rrd", type=Path, default=None, metavar="FILE",
                     help="also write a Rerun recording of the run to FILE (.rrd)")
     sp.add_argument("--rrd-rate", type=float, default=None, metavar="HZ",
-                    help="decimate the recording to HZ samples per simulated second "
-                         "(default: every logged sample)")
+                    help=f"samples per simulated second in the recording (default "
+                         f"{RECORDING_RATE_HZ:g}, enough for the 3 kHz modes; inf keeps every "
+                         f"logged sample)")
     sp.set_defaults(run=run)
 
 

@@ -168,7 +168,8 @@ def _at_least(ax: Axes, span: float) -> None:
         ax.set_ylim(mid - 0.5 * span, mid + 0.5 * span)
 
 
-def _save(fig: Figure, path: str | Path, dpi: int) -> Path:
+def save_png(fig: Figure, path: str | Path, dpi: int) -> Path:
+    """Render `fig` to a PNG at `path` (dots per inch `dpi`), staged then renamed."""
     path = Path(path)
     with staged_file(path) as tmp:
         fig.savefig(tmp, format="png", dpi=dpi)
@@ -177,7 +178,13 @@ def _save(fig: Figure, path: str | Path, dpi: int) -> Path:
 
 def plot_run(summary: Mapping[str, Any], ts: Mapping[str, np.ndarray], path: str | Path,
              *, title: str | None = None) -> Path:
-    """One run (summary.json and timeseries.npz contents) on eight panels; writes a PNG.
+    """Write run_figure(summary, ts, title) as a PNG at `path` (atomically)."""
+    return save_png(run_figure(summary, ts, title=title), path, dpi=100)
+
+
+def run_figure(summary: Mapping[str, Any], ts: Mapping[str, np.ndarray], *,
+               title: str | None = None) -> Figure:
+    """One run (summary.json and timeseries.npz contents) on eight panels.
 
     Gaps in µm against the nominal gap; currents in A against the limits recorded in the
     summary (`current_limits_A`); pair forces in N; the motor force in N and x against its
@@ -238,12 +245,17 @@ def plot_run(summary: Mapping[str, Any], ts: Mapping[str, np.ndarray], path: str
                    fontsize=8, title="events and faults", title_fontsize=8)
         legend_inches = 0.3 + 0.2 * -(-len(handles) // 3)
     fig.set_layout_engine("tight", rect=(0.0, legend_inches / fig.get_figheight(), 1.0, 1.0))
-    return _save(fig, path, dpi=100)
+    return fig
 
 
 def plot_liftoff(results: Mapping[str, RunLike], path: str | Path, channel: str = "z1"
                  ) -> Path:
-    """Lift-off responses (paper fig. 6): one row per gain set; writes a PNG.
+    """Write liftoff_figure(results, channel) as a PNG at `path` (atomically)."""
+    return save_png(liftoff_figure(results, channel), path, dpi=100)
+
+
+def liftoff_figure(results: Mapping[str, RunLike], channel: str = "z1") -> Figure:
+    """Lift-off responses (paper fig. 6): one row per gain set.
 
     `results` maps a gain-set label (e.g. "A".."D") to its run. Each row shows `channel`'s
     gap (µm, the physical range 0..2 x nominal gap), its control current (A) against its
@@ -300,4 +312,4 @@ def plot_liftoff(results: Mapping[str, RunLike], path: str | Path, channel: str 
                bbox_to_anchor=(0.5, top + 0.3 / fig.get_figheight()), frameon=False)
     fig.text(0.01, 0.005, _settings_text(results), fontsize=7, color="0.3", va="bottom")
     fig.set_layout_engine("tight", rect=(0.0, 0.03, 1.0, top))
-    return _save(fig, path, dpi=100)
+    return fig

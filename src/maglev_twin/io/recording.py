@@ -2,8 +2,10 @@
 
 The file holds one timeline, "sim_time" (integer nanoseconds of simulated time), a default
 blueprint (3D view, event log, signal panels) and a description document. Every signal is
-sent as columns, in SI units exactly as in the run's time series; nothing is decimated unless
-`rate_hz` is given, and then the description says so.
+sent as columns, in the unit of its SIGNALS entry (gaps and suspended motion in µm and µrad,
+x travel in mm, the rest SI), at RECORDING_RATE_HZ unless another rate is asked for; the
+description says which. Fault and power signals and their panels are there only for runs with
+faults.
 
 3D scene (entity "world", origin at the nominal levitated CoM with x = 0): the suspended
 motion (y, z, alpha, beta, omega) and the gaps are drawn `exaggeration` times larger than
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -31,23 +34,69 @@ TIMELINE = "sim_time"
 GAP_EXAGGERATION = 100.0
 """Default drawing scale of suspended motion and gaps in the 3D view (dimensionless)."""
 
-SIGNALS: dict[str, tuple[str, str, tuple[str, ...] | None]] = {
-    # entity path: (time-series key, unit, column slice names or None for CHANNELS)
-    "signals/gap_magnet": ("gap_magnet", "m", None),
-    "signals/gap_sensor": ("gap_sensor", "m", None),
-    "signals/gap_read": ("gap_read", "m", None),
-    "signals/sensor_voltage": ("sensor_voltage", "V", None),
-    "signals/controller_output": ("controller_output", "V", None),
-    "signals/current": ("current", "A", None),
-    "signals/force": ("force", "N", None),
-    "signals/pose/translation": ("pose", "m", ("x", "y", "z")),
-    "signals/pose/rotation": ("pose", "rad", ("alpha", "beta", "omega")),
-    "signals/motor_force": ("motor_force", "N", ("motor_force",)),
-    "signals/x_reference": ("x_reference", "m", ("x_reference",)),
-    "signals/fault_active": ("fault_active", "1", None),
-    "signals/power_on": ("power_on", "1", ("power_on",)),
+RECORDING_RATE_HZ = 12_500.0
+"""Default recorded sample rate (Hz of simulated time). The oscillating modes of Table 1 are
+heave 2.94 kHz, roll 2.74 kHz and lateral 2.17 kHz (gain set B): 12.5 kHz keeps 4.2 samples a
+heave period and puts the Nyquist frequency (6.25 kHz) above all of them, at about 5.6 MB per
+simulated second (20 kHz would take 8.5). It is every 8th sample of the default 100 kHz log:
+the first sample of each 1/rate interval is kept, no filtering."""
+
+
+@dataclass(frozen=True)
+class Signal:
+    """One time-series entity: which time series, which columns, in which unit."""
+
+    key: str
+    """Key in timeseries.npz (SI units)."""
+    unit: str
+    """Unit recorded."""
+    scale: float
+    """Recorded value = scale x SI value."""
+    columns: tuple[str, ...] | None
+    """Columns shown (pose_names or the key itself), or None for the six channels."""
+    title: str
+    """Panel title (the unit is appended)."""
+    panel: str | None = None
+    """Entity path of the panel that shows it, if not its own."""
+    faults_only: bool = False
+    """Recorded (and given a panel) only for runs with faults."""
+
+
+SIGNALS: dict[str, Signal] = {
+    "signals/gap_magnet": Signal("gap_magnet", "µm", 1e6, None, "Gap at magnets"),
+    "signals/gap_sensor": Signal("gap_sensor", "µm", 1e6, None, "Gap at sensors"),
+    "signals/gap_read": Signal("gap_read", "µm", 1e6, None, "Gap as the sensors read it",
+                               faults_only=True),
+    "signals/sensor_voltage": Signal("sensor_voltage", "V", 1.0, None, "Sensor voltage"),
+    "signals/controller_output": Signal("controller_output", "V", 1.0, None,
+                                        "Controller output"),
+    "signals/current": Signal("current", "A", 1.0, None, "Control current"),
+    "signals/force": Signal("force", "N", 1.0, None, "Pair force"),
+    "signals/pose/translation": Signal("pose", "µm", 1e6, ("y", "z"),
+                                       "Suspended translation y, z"),
+    "signals/pose/rotation": Signal("pose", "µrad", 1e6, ("alpha", "beta", "omega"),
+                                    "Rotation alpha, beta, omega"),
+    "signals/x_travel/x": Signal("pose", "mm", 1e3, ("x",), "x travel against its reference",
+                                 panel="signals/x_travel"),
+    "signals/x_travel/x_reference": Signal("x_reference", "mm", 1e3, ("x_reference",),
+                                           "x reference", panel="signals/x_travel"),
+    "signals/motor_force": Signal("motor_force", "N", 1.0, ("motor_force",),
+                                  "Linear motor force"),
+    "signals/fault_active": Signal("fault_active", "1", 1.0, None,
+                                   "Fault active per channel (1 = yes)", faults_only=True),
+    "signals/power_on": Signal("power_on", "1", 1.0, ("power_on",), "Power on (1 = yes)",
+                               faults_only=True),
 }
-"""Every time-series entity, the time-series key it holds and its unit."""
+"""Every time-series entity and what it holds."""
+
+PANEL_TABS: tuple[tuple[str, ...], ...] = (
+    ("signals/gap_magnet", "signals/gap_sensor", "signals/gap_read", "signals/sensor_voltage"),
+    ("signals/current", "signals/controller_output"),
+    ("signals/force", "signals/motor_force"),
+    ("signals/x_travel", "signals/pose/translation", "signals/pose/rotation"),
+    ("signals/fault_active", "signals/power_on"),
+)
+"""The signal panels (entity path of each view's origin), one row of tabs per tuple."""
 
 EVENT_LEVELS = {"touchdown": "WARN", "saturation_onset": "WARN", "fault": "ERROR",
                 "divergence": "ERROR", "sensor_dropout": "ERROR", "sensor_stuck": "ERROR",
@@ -70,24 +119,35 @@ class RunLike(Protocol):
     params: Parameters
 
 
-def signal_columns(key: str, names: tuple[str, ...] | None, ts: Mapping[str, np.ndarray]
-                   ) -> np.ndarray:
-    """The (n, k) block of time series `key` shown by one entity (columns `names`)."""
-    data = np.asarray(ts[key], dtype=np.float64)
+def signal_columns(signal: Signal, ts: Mapping[str, np.ndarray]) -> np.ndarray:
+    """The (n, k) block one entity records: its columns of its time series, in its unit."""
+    data = np.asarray(ts[signal.key], dtype=np.float64)
     if data.ndim == 1:
-        return data[:, None]
-    if names is None:
-        return data
-    labels = [str(s) for s in ts["pose_names"]]
-    return data[:, [labels.index(name) for name in names]]
+        data = data[:, None]
+    elif signal.columns is not None:
+        labels = [str(s) for s in ts["pose_names"]]
+        data = data[:, [labels.index(name) for name in signal.columns]]
+    return data * signal.scale
 
 
-def sample_indices(t: np.ndarray, rate_hz: float | None) -> np.ndarray:
-    """Indices of the samples recorded: all, or the first sample in each 1/rate_hz interval."""
-    if rate_hz is None:
-        return np.arange(len(t))
-    if not (math.isfinite(rate_hz) and rate_hz > 0.0):
+def has_faults(result: RunLike) -> bool:
+    """True if the run's scenario has fault events (summary.json `faults`)."""
+    return bool(result.summary.get("faults"))
+
+
+def recorded_signals(result: RunLike) -> dict[str, Signal]:
+    """The SIGNALS this run records: the fault and power ones only if it has faults."""
+    faults = has_faults(result)
+    return {path: sig for path, sig in SIGNALS.items() if faults or not sig.faults_only}
+
+
+def sample_indices(t: np.ndarray, rate_hz: float) -> np.ndarray:
+    """Indices of the samples recorded: the first sample in each 1/rate_hz interval (all of
+    them for rate_hz = inf or any rate at or above the logging rate)."""
+    if math.isnan(rate_hz) or rate_hz <= 0.0:
         raise ValueError(f"rate_hz: must be a positive number, got {rate_hz!r}")
+    if math.isinf(rate_hz):
+        return np.arange(len(t))
     bins = np.floor((t - t[0]) * rate_hz + 1e-9)
     return np.unique(bins, return_index=True)[1]
 
@@ -107,16 +167,16 @@ def scenario_name(result: RunLike) -> str:
     return str(result.scenario.name)
 
 
-def _describe(result: RunLike, exaggeration: float, rate_hz: float | None, n_total: int,
+def _describe(result: RunLike, exaggeration: float, rate_hz: float, n_total: int,
               n_kept: int) -> str:
     p = result.params
     gains = p.control.channel_gains()
     rows = "\n".join(f"| {c} | {g.kp:g} | {g.ki:g} | {g.kd:g} | {g.td:g} |"
                      for c, g in zip(CHANNELS, gains, strict=True))
-    signals = "\n".join(f"| `{path}` | `{key}` | {unit} |"
-                        for path, (key, unit, _) in SIGNALS.items())
-    sampling = (f"all {n_total} samples of the run" if rate_hz is None else
-                f"decimated on request to {rate_hz:g} Hz: {n_kept} of {n_total} samples")
+    signals = "\n".join(f"| `{path}` | `{sig.key}`{_columns_text(sig)} | {sig.unit} |"
+                        for path, sig in recorded_signals(result).items())
+    sampling = (f"all {n_total} samples of the run" if n_kept == n_total else
+                f"thinned to {rate_hz:g} Hz: {n_kept} of {n_total} samples")
     verdict = result.summary.get("verdict", "n/a")
     return f"""# maglev_twin run: {scenario_name(result)}
 
@@ -132,7 +192,7 @@ pair, over the twin's rail length. Orange line: the x travel covered. Arrows: ea
 gap to its upper core (+z for z1-z4, +y for y1-y2). Magnets are coloured by control
 current: grey 0, red at the upper limit, blue at the lower limit.
 
-## Signals (SI units, exactly the run's time series)
+## Signals (the run's time series, in the unit given)
 | entity | time series | unit |
 |---|---|---|
 {signals}
@@ -144,28 +204,21 @@ current: grey 0, red at the upper limit, blue at the lower limit.
 """
 
 
-def default_blueprint(exaggeration: float) -> rrb.Blueprint:
-    """3D view and event log on the left, tabbed signal panels on the right."""
-    def series(path: str, name: str) -> rrb.TimeSeriesView:
-        return rrb.TimeSeriesView(origin=path, name=name)
+def _columns_text(signal: Signal) -> str:
+    return "" if signal.columns is None or signal.columns == (signal.key,) else (
+        " (" + ", ".join(signal.columns) + ")")
 
-    right = rrb.Vertical(
-        rrb.Tabs(series("signals/gap_magnet", "Gap at magnets (m)"),
-                 series("signals/gap_sensor", "Gap at sensors (m)"),
-                 series("signals/gap_read", "Gap as the sensors read it (m)"),
-                 series("signals/fault_active", "Fault active per channel (1 = yes)"),
-                 series("signals/power_on", "Power on (1 = yes)"),
-                 series("signals/sensor_voltage", "Sensor voltage (V)")),
-        rrb.Tabs(series("signals/current", "Control current (A)"),
-                 series("signals/controller_output", "Controller output (V)")),
-        rrb.Tabs(series("signals/force", "Pair force (N)"),
-                 series("signals/motor_force", "Linear motor force (N)")),
-        rrb.Tabs(series("signals/pose/translation", "Pose translation (m)"),
-                 series("signals/pose/rotation", "Pose rotation (rad)"),
-                 rrb.TimeSeriesView(name="x travel (m)",
-                                    contents=["signals/x_reference",
-                                              "signals/pose/translation"])),
-    )
+
+def default_blueprint(exaggeration: float, faults: bool = False) -> rrb.Blueprint:
+    """3D view and event log on the left, rows of tabbed signal panels (PANEL_TABS) on the
+    right; the fault and power panels only if `faults`."""
+    titles: dict[str, str] = {}
+    for path, sig in SIGNALS.items():
+        if faults or not sig.faults_only:
+            titles.setdefault(sig.panel or path, f"{sig.title} ({sig.unit})")
+    rows = [rrb.Tabs(*[rrb.TimeSeriesView(origin=origin, name=titles[origin])
+                       for origin in tabs if origin in titles])
+            for tabs in PANEL_TABS if any(origin in titles for origin in tabs)]
     left = rrb.Vertical(
         rrb.Spatial3DView(origin="world", name=f"Table (gaps and suspended motion x"
                                                 f"{exaggeration:g})"),
@@ -173,7 +226,7 @@ def default_blueprint(exaggeration: float) -> rrb.Blueprint:
                  rrb.TextDocumentView(origin="description", name="About this run")),
         row_shares=[3, 1],
     )
-    return rrb.Blueprint(rrb.Horizontal(left, right, column_shares=[1, 1]),
+    return rrb.Blueprint(rrb.Horizontal(left, rrb.Vertical(*rows), column_shares=[1, 1]),
                          rrb.TimePanel(state="expanded"), collapse_panels=False)
 
 
@@ -235,20 +288,22 @@ def _log_scene(rec: rr.RecordingStream, result: RunLike, exaggeration: float,
 def _log_signals(rec: rr.RecordingStream, result: RunLike, rows: np.ndarray,
                  times: rr.TimeColumn, ts: Mapping[str, np.ndarray] | None = None,
                  suffix: str = "", tag: str = "") -> None:
-    """Every SIGNALS entity of `ts` at path + suffix, names + tag.
+    """Every recorded signal (recorded_signals) of `ts` at path + suffix, names + tag.
 
     Default: the run's own time series, all of them (a missing key is an error); a given `ts`
-    (a prediction) may hold only some of the keys.
+    (a prediction) may hold only some of the keys, and blocks it leaves NaN are skipped.
     """
     partial = ts is not None
     ts = result.timeseries if ts is None else ts
-    for base, (key, unit, names) in SIGNALS.items():
-        if partial and key not in ts:
+    for base, sig in recorded_signals(result).items():
+        if partial and sig.key not in ts:
+            continue
+        block = signal_columns(sig, ts)[rows]
+        if partial and not np.isfinite(block).any():
             continue
         path = base + suffix
-        block = signal_columns(key, names, ts)[rows]
-        labels = names if names is not None else CHANNELS
-        rec.log(path, rr.SeriesLines(names=[f"{s}{tag} ({unit})" for s in labels]),
+        labels = sig.columns if sig.columns is not None else CHANNELS
+        rec.log(path, rr.SeriesLines(names=[f"{s}{tag} ({sig.unit})" for s in labels]),
                 static=True)
         rec.send_columns(path, indexes=[times],
                          columns=rr.Scalars.columns(scalars=block.reshape(-1)).partition(
@@ -282,16 +337,18 @@ def write_recording(result: RunLike, path: str | Path, rate_hz: float | None = N
                     exaggeration: float = GAP_EXAGGERATION) -> Path:
     """Write the run as a Rerun .rrd file at `path`, atomically; returns the path.
 
-    `rate_hz` (Hz) decimates the recorded samples on request; None keeps every sample.
+    `rate_hz`: samples recorded per simulated second (Hz); None is RECORDING_RATE_HZ, inf
+    (or any rate at or above the logging rate) keeps every logged sample.
     `exaggeration` scales the drawn gaps and suspended motion in the 3D view only.
     """
     ts = result.timeseries
     t = np.asarray(ts["t"], dtype=np.float64)
+    rate_hz = RECORDING_RATE_HZ if rate_hz is None else rate_hz
     rows = sample_indices(t, rate_hz)
     path = Path(path)
     with staged_file(path) as tmp:
         rec = rr.RecordingStream("maglev_twin")
-        rec.save(tmp, default_blueprint=default_blueprint(exaggeration))
+        rec.save(tmp, default_blueprint=default_blueprint(exaggeration, has_faults(result)))
         rec.send_recording_name(scenario_name(result))
         times = time_column(t[rows])
         rec.log("description", rr.TextDocument(
@@ -317,17 +374,19 @@ def write_comparison_recording(result: RunLike, linear: Mapping[str, np.ndarray]
                                path: str | Path, rate_hz: float | None = None, *,
                                exaggeration: float = GAP_EXAGGERATION,
                                note: str = "") -> Path:
-    """The run's recording (as write_recording) plus the linear model's prediction `linear`
-    (time series with the run's keys and times) under `<signal>/linear`, same panels."""
+    """The run's recording (as write_recording, same `rate_hz`) plus the linear model's
+    prediction `linear` (time series with the run's keys and times) under `<signal>/linear`,
+    same panels."""
     ts = result.timeseries
     t = np.asarray(ts["t"], dtype=np.float64)
     if len(linear["t"]) != len(t) or not np.allclose(linear["t"], t):
         raise ValueError("linear prediction must be sampled at the run's times")
+    rate_hz = RECORDING_RATE_HZ if rate_hz is None else rate_hz
     rows = sample_indices(t, rate_hz)
     path = Path(path)
     with staged_file(path) as tmp:
         rec = rr.RecordingStream("maglev_twin")
-        rec.save(tmp, default_blueprint=default_blueprint(exaggeration))
+        rec.save(tmp, default_blueprint=default_blueprint(exaggeration, has_faults(result)))
         rec.send_recording_name(f"{scenario_name(result)}: twin vs linear")
         times = time_column(t[rows])
         text = _describe(result, exaggeration, rate_hz, len(t), len(rows))

@@ -11,6 +11,7 @@ from __future__ import annotations
 import textwrap
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from matplotlib.axes import Axes
@@ -26,7 +27,7 @@ from scipy.ndimage import gaussian_filter
 from ..analysis.reproduction import PAPER_LIFTOFF
 from ..analysis.stability import Bound, structured
 from ..model.parameters import Parameters
-from .files import staged_file
+from .figures import save_png
 
 REGION_GRID_POINTS = 320
 """Grid points per gain of `region_grid` for a Routh-Hurwitz map (about 2 px per cell on the
@@ -78,13 +79,19 @@ def point_label(name: str, kp: float, kd: float) -> str:
     return text
 
 
-def plot_region(mask: np.ndarray, kp: np.ndarray, kd: np.ndarray, path: str | Path, *,
-                title: str, method: str | None = None,
-                bounds: Mapping[str, Bound] | None = None,
-                points: Mapping[str, tuple[float, float]] | None = None,
-                paper_box: tuple[float, float, float, float] | None = None,
-                zones: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
-                twin_points: Sequence[Mapping[str, object]] | None = None) -> Path:
+def plot_region(mask: np.ndarray, kp: np.ndarray, kd: np.ndarray, path: str | Path,
+                **options: Any) -> Path:
+    """Write region_figure(mask, kp, kd, **options) as a PNG at `path` (atomically)."""
+    return save_png(region_figure(mask, kp, kd, **options), path, dpi=110)
+
+
+def region_figure(mask: np.ndarray, kp: np.ndarray, kd: np.ndarray, *,
+                  title: str, method: str | None = None,
+                  bounds: Mapping[str, Bound] | None = None,
+                  points: Mapping[str, tuple[float, float]] | None = None,
+                  paper_box: tuple[float, float, float, float] | None = None,
+                  zones: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                  twin_points: Sequence[Mapping[str, object]] | None = None) -> Figure:
     """Shade the stable set mask[len(kd), len(kp)] and mark bounds, gain points, paper ranges.
 
     kp, kd: increasing positive grids (V/V, s). method: the stability_map method that made
@@ -143,10 +150,7 @@ def plot_region(mask: np.ndarray, kp: np.ndarray, kd: np.ndarray, path: str | Pa
               ncols=2, frameon=False)
     fig.set_layout_engine("tight")
     _keep_labels_apart(fig, ax)
-    path = Path(path)
-    with staged_file(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
-    return path
+    return fig
 
 
 _LABEL_PLACES = ((1, 0, "left", "center"), (-1, 0, "right", "center"),
