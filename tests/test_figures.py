@@ -15,7 +15,7 @@ from matplotlib.text import Annotation
 from maglev_twin.analysis.margins import sensitivity_map
 from maglev_twin.analysis.stability import Bound, Direction, stability_map
 from maglev_twin.cli import main
-from maglev_twin.io.figures import liftoff_figure, plot_liftoff, run_figure, save_png
+from maglev_twin.io.figures import liftoff_figure, plot_liftoff, run_figure
 from maglev_twin.io.region_plot import METHOD_NAMES, region_figure, region_grid
 from maglev_twin.io.scenario import scenario_from_dict
 from maglev_twin.model.parameters import Parameters
@@ -62,7 +62,7 @@ def lines(ax, label: str) -> list[Line2D]:
 
 
 def test_liftoff_figure_rows_show_gap_current_limits_and_end_of_run(
-        tmp_path: Path, liftoff_runs: dict[str, RunResult]) -> None:
+        liftoff_runs: dict[str, RunResult]) -> None:
     fig = liftoff_figure(liftoff_runs, channel="z1")
     axes = np.array(fig.axes).reshape(4, 3)
     low, high = liftoff_runs["A"].params.current_limits()
@@ -80,10 +80,6 @@ def test_liftoff_figure_rows_show_gap_current_limits_and_end_of_run(
     assert high[0] == pytest.approx(0.9053, abs=1e-4) and low[0] == -1.0
     legend = {t.get_text() for t in fig.legends[0].get_texts()}
     assert {"z1 gap", "nominal gap", "z1 current", "current limits"} <= legend
-    out = save_png(fig, tmp_path / "fig" / "liftoff_z1.png", dpi=100)
-    image = imread(out)
-    assert image.shape[0] > 800 and np.std(image[..., :3]) > 0.05
-    assert [p.name for p in out.parent.iterdir()] == ["liftoff_z1.png"]
 
 
 def test_liftoff_rejects_unknown_channel(tmp_path: Path, liftoff_runs: dict) -> None:
@@ -224,3 +220,28 @@ def test_verdict_markers_distinct(vertical_map: tuple) -> None:
     assert ax.get_ylim()[0] <= 6e-4 and ax.get_ylim()[1] >= 0.1
     assert all(len(line) <= 90 for line in ax.get_title().splitlines())
 
+
+
+def test_liftoff_figure_command_default_out_and_shipped_scenarios(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from maglev_twin.cli.liftoff_figure import SHIPPED_SCENARIOS
+
+    assert all((SHIPPED_SCENARIOS / f"liftoff_{n}.toml").is_file() for n in GAINS)
+    folder = tmp_path / "short"
+    folder.mkdir()
+    for name, (kp, kd) in GAINS.items():
+        (folder / f"liftoff_{name}.toml").write_text(
+            f"[simulation]\nduration = 0.002\n[initial]\non_pads = true\n"
+            f"[parameters.control.vertical]\nkp = {kp}\nkd = {kd}\n")
+    monkeypatch.chdir(tmp_path)
+    assert main(["liftoff-figure", "--scenarios", str(folder), "--channel", "z2"]) == 0
+    out = Path("runs") / "liftoff_figure" / "liftoff_z2.png"
+    assert capsys.readouterr().out.strip() == str(out)
+    image = imread(out)
+    assert image.shape[:2] == (1080, 1400) and np.std(image[..., :3]) > 0.05
+    assert [p.name for p in out.parent.iterdir()] == ["liftoff_z2.png"]
+    (folder / "liftoff_C.toml").unlink()
+    assert main(["liftoff-figure", "--scenarios", str(folder), "--out", "other"]) == 2
+    assert "liftoff_C.toml: lift-off scenario not found" in capsys.readouterr().err
+    assert not Path("other").exists()

@@ -304,12 +304,11 @@ def liftoff_figure(results: Mapping[str, RunLike], channel: str = "z1") -> Figur
     axes[-1, 2].set_xlabel("time before the end of the run (ms)")
     scenarios = ", ".join(str(r.scenario.name) for r in results.values())
     fig.suptitle(f"Lift-off of {channel}: gap, current and the end of the run ({scenarios})",
-                 fontsize=11)
+                 fontsize=11, x=0.01, ha="left")
     handles, labels = axes[0, 0].get_legend_handles_labels()
     more = axes[0, 1].get_legend_handles_labels()
-    top = 1.0 - 0.6 / fig.get_figheight()
-    fig.legend(handles + more[0], labels + more[1], loc="upper center", ncols=4, fontsize=8,
-               bbox_to_anchor=(0.5, top + 0.3 / fig.get_figheight()), frameon=False)
+    fig.legend(handles + more[0], labels + more[1], loc="upper right", ncols=4, fontsize=8,
+               frameon=False)
     fig.text(0.01, 0.005, _settings_text(results), fontsize=7, color="0.3", va="bottom")
-    fig.set_layout_engine("tight", rect=(0.0, 0.03, 1.0, top))
+    fig.set_layout_engine("tight", rect=(0.0, 0.03, 1.0, 1.0))  # title left, legend right
     return fig
