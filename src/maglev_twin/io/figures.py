@@ -98,8 +98,9 @@ def _fault_spans(summary: Mapping[str, Any], ts: Mapping[str, np.ndarray]
         if rec["kind"] in ("power_loss", "power_restore"):
             continue
         end = t[-1] if rec.get("end_s") is None else min(float(rec["end_s"]), float(t[-1]))
+        channels = ", ".join(rec.get("channels") or [])
         spans.append((float(rec["time_s"]), end,
-                      f"{rec['kind']} ({', '.join(rec.get('channels', []))})", _FAULT_COLOR))
+                      rec["kind"] + (f" ({channels})" if channels else ""), _FAULT_COLOR))
     if "power_on" in ts:
         off = ~np.asarray(ts["power_on"], dtype=bool)
         edges = np.flatnonzero(np.diff(np.concatenate([[0], off.astype(int), [0]])))

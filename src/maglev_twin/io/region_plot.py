@@ -1,8 +1,8 @@
 """(K_p, K_d) stable-region figures in the style of the paper's figs. 4 and 5 (plots only).
 
 Both gains are drawn on log axes. The region is shaded from a stable mask and its boundary is
-the mask's 0.5 contour, so a fine log-spaced grid (REGION_GRID_POINTS a side, see
-`region_grid`) draws it traced rather than stepped. Figures are built with
+the 0.5 contour of the mask blurred over BOUNDARY_BLUR_CELLS, on the fine log-spaced grid of
+`region_grid`, so it is drawn traced rather than stepped. Figures are built with
 `matplotlib.figure.Figure` (Agg), never through pyplot.
 """
 
@@ -115,7 +115,7 @@ def region_figure(mask: np.ndarray, kp: np.ndarray, kd: np.ndarray, *,
     ax.set_yscale("log")
     handles: list[object] = []
     if mask.any():
-        # a one-cell blur puts the 0.5 level inside the boundary cell, not on its edge
+        # the blur puts the 0.5 level inside the boundary cells, not on their edges
         field = gaussian_filter(mask.astype(float), sigma=BOUNDARY_BLUR_CELLS, mode="nearest")
         ax.contourf(kp, kd, field, levels=[0.5, 1.5], colors=[_REGION_COLOR])
         ax.contour(kp, kd, field, levels=[0.5], colors=[_BOUNDARY_COLOR], linewidths=1.3)
