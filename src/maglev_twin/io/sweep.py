@@ -4,9 +4,9 @@ A sweep file (TOML)::
 
     [sweep]
     scenario = "../scenarios/liftoff.toml"   # relative to the sweep file
-    evaluate = ["twin", "linear"]            # twin run and/or the linear eigenvalue verdict
+    evaluate = ["twin", "linear"]            # twin run and/or the linear model
     chunk_size = 4                           # points per Dask task and per written chunk
-    duration = 0.05                          # s, optional override of the scenario's
+    duration = 0.05                          # s, optional: simulation.duration of every point
 
     [grid]                                   # full factorial over dotted scenario keys
     "parameters.control.vertical.kp" = [10.0, 20.0, 40.0]
@@ -14,81 +14,264 @@ A sweep file (TOML)::
 
     [montecarlo]                             # or: random samples (not with [grid])
     samples = 50
-    seed = 1
+    seed = 1                                 # whole number >= 0
     [montecarlo.keys."parameters.table.mass"]
     distribution = "normal"                  # "normal" (mean, std) | "uniform" (low, high)
     mean = 11.49855
     std = 0.1
 
-Every point is validated as a scenario before anything runs. Chunks are computed on Dask
-workers (a chunk's twin runs go through the batched runner, batch.run_summaries) and written by
-the driver as they finish (`chunks/chunk_NNNNN.parquet`, atomically); a rerun with the same
-sweep and output folder computes only the missing chunks, and the final table `results.parquet`
-(also `results.csv`) is assembled from the chunks in point order, so an interrupted and resumed
-sweep gives the same table as an uninterrupted one. A worker lost mid-task is replaced by Dask
-and its task rerun; chunks are pure functions of their points.
+Points are never listed in memory: point i of a grid is the i-th combination in row-major
+order (the last key varies fastest), and Monte Carlo sample i is drawn from its own generator,
+``numpy.random.default_rng([seed, i])``, one value per key in the file's order. So each Dask
+task carries only its own points (a :class:`Chunk`), tasks are generated as workers free up
+(at most a few per worker are in flight), and a 10⁶-point sweep starts at once.
+
+Keys varied by the sweep may not overlap: no key may equal or contain another (for example
+``simulation`` and ``simulation.duration``). ``[sweep] duration`` sets
+``simulation.duration``, so it is refused together with a grid or Monte Carlo key
+``simulation.duration``: the table would otherwise show durations that were not run.
+
+Validation: up to UPFRONT_POINTS points are validated as scenarios before anything runs (all
+of them in a smaller sweep; in a larger grid, every value of every key and the grid's
+corners). Each worker validates its own points again; an invalid point there stops the sweep
+with the same one-line error, and the chunks already written stay valid for a rerun.
+
+Output folder: ``manifest.json`` (written only once the Dask cluster is connected),
+``chunks/chunk_NNNNN.parquet`` written atomically as chunks finish, then ``results.parquet``,
+``results.csv`` (in point order) and ``sweep.png``. Each chunk holds its points' inputs and,
+in its Parquet metadata, the sweep's fingerprint. A rerun reuses a chunk only if its
+fingerprint, chunk index, point ids and input values all match this sweep; an unreadable or
+zero-byte chunk, or one whose rows do not match, is recomputed. A chunk or manifest of a
+different sweep is refused (choose another folder), also when ``manifest.json`` was deleted.
+A ``manifest.json`` that is not a sweep manifest (a JSON object with a fingerprint) is refused
+with one line; it is never overwritten. A worker lost mid-task is replaced by Dask and its
+task rerun: chunks are pure functions of their points.
+
+Columns, besides ``point`` and the varied keys (empty = nothing measured):
+
+- linear model (``evaluate`` has "linear"): ``linear_stable`` (every non-structural mode has a
+  negative real part; empty if the model is not finite), ``least_damping_ratio`` and
+  ``least_damped_mode`` (the non-structural mode with the least damping ratio, as in
+  ``maglev-twin modes``), ``peak_sensitivity`` (worst loop-at-a-time peak |S| over the six
+  channels, as ``maglev-twin margins`` defines it, only when ``linear_stable``).
+- twin run: ``verdict`` (levitated, saturated, touchdown, unstable; a run whose state or
+  current goes non-finite is unstable), ``divergence`` (why the run was ended early),
+  ``settling_time_s``, ``event_time_s`` (divergence, last touchdown, or the first non-finite
+  sample), ``peak_current_A`` (max |i| over the channels) and
+  ``peak_deviation_after_liftoff_m``: for each magnet, max |u| from the first logged sample at
+  which it has reached its nominal gap (within ARRIVAL_BAND_M = 1 µm, or past it, coming from
+  its start), the largest over the magnets; empty unless every magnet got there. That is the
+  overshoot and ring after the lift, not the lift itself (max |u| from the first sample free
+  of the pads is the 200 µm lift height in every row, since the skids come free at once).
 """
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import functools
 import hashlib
 import itertools
 import json
-import sys
-from collections.abc import Mapping, Sequence
+import logging
+import math
+import os
+import re
+import signal
+import threading
+import warnings
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ..model.parameters import ParameterError, read_toml
-from .scenario import scenario_from_dict, set_dotted
+from .scenario import Scenario, scenario_from_dict, set_dotted
+
+if TYPE_CHECKING:
+    import pyarrow as pa
+
+    from ..analysis.linear_model import LinearModel
+    from ..sim.twin import RunResult
 
 EVALUATIONS = ("twin", "linear")
-_SWEEP_KEYS = ("scenario", "evaluate", "chunk_size", "duration")
-_DISTRIBUTIONS = {"normal": ("mean", "std"), "uniform": ("low", "high")}
+SWEEP_KEYS = ("scenario", "evaluate", "chunk_size", "duration")
+DISTRIBUTIONS = {"normal": ("mean", "std"), "uniform": ("low", "high")}
+UPFRONT_POINTS = 1000
+"""At most this many points are validated in the driver before the sweep starts."""
+CONNECT_TIMEOUT_S = 5.0
+"""How long `--scheduler` may take to answer (s)."""
+TASKS_PER_THREAD = 2
+"""Chunks in flight per worker thread: enough to keep workers busy, few enough to stay lean."""
+ARRIVAL_BAND_M = 1e-6
+"""A magnet this close to its nominal gap (m) has arrived there (peak_deviation_after_liftoff_m)."""
+FINE_GRID_DAMPING = 0.2
+"""Modes damped less than this get a fine frequency grid for peak_sensitivity."""
+MANIFEST = "manifest.json"
+_META_KEY = b"maglev_twin.sweep"
+
+
+@dataclass(frozen=True)
+class Distribution:
+    """A Monte Carlo key's distribution: normal (a = mean, b = std) or uniform (a = low,
+    b = high)."""
+
+    kind: str
+    a: float
+    b: float
+
+    def draw(self, rng: np.random.Generator) -> float:
+        if self.kind == "normal":
+            return float(rng.normal(self.a, self.b))
+        return float(rng.uniform(self.a, self.b))
+
+
+def _value_kind(values: Sequence[Any]) -> str:
+    """How a key's values are stored in the table: bool, int, float, str or json (text)."""
+    if all(isinstance(v, bool) for v in values):
+        return "bool"
+    if all(isinstance(v, int) and not isinstance(v, bool) for v in values):
+        return "int"
+    if all(isinstance(v, int | float) and not isinstance(v, bool) for v in values):
+        return "float"
+    if all(isinstance(v, str) for v in values):
+        return "str"
+    return "json"
+
+
+def _encode(kind: str, value: Any) -> Any:
+    if kind == "float":
+        return float(value)
+    if kind == "json":
+        return json.dumps(value, sort_keys=True, default=str)
+    return value
+
+
+def point_data(base: Mapping[str, Any], keys: Sequence[str], values: Sequence[Any],
+               duration: float | None) -> dict[str, Any]:
+    """The scenario data of one point: `base` with each key set to its value."""
+    data = copy.deepcopy(dict(base))
+    for key, value in zip(keys, values, strict=True):
+        set_dotted(data, key.split("."), value)
+    if duration is not None:
+        set_dotted(data, ("simulation", "duration"), duration)
+    return data
+
+
+@dataclass(frozen=True)
+class Chunk:
+    """What one Dask task needs: the sweep's recipe and its own points, nothing more."""
+
+    index: int
+    first: int  # id of the chunk's first point
+    values: tuple[tuple[Any, ...], ...]  # each point's values of `keys`
+    keys: tuple[str, ...]
+    kinds: tuple[str, ...]
+    base: Mapping[str, Any]
+    evaluate: tuple[str, ...]
+    duration: float | None
+    source: str
+    name: str
+
+    @property
+    def point_ids(self) -> range:
+        return range(self.first, self.first + len(self.values))
+
+    def inputs(self) -> list[dict[str, Any]]:
+        """Each point's table inputs: its id and its (encoded) key values."""
+        return [{"point": i, **{k: _encode(kind, v) for k, kind, v in
+                                zip(self.keys, self.kinds, values, strict=True)}}
+                for i, values in zip(self.point_ids, self.values, strict=True)]
+
+    def scenarios(self) -> list[Scenario]:
+        """The validated scenario of each point (ParameterError naming the point)."""
+        return [scenario_from_dict(point_data(self.base, self.keys, values, self.duration),
+                                   f"{self.source} point {i}", self.name)
+                for i, values in zip(self.point_ids, self.values, strict=True)]
 
 
 @dataclass(frozen=True)
 class Sweep:
-    """A validated sweep: the base scenario data and the overrides of every point."""
+    """A validated sweep: the base scenario data and the rule that gives every point."""
 
     source: str
+    name: str  # the base scenario's name (its file stem)
     base: Mapping[str, Any]
     keys: tuple[str, ...]
-    points: tuple[tuple[Any, ...], ...]  # values of `keys`, one tuple per point
+    kinds: tuple[str, ...]
     evaluate: tuple[str, ...]
     chunk_size: int
     duration: float | None
+    axes: tuple[tuple[Any, ...], ...] | None = None  # grid: the values of each key
+    seed: int = 0  # Monte Carlo
+    samples: int = 0
+    distributions: tuple[Distribution, ...] = ()
+
+    @property
+    def is_grid(self) -> bool:
+        return self.axes is not None
+
+    @property
+    def n_points(self) -> int:
+        return math.prod(len(a) for a in self.axes) if self.axes is not None else self.samples
 
     @property
     def n_chunks(self) -> int:
-        return -(-len(self.points) // self.chunk_size)
+        return -(-self.n_points // self.chunk_size)
 
-    def chunk(self, index: int) -> list[tuple[int, dict[str, Any]]]:
-        """(point id, {dotted key: value}) of the points in chunk `index`."""
-        start = index * self.chunk_size
-        ids = range(start, min(start + self.chunk_size, len(self.points)))
-        return [(i, dict(zip(self.keys, self.points[i], strict=True))) for i in ids]
+    def point(self, i: int) -> tuple[Any, ...]:
+        """Values of `keys` at point i (0 <= i < n_points)."""
+        if self.axes is not None:
+            index = np.unravel_index(i, [len(a) for a in self.axes])
+            return tuple(axis[int(j)] for axis, j in zip(self.axes, index, strict=True))
+        rng = np.random.default_rng([self.seed, i])
+        return tuple(d.draw(rng) for d in self.distributions)
 
+    def chunk_length(self, index: int) -> int:
+        """How many points chunk `index` has."""
+        return min(self.chunk_size, self.n_points - index * self.chunk_size)
+
+    def chunk(self, index: int) -> Chunk:
+        """Chunk `index`: points index*chunk_size onwards, generated now."""
+        first = index * self.chunk_size
+        ids = range(first, first + self.chunk_length(index))
+        return Chunk(index, first, tuple(self.point(i) for i in ids), self.keys, self.kinds,
+                     self.base, self.evaluate, self.duration, self.source, self.name)
+
+    @functools.cached_property
     def fingerprint(self) -> str:
         """Hash of everything that determines the results table."""
-        blob = json.dumps({"base": self.base, "keys": self.keys, "points": self.points,
+        rule: dict[str, Any] = ({"axes": self.axes} if self.axes is not None else
+                                {"seed": self.seed, "samples": self.samples,
+                                 "distributions": [vars(d) for d in self.distributions]})
+        blob = json.dumps({"format": 2, "base": self.base, "keys": self.keys, **rule,
                            "evaluate": self.evaluate, "chunk_size": self.chunk_size,
                            "duration": self.duration}, sort_keys=True, default=str)
         return hashlib.sha256(blob.encode()).hexdigest()
 
+    def schema(self) -> pa.Schema:
+        """The table's columns and types (the same for every chunk and the final table)."""
+        import pyarrow as pa
 
-def point_data(sweep: Sweep, overrides: Mapping[str, Any]) -> dict[str, Any]:
-    """The scenario data of one point."""
-    data = copy.deepcopy(dict(sweep.base))
-    for key, value in overrides.items():
-        set_dotted(data, key.split("."), value)
-    if sweep.duration is not None:
-        set_dotted(data, ("simulation", "duration"), sweep.duration)
-    return data
+        types = {"bool": pa.bool_(), "int": pa.int64(), "float": pa.float64(),
+                 "str": pa.string(), "json": pa.string()}
+        fields = [pa.field("point", pa.int64(), nullable=False)]
+        fields += [pa.field(k, types[kind]) for k, kind in zip(self.keys, self.kinds,
+                                                                 strict=True)]
+        if "linear" in self.evaluate:
+            fields += [pa.field("linear_stable", pa.bool_()),
+                       pa.field("least_damping_ratio", pa.float64()),
+                       pa.field("least_damped_mode", pa.string()),
+                       pa.field("peak_sensitivity", pa.float64())]
+        if "twin" in self.evaluate:
+            fields += [pa.field("verdict", pa.string()), pa.field("divergence", pa.string()),
+                       *(pa.field(name, pa.float64()) for name in (
+                           "settling_time_s", "event_time_s", "peak_current_A",
+                           "peak_deviation_after_liftoff_m"))]
+        meta = {"fingerprint": self.fingerprint, "source": self.source}
+        return pa.schema(fields, metadata={_META_KEY: json.dumps(meta).encode()})
 
 
 def _number_list(key: str, value: Any) -> list[Any]:
@@ -97,27 +280,32 @@ def _number_list(key: str, value: Any) -> list[Any]:
     return value
 
 
-def _montecarlo(raw: Mapping[str, Any], where: str) -> tuple[tuple[str, ...], list[tuple]]:
+def _whole(key: str, value: Any, low: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        raise ParameterError(f"{key}: expected a whole number >= {low}, got {value!r}")
+    return value
+
+
+def _montecarlo(raw: Any, where: str) -> tuple[tuple[str, ...], int, int,
+                                                tuple[Distribution, ...]]:
+    if not isinstance(raw, Mapping):
+        raise ParameterError(f"{where}: expected a table")
     unknown = set(raw) - {"samples", "seed", "keys"}
     if unknown:
         raise ParameterError(f"{where}.{sorted(unknown)[0]}: unknown key "
                              "(valid: samples, seed, keys)")
-    samples, seed = raw.get("samples", 0), raw.get("seed", 0)
-    if isinstance(samples, bool) or not isinstance(samples, int) or samples < 1:
-        raise ParameterError(f"{where}.samples: expected a whole number >= 1, got {samples!r}")
-    if isinstance(seed, bool) or not isinstance(seed, int):
-        raise ParameterError(f"{where}.seed: expected a whole number, got {seed!r}")
+    samples = _whole(f"{where}.samples", raw.get("samples", 0), 1)
+    seed = _whole(f"{where}.seed", raw.get("seed", 0), 0)
     specs = raw.get("keys", {})
     if not isinstance(specs, Mapping) or not specs:
         raise ParameterError(f"{where}.keys: expected a table of dotted keys")
-    rng = np.random.default_rng(seed)
-    columns = []
+    distributions = []
     for key, spec in specs.items():
         name = f"{where}.keys.{key}"
-        if not isinstance(spec, Mapping) or spec.get("distribution") not in _DISTRIBUTIONS:
+        if not isinstance(spec, Mapping) or spec.get("distribution") not in DISTRIBUTIONS:
             raise ParameterError(f"{name}.distribution: expected one of "
-                                 f"{', '.join(_DISTRIBUTIONS)}")
-        a_key, b_key = _DISTRIBUTIONS[spec["distribution"]]
+                                 f"{', '.join(DISTRIBUTIONS)}")
+        a_key, b_key = DISTRIBUTIONS[spec["distribution"]]
         extra = set(spec) - {"distribution", a_key, b_key}
         if extra:
             raise ParameterError(f"{name}.{sorted(extra)[0]}: unknown key")
@@ -125,19 +313,50 @@ def _montecarlo(raw: Mapping[str, Any], where: str) -> tuple[tuple[str, ...], li
         for k, v in ((a_key, a), (b_key, b)):
             if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v):
                 raise ParameterError(f"{name}.{k}: expected a finite number, got {v!r}")
-        if spec["distribution"] == "normal":
-            if b < 0:
-                raise ParameterError(f"{name}.std: must be >= 0, got {b}")
-            columns.append(rng.normal(a, b, samples))
-        else:
-            if b < a:
-                raise ParameterError(f"{name}.high: must be >= low")
-            columns.append(rng.uniform(a, b, samples))
-    return tuple(specs), [tuple(float(c[i]) for c in columns) for i in range(samples)]
+        if spec["distribution"] == "normal" and b < 0:
+            raise ParameterError(f"{name}.std: must be >= 0, got {b}")
+        if spec["distribution"] == "uniform" and b < a:
+            raise ParameterError(f"{name}.high: must be >= low")
+        distributions.append(Distribution(spec["distribution"], float(a), float(b)))
+    return tuple(specs), samples, seed, tuple(distributions)
+
+
+def _check_overlaps(keys: Sequence[str], table: str, duration: float | None) -> None:
+    """No varied key may equal or contain another, [sweep] duration included."""
+    for key in keys:
+        if duration is not None and (key == "simulation.duration"
+                                     or "simulation.duration".startswith(key + ".")):
+            raise ParameterError(f"sweep.duration: {table}.{key} also sets "
+                                 "simulation.duration; give the duration in one place only")
+    for a, b in itertools.combinations(keys, 2):
+        if a.startswith(b + ".") or b.startswith(a + "."):
+            raise ParameterError(f"{table}.{a}: overlaps {table}.{b} (one key sets part of "
+                                 "the other)")
+
+
+def _upfront_ids(sweep: Sweep) -> list[int]:
+    """Points validated before the sweep starts: all of a small sweep; else every value of
+    every grid key (with the other keys at their first value), the grid's corners, and the
+    first points."""
+    n = sweep.n_points
+    if n <= UPFRONT_POINTS:
+        return list(range(n))
+    ids = set(range(UPFRONT_POINTS // 2))
+    if sweep.axes is not None:
+        shape = [len(a) for a in sweep.axes]
+        for k, size in enumerate(shape):
+            for j in range(size):
+                index = [0] * len(shape)
+                index[k] = j
+                ids.add(int(np.ravel_multi_index(index, shape)))
+        if len(shape) <= 10:
+            for corner in itertools.product(*((0, s - 1) for s in shape)):
+                ids.add(int(np.ravel_multi_index(corner, shape)))
+    return sorted(ids)
 
 
 def load_sweep(path: str | Path) -> Sweep:
-    """Read and validate a sweep file, including every point's scenario."""
+    """Read and validate a sweep file (its points: see UPFRONT_POINTS)."""
 
     path = Path(path)
     data = read_toml(path)
@@ -147,24 +366,24 @@ def load_sweep(path: str | Path) -> Sweep:
                 raise ParameterError(f"{section}: unknown section (valid: sweep, grid, "
                                      "montecarlo)")
         head = data.get("sweep", {})
+        if not isinstance(head, Mapping):
+            raise ParameterError("sweep: expected a table")
         for key in head:
-            if key not in _SWEEP_KEYS:
-                raise ParameterError(f"sweep.{key}: unknown key (valid: {', '.join(_SWEEP_KEYS)})")
+            if key not in SWEEP_KEYS:
+                raise ParameterError(f"sweep.{key}: unknown key (valid: {', '.join(SWEEP_KEYS)})")
         if "scenario" not in head or not isinstance(head["scenario"], str):
             raise ParameterError("sweep.scenario: required, the scenario file to vary")
         evaluate = head.get("evaluate", list(EVALUATIONS))
         if (not isinstance(evaluate, list) or not evaluate
                 or any(e not in EVALUATIONS for e in evaluate)):
             raise ParameterError(f"sweep.evaluate: expected a list of {', '.join(EVALUATIONS)}")
-        chunk_size = head.get("chunk_size", 4)
-        if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
-            raise ParameterError(f"sweep.chunk_size: expected a whole number >= 1, "
-                                 f"got {chunk_size!r}")
+        chunk_size = _whole("sweep.chunk_size", head.get("chunk_size", 4), 1)
         duration = head.get("duration")
         if duration is not None and (isinstance(duration, bool)
                                      or not isinstance(duration, int | float)
                                      or not np.isfinite(duration) or duration <= 0):
             raise ParameterError(f"sweep.duration: expected a positive number, got {duration!r}")
+        duration = None if duration is None else float(duration)
         if ("grid" in data) == ("montecarlo" in data):
             raise ParameterError("grid/montecarlo: give exactly one of the two tables")
         if "grid" in data:
@@ -172,159 +391,385 @@ def load_sweep(path: str | Path) -> Sweep:
             if not isinstance(grid, Mapping) or not grid:
                 raise ParameterError("grid: expected a table of dotted keys and value lists")
             keys = tuple(grid)
-            points = list(itertools.product(*(_number_list(f"grid.{k}", grid[k])
-                                              for k in keys)))
+            axes = tuple(tuple(_number_list(f"grid.{k}", grid[k])) for k in keys)
+            _check_overlaps(keys, "grid", duration)
+            rule: dict[str, Any] = {"axes": axes, "kinds": tuple(_value_kind(a) for a in axes)}
         else:
-            keys, points = _montecarlo(data["montecarlo"], "montecarlo")
+            keys, samples, seed, distributions = _montecarlo(data["montecarlo"], "montecarlo")
+            _check_overlaps(keys, "montecarlo.keys", duration)
+            rule = {"samples": samples, "seed": seed, "distributions": distributions,
+                    "kinds": ("float",) * len(keys)}
     except ParameterError as exc:
         raise ParameterError(f"{path}: {exc}") from None
     scenario_path = (path.parent / head["scenario"]).resolve()
-    base = read_toml(scenario_path)
-    sweep = Sweep(str(path), base, keys, tuple(points), tuple(evaluate), chunk_size,
-                  None if duration is None else float(duration))
-    for i, overrides in itertools.chain.from_iterable(
-            sweep.chunk(c) for c in range(sweep.n_chunks)):
-        scenario_from_dict(point_data(sweep, overrides), f"{path} point {i}",
-                           scenario_path.stem)
+    sweep = Sweep(str(path), scenario_path.stem, read_toml(scenario_path), keys,
+                  evaluate=tuple(dict.fromkeys(evaluate)), chunk_size=chunk_size,
+                  duration=duration, **rule)
+    for i in _upfront_ids(sweep):
+        scenario_from_dict(point_data(sweep.base, keys, sweep.point(i), duration),
+                           f"{path} point {i}", sweep.name)
     return sweep
 
 
-def evaluate_chunk(sweep: Sweep, index: int, nthread: int = 1) -> list[dict[str, Any]]:
-    """Rows (inputs and metrics) of chunk `index`; deterministic, run on a Dask worker.
+# ---------------------------------------------------------------- evaluation (on a worker)
 
-    The chunk's twin runs go through the batched runner (batch.run_summaries, `nthread`
-    threads; one per single-threaded Dask worker by default).
+def _finite_or_none(value: Any) -> float | None:
+    """A float metric, or None if nothing finite was measured."""
+    if value is None or not np.isfinite(value):
+        return None
+    return float(value)
+
+
+def peak_sensitivity(model: LinearModel, n_structural: int, eigenvalues: np.ndarray) -> float:
+    """Worst loop-at-a-time peak |S| over the six channels of a stable closed loop.
+
+    The quantity of margins.channel_margins' Ms, computed by margins.sensitivity_peaks (one
+    eigendecomposition) on margins.MAP_OMEGA plus a fine grid across the resonance of each
+    mode damped less than FINE_GRID_DAMPING (|Im λ| ± 3 |Re λ|, 61 points), so that a lightly
+    damped peak is not missed (within 0.2 % of channel_margins, tested).
     """
-    from ..analysis.linear_model import build_linear_model, structural_zero_count
-    from ..analysis.modes import spectral_abscissa
-    from ..sim.batch import run_summaries
+    from ..analysis.margins import MAP_OMEGA, sensitivity_peaks
 
-    points = sweep.chunk(index)
-    scenarios = [scenario_from_dict(point_data(sweep, overrides), f"point {point}")
-                 for point, overrides in points]
-    summaries = (run_summaries(scenarios, nthread=nthread) if "twin" in sweep.evaluate
-                 else [None] * len(points))
-    rows = []
-    for (point, overrides), scenario, s in zip(points, scenarios, summaries, strict=True):
-        row: dict[str, Any] = {"point": point, **overrides}
-        if "linear" in sweep.evaluate:
-            p = scenario.params
-            abscissa = spectral_abscissa(build_linear_model(p).a, structural_zero_count(p))
-            row["linear_abscissa_per_s"] = abscissa
-            row["linear_stable"] = bool(abscissa < 0)
-        if s is not None:
-            row["verdict"] = s["verdict"]
-            row["settling_time_s"] = s["settling_time_s"]
-            row["event_time_s"] = s["event_time_s"]
-            row["peak_current_A"] = max(s["peak_current_A"].values())
-            row["peak_deviation_m"] = max(s["peak_deviation_m"].values())
-        rows.append(row)
+    light = eigenvalues[(eigenvalues.imag > 0)
+                        & (-eigenvalues.real < FINE_GRID_DAMPING * np.abs(eigenvalues))]
+    local = np.abs(light.imag)[:, None] + np.abs(light.real)[:, None] * np.linspace(-3, 3, 61)
+    omega = np.unique(np.concatenate([MAP_OMEGA, local[local > 0]]))
+    return float(sensitivity_peaks(model.a, model, list(range(6)), omega, n_structural).max())
+
+
+def linear_metrics(scenario: Scenario) -> dict[str, Any]:
+    """Linear-model columns of one point (see the module docstring)."""
+    from ..analysis.linear_model import build_linear_model, structural_zero_count
+    from ..analysis.modes import mode_table
+
+    p = scenario.params
+    empty = {"linear_stable": None, "least_damping_ratio": None, "least_damped_mode": None,
+             "peak_sensitivity": None}
+    with np.errstate(all="ignore"):
+        model = build_linear_model(p)
+        if not np.isfinite(model.a).all():
+            return empty
+        modes = [m for m in mode_table(model, p) if not m.structural]
+        stable = all(m.eigenvalue.real < 0 for m in modes)
+        least = min(modes, key=lambda m: m.damping)
+        eigenvalues = np.array([m.eigenvalue for m in modes])
+        ms = peak_sensitivity(model, structural_zero_count(p), eigenvalues) if stable else None
+    return {"linear_stable": stable, "least_damping_ratio": _finite_or_none(least.damping),
+            "least_damped_mode": least.label, "peak_sensitivity": _finite_or_none(ms)}
+
+
+def peak_after_arrival(u: np.ndarray) -> float | None:
+    """Largest |u| (m) of any magnet from its first sample at its nominal gap (within
+    ARRIVAL_BAND_M, or past it, coming from its start) on; None unless every magnet got there.
+
+    u: (n, magnets) displacements from nominal (m).
+    """
+    arrived = (np.abs(u) <= ARRIVAL_BAND_M) | (np.sign(u) != np.sign(u[0]))
+    if not arrived.any(axis=0).all():
+        return None
+    return float(max(np.abs(u[np.argmax(arrived[:, k]):, k]).max() for k in range(u.shape[1])))
+
+
+def twin_metrics(result: RunResult) -> dict[str, Any]:
+    """Twin-run columns of one point (see the module docstring)."""
+    s, ts = result.summary, result.timeseries
+    t, u, current = ts["t"], ts["u_magnet"], ts["current"]
+    finite = np.isfinite(u).all(axis=1) & np.isfinite(current).all(axis=1)
+    if not finite.all():
+        return {"verdict": "unstable", "divergence": "non-finite state or current",
+                "settling_time_s": None, "event_time_s": float(t[np.argmin(finite)]),
+                "peak_current_A": None, "peak_deviation_after_liftoff_m": None}
+    return {
+        "verdict": s["verdict"],
+        "divergence": next((e["detail"] for e in s["events"] if e["kind"] == "divergence"),
+                           None),
+        "settling_time_s": _finite_or_none(s["settling_time_s"]),
+        "event_time_s": _finite_or_none(s["event_time_s"]),
+        "peak_current_A": _finite_or_none(np.abs(current).max()),
+        "peak_deviation_after_liftoff_m": _finite_or_none(peak_after_arrival(u)),
+    }
+
+
+def evaluate_chunk(chunk: Chunk, nthread: int = 1) -> list[dict[str, Any]]:
+    """Rows (inputs and metrics) of a chunk's points; deterministic, run on a Dask worker.
+
+    Twin runs go through the batched runner (batch.run_batch, `nthread` threads; one per
+    single-threaded Dask worker by default), `nthread` runs at a time, so a chunk holds at
+    most `nthread` time series at once.
+    """
+    from ..sim.batch import run_batch
+
+    scenarios = chunk.scenarios()
+    rows = chunk.inputs()
+    if "linear" in chunk.evaluate:
+        for row, scenario in zip(rows, scenarios, strict=True):
+            row.update(linear_metrics(scenario))
+    if "twin" in chunk.evaluate:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # non-finite runs are flagged
+            for start in range(0, len(scenarios), nthread):
+                group = scenarios[start:start + nthread]
+                for row, result in zip(rows[start:], run_batch(group, nthread), strict=False):
+                    row.update(twin_metrics(result))
     return rows
 
 
-def _chunk_path(out: Path, index: int) -> Path:
+# ---------------------------------------------------------------- output folder
+
+def chunk_path(out: Path, index: int) -> Path:
     return out / "chunks" / f"chunk_{index:05d}.parquet"
 
 
-def _write_rows(rows: Sequence[Mapping[str, Any]], path: Path) -> None:
+def _fingerprint_of(schema: pa.Schema) -> str | None:
+    raw = (schema.metadata or {}).get(_META_KEY)
+    try:
+        return json.loads(raw)["fingerprint"] if raw else None
+    except (ValueError, KeyError, TypeError):
+        return None
+
+
+def _reusable(sweep: Sweep, out: Path, index: int) -> bool:
+    """Whether chunk `index` on disk holds exactly this sweep's rows of that chunk.
+
+    Unreadable, zero-byte or mismatching chunks are not reusable (they are recomputed); a
+    readable chunk of a different sweep is refused (ParameterError).
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    path = chunk_path(out, index)
+    try:
+        table = pq.read_table(path)
+    except (OSError, pa.ArrowException):
+        return False
+    held = _fingerprint_of(table.schema)
+    if held is not None and held != sweep.fingerprint:
+        raise ParameterError(f"{path}: a chunk of a different sweep; choose another --out")
+    expected = sweep.chunk(index).inputs()
+    names = ["point", *sweep.keys]
+    return (held == sweep.fingerprint and table.schema.equals(sweep.schema())
+            and table.select(names).to_pylist() == expected)
+
+
+def _read_manifest(sweep: Sweep, out: Path) -> bool:
+    """Whether `out` already has this sweep's manifest; refuses another sweep's or a
+    file that is not a sweep manifest."""
+    manifest = out / MANIFEST
+    if not manifest.exists():
+        return False
+    try:
+        held = json.loads(manifest.read_text())
+    except (OSError, UnicodeDecodeError, ValueError):
+        held = None
+    if not isinstance(held, dict) or not isinstance(held.get("fingerprint"), str):
+        raise ParameterError(f"{manifest}: not a sweep manifest (expected a JSON object with "
+                             "a fingerprint); delete it or choose another --out")
+    if held["fingerprint"] != sweep.fingerprint:
+        raise ParameterError(f"{out}: holds the results of a different sweep; "
+                             "choose another --out")
+    return True
+
+
+def _check_out(out: Path) -> None:
+    """The output folder can be a sweep folder: a folder (or nothing yet) we can write."""
+    for path in (out, out / "chunks"):
+        if path.exists() and not path.is_dir():
+            raise ParameterError(f"{path}: exists and is not a folder")
+    existing = next(p for p in (out, *out.parents) if p.exists())
+    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
+        raise ParameterError(f"{out}: cannot write in {existing}")
+
+
+def plan(sweep: Sweep, out: str | Path) -> tuple[bool, list[int]]:
+    """(manifest present, reusable chunk indices) of `out`; nothing is written."""
+    out = Path(out)
+    _check_out(out)
+    has_manifest = _read_manifest(sweep, out)
+    chunk_dir = out / "chunks"
+    present = sorted(int(m.group(1)) for p in (chunk_dir.iterdir() if chunk_dir.is_dir()
+                                                else ())
+                     if (m := re.fullmatch(r"chunk_(\d+)\.parquet", p.name)))
+    return has_manifest, [c for c in present if c < sweep.n_chunks and _reusable(sweep, out, c)]
+
+
+# ---------------------------------------------------------------- Dask
+
+def parse_scheduler_address(text: str) -> str:
+    """`tcp://HOST:PORT` or `HOST:PORT` (HOST a name, IPv4 or [IPv6]) as `tcp://HOST:PORT`."""
+    match = re.fullmatch(r"(?:tcp://)?(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9](?:[A-Za-z0-9.-]*"
+                         r"[A-Za-z0-9])?):(\d{1,5})", text.strip())
+    if match is None or not 1 <= int(match.group(2)) <= 65535:
+        raise ParameterError(f"--scheduler: expected tcp://HOST:PORT or HOST:PORT "
+                             f"(port 1-65535), got {text!r}")
+    return f"tcp://{match.group(1)}:{int(match.group(2))}"
+
+
+@contextlib.contextmanager
+def _workers_ignore_sigint() -> Iterator[None]:
+    """Worker processes started inside ignore SIGINT (inherited through spawn): a Ctrl-C in
+    the terminal reaches the whole process group, and only the driver should handle it (it
+    closes the cluster, which stops the workers)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+@contextlib.contextmanager
+def dask_client(scheduler: str | None) -> Iterator[Any]:
+    """A connected Client: to `scheduler` (timeout CONNECT_TIMEOUT_S) or to a new LocalCluster
+    of two single-threaded worker processes. Dask's own logging and warnings are silenced
+    throughout, and the cluster is closed on the way out (also on KeyboardInterrupt)."""
+    from dask.distributed import Client, LocalCluster
+    from distributed.utils import silence_logging_cmgr
+
+    address = parse_scheduler_address(scheduler) if scheduler is not None else None
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(silence_logging_cmgr(logging.CRITICAL))
+        stack.enter_context(warnings.catch_warnings())
+        warnings.filterwarnings("ignore", module=r"distributed(\.|$)")
+        if address is None:
+            with _workers_ignore_sigint():
+                cluster = stack.enter_context(LocalCluster(
+                    n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
+                    silence_logs=logging.CRITICAL))
+            client = stack.enter_context(Client(cluster, set_as_default=False))
+        else:
+            _probe_scheduler(address)
+            client = stack.enter_context(Client(address, timeout=CONNECT_TIMEOUT_S,
+                                                set_as_default=False))
+        yield client
+
+
+def _probe_scheduler(address: str) -> None:
+    """Ask `address` who it is (Dask's identity call) within CONNECT_TIMEOUT_S; anything but a
+    Dask scheduler's answer is a ParameterError. No Client is made for a bad address (its
+    teardown would wait and print)."""
+    import asyncio
+
+    from distributed.comm import connect
+
+    async def identity() -> Any:
+        comm = await connect(address, timeout=CONNECT_TIMEOUT_S)
+        try:
+            await comm.write({"op": "identity"})
+            return await comm.read()
+        finally:
+            comm.abort()
+
+    try:
+        reply = asyncio.run(asyncio.wait_for(identity(), CONNECT_TIMEOUT_S))
+    except (OSError, TimeoutError):
+        raise ParameterError(f"--scheduler: no Dask scheduler answered at {address} within "
+                             f"{CONNECT_TIMEOUT_S:g} s") from None
+    except Exception as exc:  # a server that is not Dask's answers with anything
+        raise ParameterError(f"--scheduler: {address} did not answer as a Dask scheduler "
+                             f"({type(exc).__name__})") from None
+    if not isinstance(reply, dict) or reply.get("type") != "Scheduler":
+        kind = reply.get("type") if isinstance(reply, dict) else type(reply).__name__
+        raise ParameterError(f"--scheduler: {address} is not a Dask scheduler (it answered as "
+                             f"{kind})")
+
+
+def _compute(client: Any, sweep: Sweep, out: Path, pending: Iterator[int], bar: Any) -> None:
+    """Submit chunks as workers free up, write each as it finishes."""
+    from dask.distributed import as_completed
+
+    window = TASKS_PER_THREAD * max(1, sum(client.nthreads().values()))
+    schema = sweep.schema()
+    running = as_completed(loop=client.loop)
+    index_of: dict[Any, int] = {}
+
+    def submit(index: int) -> None:
+        future = client.submit(evaluate_chunk, sweep.chunk(index), pure=False)
+        index_of[future] = index
+        running.add(future)
+
+    for index in itertools.islice(pending, window):
+        submit(index)
+    for future in running:
+        rows = future.result()
+        _write_rows(rows, chunk_path(out, index_of.pop(future)), schema)
+        bar.update(len(rows))
+        next_index = next(pending, None)
+        if next_index is not None:
+            submit(next_index)
+
+
+def _write_rows(rows: Sequence[Mapping[str, Any]], path: Path, schema: pa.Schema) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     from .files import staged_file
 
     with staged_file(path) as tmp:
-        pq.write_table(pa.Table.from_pylist(list(rows)), tmp)
-
-
-def _check_manifest(sweep: Sweep, out: Path) -> None:
-    from .files import atomic_write_json
-
-    manifest = out / "manifest.json"
-    if manifest.exists():
-        try:
-            held = json.loads(manifest.read_text()).get("fingerprint")
-        except (OSError, ValueError):
-            raise ParameterError(f"{manifest}: unreadable sweep manifest") from None
-        if held != sweep.fingerprint():
-            raise ParameterError(f"{out}: holds the results of a different sweep; "
-                                 "choose another --out")
-        return
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(manifest, {"source": sweep.source, "fingerprint": sweep.fingerprint(),
-                                 "points": len(sweep.points), "chunks": sweep.n_chunks})
-
-
-class _Progress:
-    """A one-line progress bar on stderr (a line per 10 % when stderr is not a terminal)."""
-
-    def __init__(self, total: int, done: int) -> None:
-        self.total, self.done, self._last = total, done, -1
-        self._tty = sys.stderr.isatty()
-        self.show()
-
-    def step(self) -> None:
-        self.done += 1
-        self.show()
-
-    def show(self) -> None:
-        tenth = 10 * self.done // max(self.total, 1)
-        if not self._tty and tenth == self._last:
-            return
-        self._last = tenth
-        bar = "#" * (30 * self.done // max(self.total, 1))
-        end = "\r" if self._tty and self.done < self.total else "\n"
-        sys.stderr.write(f"sweep [{bar:<30}] {self.done}/{self.total} chunks{end}")
-        sys.stderr.flush()
+        pq.write_table(pa.Table.from_pylist(list(rows), schema=schema), tmp)
 
 
 def run_sweep(sweep: Sweep, out: str | Path, scheduler: str | None = None,
-              progress: bool = True) -> dict[str, Any]:
-    """Compute the missing chunks on Dask, then assemble results.parquet/.csv in `out`.
+              show_progress: bool = True) -> dict[str, Any]:
+    """Compute the missing chunks on Dask, then write results.parquet/.csv and sweep.png.
 
-    scheduler: address of an existing Dask scheduler; None starts a LocalCluster on this
-    machine (two single-threaded worker processes). Returns counts and the table's path.
+    scheduler: address of an existing Dask scheduler (see parse_scheduler_address); None
+    starts a LocalCluster on this machine. Nothing is written before the cluster answers.
+    show_progress: a bar on stderr over the points (only on a terminal). Returns counts and
+    the paths written.
     """
-    from dask.distributed import Client, LocalCluster, as_completed
+    from .files import atomic_write_json
+    from .progress import progress
 
     out = Path(out)
-    _check_manifest(sweep, out)
-    pending = [c for c in range(sweep.n_chunks) if not _chunk_path(out, c).exists()]
-    resumed = sweep.n_chunks - len(pending)
-    bar = _Progress(sweep.n_chunks, resumed) if progress else None
+    if scheduler is not None:
+        scheduler = parse_scheduler_address(scheduler)
+    has_manifest, reusable = plan(sweep, out)
+    done = set(reusable)
+    pending = [c for c in range(sweep.n_chunks) if c not in done]
+
+    def write_manifest() -> None:
+        if not has_manifest:
+            out.mkdir(parents=True, exist_ok=True)
+            atomic_write_json(out / MANIFEST, {
+                "source": sweep.source, "fingerprint": sweep.fingerprint,
+                "points": sweep.n_points, "chunks": sweep.n_chunks})
+
     if pending:
-        cluster = None if scheduler else LocalCluster(
-            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None)
-        try:
-            with Client(scheduler or cluster) as client:
-                futures = {client.submit(evaluate_chunk, sweep, c, pure=False, retries=3): c
-                           for c in pending}
-                for future in as_completed(futures):
-                    _write_rows(future.result(), _chunk_path(out, futures[future]))
-                    if bar:
-                        bar.step()
-        finally:
-            if cluster is not None:
-                cluster.close()
-    table = assemble(out, sweep.n_chunks)
-    return {"points": len(sweep.points), "chunks": sweep.n_chunks, "resumed_chunks": resumed,
-            "computed_chunks": len(pending), "table": str(table)}
+        with dask_client(scheduler) as client:
+            write_manifest()
+            resumed_points = sum(sweep.chunk_length(c) for c in reusable)
+            with progress(sweep.n_points, "sweep", show_progress, initial=resumed_points,
+                          unit="point") as bar:
+                _compute(client, sweep, out, iter(pending), bar)
+    else:
+        write_manifest()
+    table = assemble(sweep, out)
+    from .sweep_plot import plot_sweep
+
+    figure = plot_sweep(sweep, table, out / "sweep.png")
+    return {"points": sweep.n_points, "chunks": sweep.n_chunks,
+            "resumed_chunks": len(reusable), "computed_chunks": len(pending),
+            "table": str(table), "plot": str(figure)}
 
 
-def assemble(out: Path, n_chunks: int) -> Path:
-    """Concatenate the chunks in order into results.parquet and results.csv (atomically)."""
-    import pyarrow as pa
+def assemble(sweep: Sweep, out: Path) -> Path:
+    """Stream the chunks in order into results.parquet and results.csv (atomically)."""
     import pyarrow.csv as pcsv
     import pyarrow.parquet as pq
 
     from .files import staged_file
 
-    table = pa.concat_tables([pq.read_table(_chunk_path(out, c)) for c in range(n_chunks)],
-                             promote_options="default")
+    schema = sweep.schema()
     path = out / "results.parquet"
-    with staged_file(path) as tmp:
-        pq.write_table(table, tmp)
-    with staged_file(out / "results.csv") as tmp:
-        pcsv.write_csv(table, tmp)
+    with (staged_file(path) as parquet_tmp, staged_file(out / "results.csv") as csv_tmp,
+          pq.ParquetWriter(parquet_tmp, schema) as parquet, pcsv.CSVWriter(csv_tmp, schema)
+          as csv):
+        for c in range(sweep.n_chunks):
+            table = pq.read_table(chunk_path(out, c))
+            parquet.write_table(table)
+            csv.write_table(table)
     return path
 
 
@@ -333,4 +778,3 @@ def read_results(out: str | Path) -> list[dict[str, Any]]:
     import pyarrow.parquet as pq
 
     return pq.read_table(Path(out) / "results.parquet").to_pylist()
-
