@@ -31,9 +31,10 @@ Keys varied by the sweep may not overlap: no key may equal or contain another (f
 ``simulation.duration``, so it is refused together with a grid or Monte Carlo key
 ``simulation.duration``: the table would otherwise show durations that were not run.
 
-Validation: up to UPFRONT_POINTS points are validated as scenarios before anything runs (all
-of them in a smaller sweep; in a larger grid, every value of every key and the grid's
-corners). Each worker validates its own points again; an invalid point there stops the sweep
+Validation: before anything runs, every point of a sweep of up to UPFRONT_POINTS points is
+validated as a scenario; in a larger grid, every value of every key (the other keys at their
+first value) and the grid's corners; in a larger Monte Carlo sweep, the first UPFRONT_POINTS
+samples. Each worker validates its own points again; an invalid point there stops the sweep
 with the same one-line error, and the chunks already written stay valid for a rerun.
 
 Output folder: ``manifest.json`` (written only once the Dask cluster is connected),
@@ -58,11 +59,13 @@ Columns, besides ``point`` and the varied keys (empty = nothing measured):
   current goes non-finite is unstable), ``divergence`` (why the run was ended early),
   ``settling_time_s``, ``event_time_s`` (divergence, last touchdown, or the first non-finite
   sample), ``peak_current_A`` (max |i| over the channels) and
-  ``peak_deviation_after_liftoff_m``: for each magnet, max |u| from the first logged sample at
-  which it has reached its nominal gap (within ARRIVAL_BAND_M = 1 µm, or past it, coming from
-  its start), the largest over the magnets; empty unless every magnet got there. That is the
-  overshoot and ring after the lift, not the lift itself (max |u| from the first sample free
-  of the pads is the 200 µm lift height in every row, since the skids come free at once).
+  ``peak_deviation_after_liftoff_m``: for each magnet, max |u| from its first logged sample at
+  or past its nominal gap (u crossed 0, or within AT_NOMINAL_M = 1 µm of it at the start) to
+  the end, or its |u| at the end if it never got there; the largest over the magnets. So an
+  approach without overshoot gives what is left at the end, an overshoot or ring its peak, a
+  table that never lifts its 200 µm; the lift itself never counts (max |u| from the first
+  sample free of the pads is the 200 µm lift height in every row: the skids come free at
+  once).
 """
 
 from __future__ import annotations
@@ -105,8 +108,8 @@ CONNECT_TIMEOUT_S = 5.0
 """How long `--scheduler` may take to answer (s)."""
 TASKS_PER_THREAD = 2
 """Chunks in flight per worker thread: enough to keep workers busy, few enough to stay lean."""
-ARRIVAL_BAND_M = 1e-6
-"""A magnet this close to its nominal gap (m) has arrived there (peak_deviation_after_liftoff_m)."""
+AT_NOMINAL_M = 1e-6
+"""A magnet starting this close to its nominal gap (m) starts at it (no lift to discount)."""
 FINE_GRID_DAMPING = 0.2
 """Modes damped less than this get a fine frequency grid for peak_sensitivity."""
 MANIFEST = "manifest.json"
@@ -334,29 +337,31 @@ def _check_overlaps(keys: Sequence[str], table: str, duration: float | None) -> 
                                  "the other)")
 
 
-def _upfront_ids(sweep: Sweep) -> list[int]:
-    """Points validated before the sweep starts: all of a small sweep; else every value of
-    every grid key (with the other keys at their first value), the grid's corners, and the
-    first points."""
+def _upfront_ids(sweep: Sweep, limit: int) -> list[int]:
+    """Points validated before the sweep starts: all of a sweep of at most `limit` points;
+    else, in a grid, every value of every key (the other keys at their first value) and the
+    grid's corners, and in a Monte Carlo sweep the first `limit` samples."""
     n = sweep.n_points
-    if n <= UPFRONT_POINTS:
+    if n <= limit:
         return list(range(n))
-    ids = set(range(UPFRONT_POINTS // 2))
-    if sweep.axes is not None:
-        shape = [len(a) for a in sweep.axes]
-        for k, size in enumerate(shape):
-            for j in range(size):
-                index = [0] * len(shape)
-                index[k] = j
-                ids.add(int(np.ravel_multi_index(index, shape)))
-        if len(shape) <= 10:
-            for corner in itertools.product(*((0, s - 1) for s in shape)):
-                ids.add(int(np.ravel_multi_index(corner, shape)))
+    if sweep.axes is None:
+        return list(range(limit))
+    shape = [len(a) for a in sweep.axes]
+    ids = set()
+    for k, size in enumerate(shape):
+        for j in range(size):
+            index = [0] * len(shape)
+            index[k] = j
+            ids.add(int(np.ravel_multi_index(index, shape)))
+    if len(shape) <= 10:
+        for corner in itertools.product(*((0, s - 1) for s in shape)):
+            ids.add(int(np.ravel_multi_index(corner, shape)))
     return sorted(ids)
 
 
-def load_sweep(path: str | Path) -> Sweep:
-    """Read and validate a sweep file (its points: see UPFRONT_POINTS)."""
+def load_sweep(path: str | Path, upfront_points: int = UPFRONT_POINTS) -> Sweep:
+    """Read and validate a sweep file, and up to about `upfront_points` of its points (all of
+    a smaller sweep; see the module docstring)."""
 
     path = Path(path)
     data = read_toml(path)
@@ -405,7 +410,7 @@ def load_sweep(path: str | Path) -> Sweep:
     sweep = Sweep(str(path), scenario_path.stem, read_toml(scenario_path), keys,
                   evaluate=tuple(dict.fromkeys(evaluate)), chunk_size=chunk_size,
                   duration=duration, **rule)
-    for i in _upfront_ids(sweep):
+    for i in _upfront_ids(sweep, upfront_points):
         scenario_from_dict(point_data(sweep.base, keys, sweep.point(i), duration),
                            f"{path} point {i}", sweep.name)
     return sweep
@@ -458,16 +463,18 @@ def linear_metrics(scenario: Scenario) -> dict[str, Any]:
             "least_damped_mode": least.label, "peak_sensitivity": _finite_or_none(ms)}
 
 
-def peak_after_arrival(u: np.ndarray) -> float | None:
-    """Largest |u| (m) of any magnet from its first sample at its nominal gap (within
-    ARRIVAL_BAND_M, or past it, coming from its start) on; None unless every magnet got there.
+def peak_after_arrival(u: np.ndarray) -> float:
+    """Peak deviation after lift-off (m): for each magnet, the largest |u| from its first
+    sample at or past its nominal gap (u crossed 0, or |u| <= AT_NOMINAL_M at the start) to
+    the end; a magnet that never gets there gives its |u| at the end; the largest over the
+    magnets.
 
     u: (n, magnets) displacements from nominal (m).
     """
-    arrived = (np.abs(u) <= ARRIVAL_BAND_M) | (np.sign(u) != np.sign(u[0]))
-    if not arrived.any(axis=0).all():
-        return None
-    return float(max(np.abs(u[np.argmax(arrived[:, k]):, k]).max() for k in range(u.shape[1])))
+    started_at = np.abs(u[0]) <= AT_NOMINAL_M
+    arrived = (np.sign(u) != np.sign(u[0])) | started_at
+    return float(max(np.abs(u[np.argmax(arrived[:, k]):, k]).max() if arrived[:, k].any()
+                     else abs(u[-1, k]) for k in range(u.shape[1])))
 
 
 def twin_metrics(result: RunResult) -> dict[str, Any]:
@@ -486,7 +493,7 @@ def twin_metrics(result: RunResult) -> dict[str, Any]:
         "settling_time_s": _finite_or_none(s["settling_time_s"]),
         "event_time_s": _finite_or_none(s["event_time_s"]),
         "peak_current_A": _finite_or_none(np.abs(current).max()),
-        "peak_deviation_after_liftoff_m": _finite_or_none(peak_after_arrival(u)),
+        "peak_deviation_after_liftoff_m": peak_after_arrival(u),
     }
 
 
@@ -497,14 +504,14 @@ def evaluate_chunk(chunk: Chunk, nthread: int = 1) -> list[dict[str, Any]]:
     single-threaded Dask worker by default), `nthread` runs at a time, so a chunk holds at
     most `nthread` time series at once.
     """
-    from ..sim.batch import run_batch
-
     scenarios = chunk.scenarios()
     rows = chunk.inputs()
     if "linear" in chunk.evaluate:
         for row, scenario in zip(rows, scenarios, strict=True):
             row.update(linear_metrics(scenario))
     if "twin" in chunk.evaluate:
+        from ..sim.batch import run_batch
+
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # non-finite runs are flagged
             for start in range(0, len(scenarios), nthread):
@@ -620,8 +627,9 @@ def _workers_ignore_sigint() -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def dask_client(scheduler: str | None) -> Iterator[Any]:
-    """A connected Client: to `scheduler` (timeout CONNECT_TIMEOUT_S) or to a new LocalCluster
+def dask_client(scheduler: str | None,
+                connect_timeout_s: float = CONNECT_TIMEOUT_S) -> Iterator[Any]:
+    """A connected Client: to `scheduler` (within `connect_timeout_s`) or to a new LocalCluster
     of two single-threaded worker processes. Dask's own logging and warnings are silenced
     throughout, and the cluster is closed on the way out (also on KeyboardInterrupt)."""
     from dask.distributed import Client, LocalCluster
@@ -639,14 +647,14 @@ def dask_client(scheduler: str | None) -> Iterator[Any]:
                     silence_logs=logging.CRITICAL))
             client = stack.enter_context(Client(cluster, set_as_default=False))
         else:
-            _probe_scheduler(address)
-            client = stack.enter_context(Client(address, timeout=CONNECT_TIMEOUT_S,
+            _probe_scheduler(address, connect_timeout_s)
+            client = stack.enter_context(Client(address, timeout=connect_timeout_s,
                                                 set_as_default=False))
         yield client
 
 
-def _probe_scheduler(address: str) -> None:
-    """Ask `address` who it is (Dask's identity call) within CONNECT_TIMEOUT_S; anything but a
+def _probe_scheduler(address: str, timeout_s: float) -> None:
+    """Ask `address` who it is (Dask's identity call) within `timeout_s`; anything but a
     Dask scheduler's answer is a ParameterError. No Client is made for a bad address (its
     teardown would wait and print)."""
     import asyncio
@@ -654,7 +662,7 @@ def _probe_scheduler(address: str) -> None:
     from distributed.comm import connect
 
     async def identity() -> Any:
-        comm = await connect(address, timeout=CONNECT_TIMEOUT_S)
+        comm = await connect(address, timeout=timeout_s)
         try:
             await comm.write({"op": "identity"})
             return await comm.read()
@@ -662,10 +670,10 @@ def _probe_scheduler(address: str) -> None:
             comm.abort()
 
     try:
-        reply = asyncio.run(asyncio.wait_for(identity(), CONNECT_TIMEOUT_S))
+        reply = asyncio.run(asyncio.wait_for(identity(), timeout_s))
     except (OSError, TimeoutError):
         raise ParameterError(f"--scheduler: no Dask scheduler answered at {address} within "
-                             f"{CONNECT_TIMEOUT_S:g} s") from None
+                             f"{timeout_s:g} s") from None
     except Exception as exc:  # a server that is not Dask's answers with anything
         raise ParameterError(f"--scheduler: {address} did not answer as a Dask scheduler "
                              f"({type(exc).__name__})") from None
@@ -711,11 +719,13 @@ def _write_rows(rows: Sequence[Mapping[str, Any]], path: Path, schema: pa.Schema
 
 
 def run_sweep(sweep: Sweep, out: str | Path, scheduler: str | None = None,
-              show_progress: bool = True) -> dict[str, Any]:
+              show_progress: bool = True,
+              connect_timeout_s: float = CONNECT_TIMEOUT_S) -> dict[str, Any]:
     """Compute the missing chunks on Dask, then write results.parquet/.csv and sweep.png.
 
     scheduler: address of an existing Dask scheduler (see parse_scheduler_address); None
-    starts a LocalCluster on this machine. Nothing is written before the cluster answers.
+    starts a LocalCluster on this machine. Nothing is written before the cluster answers
+    (within `connect_timeout_s`).
     show_progress: a bar on stderr over the points (only on a terminal). Returns counts and
     the paths written.
     """
@@ -737,7 +747,7 @@ def run_sweep(sweep: Sweep, out: str | Path, scheduler: str | None = None,
                 "points": sweep.n_points, "chunks": sweep.n_chunks})
 
     if pending:
-        with dask_client(scheduler) as client:
+        with dask_client(scheduler, connect_timeout_s) as client:
             write_manifest()
             resumed_points = sum(sweep.chunk_length(c) for c in reusable)
             with progress(sweep.n_points, "sweep", show_progress, initial=resumed_points,

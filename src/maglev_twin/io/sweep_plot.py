@@ -1,13 +1,15 @@
 """`sweep.png`: a verdict map of a grid sweep, or a scatter of a Monte Carlo one.
 
 Each point is drawn with its verdict's marker: the twin's verdict when the sweep runs the twin,
-otherwise the linear model's (stable, unstable, not finite). When the sweep evaluates the
-linear model on a grid, the cells where it is stable are shaded behind the markers (at full
-resolution). A grid's first two keys are the axes (one key: a strip along x); any further keys
-give one panel per combination of their values (the first MAX_PANELS). Numeric keys spanning
-a factor of 10 or more get a log axis; other values are placed in order and labelled. Large
-sweeps are thinned for the markers only, and the title says so: every k-th value of a grid
-key (at most MAX_MARKERS_PER_AXIS per axis), the first MAX_SCATTER Monte Carlo samples.
+otherwise the linear model's (stable, unstable, not finite). In a Monte Carlo sweep that
+evaluates the linear model, the markers' colour is the least damping ratio (colour bar). When
+the sweep evaluates the linear model on a grid, the cells where it is stable are shaded behind
+the markers (at full resolution). A grid's first two keys are the axes (one key: a strip along
+x); any further keys give one panel per combination of their values (the first MAX_PANELS).
+Numeric keys spanning a factor of 10 or more get a log axis; other values are placed in order
+and labelled. Large sweeps are thinned for the markers only, and the title says so: 1 in k
+values of a grid key (at most MAX_MARKERS_PER_AXIS per axis), the first MAX_SCATTER Monte
+Carlo samples.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
+from matplotlib.ticker import NullFormatter
 
 from .files import staged_file
 from .sweep import Sweep
@@ -72,18 +75,34 @@ def _edges(x: np.ndarray, log: bool) -> np.ndarray:
 def _style_axis(ax: Any, which: str, log: bool, labels: list[str] | None) -> None:
     if log:
         getattr(ax, f"set_{which}scale")("log")
+        getattr(ax, f"{which}axis").set_minor_formatter(NullFormatter())
     if labels is not None:
         getattr(ax, f"set_{which}ticks")(range(len(labels)), labels)
 
 
 def _markers(ax: Any, x: np.ndarray, y: np.ndarray, verdicts: np.ndarray, size: float,
-             seen: set[str]) -> None:
+             seen: set[str], shade: np.ndarray | None = None) -> Any:
+    """One scatter per verdict, in its marker and colour; with `shade`, the colour shows
+    that value instead (viridis, shared range; NaN grey). Returns the last scatter."""
+    drawn = None
+    finite = shade[np.isfinite(shade)] if shade is not None else np.array([])
+    limits = (finite.min(), finite.max()) if finite.size else (0.0, 1.0)
     for verdict, (marker, colour) in STYLES.items():
         mask = verdicts == verdict
         if mask.any():
-            ax.scatter(x[mask], y[mask], s=size, marker=marker, c=colour, linewidths=1.0,
-                       zorder=3)
+            style = ({"c": colour} if shade is None else
+                     {"c": shade[mask], "cmap": _viridis_grey(), "vmin": limits[0],
+                      "vmax": limits[1], "plotnonfinite": True})
+            drawn = ax.scatter(x[mask], y[mask], s=size, marker=marker, linewidths=1.0,
+                               zorder=3, **style)
             seen.add(verdict)
+    return drawn
+
+
+def _viridis_grey() -> Any:
+    from matplotlib import colormaps
+
+    return colormaps["viridis"].with_extremes(bad="tab:gray")
 
 
 def short_key(key: str) -> str:
@@ -119,7 +138,7 @@ def _grid_panels(fig: Figure, sweep: Sweep, columns: dict[str, list[Any]],
     ox, oy = np.argsort(xs, kind="stable"), np.argsort(ys, kind="stable")
     sx, sy = -(-nx // MAX_MARKERS_PER_AXIS), -(-ny // MAX_MARKERS_PER_AXIS)
     if sx > 1 or sy > 1:
-        notes.append(f"markers: every {sx}th x and {sy}th y value; shading: all points")
+        notes.append(f"markers on 1 in {sx} x and 1 in {sy} y values; shading: all points")
     cube = verdicts.reshape(nx, ny, n_panels)
     stable = (np.array([bool(s) for s in columns["linear_stable"]]).reshape(nx, ny, n_panels)
               if "linear_stable" in columns else None)
@@ -170,7 +189,12 @@ def _scatter(fig: Figure, sweep: Sweep, columns: dict[str, list[Any]], verdicts:
     x = np.asarray(columns[sweep.keys[0]][:n], dtype=float)
     y = (np.asarray(columns[sweep.keys[1]][:n], dtype=float) if len(sweep.keys) > 1
          else np.zeros(n))
-    _markers(ax, x, y, verdicts[:n], 36.0 if n <= 200 else 10.0, seen)
+    damping = columns.get("least_damping_ratio")
+    shade = (None if damping is None else
+             np.array([np.nan if d is None else d for d in damping[:n]], dtype=float))
+    drawn = _markers(ax, x, y, verdicts[:n], 36.0 if n <= 200 else 10.0, seen, shade)
+    if shade is not None and drawn is not None:
+        fig.colorbar(drawn, ax=ax, label="least damping ratio of the linear model")
     ax.set_xlabel(short_key(sweep.keys[0]))
     if len(sweep.keys) > 1:
         ax.set_ylabel(short_key(sweep.keys[1]))
@@ -181,12 +205,14 @@ def _scatter(fig: Figure, sweep: Sweep, columns: dict[str, list[Any]], verdicts:
     return notes
 
 
-def plot_sweep(sweep: Sweep, table: str | Path, path: str | Path) -> Path:
-    """Draw the sweep's results table (Parquet) into a PNG at `path` (atomically)."""
+def sweep_figure(sweep: Sweep, table: str | Path) -> Figure:
+    """The figure of a sweep's results table (Parquet): verdict map or scatter, legend."""
     import pyarrow.parquet as pq
 
+    linear = "linear" in sweep.evaluate
     wanted = [*sweep.keys, "verdict" if "twin" in sweep.evaluate else None,
-              "linear_stable" if "linear" in sweep.evaluate else None]
+              "linear_stable" if linear else None,
+              "least_damping_ratio" if linear and not sweep.is_grid else None]
     columns = pq.read_table(table, columns=[c for c in wanted if c]).to_pydict()
     verdicts = _verdicts(columns, sweep.evaluate)
     fig = Figure(figsize=(8.5, 6.0), layout="constrained")
@@ -197,15 +223,22 @@ def plot_sweep(sweep: Sweep, table: str | Path, path: str | Path) -> Path:
     what = "twin verdicts" if "twin" in sweep.evaluate else "linear-model verdicts"
     fig.suptitle(f"{Path(sweep.source).stem}: {kind} of {sweep.n_points} points, {what}"
                  + (f"\n({'; '.join(notes)})" if notes else ""), fontsize=10)
-    handles = [Line2D([], [], linestyle="", marker=STYLES[v][0], color=STYLES[v][1], label=v)
+    shaded = linear and not sweep.is_grid  # marker colours show the damping ratio
+    handles = [Line2D([], [], linestyle="", marker=STYLES[v][0],
+                      color="black" if shaded else STYLES[v][1], label=v)
                for v in STYLES if v in seen]
-    if sweep.is_grid and "linear" in sweep.evaluate:
+    if sweep.is_grid and any(columns.get("linear_stable", ())):
         handles.append(Patch(facecolor=SHADE, label="linear model stable"))
     fig.legend(handles=handles, loc="outside right upper", fontsize=8)
+    return fig
+
+
+def plot_sweep(sweep: Sweep, table: str | Path, path: str | Path) -> Path:
+    """Write sweep_figure as a PNG at `path` (atomically)."""
     path = Path(path)
     with staged_file(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=120)
+        sweep_figure(sweep, table).savefig(tmp, format="png", dpi=120)
     return path
 
 
-__all__ = ["plot_sweep"]
+__all__ = ["plot_sweep", "sweep_figure"]
