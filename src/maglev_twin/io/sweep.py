@@ -167,7 +167,6 @@ def point_data(base: Mapping[str, Any], keys: Sequence[str], values: Sequence[An
 class Chunk:
     """What one Dask task needs: the sweep's recipe and its own points, nothing more."""
 
-    index: int
     first: int  # id of the chunk's first point
     values: tuple[tuple[Any, ...], ...]  # each point's values of `keys`
     keys: tuple[str, ...]
@@ -240,7 +239,7 @@ class Sweep:
         """Chunk `index`: points index*chunk_size onwards, generated now."""
         first = index * self.chunk_size
         ids = range(first, first + self.chunk_length(index))
-        return Chunk(index, first, tuple(self.point(i) for i in ids), self.keys, self.kinds,
+        return Chunk(first, tuple(self.point(i) for i in ids), self.keys, self.kinds,
                      self.base, self.evaluate, self.duration, self.source, self.name)
 
     @functools.cached_property
@@ -277,7 +276,7 @@ class Sweep:
         return pa.schema(fields, metadata={_META_KEY: json.dumps(meta).encode()})
 
 
-def _number_list(key: str, value: Any) -> list[Any]:
+def _value_list(key: str, value: Any) -> list[Any]:
     if not isinstance(value, list) or not value:
         raise ParameterError(f"{key}: expected a non-empty list of values")
     return value
@@ -396,7 +395,7 @@ def load_sweep(path: str | Path, upfront_points: int = UPFRONT_POINTS) -> Sweep:
             if not isinstance(grid, Mapping) or not grid:
                 raise ParameterError("grid: expected a table of dotted keys and value lists")
             keys = tuple(grid)
-            axes = tuple(tuple(_number_list(f"grid.{k}", grid[k])) for k in keys)
+            axes = tuple(tuple(_value_list(f"grid.{k}", grid[k])) for k in keys)
             _check_overlaps(keys, "grid", duration)
             rule: dict[str, Any] = {"axes": axes, "kinds": tuple(_value_kind(a) for a in axes)}
         else:
