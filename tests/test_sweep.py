@@ -171,7 +171,8 @@ def test_peak_deviation_after_liftoff(u, expected):
     assert peak_after_arrival(u) == pytest.approx(expected)
 
 
-def test_non_finite_runs_are_unstable_and_no_nan_reaches_the_table(tmp_path):
+def test_non_finite_runs_are_unstable_and_no_nan_reaches_the_table(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo logs its bad-control warnings into the working folder
     # a real run, its state turned non-finite from a sample on
     result = run_scenario(load_sweep(write_sweep(tmp_path)).chunk(0).scenarios()[0])
     k = result.timeseries["t"].size // 2
