@@ -8,7 +8,6 @@ from pathlib import Path
 from ..io.recording import RECORDING_RATE_HZ, write_recording
 from ..io.scenario import load_scenario
 from ..sim.twin import run_scenario, write_run
-from .common import positive_float
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
