@@ -1,6 +1,9 @@
 """Shared fixtures."""
 
-from collections.abc import Callable
+import os
+import subprocess
+from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import pytest
 
@@ -11,3 +14,25 @@ from maglev_twin.model.parameters import Parameters, parameters_from_dict
 def with_delta() -> Callable[[float], Parameters]:
     """Factory: Table 1 with the CoM a height delta (m) above the magnet plane."""
     return lambda delta: parameters_from_dict({"geometry": {"delta": delta}})
+
+
+@pytest.fixture
+def mount_tmpfs(tmp_path: Path) -> Iterator[Callable[..., Path]]:
+    """Factory: mount a real tmpfs of `size` (e.g. "64k") on a new folder under tmp_path,
+    read-only with ro=True; unmounted at teardown. Skips where mounting is not allowed."""
+    mounted: list[Path] = []
+
+    def mount(name: str, size: str = "1m", ro: bool = False) -> Path:
+        point = tmp_path / name
+        point.mkdir()
+        options = f"size={size}" + (",ro" if ro else "")
+        if os.geteuid() != 0 or subprocess.run(
+                ["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(point)],
+                capture_output=True).returncode != 0:
+            pytest.skip("cannot mount a tmpfs here (needs root)")
+        mounted.append(point)
+        return point
+
+    yield mount
+    for point in reversed(mounted):
+        subprocess.run(["umount", str(point)], check=True)

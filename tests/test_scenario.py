@@ -81,7 +81,7 @@ def test_cli_simulate_writes_outputs(tmp_path: Path, monkeypatch: pytest.MonkeyP
     assert cli.main(["simulate", str(SCENARIOS / "liftoff.toml"), "--out", str(out),
                      "--duration", "0.002"]) == 0
     summary = json.loads((out / "summary.json").read_text())
-    for key in ("verdict", "settling_time_s", "overshoot", "steady_state_gap_error_m",
+    for key in ("verdict", "settling_time_s", "overshoot_ratio", "steady_state_gap_error_m",
                 "peak_current_A", "event_time_s", "steps", "sim_time_s", "wall_time_s", "dt_s",
                 "events", "log_interval_steps"):
         assert key in summary

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 from pathlib import Path
@@ -13,7 +14,15 @@ import numpy as np
 from ..analysis.margins import sensitivity_map
 from ..analysis.stability import Direction, stability_map
 from ..controllers.controller import ControllerRate
-from ..io.files import atomic_write_json, staged_dir
+from ..io.files import (
+    RECORDING_MIN_FREE_BYTES,
+    OutputFile,
+    OutputFolder,
+    atomic_write_json,
+    check_outputs,
+    staged_dir,
+    staged_file,
+)
 from ..io.recording import write_comparison_recording
 from ..io.region_plot import plot_region
 from ..io.scenario import load_scenario
@@ -56,8 +65,13 @@ def run(args: argparse.Namespace) -> int:
     if scenario.simulation.controller_rate is not ControllerRate.CONTINUOUS:
         raise ParameterError(f"{args.scenario}: simulation.controller_rate: compare needs "
                              "'continuous' (the linearisation covers that rate only)")
-    if args.out is not None and args.out.exists() and not args.out.is_dir():
-        raise ParameterError(f"--out: {args.out} exists and is not a folder")
+    outputs: list[OutputFile | OutputFolder] = []
+    if args.out is not None:
+        outputs.append(OutputFolder("--out", args.out, ("compare.json", *(
+            verdict_map_name(d) for d in Direction))))
+    if args.rrd is not None:
+        outputs.append(OutputFile("--rrd", args.rrd, RECORDING_MIN_FREE_BYTES))
+    check_outputs(*outputs)
     liftoff = 0.05 if args.quick else cmp.LIFTOFF_DURATION
     grid = (5, 4) if args.quick else (8, 7)
 
@@ -90,19 +104,26 @@ def run(args: argparse.Namespace) -> int:
         "verdict_sweep": sweeps,
     }
     report = _finite(report)
-    if args.out is not None:
-        with staged_dir(args.out) as tmp:
+    with contextlib.ExitStack() as stack:  # all staged first, renamed into place together
+        if args.out is not None:
+            tmp = stack.enter_context(staged_dir(args.out))
             atomic_write_json(tmp / "compare.json", report)
             for d in Direction:
-                _verdict_map(scenario, d, sweeps[str(d)], tmp / f"verdict_map_{d}.png")
-    if args.rrd is not None:
-        write_comparison_recording(own, linear, args.rrd, note=(
-            f"Gap NRMSE twin vs linear over this run: {own_entry['gap_nrmse']:.3g}."))
+                _verdict_map(scenario, d, sweeps[str(d)], tmp / verdict_map_name(d))
+        if args.rrd is not None:
+            staged = staged_file(args.rrd, RECORDING_MIN_FREE_BYTES)
+            write_comparison_recording(own, linear, stack.enter_context(staged), note=(
+                f"Gap NRMSE twin vs linear over this run: {own_entry['gap_nrmse']:.3g}."))
     if args.json:
         print(json.dumps(report))
         return 0
     _print(report, args)
     return 0
+
+
+def verdict_map_name(direction: Direction) -> str:
+    """File name of the verdict map of `direction` in the --out folder."""
+    return f"verdict_map_{direction}.png"
 
 
 def _verdict_map(scenario: Any, direction: Direction, sweep: dict[str, Any], path: Path) -> None:

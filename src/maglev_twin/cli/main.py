@@ -1,17 +1,25 @@
 """Command-line entry point `maglev-twin`: a thin edge over the physics modules.
 
 Each subcommand lives in `maglev_twin.cli.<name>` with `register(subparsers)`; bad input
-of any kind ends in one line on stderr naming the key or file, and exit status 2.
+of any kind, an output it cannot write included, ends in one line on stderr naming the key
+or file, and exit status 2. Python warnings raised during a command are held back: dropped if
+the command fails (its one error line says why), else printed one line each at the end.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import os
+import signal
 import sys
+import warnings
 from collections.abc import Sequence
+from pathlib import Path
 from typing import NoReturn
 
+from ..io.files import OutputError
 from ..model.parameters import ParameterError
 
 COMMANDS: tuple[str, ...] = (
@@ -44,17 +52,46 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run the CLI; returns the exit status."""
+def _run(argv: Sequence[str] | None) -> int:
+    """Parse and run one command; returns the exit status."""
     try:
         args = build_parser().parse_args(argv)
-        return int(args.run(args) or 0)
-    except (UsageError, ParameterError) as exc:
+        status = int(args.run(args) or 0)
+        sys.stdout.flush()  # a closed pipe shows here, not at interpreter exit
+        return status
+    except (UsageError, ParameterError, OutputError) as exc:
         print(f"maglev-twin: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # the reader (e.g. `head`) has gone: stop quietly, like SIGPIPE
+        with contextlib.suppress(OSError, ValueError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + signal.SIGPIPE
     except KeyboardInterrupt:
         print("maglev-twin: interrupted", file=sys.stderr)
         return 130
+
+
+def _print_warnings(caught: Sequence[warnings.WarningMessage]) -> None:
+    """One stderr line per distinct warning: message, category, where it was raised."""
+    seen = set()
+    for w in caught:
+        line = (f"maglev-twin: warning: {w.message} ({w.category.__name__} at "
+                f"{Path(w.filename).name}:{w.lineno})")
+        if line not in seen:
+            seen.add(line)
+            print(line, file=sys.stderr)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the CLI; returns the exit status."""
+    # rerun's Rust logger would print its own lines about a failed write before the one-line
+    # error (the failure itself is raised from flush); a user's RUST_LOG still wins
+    os.environ.setdefault("RUST_LOG", "off")
+    with warnings.catch_warnings(record=True) as caught:
+        status = _run(argv)
+    if status == 0:
+        _print_warnings(caught)
+    return status
 
 
 if __name__ == "__main__":

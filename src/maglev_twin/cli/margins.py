@@ -10,7 +10,7 @@ import numpy as np
 
 from ..analysis.margins import ISO_ZONE_LIMITS, channel_margins, sensitivity_map, worst_zone
 from ..analysis.stability import Direction, stability_map
-from ..io.files import staged_dir
+from ..io.files import OutputFolder, check_outputs, staged_dir
 from ..io.region_plot import plot_region
 from ..io.scenario import load_scenario
 
@@ -26,8 +26,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     cmd.set_defaults(run=run)
 
 
+def zone_map_name(direction: Direction) -> str:
+    """File name of the zone map of `direction` in the --maps folder."""
+    return f"zones_{direction}.png"
+
+
 def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
+    if args.maps is not None:
+        check_outputs(OutputFolder("--maps", args.maps, tuple(zone_map_name(d)
+                                                              for d in Direction)))
     p = scenario.params
     margins = channel_margins(p)
     zone = worst_zone([m.zone for m in margins])
@@ -41,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
                                         else "auto")
                 ms = sensitivity_map(p, d, kp, kd)
                 g = getattr(p.control, d.gains_key)
-                plot_region(mask, kp, kd, tmp / f"zones_{d}.png", zones=ms,
+                plot_region(mask, kp, kd, tmp / zone_map_name(d), zones=ms,
                             points={scenario.name: (g.kp, g.kd)},
                             title=f"{scenario.name}: {d} stable region with ISO 14839-3 zone "
                                   f"contours (peak sensitivity 3, 4, 5)")

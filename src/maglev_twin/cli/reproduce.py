@@ -19,7 +19,7 @@ from ..analysis.reproduction import (
     weight_current_row,
 )
 from ..analysis.stability import Bound, Direction, default_grid, stability_bounds, stability_map
-from ..io.files import atomic_write_text, staged_dir
+from ..io.files import OutputFolder, atomic_write_text, check_outputs, staged_dir
 from ..io.region_plot import plot_region
 from ..model.parameters import Parameters
 from .common import add_parameter_options, parameters_from_args
@@ -27,13 +27,21 @@ from .common import add_parameter_options, parameters_from_args
 
 def register(sub: argparse._SubParsersAction) -> None:
     cmd = sub.add_parser("reproduce", help="the paper's numbers against the twin's: report")
-    cmd.add_argument("--out", default="runs/reproduce", help="output folder")
+    cmd.add_argument("--out", type=Path, default=Path("runs/reproduce"), help="output folder")
     add_parameter_options(cmd)
     cmd.set_defaults(run=run)
 
 
 FIGURE_KI = (0.1, PAPER_KI)
 """The K_i of the paper's figs. 4 and 5 (1/s)."""
+
+REPORT_FILES = ("report.md", "reproduction.json")
+"""What reproduce writes into --out besides the region figures."""
+
+
+def region_figure_name(direction: Direction, ki: float) -> str:
+    """File name of the region figure of `direction` at integral gain `ki` (1/s)."""
+    return f"region_{direction.value}_ki{ki:g}.png"
 
 
 def _region_figures(p: Parameters, folder: Path,
@@ -49,7 +57,7 @@ def _region_figures(p: Parameters, folder: Path,
             points = ({k: (v[0], v[1]) for k, v in PAPER_LIFTOFF.items()}
                       if direction is Direction.VERTICAL else None)
             td = getattr(p.control, direction.gains_key).td
-            name = f"region_{direction.value}_ki{ki:g}.png"
+            name = region_figure_name(direction, ki)
             plot_region(mask, kp, kd, folder / name, bounds=bounds[direction, ki], points=points,
                         paper_box=box,
                         title=f"{direction.value} stable region (shaded), K_i = {ki:g} 1/s, "
@@ -106,7 +114,9 @@ def render_report(data: dict[str, Any]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     p = parameters_from_args(args)
-    out = Path(args.out)
+    out = args.out
+    check_outputs(OutputFolder("--out", out, REPORT_FILES + tuple(
+        region_figure_name(d, ki) for d in Direction for ki in FIGURE_KI)))
     start = time.perf_counter()
     bounds = {(d, ki): stability_bounds(p, d, ki=ki) for d in Direction for ki in FIGURE_KI}
     data: dict[str, Any] = {

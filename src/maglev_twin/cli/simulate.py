@@ -3,12 +3,25 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 from pathlib import Path
 
+from ..io.files import (
+    RECORDING_MIN_FREE_BYTES,
+    OutputFile,
+    OutputFolder,
+    check_outputs,
+    staged_dir,
+    staged_file,
+)
 from ..io.recording import write_recording
 from ..io.scenario import load_scenario
-from ..model.parameters import ParameterError
+from ..sim.summary import describe
 from ..sim.twin import run_scenario, write_run
+from .common import positive_float
+
+RUN_FILES = ("summary.json", "timeseries.npz")
+"""What write_run puts into the output folder."""
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -24,7 +37,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     # Rerun recording (maglev_twin.recording)
     sp.add_argument("--rrd", type=Path, default=None, metavar="FILE",
                     help="also write a Rerun recording of the run to FILE (.rrd)")
-    sp.add_argument("--rrd-rate", type=float, default=None, metavar="HZ",
+    sp.add_argument("--rrd-rate", type=positive_float("--rrd-rate"), default=None, metavar="HZ",
                     help="decimate the recording to HZ samples per simulated second "
                          "(default: every logged sample)")
     sp.set_defaults(run=run)
@@ -32,16 +45,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the scenario; print the verdict line; exit status 0 whatever the verdict."""
-    if args.rrd_rate is not None and not args.rrd_rate > 0:
-        raise ParameterError(f"--rrd-rate: must be a positive number (Hz), got {args.rrd_rate}")
     scenario = load_scenario(args.scenario, args.sets, args.duration)
     out = args.out or Path("runs") / args.scenario.stem
-    result = run_scenario(scenario)
-    write_run(result, out)
+    outputs: list[OutputFile | OutputFolder] = [OutputFolder("--out", out, RUN_FILES)]
     if args.rrd is not None:
-        write_recording(result, args.rrd, rate_hz=args.rrd_rate)
+        outputs.append(OutputFile("--rrd", args.rrd, RECORDING_MIN_FREE_BYTES))
+    check_outputs(*outputs)
+    result = run_scenario(scenario)
+    with contextlib.ExitStack() as stack:  # all staged first, renamed into place together
+        write_run(result, stack.enter_context(staged_dir(out)))
+        if args.rrd is not None:
+            staged = staged_file(args.rrd, RECORDING_MIN_FREE_BYTES)
+            write_recording(result, stack.enter_context(staged), rate_hz=args.rrd_rate)
     s = result.summary
-    print(f"{scenario.name}: {s['verdict']} (settling {s['settling_time_s']} s, "
-          f"{s['steps']} steps in {s['wall_time_s']:.2f} s) -> {out}/summary.json, "
-          f"{out}/timeseries.npz" + (f", {args.rrd}" if args.rrd is not None else ""))
+    written = [str(out / name) for name in RUN_FILES] + ([str(args.rrd)] if args.rrd else [])
+    print(f"{scenario.name}: {describe(s)}; {s['steps']} steps in {s['wall_time_s']:.2f} s "
+          f"-> {', '.join(written)}")
     return 0

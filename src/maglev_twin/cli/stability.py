@@ -5,8 +5,10 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from pathlib import Path
 
 from ..analysis.stability import Direction, default_grid, stability_bounds, stability_map
+from ..io.files import OutputFile, check_outputs
 from .common import add_parameter_options, parameters_from_args, positive_float
 
 
@@ -20,13 +22,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     cmd.add_argument("--delta", type=float, default=None,
                      help="CoM height above the magnet plane (m)")
     cmd.add_argument("--json", action="store_true", help="print one JSON object")
-    cmd.add_argument("--plot", default=None, help="write the region figure to this PNG")
+    cmd.add_argument("--plot", type=Path, default=None,
+                     help="write the region figure to this PNG")
     add_parameter_options(cmd)
     cmd.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     p = parameters_from_args(args, delta=args.delta)
+    if args.plot is not None:
+        check_outputs(OutputFile("--plot", args.plot))
     direction = Direction(args.direction)
     gains = getattr(p.control, direction.gains_key)
     ki = gains.ki if args.ki is None else args.ki
@@ -41,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
         "at": {name: {"kp": b.at_kp, "kd": b.at_kd} for name, b in bounds.items()},
         "seconds": round(elapsed, 3),
     }
-    if args.plot:
+    if args.plot is not None:
         from ..io.region_plot import plot_region
 
         kp, kd = default_grid(200)
@@ -49,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
         plot_region(mask, kp, kd, args.plot, bounds=bounds,
                     title=f"{direction.value}: stable region, K_i = {ki:g} 1/s, "
                           f"T_d = {td:g} s, delta = {p.geometry.delta:g} m ({method})")
-        result["plot"] = args.plot
+        result["plot"] = str(args.plot)
     if args.json:
         print(json.dumps(result))
     else:
@@ -58,6 +63,6 @@ def run(args: argparse.Namespace) -> int:
         for name, b in bounds.items():
             print(f"  {name:7s} = {b.value:10.5g}   at K_p = {b.at_kp:.5g}, K_d = {b.at_kd:.5g} s"
                   f"   limited by {b.limiting_mode}")
-        if args.plot:
+        if args.plot is not None:
             print(f"  figure: {args.plot}")
     return 0

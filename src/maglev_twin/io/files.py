@@ -1,28 +1,358 @@
-"""Atomic output: nothing half-written survives a failure."""
+"""Output files: checked before the work, staged beside the target, renamed into place.
+
+A command names its outputs first (:func:`check_outputs`), so that a path it could not write
+fails before any work. Writing then goes through :func:`staged_file` / :func:`staged_dir`:
+the data go to a hidden staging name on the target's own file system and are renamed into
+place only when complete. An OS error while writing (no space, read-only file system,
+permission denied, ...) becomes an :class:`OutputError` naming the target, and the staged
+data and any folders created for them are removed. Staging names carry the writer's host and
+pid; one left behind by a killed process is removed by the next write into the same folder.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import errno
+import hashlib
 import json
 import os
+import re
+import secrets
 import shutil
-import stat
-import tempfile
+import socket
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+WRITE_ERRNOS = frozenset({
+    errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EACCES, errno.EPERM,
+    errno.EIO, errno.EXDEV, errno.EISDIR, errno.ENOTDIR, errno.ENAMETOOLONG, errno.ELOOP,
+})
+"""errno values of an OSError that mean "this output cannot be written"."""
 
-def _umask_mode() -> int:
-    """rw for everyone the umask allows (mkstemp itself creates files 0600)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return (stat.S_IRUSR | stat.S_IWUSR | stat.S_IRGRP | stat.S_IWGRP | stat.S_IROTH
-            | stat.S_IWOTH) & ~mask
+HOST_TAG = hashlib.sha1(socket.gethostname().encode()).hexdigest()[:8]
+"""Eight hex digits naming this host in staging names (pids are only unique per host)."""
+
+RECORDING_MIN_FREE_BYTES = 1 << 20
+"""Free space (bytes) a Rerun recording needs before it is started: rerun-sdk 0.41 hangs in
+``RecordingStream.save`` when the disk fills while it writes the blueprint (its first kB);
+a disk that fills later raises an error from ``flush``, which is handled like any other."""
+
+STAGING_MARKER = ".maglev-twin-staging"
+"""File inside a staging folder holding "<host tag> <pid>": proof that the folder is ours."""
+
+_STAGING_NAME = re.compile(r"^\..*\.maglev-(?P<host>[0-9a-f]{8})-(?P<pid>[0-9]+)-[0-9a-f]{8}"
+                           r"(\.[^.]*)?$")
+_NAME_KEEP = 120  # characters of the target name kept in a staging name (NAME_MAX is 255)
+_swept: set[str] = set()  # folders this process has already cleaned of stale staging
+
+
+class OutputError(Exception):
+    """An output cannot be written; the message is "<path or option>: <problem>"."""
+
+
+class WriteError(OutputError):
+    """Writing `path` failed (an OS error while writing, e.g. no space left)."""
+
+    def __init__(self, path: Path, problem: str) -> None:
+        super().__init__(f"{path}: cannot write: {problem}")
+        self.path, self.problem = path, problem
+
+
+@dataclass(frozen=True)
+class OutputFile:
+    """A file a command will write: the option that names it, its path, and the free space
+    (bytes) its writer needs before it starts."""
+
+    option: str
+    path: Path
+    min_free_bytes: int = 0
+
+
+@dataclass(frozen=True)
+class OutputFolder:
+    """A folder a command will write, with the names of the files it puts there."""
+
+    option: str
+    path: Path
+    files: tuple[str, ...]
+
+
+# ---- checks before the work
+
+
+def _nearest_existing(path: Path) -> Path:
+    """`path` or its closest ancestor that exists."""
+    while not os.path.lexists(path) and path != path.parent:
+        path = path.parent
+    return path
+
+
+def _cannot_write_reason(folder: Path) -> str | None:
+    """Why nothing can be created in the existing `folder`, or None if it can."""
+    if not folder.is_dir():
+        return "not a folder"
+    if os.access(folder, os.W_OK | os.X_OK):
+        return None
+    with contextlib.suppress(OSError):
+        if os.statvfs(folder).f_flag & os.ST_RDONLY:
+            return "read-only file system"
+    return "permission denied"
+
+
+def _check_creatable(option: str, folder: Path) -> None:
+    """`folder` exists and is writable, or can be created under a writable ancestor."""
+    base = _nearest_existing(folder)
+    reason = _cannot_write_reason(base)
+    if reason == "not a folder":
+        raise OutputError(f"{option}: {base} is not a folder")
+    if reason is not None:
+        raise OutputError(f"{option}: cannot write in {base}: {reason}")
+
+
+def _free_bytes(folder: Path) -> int:
+    """Bytes this user can still write on the file system holding `folder` (or its ancestor)."""
+    st = os.statvfs(_nearest_existing(folder))
+    return (st.f_bfree if os.geteuid() == 0 else st.f_bavail) * st.f_frsize
+
+
+def _check_free(option: str, folder: Path, min_free_bytes: int) -> None:
+    if min_free_bytes and _free_bytes(folder) < min_free_bytes:
+        raise OutputError(f"{option}: {os.strerror(errno.ENOSPC)} in {_nearest_existing(folder)}"
+                          f" (less than {min_free_bytes / 2**20:g} MiB free)")
+
+
+def _check_file(out: OutputFile) -> None:
+    if out.path.is_dir():
+        raise OutputError(f"{out.option}: {out.path} is a folder, expected a file name")
+    _check_creatable(out.option, out.path.parent)
+    _check_free(out.option, out.path.parent, out.min_free_bytes)
+
+
+def _check_folder(out: OutputFolder) -> None:
+    if os.path.lexists(out.path) and not out.path.is_dir():
+        raise OutputError(f"{out.option}: {out.path} exists and is not a folder")
+    _check_creatable(out.option, out.path if out.path.is_dir() else out.path.parent)
+    for name in out.files:
+        if (out.path / name).is_dir():
+            raise OutputError(f"{out.option}: {out.path / name} is a folder, and this command "
+                              "writes a file of that name")
+
+
+def check_outputs(*outputs: OutputFile | OutputFolder) -> None:
+    """Refuse, with an OutputError, any output the command could not write (call it before the
+    work): a folder where a file goes or the reverse, an unwritable or read-only place, a path
+    below a file, or two outputs of the command at one path."""
+    files: list[tuple[Path, str, Path]] = []  # (resolved, option, path as given)
+    folders: list[tuple[Path, str, Path]] = []
+    for out in outputs:
+        if isinstance(out, OutputFile):
+            _check_file(out)
+            files.append((Path(os.path.realpath(out.path)), out.option, out.path))
+        else:
+            _check_folder(out)
+            folder = Path(os.path.realpath(out.path))
+            folders.append((folder, out.option, out.path))
+            files += [(folder / name, out.option, out.path / name) for name in out.files]
+    for n, (resolved, option, path) in enumerate(files):
+        for other, other_option, other_path in files[:n]:
+            if resolved == other:
+                raise OutputError(f"{option}: {path} is also written by {other_option} "
+                                  f"({other_path})")
+        for folder, folder_option, folder_path in folders:
+            if resolved == folder:
+                raise OutputError(f"{option}: {path} is the {folder_option} folder "
+                                  f"({folder_path})")
+    for resolved, option, path in files:
+        for target, target_option, target_path in folders + files:
+            if resolved in target.parents:
+                raise OutputError(f"{target_option}: {target_path} lies below {path}, a file "
+                                  f"this command writes ({option})")
+
+
+# ---- staging
+
+
+def _alive(pid: int) -> bool:
+    """Whether process `pid` exists on this host (a process of another user counts)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _stale(entry: os.DirEntry[str]) -> bool:
+    """A staging file or folder of ours whose writer, on this host, is dead."""
+    match = _STAGING_NAME.match(entry.name)
+    if match is None or match["host"] != HOST_TAG:
+        return False
+    pid = int(match["pid"])
+    if pid == os.getpid() or _alive(pid):
+        return False
+    if entry.is_dir(follow_symlinks=False):
+        try:
+            marker = Path(entry.path, STAGING_MARKER).read_text().split()
+        except OSError:
+            return False
+        return marker == [HOST_TAG, str(pid)]
+    return entry.is_file(follow_symlinks=False)
+
+
+def remove_stale_staging(folder: Path) -> list[Path]:
+    """Remove staging left in `folder` by killed writers (once per folder and process);
+    returns what was removed."""
+    key = os.path.realpath(folder)
+    if key in _swept:
+        return []
+    _swept.add(key)
+    removed = []
+    with contextlib.suppress(OSError), os.scandir(folder) as entries:
+        for entry in entries:
+            if _stale(entry):
+                if entry.is_dir(follow_symlinks=False):
+                    shutil.rmtree(entry.path, ignore_errors=True)
+                else:
+                    with contextlib.suppress(OSError):
+                        os.unlink(entry.path)
+                removed.append(Path(entry.path))
+    return removed
+
+
+def _staging_name(target: Path) -> str:
+    name = Path(os.path.abspath(target)).name[:_NAME_KEEP] or "output"
+    suffix = target.suffix if target.suffix and len(target.suffix) < 16 else ""
+    return f".{name}.maglev-{HOST_TAG}-{os.getpid()}-{secrets.token_hex(4)}{suffix}"
+
+
+def _make_folders(folder: Path, created: list[Path]) -> None:
+    """mkdir -p `folder`, appending each folder it creates to `created` (outermost first)."""
+    missing = []
+    while not os.path.lexists(folder) and folder != folder.parent:
+        missing.append(folder)
+        folder = folder.parent
+    for path in reversed(missing):
+        os.mkdir(path)
+        created.append(path)
+
+
+def _remove_folders(created: list[Path]) -> None:
+    for path in reversed(created):
+        with contextlib.suppress(OSError):
+            os.rmdir(path)
+
+
+def _no_space_left(folder: Path) -> bool:
+    """True if the file system holding `folder` has no free block left for this user."""
+    try:
+        return _free_bytes(folder) == 0
+    except OSError:
+        return False
+
+
+def _restated(path: Path, problem: str, tmp: Path | None, target: Path) -> WriteError:
+    """A WriteError about `path`; a path inside the staging `tmp` is restated for `target`."""
+    if tmp is not None and path.is_relative_to(tmp):
+        path = target.joinpath(path.relative_to(tmp))
+    return WriteError(path, problem)
+
+
+def _failure(exc: BaseException, target: Path, folder: Path, tmp: Path | None
+             ) -> BaseException:
+    """What to raise for `exc`, raised while writing `target` staged as `tmp` in `folder`: a
+    WriteError for a file-system problem, else `exc` itself. A library that reports a full
+    disk with its own exception type is recognised by the file system having no free block
+    left (so call this before the staged data are removed)."""
+    if isinstance(exc, WriteError):
+        return _restated(exc.path, exc.problem, tmp, target)
+    if isinstance(exc, OutputError) or not isinstance(exc, Exception):
+        return exc
+    if isinstance(exc, OSError) and exc.errno in WRITE_ERRNOS:
+        where = Path(exc.filename) if isinstance(exc.filename, str) else target
+        return _restated(where, os.strerror(exc.errno), tmp, target)
+    if _no_space_left(folder):
+        return WriteError(target, os.strerror(errno.ENOSPC))
+    return exc
+
+
+@contextlib.contextmanager
+def staged_file(path: str | Path, min_free_bytes: int = 0) -> Iterator[Path]:
+    """Yield a staging path beside `path` (same folder, hence same file system); on success it
+    is renamed to `path`; on failure it and any folder made for it are removed, and OS errors
+    are raised as OutputError. Less than `min_free_bytes` free there is such an error."""
+    path = Path(path)
+    created: list[Path] = []
+    tmp: Path | None = None
+    try:
+        _check_free(str(path), path.parent, min_free_bytes)
+        _make_folders(path.parent, created)
+        remove_stale_staging(path.parent)
+        tmp = path.parent / _staging_name(path)
+        os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException as exc:
+        error = _failure(exc, path, path.parent, tmp)
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+        _remove_folders(created)
+        if error is exc:
+            raise
+        raise error from exc
+
+
+def _commit_folder(tmp: Path, path: Path) -> None:
+    """Move the staged folder's content to `path`: one rename if `path` does not exist, else
+    file by file (the staging folder then sits inside `path`, or beside it)."""
+    os.unlink(tmp / STAGING_MARKER)
+    if not os.path.lexists(path):
+        try:
+            os.rename(tmp, path)
+            return
+        except OSError as exc:  # created meanwhile (e.g. by a file staged into it)
+            if exc.errno not in (errno.EEXIST, errno.ENOTEMPTY):
+                raise
+    for item in tmp.iterdir():
+        os.replace(item, path / item.name)
+    os.rmdir(tmp)
+
+
+@contextlib.contextmanager
+def staged_dir(path: str | Path) -> Iterator[Path]:
+    """Yield a staging folder on the target's file system (inside `path` if it exists, else
+    beside it); on success its files move into `path`; on failure it and any folder made for
+    it are removed, and OS errors are raised as OutputError. Files already in `path` that are
+    not rewritten stay."""
+    path = Path(path)
+    home = path if path.is_dir() else path.parent
+    created: list[Path] = []
+    tmp: Path | None = None
+    try:
+        _make_folders(home, created)
+        remove_stale_staging(path.parent)
+        if home == path:
+            remove_stale_staging(path)
+        tmp = home / _staging_name(path)
+        os.mkdir(tmp)
+        (tmp / STAGING_MARKER).write_text(f"{HOST_TAG} {os.getpid()}\n")
+        yield tmp
+        _commit_folder(tmp, path)
+    except BaseException as exc:
+        error = _failure(exc, path, home, tmp)
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+        _remove_folders(created)
+        if error is exc:
+            raise
+        raise error from exc
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
-    """Write `data` to `path` through a temporary file in the same folder, then rename."""
+    """Write `data` to `path` through a staging file in the same folder, then rename."""
     with staged_file(path) as tmp:
         tmp.write_bytes(data)
     return Path(path)
@@ -36,35 +366,3 @@ def atomic_write_text(path: str | Path, text: str) -> Path:
 def atomic_write_json(path: str | Path, obj: Any) -> Path:
     """JSON with two-space indent, atomically."""
     return atomic_write_text(path, json.dumps(obj, indent=2, allow_nan=False) + "\n")
-
-
-@contextlib.contextmanager
-def staged_file(path: str | Path) -> Iterator[Path]:
-    """Yield a temporary path beside `path`; on success it is renamed to `path`, else removed."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    try:
-        yield Path(tmp)
-        os.chmod(tmp, _umask_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-
-
-@contextlib.contextmanager
-def staged_dir(path: str | Path) -> Iterator[Path]:
-    """Yield a temporary folder beside `path`; on success its files move into `path`."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
-    try:
-        yield tmp
-        path.mkdir(parents=True, exist_ok=True)
-        for item in tmp.iterdir():
-            os.replace(item, path / item.name)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)

@@ -16,15 +16,19 @@ FINAL_WINDOW_FRACTION of the simulated time). Checked in this order:
 5. otherwise ``unstable`` (free of the pads but outside the band: sustained oscillation/drift).
 
 Metrics: ``settling_time_s`` = earliest time after which every magnet's |u| stays within
-SETTLING_BAND x nominal gap to the end (null if not settled); ``overshoot`` per channel = the
-largest excursion past nominal, opposite to the initial offset, as a fraction of that offset
-(null for channels starting within 1 µm of nominal); ``steady_state_gap_error_m`` = mean gap
+SETTLING_BAND x nominal gap to the end (0 if it never left that band, null if not settled);
+``overshoot_ratio`` per channel = the largest excursion past nominal, opposite to the initial
+offset, divided by that offset (dimensionless; null for channels starting within 1 µm of
+nominal); ``steady_state_gap_error_m`` = mean gap
 minus nominal gap over the final window; ``peak_current_A`` = max |i|; ``peak_deviation_m`` =
 max |u|. All metrics are taken at the logged samples (every log_interval steps).
+
+:func:`describe` turns a summary into the one line `maglev-twin simulate` prints.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -119,7 +123,7 @@ def summarize(t: np.ndarray, u_magnet: np.ndarray, current: np.ndarray, contact:
     return {
         "verdict": verdict,
         "settling_time_s": settling_time,
-        "overshoot": _by_channel(overshoot),
+        "overshoot_ratio": _by_channel(overshoot),
         "steady_state_gap_error_m": _by_channel(-u_magnet[final].mean(axis=0)),
         "peak_current_A": _by_channel(np.abs(current).max(axis=0)),
         "peak_deviation_m": _by_channel(np.abs(u_magnet).max(axis=0)),
@@ -128,3 +132,82 @@ def summarize(t: np.ndarray, u_magnet: np.ndarray, current: np.ndarray, contact:
         "events": events,
         "samples": int(n),
     }
+
+
+def _ms(t: float) -> str:
+    return f"{t * 1e3:.4g} ms"
+
+
+def _pct(fraction: float) -> str:
+    return f"{100 * fraction:.0f} %"
+
+
+def _verdict_reason(s: Mapping[str, Any]) -> str:
+    """What the verdict of summary `s` rests on, in words."""
+    events = s["events"]
+    divergence = [e for e in events if e["kind"] == "divergence"]
+    strikes = [e["time_s"] for e in events if e["kind"] == "touchdown"]
+    if divergence:
+        return f"diverged at {_ms(divergence[0]['time_s'])}: {divergence[0]['detail']}"
+    final = f"the last {_pct(FINAL_WINDOW_FRACTION)} of the run"
+    if s["verdict"] == "unstable":
+        return f"free of the pads but outside ±{_pct(LEVITATED_BAND)} of the gap in {final}"
+    if s["verdict"] == "touchdown":
+        if strikes:
+            return f"on the pads in {final}, last pad strike at {_ms(strikes[-1])}"
+        return "never lifted off the pads"
+    if s["verdict"] == "saturated":
+        fraction = s["saturation_fraction_final"]
+        channel = max(fraction, key=lambda c: fraction[c])
+        return f"{channel} current at its limit in {_pct(fraction[channel])} of {final}"
+    settling = s["settling_time_s"]
+    if settling is None:
+        return (f"within ±{_pct(LEVITATED_BAND)} of the gap in {final}, never settled to "
+                f"±{_pct(SETTLING_BAND)}")
+    if settling == 0.0:
+        return f"every gap within ±{_pct(SETTLING_BAND)} of nominal throughout"
+    return f"every gap within ±{_pct(SETTLING_BAND)} of nominal from {_ms(settling)}"
+
+
+def _power_loss_outcome(rec: Mapping[str, Any]) -> str:
+    """Touchdown, restore, re-lift and resettling of one power_loss record."""
+    text = f"power lost at {_ms(rec['time_s'])}: "
+    if rec["touchdown_time_s"] is None:
+        text += "no touchdown"
+    else:
+        text += (f"touchdown at {_ms(rec['touchdown_time_s'])} ({_ms(rec['fall_time_s'])} fall, "
+                 f"{rec['impact_speed_m_s']:.3g} m/s)")
+    if rec["restore_time_s"] is None:
+        return text + ", power not restored"
+    text += f", power back at {_ms(rec['restore_time_s'])}"
+    if rec["relift_time_s"] is not None:
+        text += f", lifted off at {_ms(rec['relift_time_s'])}"
+    elif rec["touchdown_time_s"] is not None:
+        text += ", no re-lift"
+    if rec["resettle_time_s"] is not None:
+        text += (f", gaps within ±{_pct(SETTLING_BAND)} {_ms(rec['resettle_time_s'])} after the "
+                 "restore")
+    return text
+
+
+def _fault_outcome(rec: Mapping[str, Any], events: list[dict[str, Any]]) -> str:
+    """A fault record in words, with the first touchdown or divergence at or after it."""
+    if rec["kind"] == "power_loss":
+        return _power_loss_outcome(rec)
+    where = f" {','.join(rec['channels'])}" if rec["channels"] else ""
+    until = f" to {_ms(rec['end_s'])}" if rec["end_s"] is not None else ""
+    text = f"{rec['kind']}{where} at {_ms(rec['time_s'])}{until}: "
+    after = [e for e in events if e["kind"] in ("touchdown", "divergence")
+             and e["time_s"] >= rec["time_s"]]
+    if not after:
+        return text + "no touchdown"
+    return text + ("touchdown" if after[0]["kind"] == "touchdown" else "diverged") + \
+        f" at {_ms(after[0]['time_s'])}"
+
+
+def describe(summary: Mapping[str, Any]) -> str:
+    """One line: the verdict and what it rests on, then each fault's outcome (times in ms)."""
+    parts = [f"{summary['verdict']} ({_verdict_reason(summary)})"]
+    parts += [_fault_outcome(rec, summary["events"]) for rec in summary.get("faults", [])
+              if rec["kind"] != "power_restore"]
+    return "; ".join(parts)
