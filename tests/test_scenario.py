@@ -1,5 +1,6 @@
 """Scenario files: validation, --set overrides, CLI errors (one line, exit 2, nothing written)."""
 
+import importlib
 from pathlib import Path
 
 import pytest
@@ -11,6 +12,7 @@ from maglev_twin.model.forces import ForceLaw
 from maglev_twin.model.parameters import ParameterError
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
+CLI_MAIN = importlib.import_module("maglev_twin.cli.main")  # the module (cli.main is the function)
 
 
 @pytest.mark.parametrize("path", sorted(SCENARIOS.glob("*.toml")), ids=lambda p: p.stem)
@@ -58,7 +60,7 @@ def test_bad_scenarios_name_the_key(data: dict, message: str) -> None:
 
 def test_cli_bad_input_one_line_exit_2(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                        capsys: pytest.CaptureFixture[str]) -> None:
-    monkeypatch.setattr(cli, "COMMANDS", ("simulate",))  # only this issue's subcommand
+    monkeypatch.setattr(CLI_MAIN, "COMMANDS", ("simulate",))  # only this issue's subcommand
     bad = tmp_path / "bad.toml"
     bad.write_text("[simulation]\nduration = -1\n")
     out = tmp_path / "out"
@@ -76,7 +78,7 @@ def test_cli_simulate_writes_outputs(tmp_path: Path, monkeypatch: pytest.MonkeyP
 
     import numpy as np
 
-    monkeypatch.setattr(cli, "COMMANDS", ("simulate",))
+    monkeypatch.setattr(CLI_MAIN, "COMMANDS", ("simulate",))
     out = tmp_path / "run"
     assert cli.main(["simulate", str(SCENARIOS / "liftoff.toml"), "--out", str(out),
                      "--duration", "0.002"]) == 0

@@ -53,10 +53,10 @@ def run(args: argparse.Namespace) -> int:
     check_outputs(*outputs)
     result = run_scenario(scenario)
     with contextlib.ExitStack() as stack:  # all staged first, renamed into place together
-        write_run(result, stack.enter_context(staged_dir(out)))
-        if args.rrd is not None:
+        if args.rrd is not None:  # first: its free-space floor is checked on a fresh disk
             staged = staged_file(args.rrd, RECORDING_MIN_FREE_BYTES)
             write_recording(result, stack.enter_context(staged), rate_hz=args.rrd_rate)
+        write_run(result, stack.enter_context(staged_dir(out)))
     s = result.summary
     written = [str(out / name) for name in RUN_FILES] + ([str(args.rrd)] if args.rrd else [])
     print(f"{scenario.name}: {describe(s)}; {s['steps']} steps in {s['wall_time_s']:.2f} s "

@@ -1,0 +1,220 @@
+"""What a user sees from every command: output paths refused before the work, OS errors as
+one line, quiet on a closed pipe, no stray files or warnings, a truthful simulate line."""
+
+import io
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from maglev_twin.cli import main
+from maglev_twin.cli.main import build_parser
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIOS = ROOT / "scenarios"
+LIFTOFF = str(SCENARIOS / "liftoff.toml")
+POWER_LOSS = str(SCENARIOS / "faults" / "power_loss.toml")
+
+
+def tree(root: Path) -> list[str]:
+    return sorted(str(p.relative_to(root)) for p in root.rglob("*"))
+
+
+def one_error_line(capfd, status: int) -> str:
+    """Exit 2 and exactly one stderr line (fd level: C libraries included), nothing on stdout."""
+    out, err = capfd.readouterr()
+    assert status == 2 and out == ""
+    lines = err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("maglev-twin: error: "), err
+    return lines[0]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def commands_imported() -> None:
+    """Import every command module once, so that timings below measure the commands alone."""
+    build_parser()
+
+
+@pytest.fixture
+def place(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """The current folder: a file `afile`, a folder `adir`, and `o/summary.json/` a folder."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "afile").write_text("x")
+    (tmp_path / "adir").mkdir()
+    (tmp_path / "o" / "summary.json").mkdir(parents=True)
+    return tmp_path
+
+
+BAD_OUTPUTS = [
+    (["simulate", LIFTOFF, "--out", "afile"], "--out: afile exists and is not a folder"),
+    (["simulate", LIFTOFF, "--out", "n", "--rrd", "adir"], "--rrd: adir is a folder"),
+    (["simulate", LIFTOFF, "--out", "n", "--rrd", "n/summary.json"],
+     "--rrd: n/summary.json is also written by --out (n/summary.json)"),
+    (["simulate", LIFTOFF, "--out", "n", "--rrd", "n"], "--rrd: n is the --out folder"),
+    (["simulate", LIFTOFF, "--out", "o"], "--out: o/summary.json is a folder"),
+    (["simulate", LIFTOFF, "--out", "afile/run"], "--out: afile is not a folder"),
+    (["simulate", LIFTOFF, "--rrd-rate", "inf", "--out", "n"], "--rrd-rate: must be a finite"),
+    (["stability", "--direction", "vertical", "--plot", "adir"], "--plot: adir is a folder"),
+    (["stability", "--direction", "vertical", "--plot", "afile/r.png"],
+     "--plot: afile is not a folder"),
+    (["margins", LIFTOFF, "--maps", "afile"], "--maps: afile exists and is not a folder"),
+    (["reproduce", "--out", "afile"], "--out: afile exists and is not a folder"),
+    (["reproduce", "--out", "afile/x"], "--out: afile is not a folder"),
+    (["compare", LIFTOFF, "--out", "afile"], "--out: afile exists and is not a folder"),
+    (["compare", LIFTOFF, "--out", "n", "--rrd", "n/compare.json"],
+     "--rrd: n/compare.json is also written by --out"),
+]
+
+
+@pytest.mark.parametrize(("args", "needle"), BAD_OUTPUTS,
+                         ids=[f"{a[0]}:{' '.join(a[2:])}" for a, _ in BAD_OUTPUTS])
+def test_bad_output_path_fails_before_the_work(place, capfd, args, needle):
+    before = tree(place)
+    start = time.perf_counter()
+    line = one_error_line(capfd, main(args))
+    assert needle in line
+    assert time.perf_counter() - start < 3.0  # reproduce and compare alone take tens of s
+    assert tree(place) == before
+
+
+def test_read_only_file_system_fails_before_the_work(mount_tmpfs, capfd):
+    ro = mount_tmpfs("ro", ro=True)
+    for args in (["simulate", LIFTOFF, "--out", str(ro / "run")],
+                 ["stability", "--direction", "vertical", "--plot", str(ro / "r.png")],
+                 ["reproduce", "--out", str(ro)]):
+        line = one_error_line(capfd, main(args))
+        assert line.endswith(f"cannot write in {ro}: read-only file system")
+
+
+def test_full_disk_while_writing_is_one_line_and_leaves_nothing(mount_tmpfs, capfd):
+    small = mount_tmpfs("small", size="64k")
+    line = one_error_line(capfd, main(["simulate", LIFTOFF, "--duration", "0.004",
+                                       "--out", str(small / "runs" / "o")]))
+    assert line == (f"maglev-twin: error: {small}/runs/o: cannot write: No space left on "
+                    "device")
+    assert tree(small) == []
+    # a recording needs 1 MiB free before it starts (rerun hangs on a disk full while it opens)
+    line = one_error_line(capfd, main(["simulate", LIFTOFF, "--duration", "0.001", "--out",
+                                       str(small / "o"), "--rrd", str(small / "o" / "r.rrd")]))
+    assert "--rrd: No space left on device" in line and "less than 1 MiB free" in line
+    assert tree(small) == []
+
+
+def test_full_disk_after_the_recording_leaves_neither(mount_tmpfs, capfd):
+    """Recording and run folder are staged together: the time series fails, neither appears."""
+    disk = mount_tmpfs("disk", size="1600k")
+    line = one_error_line(capfd, main(["simulate", LIFTOFF, "--duration", "0.03", "--out",
+                                       str(disk / "o"), "--rrd", str(disk / "o" / "r.rrd")]))
+    assert line == f"maglev-twin: error: {disk}/o: cannot write: No space left on device"
+    assert tree(disk) == []
+
+
+def test_out_on_a_mount_point(mount_tmpfs, capfd):
+    point = mount_tmpfs("mnt", size="4m")
+    assert main(["simulate", LIFTOFF, "--duration", "0.002", "--out", str(point)]) == 0
+    assert tree(point) == ["summary.json", "timeseries.npz"]
+    assert capfd.readouterr().err == ""
+
+
+def closed_pipe_stdout(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Point sys.stdout at a real pipe whose reading end is already closed."""
+    read, write = os.pipe()
+    os.close(read)
+    monkeypatch.setattr(sys, "stdout", io.TextIOWrapper(io.FileIO(write, "w"), write_through=False))
+
+
+@pytest.mark.parametrize("args", [["modes", LIFTOFF], ["modes", "--json"],
+                                  ["simulate", LIFTOFF, "--duration", "0.0002", "--out", "o"]])
+def test_closed_pipe_exits_quietly(tmp_path, monkeypatch, capsys, args):
+    monkeypatch.chdir(tmp_path)
+    closed_pipe_stdout(monkeypatch)
+    assert main(args) == 141  # 128 + SIGPIPE, as a tool killed by the signal
+    assert capsys.readouterr().err == ""
+
+
+def test_piped_into_head_has_no_traceback(tmp_path):
+    run = subprocess.run(f"{sys.executable} -m maglev_twin modes {LIFTOFF} | head -3",
+                         shell=True, capture_output=True, text=True, cwd=tmp_path,
+                         env={**os.environ, "PYTHONPATH": str(ROOT / "src")})
+    assert run.stderr == "" and len(run.stdout.splitlines()) == 3
+    assert tree(tmp_path) == []
+
+
+def test_diverging_run_writes_no_mujoco_log_and_prints_one_line(tmp_path, monkeypatch, capfd):
+    """MuJoCo's bad-acceleration warning once printed to stdout and wrote MUJOCO_LOG.TXT."""
+    monkeypatch.chdir(tmp_path)
+    status = main(["simulate", LIFTOFF, "--duration", "0.004", "--out", "o", "--set",
+                   'events=[{time=0.002,kind="force",value=[0,0,1e12],duration=0.001}]'])
+    out, err = capfd.readouterr()
+    assert status == 0 and err == ""
+    assert out.startswith("liftoff: unstable (diverged at ") and "non-finite state" in out
+    assert len(out.splitlines()) == 1
+    assert tree(tmp_path) == ["o", "o/summary.json", "o/timeseries.npz"]
+
+
+@pytest.mark.parametrize(("args", "needle"), [
+    (["simulate", str(SCENARIOS / "faults" / "payload.toml"), "--out", "o", "--set",
+      'events=[{time=0.02,kind="payload",value=[-11.49855,0,0,0]}]'], "leaves the table with"),
+    (["stability", "--direction", "vertical", "--ki", "1e300"], "no stable gains"),
+])
+def test_no_runtime_warning_before_the_error(tmp_path, monkeypatch, capfd, args, needle):
+    monkeypatch.chdir(tmp_path)
+    assert needle in one_error_line(capfd, main(args))
+    assert tree(tmp_path) == []
+
+
+def test_warnings_of_a_successful_command_are_one_line_each(capsys):
+    import warnings
+
+    from maglev_twin.cli.main import _print_warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        for _ in range(3):
+            warnings.warn("overflow encountered in multiply", RuntimeWarning, stacklevel=1)
+        warnings.warn("another", UserWarning, stacklevel=1)
+    _print_warnings(caught)
+    assert capsys.readouterr().err.splitlines() == [
+        "maglev-twin: warning: overflow encountered in multiply (RuntimeWarning at "
+        f"test_cli_robustness.py:{caught[0].lineno})",
+        f"maglev-twin: warning: another (UserWarning at test_cli_robustness.py:{caught[3].lineno})"]
+
+
+SIMULATE_LINES = [
+    ("levitated_throughout", [POWER_LOSS, "--duration", "0.01", "--set", "events=[]"],
+     "power_loss: levitated (every gap within ±5 % of nominal throughout); "),
+    ("lift_off_settles", [LIFTOFF, "--duration", "0.03"],
+     "liftoff: levitated (every gap within ±5 % of nominal from 5.49 ms); "),
+    ("never_lifts", [LIFTOFF, "--duration", "0.004", "--set", "parameters.control.vertical.kp=0"],
+     "liftoff: touchdown (never lifted off the pads); "),
+    ("power_loss_and_restore", [POWER_LOSS, "--duration", "0.07"],
+     "power_loss: levitated (every gap within ±5 % of nominal from 55.49 ms); power lost at "
+     "20 ms: touchdown at 26.39 ms (6.39 ms fall, 0.0625 m/s), power back at 50 ms, lifted "
+     "off at 50.02 ms, gaps within ±5 % 5.49 ms after the restore; "),
+    ("power_loss_for_good", [POWER_LOSS, "--duration", "0.03", "--set",
+                             'events=[{time=0.01,kind="power_loss"}]'],
+     "power_loss: touchdown (on the pads in the last 20 % of the run, last pad strike at "
+     "17.99 ms); power lost at 10 ms: touchdown at 16.39 ms (6.39 ms fall, 0.0625 m/s), "
+     "power not restored; "),
+    ("stuck_sensor", [str(SCENARIOS / "faults" / "sensor_stuck.toml")],
+     "sensor_stuck: touchdown (on the pads in the last 20 % of the run, last pad strike at "
+     "25 ms); sensor_stuck z1 at 20 ms: touchdown at 25 ms; "),
+]
+
+
+@pytest.mark.parametrize(("args", "start"), [c[1:] for c in SIMULATE_LINES],
+                         ids=[c[0] for c in SIMULATE_LINES])
+def test_simulate_line_tells_what_happened(tmp_path, capsys, args, start):
+    out = tmp_path / "o"
+    assert main(["simulate", *args, "--out", str(out)]) == 0
+    line = capsys.readouterr().out
+    assert line.startswith(start), line
+    assert line.endswith(f"-> {out}/summary.json, {out}/timeseries.npz\n")
+    assert "None" not in line and "0.0 s" not in line
+    summary = json.loads((out / "summary.json").read_text())
+    assert "overshoot" not in summary and set(summary["overshoot_ratio"]) == {
+        "z1", "z2", "z3", "z4", "y1", "y2"}
