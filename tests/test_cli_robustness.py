@@ -100,17 +100,25 @@ def test_full_disk_while_writing_is_one_line_and_leaves_nothing(mount_tmpfs, cap
     # a recording needs 1 MiB free before it starts (rerun hangs on a disk full while it opens)
     line = one_error_line(capfd, main(["simulate", LIFTOFF, "--duration", "0.001", "--out",
                                        str(small / "o"), "--rrd", str(small / "o" / "r.rrd")]))
-    assert "--rrd: No space left on device" in line and "less than 1 MiB free" in line
+    assert f"--rrd: No space left on device in {small}: " in line and "1 MiB needed" in line
     assert tree(small) == []
 
 
-def test_full_disk_after_the_recording_leaves_neither(mount_tmpfs, capfd):
-    """Recording and run folder are staged together: the time series fails, neither appears."""
+def test_recording_too_big_for_the_disk_is_refused_before_writing(mount_tmpfs, capfd):
+    """rerun can hang on a disk that fills while it writes: ask for the estimated size (the
+    time series' bytes, again for timeseries.npz on the same disk) before starting."""
     disk = mount_tmpfs("disk", size="1600k")
     line = one_error_line(capfd, main(["simulate", LIFTOFF, "--duration", "0.03", "--out",
                                        str(disk / "o"), "--rrd", str(disk / "o" / "r.rrd")]))
-    assert line == f"maglev-twin: error: {disk}/o: cannot write: No space left on device"
+    assert line.startswith(f"maglev-twin: error: {disk}/o/r.rrd: No space left on device in "
+                           f"{disk}: 1.56 MiB free, ")
+    needed = float(line.split(", ")[1].split()[0])
+    assert 3.5 < needed < 3.6  # twice the 1.77 MiB of arrays (timeseries.npz is as big)
     assert tree(disk) == []
+    assert main(["simulate", LIFTOFF, "--duration", "0.01", "--out", str(disk / "o"), "--rrd",
+                 str(disk / "o" / "r.rrd")]) == 0  # a shorter run fits
+    assert tree(disk) == ["o", "o/r.rrd", "o/summary.json", "o/timeseries.npz"]
+    assert (disk / "o" / "r.rrd").stat().st_size < (disk / "o" / "timeseries.npz").stat().st_size
 
 
 def test_out_on_a_mount_point(mount_tmpfs, capfd):

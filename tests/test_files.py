@@ -71,7 +71,7 @@ REFUSED = [
                                                OutputFolder("--out", p / "n" / "o", RUN)],
      "--out: {p}/n/o lies below {p}/n, a file this command writes (--rrd)"),
     ("too_little_free_space", lambda p: [OutputFile("--rrd", p / "r.rrd", 1 << 62)],
-     "--rrd: No space left on device in {p} (less than"),
+     "--rrd: No space left on device in {p}: "),
 ]
 
 

@@ -20,6 +20,7 @@ from ..io.files import (
     OutputFolder,
     atomic_write_json,
     check_outputs,
+    recording_free_bytes,
     staged_dir,
     staged_file,
 )
@@ -111,7 +112,8 @@ def run(args: argparse.Namespace) -> int:
             for d in Direction:
                 _verdict_map(scenario, d, sweeps[str(d)], tmp / verdict_map_name(d))
         if args.rrd is not None:
-            staged = staged_file(args.rrd, RECORDING_MIN_FREE_BYTES)
+            series = sum(a.nbytes for a in own.timeseries.values())
+            staged = staged_file(args.rrd, recording_free_bytes(2 * series, args.rrd))
             write_comparison_recording(own, linear, stack.enter_context(staged), note=(
                 f"Gap NRMSE twin vs linear over this run: {own_entry['gap_nrmse']:.3g}."))
     if args.json:

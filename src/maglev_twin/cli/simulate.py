@@ -11,6 +11,7 @@ from ..io.files import (
     OutputFile,
     OutputFolder,
     check_outputs,
+    recording_free_bytes,
     staged_dir,
     staged_file,
 )
@@ -53,8 +54,9 @@ def run(args: argparse.Namespace) -> int:
     check_outputs(*outputs)
     result = run_scenario(scenario)
     with contextlib.ExitStack() as stack:  # all staged first, renamed into place together
-        if args.rrd is not None:  # first: its free-space floor is checked on a fresh disk
-            staged = staged_file(args.rrd, RECORDING_MIN_FREE_BYTES)
+        if args.rrd is not None:  # first: its free space is checked for both outputs
+            series = sum(a.nbytes for a in result.timeseries.values())
+            staged = staged_file(args.rrd, recording_free_bytes(series, args.rrd, (out,)))
             write_recording(result, stack.enter_context(staged), rate_hz=args.rrd_rate)
         write_run(result, stack.enter_context(staged_dir(out)))
     s = result.summary

@@ -35,9 +35,10 @@ HOST_TAG = hashlib.sha1(socket.gethostname().encode()).hexdigest()[:8]
 """Eight hex digits naming this host in staging names (pids are only unique per host)."""
 
 RECORDING_MIN_FREE_BYTES = 1 << 20
-"""Free space (bytes) a Rerun recording needs before it is started: rerun-sdk 0.41 hangs in
-``RecordingStream.save`` when the disk fills while it writes the blueprint (its first kB);
-a disk that fills later raises an error from ``flush``, which is handled like any other."""
+"""Free space (bytes) a Rerun recording needs before it is started, at the least. rerun-sdk
+0.41 can hang instead of failing when the disk fills while it writes (seen in
+``RecordingStream.save`` writing the blueprint, its first kB, and once later), so a command
+also asks for the recording's estimated size (see recording_free_bytes)."""
 
 STAGING_MARKER = ".maglev-twin-staging"
 """File inside a staging folder holding "<host tag> <pid>": proof that the folder is ours."""
@@ -118,9 +119,31 @@ def _free_bytes(folder: Path) -> int:
 
 
 def _check_free(option: str, folder: Path, min_free_bytes: int) -> None:
-    if min_free_bytes and _free_bytes(folder) < min_free_bytes:
+    """At least `min_free_bytes` free where `folder` is (or will be); no check if unknown."""
+    if min_free_bytes <= 0:
+        return
+    try:
+        free = _free_bytes(folder)
+    except OSError:
+        return
+    if free < min_free_bytes:
         raise OutputError(f"{option}: {os.strerror(errno.ENOSPC)} in {_nearest_existing(folder)}"
-                          f" (less than {min_free_bytes / 2**20:g} MiB free)")
+                          f": {free / 2**20:.3g} MiB free, {min_free_bytes / 2**20:.3g} MiB "
+                          "needed")
+
+
+def recording_free_bytes(series_bytes: int, rrd: Path, others: tuple[Path, ...] = ()) -> int:
+    """Free space (bytes) to ask for before writing a recording of time series holding
+    `series_bytes` bytes to `rrd`: that much (a recording is smaller than its arrays: 0.67-0.83
+    of them, measured), as much again for each of `others` (written next from the same
+    arrays) on the same file system, and RECORDING_MIN_FREE_BYTES at the least."""
+    shared = sum(same_file_system(rrd, other) for other in others)
+    return max(RECORDING_MIN_FREE_BYTES, series_bytes * (1 + shared))
+
+
+def same_file_system(a: Path, b: Path) -> bool:
+    """Whether paths `a` and `b` (existing or to be created) lie on one file system."""
+    return os.stat(_nearest_existing(a)).st_dev == os.stat(_nearest_existing(b)).st_dev
 
 
 def _check_file(out: OutputFile) -> None:
