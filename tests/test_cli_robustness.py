@@ -144,11 +144,14 @@ def test_closed_pipe_exits_quietly(tmp_path, monkeypatch, capsys, args):
     assert capsys.readouterr().err == ""
 
 
-def test_piped_into_head_has_no_traceback(tmp_path):
-    run = subprocess.run(f"{sys.executable} -m maglev_twin modes {LIFTOFF} | head -3",
-                         shell=True, capture_output=True, text=True, cwd=tmp_path,
-                         env={**os.environ, "PYTHONPATH": str(ROOT / "src")})
-    assert run.stderr == "" and len(run.stdout.splitlines()) == 3
+def test_reader_gone_before_output_has_no_traceback(tmp_path):
+    """`maglev-twin modes ... | head -3` with the reader gone first, so that the write surely
+    fails, in a real process (a failed flush at interpreter exit printed a traceback too)."""
+    proc = subprocess.Popen([sys.executable, "-m", "maglev_twin", "modes", LIFTOFF],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path,
+                            env={**os.environ, "PYTHONPATH": str(ROOT / "src")})
+    proc.stdout.close()
+    assert proc.stderr.read() == b"" and proc.wait() == 141
     assert tree(tmp_path) == []
 
 
