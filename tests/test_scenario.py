@@ -10,7 +10,7 @@ from maglev_twin.model.forces import ForceLaw
 from maglev_twin.model.parameters import ParameterError
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
-cli = importlib.import_module("maglev_twin.cli.main")  # the module (the package exports main)
+CLI_MAIN = importlib.import_module("maglev_twin.cli.main")  # the module (cli.main is the function)
 
 
 @pytest.mark.parametrize("path", sorted(SCENARIOS.glob("*.toml")), ids=lambda p: p.stem)
@@ -58,15 +58,15 @@ def test_bad_scenarios_name_the_key(data: dict, message: str) -> None:
 
 def test_cli_bad_input_one_line_exit_2(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                        capsys: pytest.CaptureFixture[str]) -> None:
-    monkeypatch.setattr(cli, "COMMANDS", ("simulate",))  # only this subcommand
+    monkeypatch.setattr(CLI_MAIN, "COMMANDS", ("simulate",))  # only this subcommand
     bad = tmp_path / "bad.toml"
     bad.write_text("[simulation]\nduration = -1\n")
     out = tmp_path / "out"
-    assert cli.main(["simulate", str(bad), "--out", str(out)]) == 2
+    assert CLI_MAIN.main(["simulate", str(bad), "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "simulation.duration" in err and str(bad) in err
     assert not out.exists()
-    assert cli.main(["simulate", str(SCENARIOS / "liftoff.toml"), "--out", str(out),
+    assert CLI_MAIN.main(["simulate", str(SCENARIOS / "liftoff.toml"), "--out", str(out),
                      "--set", "nokey"]) == 2
     assert not out.exists()
 
@@ -76,12 +76,12 @@ def test_cli_simulate_writes_outputs(tmp_path: Path, monkeypatch: pytest.MonkeyP
 
     import numpy as np
 
-    monkeypatch.setattr(cli, "COMMANDS", ("simulate",))
+    monkeypatch.setattr(CLI_MAIN, "COMMANDS", ("simulate",))
     out = tmp_path / "run"
-    assert cli.main(["simulate", str(SCENARIOS / "liftoff.toml"), "--out", str(out),
+    assert CLI_MAIN.main(["simulate", str(SCENARIOS / "liftoff.toml"), "--out", str(out),
                      "--duration", "0.002"]) == 0
     summary = json.loads((out / "summary.json").read_text())
-    for key in ("verdict", "settling_time_s", "overshoot", "steady_state_gap_error_m",
+    for key in ("verdict", "settling_time_s", "overshoot_ratio", "steady_state_gap_error_m",
                 "peak_current_A", "event_time_s", "steps", "sim_time_s", "wall_time_s", "dt_s",
                 "events", "log_interval_steps"):
         assert key in summary

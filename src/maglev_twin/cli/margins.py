@@ -16,7 +16,7 @@ from ..analysis.margins import (
     worst_zone,
 )
 from ..analysis.stability import Direction, stability_map
-from ..io.files import staged_dir
+from ..io.files import OutputFolder, check_outputs, staged_dir
 from ..io.region_plot import plot_region, region_grid
 from ..io.scenario import load_scenario
 from ..model.parameters import ParameterError
@@ -33,8 +33,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     cmd.set_defaults(run=run)
 
 
+def zone_map_name(direction: Direction) -> str:
+    """File name of the zone map of `direction` in the --maps folder."""
+    return f"zones_{direction}.png"
+
+
 def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
+    if args.maps is not None:
+        check_outputs(OutputFolder("--maps", args.maps, tuple(zone_map_name(d)
+                                                              for d in Direction)))
     p = scenario.params
     controller = scenario.controller
     margins = channel_margins(p, controller)
@@ -54,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
                 zkp, zkd = np.geomspace(0.3, 300.0, 32), np.geomspace(5e-5, top, 30)
                 ms = sensitivity_map(p, d, zkp, zkd)
                 g = getattr(p.control, d.gains_key)
-                plot_region(mask, kp, kd, tmp / f"zones_{d}.png", zones=(zkp, zkd, ms),
+                plot_region(mask, kp, kd, tmp / zone_map_name(d), zones=(zkp, zkd, ms),
                             method=method, points={scenario.name: (g.kp, g.kd)},
                             title=f"{scenario.name}: {d} stable region with ISO 14839-3 zone "
                                   f"contours (peak sensitivity 3, 4, 5)")
