@@ -57,7 +57,7 @@ BAD_OUTPUTS = [
     (["simulate", LIFTOFF, "--out", "n", "--rrd", "n"], "--rrd: n is the --out folder"),
     (["simulate", LIFTOFF, "--out", "o"], "--out: o/summary.json is a folder"),
     (["simulate", LIFTOFF, "--out", "afile/run"], "--out: afile is not a folder"),
-    (["simulate", LIFTOFF, "--rrd-rate", "inf", "--out", "n"], "--rrd-rate: must be a finite"),
+    (["simulate", LIFTOFF, "--rrd-rate", "nan", "--out", "n"], "--rrd-rate: must be > 0"),
     (["stability", "--direction", "vertical", "--plot", "adir"], "--plot: adir is a folder"),
     (["stability", "--direction", "vertical", "--plot", "afile/r.png"],
      "--plot: afile is not a folder"),
@@ -156,13 +156,24 @@ def test_reader_gone_before_output_has_no_traceback(tmp_path):
 
 
 def test_diverging_run_writes_no_mujoco_log_and_prints_one_line(tmp_path, monkeypatch, capfd):
-    """MuJoCo's bad-acceleration warning once printed to stdout and wrote MUJOCO_LOG.TXT."""
+    """MuJoCo's warnings (here its bad-position warning) once printed to stdout and wrote
+    MUJOCO_LOG.TXT; the run that meets one ends with a verdict line."""
+    import mujoco
+
+    from maglev_twin.io.scenario import load_scenario
+    from maglev_twin.sim.twin import Twin
+
     monkeypatch.chdir(tmp_path)
-    status = main(["simulate", LIFTOFF, "--duration", "0.004", "--out", "o", "--set",
-                   'events=[{time=0.002,kind="force",value=[0,0,1e12],duration=0.001}]'])
+    twin = Twin(load_scenario(LIFTOFF, duration=0.004))
+    twin.data.qpos[0] = float("nan")  # MuJoCo warns, and resets the state, at its first step
+    s = twin.run().summary
+    assert twin.data.warning[mujoco.mjtWarning.mjWARN_BADQPOS].number > 0
+    assert s["verdict"] == "unstable" and s["steps"] < 2000
+    status = main(["simulate", LIFTOFF, "--duration", "0.1", "--out", "o", "--set",
+                   "parameters.control.vertical.kd=0.0"])
     out, err = capfd.readouterr()
     assert status == 0 and err == ""
-    assert out.startswith("liftoff: unstable (diverged at ") and "non-finite state" in out
+    assert out.startswith("liftoff: unstable (diverged at ")
     assert len(out.splitlines()) == 1
     assert tree(tmp_path) == ["o", "o/summary.json", "o/timeseries.npz"]
 

@@ -80,13 +80,15 @@ def test_memory_scales_with_logged_samples_and_is_refused_over_the_limit() -> No
         Twin(small).run()
 
 
-def test_run_stops_on_mujoco_warnings_with_a_verdict() -> None:
-    """A 1e12 N force: MuJoCo flags the state; the run ends 'unstable' with finite logs."""
+def test_largest_allowed_loads_and_gains_end_with_a_verdict_and_finite_logs() -> None:
+    """The top of every range at once (1e4 N for the whole run, K_p 1e4, K_d 10 s): the run
+    ends with a verdict, and nothing logged is NaN or inf."""
     sc = load_scenario(SCENARIOS / "liftoff_B.toml",
-                       ['events=[{time=0.001,kind="force",value=[0,0,1e12],duration=1e-3}]'],
-                       duration=0.01)
+                       ['events=[{time=0.001,kind="force",value=[1e4,-1e4,1e4],duration=1.0}]',
+                        "parameters.control.vertical.kp=1e4",
+                        "parameters.control.vertical.kd=10"], duration=0.01)
     r = run_scenario(sc)
-    assert r.summary["verdict"] == "unstable"
+    assert r.summary["verdict"] in ("unstable", "touchdown", "saturated")
     assert all(np.isfinite(v).all() for v in r.timeseries.values() if v.dtype.kind == "f")
 
 

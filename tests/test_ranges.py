@@ -138,8 +138,8 @@ def test_cli_refuses_out_of_range_values_before_any_work(capsys, tmp_path) -> No
              (["--set", "simulation=5"], "simulation: expected a table, got 5"),
              (["--set", "motor={distance=0.02,amax=1e5}"], "motor.amax: must be in"),
              (["--duration", "1e5"], "simulation.duration: must be in (0, 10000] s")]
-    cases += [(["--rrd-rate", rate], "--rrd-rate: must be a finite number > 0")
-              for rate in ("inf", "nan", "0", "-5")]
+    cases += [(["--rrd-rate", rate], "--rrd-rate: must be > 0")  # inf: every sample
+              for rate in ("nan", "0", "-5")]
     out, rrd = tmp_path / "out", tmp_path / "r.rrd"
     for args, needle in cases:
         status = main(["simulate", str(LIFTOFF), *args, "--rrd", str(rrd), "--out", str(out)])

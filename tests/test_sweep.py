@@ -184,7 +184,7 @@ def test_non_finite_runs_are_unstable_and_no_nan_reaches_the_table(tmp_path, mon
         row = twin_metrics(broken)
         assert row["verdict"] == "unstable" and row["peak_current_A"] is None
         assert row["event_time_s"] == result.timeseries["t"][k]
-    # end to end: the issue's kp 1e300, and kd 1e300 / td 1e-300, whose runs overflow
+    # end to end: the largest gains the ranges allow (the issue's 1e300 are now refused)
     path = tmp_path / "extreme.toml"
     path.write_text(f"""
 [sweep]
@@ -192,9 +192,9 @@ scenario = "{LIFTOFF}"
 chunk_size = 4
 duration = 0.002
 [grid]
-"{KP}" = [20.0, 1e300]
-"{KD}" = [0.03, 1e300]
-"parameters.control.vertical.td" = [3e-6, 1e-300]
+"{KP}" = [20.0, 1e4]
+"{KD}" = [0.03, 10.0]
+"parameters.control.vertical.td" = [3e-6, 2e-7]
 """)
     sweep = load_sweep(path)
     rows = evaluate_chunk(sweep.chunk(0)) + evaluate_chunk(sweep.chunk(1))
@@ -202,14 +202,10 @@ duration = 0.002
         assert all(not isinstance(v, float) or np.isfinite(v) for v in row.values())
         if row["verdict"] != "unstable":
             assert row["peak_current_A"] > 0 and row["divergence"] is None
-    overflowing = [r for r in rows if r[KD] == 1e300 or r["parameters.control.vertical.td"]
-                   == 1e-300]
-    assert len(overflowing) == 6
-    for row in overflowing:
-        assert row["verdict"] == "unstable" and row["peak_current_A"] is None
-        assert row["divergence"] == "non-finite state or current"
+    assert len(rows) == 8
+    assert {r["verdict"] for r in rows} <= {"levitated", "saturated", "touchdown", "unstable"}
     assert rows[0]["verdict"] != "unstable"
-    assert any(r["linear_stable"] is None and r["least_damping_ratio"] is None for r in rows)
+    assert any(r["verdict"] != "levitated" for r in rows)  # the extreme corners do not hold
 
 
 @pytest.mark.parametrize("where", ["out", "chunks"])

@@ -6,7 +6,7 @@ _EVENT_CHECKS, EVENT_VALUES), so units, ranges and defaults are written once. Th
 stay the authority: cross-field rules (the table's equivalent box, the timestep against the
 lags and T_d, the motor's force limit, payloads keeping a positive mass) are not expressible
 here and are stated in the descriptions. The sweep head has no table in sweep.py; its four
-keys are described here from sweep.py's constants (_SWEEP_KEYS, EVALUATIONS, _DISTRIBUTIONS).
+keys are described here from sweep.py's constants (SWEEP_KEYS, EVALUATIONS, DISTRIBUTIONS).
 """
 
 from __future__ import annotations
@@ -287,7 +287,7 @@ def _override(schema: JsonSchema, prefix: str) -> JsonSchema:
 
 
 def _distribution_rules() -> Iterator[JsonSchema]:
-    for name, params in sw._DISTRIBUTIONS.items():
+    for name, params in sw.DISTRIBUTIONS.items():
         props = {"distribution": {}, **{p: {"type": "number"} for p in params}}
         yield {"if": {"properties": {"distribution": {"const": name}}},
                "then": {"properties": props, "required": list(params),
@@ -315,9 +315,9 @@ def sweep_schema() -> JsonSchema:
     numeric = [(k, ptr, s) for k, ptr, s in leaves
                if k.endswith("*") or s.get("type") in ("number", "integer")]
     distribution = {"type": "object", "required": ["distribution"],
-                    "properties": {"distribution": {"enum": list(sw._DISTRIBUTIONS)}},
+                    "properties": {"distribution": {"enum": list(sw.DISTRIBUTIONS)}},
                     "description": ", ".join(f"{d} ({', '.join(p)})"
-                                             for d, p in sw._DISTRIBUTIONS.items()),
+                                             for d, p in sw.DISTRIBUTIONS.items()),
                     "allOf": list(_distribution_rules())}
     keys = _keyed(numeric, lambda _: {"$ref": "#/$defs/distribution"})
     keys["description"] = "dotted scenario key -> its distribution"
@@ -333,7 +333,7 @@ def sweep_schema() -> JsonSchema:
                        "validated as a scenario before anything runs.",
         "type": "object",
         "properties": {"sweep": _table_schema("what to vary and how to evaluate it",
-                                              {k: head[k] for k in sw._SWEEP_KEYS})
+                                              {k: head[k] for k in sw.SWEEP_KEYS})
                        | {"required": ["scenario"]},
                        "grid": grid, "montecarlo": montecarlo},
         "required": ["sweep"],
