@@ -19,6 +19,7 @@ Bounds are found by root-finding on the largest real part crossing zero, not rea
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from enum import StrEnum
@@ -128,6 +129,16 @@ def _direction_gains(p: Parameters, direction: Direction, ki: float | None,
     return p.with_gains(direction.gains_key, **gains) if gains else p
 
 
+def _roots(coeffs: np.ndarray) -> np.ndarray:
+    """Roots of a stack of polynomials (rows, highest power first, leading coefficient > 0),
+    as the eigenvalues of their companion matrices in one call."""
+    n = coeffs.shape[1] - 1
+    comp = np.zeros((coeffs.shape[0], n, n))
+    comp[:, 0, :] = -coeffs[:, 1:] / coeffs[:, :1]
+    comp[:, np.arange(1, n), np.arange(n - 1)] = 1.0
+    return np.linalg.eigvals(comp)
+
+
 class GainPlane:
     """Closed-loop A as an exact affine function of one (K_p, K_d) pair.
 
@@ -146,6 +157,25 @@ class GainPlane:
         if mode is not None and (controller is None or controller.modal is None):
             raise ParameterError("stability: a mode plane needs a modal controller")
         self.n_structural = structural_zero_count(build_linear_model(p, controller=controller))
+        self.polynomial = mode is None and controller is None and structured(p)
+        if self.polynomial:  # exact: the loop splits into the modal SISO loops
+            g = getattr(p.control, direction.gains_key)
+            loops = modal_loops(p, direction)
+
+            def coeffs(kp: float, kd: float) -> np.ndarray:
+                return np.stack([characteristic_coefficients(loop, p, kp, kd, g.ki, g.td)
+                                 for loop in loops])
+
+            # P(s) is affine in (K_p, K_d): three evaluations give every point
+            self._c0 = coeffs(0.0, 0.0)
+            self._c_kp = coeffs(1.0, 0.0) - self._c0
+            self._c_kd = coeffs(0.0, 1.0) - self._c0
+            other = Direction.HORIZONTAL if direction is Direction.VERTICAL else \
+                Direction.VERTICAL
+            og = getattr(p.control, other.gains_key)
+            self._other = max(float(_roots(characteristic_coefficients(
+                loop, p, og.kp, og.kd, og.ki, og.td)[None]).real.max())
+                for loop in modal_loops(p, other))
         self.a0 = self._a(0.0, 0.0)
         self.a_kp = self._a(1.0, 0.0) - self.a0
         self.a_kd = self._a(0.0, 1.0) - self.a0
@@ -173,8 +203,23 @@ class GainPlane:
         return self.a0 + kp * self.a_kp + kd * self.a_kd
 
     def abscissa(self, kp: float, kd: float) -> float:
-        """Largest real part (1/s), structural zeros excluded."""
+        """Largest real part (1/s), structural zeros excluded: the roots of the modal loops'
+        characteristic polynomials when the loop splits exactly (delta = 0, equal gains per
+        direction), else the eigenvalues of the closed-loop matrix."""
+        if self.polynomial:
+            c = self._c0 + kp * self._c_kp + kd * self._c_kd
+            return max(self._other, float(_roots(c).real.max()))
         return spectral_abscissa(self.matrix(kp, kd), self.n_structural)
+
+    def abscissae(self, kp: Sequence[float], kd: Sequence[float]) -> list[float]:
+        """abscissa at each (kp[j], kd[j]); one batched root computation on the polynomial
+        route."""
+        if not self.polynomial:
+            return [self.abscissa(a, b) for a, b in zip(kp, kd, strict=True)]
+        kp_, kd_ = np.asarray(kp, float), np.asarray(kd, float)
+        c = self._c0[None] + kp_[:, None, None] * self._c_kp + kd_[:, None, None] * self._c_kd
+        roots = _roots(c.reshape(-1, c.shape[-1])).real.max(axis=1).reshape(len(kp_), -1)
+        return list(np.maximum(roots.max(axis=1), self._other))
 
     def at(self, kp: float, kd: float) -> Parameters:
         """The parameters at (kp, kd) (a mode plane keeps p: its gains are the controller's)."""
@@ -286,7 +331,7 @@ def stability_bounds(p: Parameters, direction: Direction, ki: float | None = Non
 
         def best(x: float, lo: float = lo, hi: float = hi) -> tuple[float, float]:
             ys = np.linspace(lo, hi, 25)
-            vals = [plane.abscissa(*point(x, y)) for y in ys]
+            vals = plane.abscissae(*zip(*(point(x, y) for y in ys), strict=True))
             k = int(np.argmin(vals))
             a, b = ys[max(k - 1, 0)], ys[min(k + 1, len(ys) - 1)]
             res = minimize_scalar(lambda y: plane.abscissa(*point(x, y)), bounds=(a, b),
