@@ -1,10 +1,12 @@
 """Benchmarks (not tests): each hot path against a named baseline, timed in the same run.
 
-Run: python benchmarks/bench.py  (prints a Markdown table; about a minute on 2 cores).
+Run: python benchmarks/bench.py  (prints Markdown tables; a few minutes on 2 cores).
+Every twin/bare pair steps the same model in the same state class: levitated, no contacts.
 """
 
 from __future__ import annotations
 
+import os
 import platform
 import tempfile
 import time
@@ -17,110 +19,145 @@ import numpy as np
 
 from maglev_twin.analysis.linear_model import build_linear_model
 from maglev_twin.analysis.stability import Direction, default_grid, stability_map
+from maglev_twin.controllers import MODES, modal
 from maglev_twin.io.recording import write_recording
 from maglev_twin.io.scenario import load_scenario
-from maglev_twin.model.parameters import Parameters
-from maglev_twin.sim import mjcf
+from maglev_twin.model.parameters import Parameters, parameters_from_dict
+from maglev_twin.sim import kernel
 from maglev_twin.sim.batch import run_summaries
 from maglev_twin.sim.twin import Twin, run_scenario, write_run
 
 ROOT = Path(__file__).resolve().parents[1]
+LIFTOFF = ROOT / "scenarios" / "liftoff.toml"
+HOLD = ["initial.on_pads=false", "initial.pose=[0, 0, 1e-5, 0, 0, 0]"]
+"""Levitated 10 um off nominal (an exact equilibrium decays into subnormal numbers)."""
 
 
-def best_of(fn: Callable[[], object], repeat: int = 3) -> float:
-    """Smallest wall time (s) of `repeat` calls."""
-    times = []
-    for _ in range(repeat):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return min(times)
+def best_of(fn: Callable[[], float], repeat: int = 5) -> float:
+    """Smallest of `repeat` values returned by fn (each a time in s)."""
+    return min(fn() for _ in range(repeat))
 
 
-def bench_map(n: int) -> list[tuple[str, float, str, float]]:
-    """n x n vertical map: Routh route and eigenvalue route against control.ss().poles()."""
-    p = Parameters()
-    kp, kd = default_grid(n)
-    routh = best_of(lambda: stability_map(p, Direction.VERTICAL, kp, kd, method="routh"))
-    eig = best_of(lambda: stability_map(p, Direction.VERTICAL, kp, kd, method="eig"), 1)
-
-    def plain_loop() -> np.ndarray:
-        out = np.zeros((n, n), dtype=bool)
-        for i, d in enumerate(kd):
-            for j, k in enumerate(kp):
-                q = p.with_gains("vertical", kp=k, kd=d)
-                poles = build_linear_model(q).ss().poles()
-                poles = np.delete(poles, np.argsort(np.abs(poles))[:1])
-                out[i, j] = poles.real.max() < 0
-        return out
-
-    baseline = best_of(plain_loop, 1)
-    name = f"plain loop of control.ss(...).poles() ({n}x{n})"
-    return [(f"(Kp, Kd) map {n}x{n}, Routh-Hurwitz on modal polynomials", routh, name, baseline),
-            (f"(Kp, Kd) map {n}x{n}, affine A + eigvals, 2 threads", eig, name, baseline)]
+def timed(fn: Callable[[], object]) -> float:
+    start = time.perf_counter()
+    fn()
+    return time.perf_counter() - start
 
 
-def bench_step(steps: int = 50_000) -> list[tuple[str, float, str, float]]:
-    """Twin cost per step against bare mj_step(nstep=N) on the same model and dt."""
+def mimo_order_30(p: Parameters):
+    """A 6 x 6 modal controller of order 30: per mode PID x notch (15 kHz) x low-pass (60 kHz)."""
+    s = control.tf("s")
+    kd = {"heave": 0.0073, "roll": 0.0078, "pitch": 0.015, "lateral": 0.0098, "yaw": 0.021}
+    wn, wl = 2 * np.pi * 15e3, 2 * np.pi * 60e3
+    laws = {m: control.minreal((20 + 10 / s + kd[m] * s / (3e-6 * s + 1))
+                               * (s**2 + 0.6 * wn * s + wn**2) / (s**2 + 1.4 * wn * s + wn**2)
+                               * wl**2 / (s**2 + 1.4 * wl * s + wl**2), verbose=False)
+            for m in MODES}
+    return modal(p, laws)
+
+
+def bench_step(steps: int = 20_000) -> list[tuple[str, float, str, float]]:
+    """A levitated twin step (PID, and an order-30 MIMO law) against bare levitated mj_step."""
+    sc = load_scenario(LIFTOFF, HOLD, duration=steps * 2e-6)
+    bare_twin = Twin(load_scenario(LIFTOFF, ["initial.on_pads=false"]))
+    weight = bare_twin.forces(np.zeros(6), np.zeros(6))
+
+    def bare() -> float:
+        bare_twin.reset()
+        bare_twin.data.ctrl[:6] = weight
+        t = timed(lambda: mujoco.mj_step(bare_twin.model, bare_twin.data, nstep=steps))
+        assert bare_twin.data.ncon == 0
+        return t / steps
+
+    def twin(scenario) -> float:
+        r = Twin(scenario).run()
+        assert r.summary["verdict"] == "levitated" and not r.timeseries["contact"].any()
+        return r.summary["wall_time_s"] / steps
+
+    mimo = Twin(sc)
+    mimo.controller = mimo_order_30(sc.params)
     rows = []
-    scenario = load_scenario(ROOT / "scenarios" / "liftoff.toml",
-                             duration=steps * mjcf.DEFAULT_TIMESTEP)
-    model = mjcf.build_model(scenario.params, scenario.simulation.timestep)
-    data = mujoco.MjData(model)
-    bare = best_of(lambda: mujoco.mj_step(model, data, nstep=steps)) / steps
-    base = "bare mj_step(nstep=N), same model"
-    for engine, name in (("numpy", "twin step (numpy controller + force law + mj_step1/2)"),
-                         ("compiled", "twin step, compiled (numba callback, lift-off)")):
-        sc = load_scenario(ROOT / "scenarios" / "liftoff.toml",
-                           [f"simulation.engine={engine}"], duration=steps * mjcf.DEFAULT_TIMESTEP)
-        twin = min(run_scenario(sc).summary["wall_time_s"] for _ in range(3)) / steps
-        rows.append((name, twin, base, bare))
-    # no contacts on either side: the twin levitated, 10 µm off nominal (an exact equilibrium
-    # would decay into subnormal numbers, which are slow), bare MuJoCo from the nominal pose
-    # with the weight forces held in ctrl (open loop: it drifts only nm in 20 ms)
-    hold_steps = 10_000
-    hold = load_scenario(ROOT / "scenarios" / "liftoff.toml",
-                         ["initial.on_pads=false", "initial.pose=[0, 0, 1e-5, 0, 0, 0]"],
-                         duration=hold_steps * mjcf.DEFAULT_TIMESTEP)
-    twin = min(run_scenario(hold).summary["wall_time_s"] for _ in range(3)) / hold_steps
-    tw = Twin(load_scenario(ROOT / "scenarios" / "liftoff.toml", ["initial.on_pads=false"]))
-    weight = tw.forces(np.zeros(6), np.zeros(6))
-
-    def bare_hold() -> None:
-        tw.reset()
-        tw.data.ctrl[:6] = weight
-        mujoco.mj_step(tw.model, tw.data, nstep=hold_steps)
-        assert tw.data.ncon == 0
-
-    rows.append(("twin step, compiled, levitated (no contacts)", twin,
-                 "bare mj_step(nstep=N), levitated, weight in ctrl",
-                 best_of(bare_hold) / hold_steps))
+    for name, fn in (("twin step, PID (6 SISO), levitated", lambda: twin(sc)),
+                     ("twin step, 6x6 MIMO order 30, levitated", lambda: _mimo(mimo, steps))):
+        fn()  # compile and warm
+        t_twin, t_bare = [], []
+        for _ in range(5):  # interleaved, so both see the same machine
+            t_twin.append(fn())
+            t_bare.append(bare())
+        rows.append((name, min(t_twin), "bare mj_step(nstep=N), levitated, weight in ctrl",
+                     min(t_bare)))
     return rows
 
 
-def liftoff_grid(n: int, engine: str = "compiled", duration: float = 0.02) -> list:
-    """n x n (Kp, Kd) grid of short lift-offs (gain set B elsewhere)."""
-    return [load_scenario(ROOT / "scenarios" / "liftoff.toml",
-                          [f"parameters.control.vertical.kp={kp}",
-                           f"parameters.control.vertical.kd={kd}",
-                           f"simulation.engine={engine}"], duration=duration)
-            for kp in np.linspace(10.0, 120.0, n) for kd in np.linspace(0.003, 0.04, n)]
+def _mimo(tw: Twin, steps: int) -> float:
+    tw.reset()
+    r = tw.run()
+    assert r.summary["verdict"] == "levitated"
+    return r.summary["wall_time_s"] / steps
 
 
-def bench_batch(n: int = 4) -> list[tuple[str, float, str, float]]:
-    """Batched twins per table-step, and a simulated verdict map, against single baselines."""
-    model = mjcf.build_model(Parameters())
-    data = mujoco.MjData(model)
-    bare = best_of(lambda: mujoco.mj_step(model, data, nstep=50_000)) / 50_000
-    grid = liftoff_grid(n)
+def bench_batch(n: int = 16, duration: float = 0.05) -> list[tuple[str, float, str, float]]:
+    """16 lift-offs on 2 threads, end to end per twin-step, against one bare levitated step."""
+    grid = [load_scenario(LIFTOFF, [f"parameters.control.vertical.kp={kp}"], duration=duration)
+            for kp in np.linspace(15.0, 40.0, n)]
     steps = sum(sc.simulation.steps for sc in grid)
-    run_summaries(grid[:2])  # compile once outside the timing
-    batched = best_of(lambda: run_summaries(grid, nthread=2), 2)
-    serial = best_of(lambda: [run_scenario(sc) for sc in liftoff_grid(n, "numpy")], 1)
-    return [(f"batched twins ({n * n} lift-offs, 2 threads), per table-step", batched / steps,
-             "bare single mj_step(nstep=N)", bare),
-            (f"simulated verdict map {n}x{n} (Kp, Kd), 20 ms lift-offs, run_summaries",
-             batched, "same map, plain python-control loop (numpy engine, serial)", serial)]
+    run_summaries(grid[:2])
+    batched = best_of(lambda: timed(lambda: run_summaries(grid, nthread=2)), 3)
+    tw = Twin(load_scenario(LIFTOFF, ["initial.on_pads=false"]))
+    weight = tw.forces(np.zeros(6), np.zeros(6))
+
+    def bare() -> float:
+        tw.reset()
+        tw.data.ctrl[:6] = weight
+        return timed(lambda: mujoco.mj_step(tw.model, tw.data, nstep=20_000)) / 20_000
+
+    return [(f"{n} lift-offs of {duration:g} s on 2 threads (run_summaries), per twin-step, "
+             "end to end", batched / steps, "bare single mj_step, levitated", best_of(bare))]
+
+
+def bench_map(n: int = 200, sub: int = 20) -> list[tuple[str, float, str, float]]:
+    """n x n (Kp, Kd) maps against a plain python-control loop (timed on a sub x sub grid and
+    scaled per point)."""
+    rows = []
+    kp, kd = default_grid(n)
+    for label, p in (("delta = 0", Parameters()),
+                     ("delta = 0.01 m", parameters_from_dict({"geometry": {"delta": 0.01}}))):
+        mapped, method = None, ""
+
+        def run_map(p=p) -> float:
+            nonlocal mapped, method
+            start = time.perf_counter()
+            mapped, method = stability_map(p, Direction.VERTICAL, kp, kd)
+            return time.perf_counter() - start
+
+        t_map = best_of(run_map, 2)
+        ks, ds = kp[:: n // sub], kd[:: n // sub]
+
+        def plain(p=p, ks=ks, ds=ds) -> float:
+            start = time.perf_counter()
+            for d in ds:
+                for k in ks:
+                    q = p.with_gains("vertical", kp=k, kd=d)
+                    poles = build_linear_model(q).ss().poles()
+                    np.delete(poles, np.argsort(np.abs(poles))[:1]).real.max()
+            return (time.perf_counter() - start) * (n * n) / (len(ks) * len(ds))
+
+        rows.append((f"(Kp, Kd) map {n}x{n}, {label} ({method})", t_map,
+                     f"plain control.ss(...).poles() loop, same grid ({sub}x{sub} timed)",
+                     plain()))
+    return rows
+
+
+def bench_recording() -> list[tuple[str, float, str, float]]:
+    """Recording's added time against the same run written without it."""
+    sc = load_scenario(LIFTOFF)
+    result = run_scenario(sc)
+    with tempfile.TemporaryDirectory() as tmp:
+        run_write = best_of(lambda: timed(lambda: write_run(run_scenario(sc), Path(tmp) / "r")),
+                            2)
+        record = best_of(lambda: timed(lambda: write_recording(result, Path(tmp) / "r.rrd")), 3)
+    return [("lift-off run + write + Rerun recording", run_write + record,
+             "same run + write without recording", run_write)]
 
 
 def profile_liftoff() -> list[tuple[str, float]]:
@@ -128,7 +165,7 @@ def profile_liftoff() -> list[tuple[str, float]]:
     out = []
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
-        sc = load_scenario(ROOT / "scenarios" / "liftoff.toml")
+        sc = load_scenario(LIFTOFF)
         out.append(("parse scenario", time.perf_counter() - start))
         start = time.perf_counter()
         tw = Twin(sc)
@@ -136,45 +173,28 @@ def profile_liftoff() -> list[tuple[str, float]]:
         start = time.perf_counter()
         result = tw.run()
         total = time.perf_counter() - start
-        out.append(("stepping (mj_step + compiled controller)", result.summary["wall_time_s"]))
+        out.append(("stepping (mj_step + compiled kernel)", result.summary["wall_time_s"]))
         out.append(("run setup + summary", total - result.summary["wall_time_s"]))
-        start = time.perf_counter()
-        write_run(result, Path(tmp) / "r")
-        out.append(("write summary.json + timeseries.npz", time.perf_counter() - start))
-        start = time.perf_counter()
-        write_recording(result, Path(tmp) / "r.rrd")
-        out.append(("write Rerun recording", time.perf_counter() - start))
+        out.append(("write summary.json + timeseries.npz",
+                    timed(lambda: write_run(result, Path(tmp) / "r"))))
+        out.append(("write Rerun recording",
+                    timed(lambda: write_recording(result, Path(tmp) / "r.rrd"))))
     return out
 
 
-def bench_recording() -> list[tuple[str, float, str, float]]:
-    """Recording's added time against the same run written without it."""
-    scenario = load_scenario(ROOT / "scenarios" / "liftoff.toml")
-    result = run_scenario(scenario)
-    with tempfile.TemporaryDirectory() as tmp:
-        run_and_write = best_of(lambda: write_run(run_scenario(scenario), Path(tmp) / "r"), 2)
-        record = best_of(lambda: write_recording(result, Path(tmp) / "r.rrd"), 3)
-    return [("lift-off run + write + Rerun recording", run_and_write + record,
-             "same run + write without recording", run_and_write)]
-
-
 def main() -> None:
-    from maglev_twin.sim.fast import compile_callback
-
-    start = time.perf_counter()
-    compile_callback()
-    compile_s = time.perf_counter() - start
-    rows = [*bench_step(), *bench_batch(), *bench_recording(), *bench_map(200)]
-    print(f"machine: {platform.machine()}, {platform.processor() or 'cpu'}, "
-          f"{__import__('os').cpu_count()} cores; mujoco {mujoco.__version__}, "
-          f"control {control.__version__}; {time.strftime('%Y-%m-%d')}")
+    compile_s = timed(kernel.compile_callback)
+    rows = [*bench_step(), *bench_batch(), *bench_recording(), *bench_map()]
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, load "
+          f"{os.getloadavg()[0]:.1f}; mujoco {mujoco.__version__}, control "
+          f"{control.__version__}; {time.strftime('%Y-%m-%d %H:%M')}")
     print("| hot path | time | baseline | baseline time | ratio |")
     print("|---|---|---|---|---|")
     for name, t, base_name, base in rows:
         unit, scale = ("µs", 1e6) if base < 1e-3 else ("s", 1.0)
         print(f"| {name} | {t * scale:.3g} {unit} | {base_name} | {base * scale:.3g} {unit} "
               f"| {t / base:.3g} |")
-    print(f"\nnumba compile of the callback in this process: {compile_s:.2f} s")
+    print(f"\ncompile of the control callback in this process: {compile_s:.2f} s")
     stages = profile_liftoff()
     total = sum(t for _, t in stages)
     print(f"\ndefault lift-off end to end, {total:.2f} s:\n")
