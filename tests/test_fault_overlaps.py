@@ -1,0 +1,120 @@
+"""Overlapping faults of one kind, and off-centre payloads: physics, flags and summary agree
+(the rules of sim/faults.fault_state)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from maglev_twin.io.scenario import load_scenario
+from maglev_twin.sim.faults import S_HOLD, S_NORMAL, S_VALUE, build_schedule
+from maglev_twin.sim.twin import RunResult, Twin, run_scenario
+
+SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
+
+
+def run(events: str, duration: float = 0.06, sets: tuple[str, ...] = ()) -> RunResult:
+    sc = load_scenario(SCENARIOS / "disturbance.toml", [f"events={events}", *sets],
+                       duration=duration)
+    return run_scenario(sc)
+
+
+def between(r: RunResult, a: float, b: float) -> np.ndarray:
+    t = r.timeseries["t"]
+    return (t >= a - 1e-9) & (t < b - 1e-9)  # [a, b): a fault acts from its start step
+
+
+def test_two_power_losses_keep_the_power_off_until_the_longer_one_ends() -> None:
+    r = run('[{time=0.01,kind="power_loss",duration=0.03},'
+            '{time=0.015,kind="power_loss",duration=0.005}]')
+    ts, s = r.timeseries, r.summary
+    off = between(r, 0.01, 0.04)
+    assert not ts["power_on"][off].any() and ts["power_on"][~off].all()
+    # physics agrees with the flag: no current and no force while the flag says off
+    assert (ts["current"][off] == 0.0).all() and (ts["force"][off] == 0.0).all()
+    assert np.abs(ts["current"][between(r, 0.04, 0.045)]).max() > 0.1  # back after 40 ms
+    recs = [f for f in s["faults"] if f["kind"] == "power_loss"]
+    assert [rec["restore_time_s"] for rec in recs] == pytest.approx([0.04, 0.04])
+    assert all(rec["relift_time_s"] > 0.04 for rec in recs)
+    assert recs[0]["relift_delay_s"] > 0.0
+
+
+def test_power_restore_ends_every_earlier_loss() -> None:
+    r = run('[{time=0.01,kind="power_loss"},{time=0.015,kind="power_loss"},'
+            '{time=0.02,kind="power_restore"}]', duration=0.04)
+    ts = r.timeseries
+    assert not ts["power_on"][between(r, 0.01, 0.02)].any()
+    assert ts["power_on"][between(r, 0.02, 0.04)].all()
+
+
+def test_overlapping_amplifier_fails_keep_the_pair_dead_and_flagged() -> None:
+    r = run('[{time=0.01,kind="amplifier_fail",channel="z1",duration=0.03},'
+            '{time=0.015,kind="amplifier_fail",channel="z1",duration=0.005}]')
+    ts = r.timeseries
+    dead = between(r, 0.01, 0.04)
+    assert (ts["current"][dead, 0] == 0.0).all() and (ts["force"][dead, 0] == 0.0).all()
+    assert ts["fault_active"][dead, 0].all() and not ts["fault_active"][~dead, 0].any()
+    assert r.summary["verdict"] == "levitated"
+
+
+def test_a_shorter_dropout_inside_a_stuck_sensor_gives_the_stuck_reading_back() -> None:
+    r = run('[{time=0.01,kind="sensor_stuck",channel="z1",value=2e-5},'
+            '{time=0.015,kind="sensor_dropout",channel="z1",duration=0.005}]', duration=0.03)
+    ts = r.timeseries
+    read = ts["u_read"][:, 0]
+    assert np.all(read[between(r, 0.01, 0.015)] == 2e-5)
+    assert np.all(read[between(r, 0.015, 0.02)] == 0.0)  # the dropout, started later, decides
+    assert np.all(read[between(r, 0.02, 0.03)] == 2e-5)  # and the stuck sensor is back
+    assert ts["fault_active"][between(r, 0.01, 0.03), 0].all()
+
+
+def test_a_holding_sensor_reports_the_reading_of_its_own_start() -> None:
+    """stuck-at-last from 10 ms, a dropout-to-zero 15-20 ms: after the dropout the sensor holds
+    the 10 ms reading again, not the dropout's zero."""
+    r = run('[{time=0.005,kind="force",value=[0,0,40],duration=0.02},'
+            '{time=0.01,kind="sensor_stuck",channel="z1"},'
+            '{time=0.015,kind="sensor_dropout",channel="z1",duration=0.005}]', duration=0.03)
+    read = r.timeseries["u_read"][:, 0]
+    held = read[between(r, 0.01, 0.015)]
+    assert held[0] != 0.0 and np.all(held == held[0])
+    assert np.all(read[between(r, 0.02, 0.03)] == held[0])
+
+
+def test_schedule_rules_for_gains_limits_and_biases() -> None:
+    sc = load_scenario(SCENARIOS / "disturbance.toml", [
+        'events=[{time=0.01,kind="amplifier_gain",channel="z1",value=0.5},'
+        '{time=0.02,kind="amplifier_gain",channel="z1",value=0.5,duration=0.01},'
+        '{time=0.01,kind="current_limit",channel="z2",value=0.5},'
+        '{time=0.02,kind="current_limit",channel="z2",value=0.2,duration=0.01},'
+        '{time=0.01,kind="sensor_bias",channel="z3",value=1e-5},'
+        '{time=0.02,kind="sensor_bias",channel="z3",value=2e-5,duration=0.01}]'],
+        duration=0.05)
+    tw = Twin(sc)
+    s = build_schedule(sc.events, sc.params, sc.simulation.timestep, sc.simulation.steps,
+                       tw.model, tw.body)
+    j = s.index_at(np.array([0, 7500, 12500, 20000]))  # 0, 15, 25, 40 ms
+    gains = np.array([s.amp_variants[v][0] for v in s.amp_variant[j]])
+    assert gains == pytest.approx([1.0, 0.5, 0.25, 0.5])  # factors multiply
+    assert s.high[j, 1] == pytest.approx([tw.params.current_limits()[1][1], 0.5, 0.2, 0.5])
+    assert s.sensor_bias[j, 2] == pytest.approx([0.0, 1e-5, 3e-5, 1e-5])  # biases add
+    assert (s.sensor_mode[j] == S_NORMAL).all() and S_HOLD != S_VALUE
+
+
+def test_off_centre_payload_is_carried_by_the_pairs_near_it() -> None:
+    """1 kg at x = +5 cm (issue 11: it crashed MuJoCo, 'compiled as simple'): the front pairs
+    (x = +a: z1, z3) take the extra weight; by statics the front/back split of the extra
+    m g is (a + x)/(2a) : (a - x)/(2a), here more than all of it at the front."""
+    sc = load_scenario(SCENARIOS / "faults" / "payload.toml",
+                       ['events=[{time=0.02,kind="payload",value=[1.0,0.05,0,0]}]'],
+                       duration=0.4)
+    r = run_scenario(sc)
+    assert r.summary["verdict"] == "levitated"
+    f = r.timeseries["force"][-1]
+    weight = sc.params.table.mass * sc.params.table.gravity
+    extra_front = f[0] + f[2] - weight / 2
+    extra_back = f[1] + f[3] - weight / 2
+    a, x, mg = sc.params.geometry.a, 0.05, 1.0 * sc.params.table.gravity
+    assert extra_front == pytest.approx(mg * (a + x) / (2 * a), rel=0.02)
+    assert extra_back == pytest.approx(mg * (a - x) / (2 * a), rel=0.02)
