@@ -231,3 +231,24 @@ def test_bad_controller_tables_name_the_key(sets: list[str], needle: str) -> Non
         sc = load_scenario(SCENARIOS / "liftoff_B.toml", sets, duration=0.001)
         run_scenario(sc)
     assert needle in str(err.value)
+
+
+def test_a_modal_controllers_mode_plane_has_the_hand_computed_lower_bound(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """Heave mode plane: K_p,min = k_s / (k_i A_s A_a) (the loop's static stiffness balance),
+    0.3363 for Table 1; the CLI refuses a plane for other controllers."""
+    from maglev_twin.analysis.stability import Direction, stability_bounds
+    from maglev_twin.cli import main
+
+    sc = load_scenario(SCENARIOS / "modal.toml", duration=0.001)
+    p, e = sc.params, sc.params.electronics
+    bound = stability_bounds(p, Direction.VERTICAL, controller=sc.controller, mode="heave",
+                             names=("kp_min",))["kp_min"]
+    want = p.position_stiffness / (p.current_stiffness * e.sensor_gain * e.amplifier_gain)
+    assert bound.value == pytest.approx(want, rel=2e-3) and bound.limiting_mode == "heave"
+    for args in (["--scenario", str(SCENARIOS / "pid_notch.toml")],
+                 ["--scenario", str(SCENARIOS / "modal.toml")],
+                 ["--scenario", str(SCENARIOS / "modal.toml"), "--mode", "yaw"],
+                 ["--mode", "heave"]):
+        assert main(["stability", "--direction", "vertical", *args]) == 2
+        assert len(capsys.readouterr().err.strip().splitlines()) == 1

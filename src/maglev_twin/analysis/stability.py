@@ -289,20 +289,25 @@ def default_grid(n: int = 200) -> tuple[np.ndarray, np.ndarray]:
 def stability_bounds(p: Parameters, direction: Direction, ki: float | None = None,
                      td: float | None = None, rtol: float = 1e-5,
                      names: tuple[str, ...] = BOUND_NAMES, grid: int = 120,
-                     label: bool = True) -> dict[str, Bound]:
+                     label: bool = True, controller: Controller | None = None,
+                     mode: str | None = None) -> dict[str, Bound]:
     """K_p and K_d extremes of the stable region, each found by root-finding to `rtol`.
+
+    The plane is one direction's PID gains, or with a modal `controller` and `mode` that
+    mode's PID (its K_i and T_d are the mode law's; `ki`, `td` then do not apply).
 
     For a bound along one gain x (the other gain y free), h(x) = min_y alpha(x, y) is the best
     largest real part reachable at x; the bound is the root of h between the last stable and
     the first unstable grid line, found by brentq. The inner minimum is a scan of the bracketed
     y range followed by a bounded Brent search.
     """
-    q = _direction_gains(p, direction, ki, td)
+    q = p if mode is not None else _direction_gains(p, direction, ki, td)
     kp_grid, kd_grid = default_grid(grid)
-    mask, _ = stability_map(q, direction, kp_grid, kd_grid)
+    mask, _ = stability_map(q, direction, kp_grid, kd_grid, controller=controller, mode=mode)
     if not mask.any():
-        raise ParameterError(f"stability: no stable gains found for the {direction} direction")
-    plane = GainPlane(q, direction)
+        raise ParameterError(f"stability: no stable gains found for the "
+                             f"{mode or direction} {'mode' if mode else 'direction'}")
+    plane = GainPlane(q, direction, controller, mode)
     rows, cols = np.nonzero(mask)
     log_kp = np.log(kp_grid)
     bounds: dict[str, Bound] = {}

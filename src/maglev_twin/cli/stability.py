@@ -8,7 +8,11 @@ import time
 from pathlib import Path
 
 from ..analysis.stability import Direction, stability_bounds, stability_map
+from ..controllers.controller import Controller
+from ..controllers.modal import MODE_DIRECTION, MODES
 from ..io.files import OutputFile, check_outputs
+from ..io.scenario import load_scenario
+from ..model.parameters import ParameterError, Parameters
 from .common import add_parameter_options, parameters_from_args, positive_float
 
 
@@ -21,6 +25,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help="derivative filter time constant T_d (s)")
     cmd.add_argument("--delta", type=float, default=None,
                      help="CoM height above the magnet plane (m)")
+    cmd.add_argument("--scenario", type=Path, default=None,
+                     help="take the parameters and controller of this scenario (a PID, or a "
+                          "modal controller with --mode)")
+    cmd.add_argument("--mode", choices=list(MODES), default=None,
+                     help="modal controller: map this mode's (K_p, K_d) plane")
     cmd.add_argument("--json", action="store_true", help="print one JSON object")
     cmd.add_argument("--plot", type=Path, default=None,
                      help="write the region figure to this PNG")
@@ -28,19 +37,55 @@ def register(sub: argparse._SubParsersAction) -> None:
     cmd.set_defaults(run=run)
 
 
+def system(args: argparse.Namespace) -> tuple[Parameters, Controller | None]:
+    """The parameters (and, for a mode plane, the modal controller) the map is drawn for."""
+    if args.scenario is None:
+        if args.mode is not None:
+            raise ParameterError("--mode: needs --scenario with a modal controller")
+        return parameters_from_args(args, delta=args.delta), None
+    if args.params is not None or args.delta is not None:
+        raise ParameterError("--scenario: give the parameters in the scenario, not with "
+                             "--params/--delta")
+    scenario = load_scenario(args.scenario)
+    ctl = scenario.controller
+    if ctl.digital:
+        raise ParameterError(f"{args.scenario}: controller: the maps analyse analog "
+                             "controllers only")
+    if ctl.kind == "modal":
+        if args.mode is None:
+            raise ParameterError(f"{args.scenario}: a modal controller: choose the plane "
+                                 f"with --mode ({', '.join(MODES)})")
+        if (MODE_DIRECTION[args.mode] == "vertical") != (args.direction == "vertical"):
+            raise ParameterError(f"--mode: {args.mode} is not a {args.direction} mode")
+        if ctl.modal is not None and args.mode not in ctl.gains:
+            raise ParameterError(f"--mode: the {args.mode} law is not a PID (no gain plane)")
+        return scenario.params, ctl
+    if ctl.kind != "pid":
+        raise ParameterError(f"{args.scenario}: controller.kind: (K_p, K_d) maps are for the "
+                             f"PID or one mode of a modal controller, not {ctl.kind!r}")
+    if args.mode is not None:
+        raise ParameterError("--mode: only for a modal controller")
+    return scenario.params, None
+
+
 def run(args: argparse.Namespace) -> int:
-    p = parameters_from_args(args, delta=args.delta)
+    p, controller = system(args)
     if args.plot is not None:
         check_outputs(OutputFile("--plot", args.plot))
     direction = Direction(args.direction)
-    gains = getattr(p.control, direction.gains_key)
+    gains = (controller.gains[args.mode] if controller is not None
+             else getattr(p.control, direction.gains_key))
+    if controller is not None and (args.ki is not None or args.td is not None):
+        raise ParameterError("--ki/--td: a mode plane keeps its law's K_i and T_d")
     ki = gains.ki if args.ki is None else args.ki
     td = gains.td if args.td is None else args.td
     start = time.perf_counter()
-    bounds = stability_bounds(p, direction, ki=ki, td=td)
+    bounds = stability_bounds(p, direction, ki=ki, td=td, controller=controller,
+                              mode=args.mode)
     elapsed = time.perf_counter() - start
     result = {
-        "direction": direction.value, "ki": ki, "td": td, "delta": p.geometry.delta,
+        "direction": direction.value, "mode": args.mode, "ki": ki, "td": td,
+        "delta": p.geometry.delta,
         **{name: b.value for name, b in bounds.items()},
         "limiting_mode": {name: b.limiting_mode for name, b in bounds.items()},
         "at": {name: {"kp": b.at_kp, "kd": b.at_kd} for name, b in bounds.items()},
@@ -50,15 +95,17 @@ def run(args: argparse.Namespace) -> int:
         from ..io.region_plot import plot_region, region_grid
 
         kp, kd = region_grid(p)
-        mask, method = stability_map(p, direction, kp, kd, ki=ki, td=td)
+        mask, method = stability_map(p, direction, kp, kd, ki=ki, td=td,
+                                     controller=controller, mode=args.mode)
         plot_region(mask, kp, kd, args.plot, bounds=bounds, method=method,
-                    title=f"{direction.value}: stable region, K_i = {ki:g} 1/s, "
+                    title=f"{args.mode or direction.value}: stable region, K_i = {ki:g} 1/s, "
                           f"T_d = {td:g} s, delta = {p.geometry.delta:g} m")
         result["plot"] = str(args.plot)
     if args.json:
         print(json.dumps(result))
     else:
-        print(f"{direction.value} direction, K_i = {ki:g} 1/s, T_d = {td:g} s, "
+        print(f"{args.mode + ' mode' if args.mode else direction.value + ' direction'}, "
+              f"K_i = {ki:g} 1/s, T_d = {td:g} s, "
               f"delta = {p.geometry.delta:g} m")
         for name, b in bounds.items():
             print(f"  {name:7s} = {b.value:10.5g}   at K_p = {b.at_kp:.5g}, K_d = {b.at_kd:.5g} s"
