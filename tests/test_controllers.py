@@ -81,7 +81,7 @@ def test_closed_loop_is_the_interconnection_of_plant_and_controller() -> None:
             inplist=[f"{kn}.e_{c}" for c in CHANNELS] + ["maglev_plant.f_z"],
             inputs=[f"ref_{c}" for c in CHANNELS] + ["f_z"],
             outlist=["maglev_plant.z", *(f"maglev_plant.i_{c}" for c in CHANNELS)],
-            outputs=["z", *(f"i_{c}" for c in CHANNELS)])
+            outputs=["z", *(f"i_{c}" for c in CHANNELS)], check_unused=False)
         lam_ref = np.sort_complex(loop.poles())
         lam = np.sort_complex(np.linalg.eigvals(model.a))
         np.testing.assert_allclose(lam, lam_ref, rtol=1e-7, atol=1e-6)

@@ -17,8 +17,8 @@ mode table uses to name the modes.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
-import control
 import numpy as np
 import scipy.linalg
 
@@ -34,28 +34,15 @@ __all__ = ["LinearModel", "build_linear_model", "dof_indices", "structural_zero_
 
 
 @dataclass(frozen=True)
-class LinearModel:
+class LinearModel(Plant):
     """Matrices and signal names of the closed loop; `.ss()` gives a python-control object."""
 
-    a: np.ndarray
-    b: np.ndarray
-    c: np.ndarray
-    d: np.ndarray
-    states: tuple[str, ...]
-    inputs: tuple[str, ...]
-    outputs: tuple[str, ...]
-    dofs: tuple[str, ...]
     state_kinds: tuple[str, ...]
     state_keys: tuple[str | None, ...]
     controller: Controller
     b_amp: np.ndarray
     """(n, 6): where a voltage added at each amplifier input enters the closed loop."""
-
-    def ss(self) -> control.StateSpace:
-        """python-control StateSpace with named states, inputs and outputs."""
-        return control.ss(self.a, self.b, self.c, self.d, states=list(self.states),
-                          inputs=list(self.inputs), outputs=list(self.outputs),
-                          name="maglev_table")
+    name: ClassVar[str] = "maglev_table"
 
     def state_index(self, name: str) -> int:
         return self.states.index(name)

@@ -39,14 +39,7 @@ from typing import Any
 import control
 import numpy as np
 
-from ..controllers.controller import (
-    ANTI_WINDUP,
-    DISCRETISATIONS,
-    KINDS,
-    Controller,
-    from_lti,
-    pid_from_parameters,
-)
+from ..controllers.controller import KINDS, Controller, from_lti, pid_from_parameters
 from ..controllers.modal import MODES, modal
 from ..model.parameters import CHANNELS, Gains, ParameterError, Parameters, check_value
 
@@ -173,12 +166,9 @@ def controller_from_dict(raw: Any, params: Parameters, legacy: Mapping[str, Any]
         options["sample_time"] = check_value("controller.sample_time", table["sample_time"],
                                               "positive")
     options.update(legacy)
-    if "discretisation" in table:
-        value = table["discretisation"]
-        if value not in DISCRETISATIONS:
-            raise ParameterError(f"controller.discretisation: expected one of "
-                                 f"{', '.join(DISCRETISATIONS)}, got {value!r}")
-        options["discretisation"] = value
+    for key in ("discretisation", "anti_windup"):  # the choices are checked by Controller
+        if key in table:
+            options[key] = table[key]
     if "delay" in table:
         if not isinstance(table["delay"], bool):
             raise ParameterError(f"controller.delay: expected true or false, got "
@@ -187,15 +177,6 @@ def controller_from_dict(raw: Any, params: Parameters, legacy: Mapping[str, Any]
     if "output_limit" in table:
         options["output_limit"] = check_value("controller.output_limit",
                                                table["output_limit"], "positive")
-    if "anti_windup" in table:
-        value = table["anti_windup"]
-        if value not in ANTI_WINDUP:
-            raise ParameterError(f"controller.anti_windup: expected one of "
-                                 f"{', '.join(ANTI_WINDUP)}, got {value!r}")
-        options["anti_windup"] = value
-    if options.get("delay") and "sample_time" not in options:
-        raise ParameterError("controller.delay: only for a digital controller (set "
-                             "controller.sample_time)")
     laws = _mode_laws(table, params) if "modes" in table else {}
     systems = _transfer_functions(table)
     mimo = _state_space(table, base_dir) if kind == "state_space" else None

@@ -20,6 +20,7 @@ against (python-control ``lqr``, ``place``, loop shaping).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import control
 import numpy as np
@@ -44,11 +45,13 @@ class Plant:
     inputs: tuple[str, ...]
     outputs: tuple[str, ...]
     dofs: tuple[str, ...]
+    name: ClassVar[str] = "maglev_plant"
 
     def ss(self) -> control.StateSpace:
+        """python-control StateSpace with named states, inputs and outputs."""
         return control.ss(self.a, self.b, self.c, self.d, states=list(self.states),
                           inputs=list(self.inputs), outputs=list(self.outputs),
-                          name="maglev_plant")
+                          name=self.name)
 
     def rows(self, names: list[str]) -> list[int]:
         return [self.outputs.index(n) for n in names]
