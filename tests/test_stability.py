@@ -84,3 +84,15 @@ def test_delta_falls_back_to_eigenvalues_and_couples_lateral_and_roll():
     kp, kd = np.geomspace(0.2, 300, 8), np.linspace(0.001, 0.08, 6)
     mask, method = stability_map(q, Direction.HORIZONTAL, kp, kd)
     assert method == "eig" and mask.any()
+
+
+def test_pd_control_has_a_stable_region(capsys) -> None:
+    """K_i = 0 (PD) has no integrator state: its region is found (it was 'no stable gains')."""
+    import json
+
+    from maglev_twin.cli import main
+
+    assert main(["stability", "--direction", "vertical", "--ki", "0", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["kp_min"] == pytest.approx(0.5575, rel=1e-3)  # pitch, as at K_i = 10 less a hair
+    assert out["kp_max"] == pytest.approx(108.13, rel=1e-3)
