@@ -8,6 +8,7 @@ import json
 import os
 import pickle
 import re
+import select
 import signal
 import socket
 import subprocess
@@ -601,7 +602,10 @@ def test_progress_draws_on_a_terminal_only(monkeypatch):
         with progress(10, "quiet", False) as bar:
             bar.update(10)
         terminal.flush()
-        drawn = os.read(master, 65536).decode()
+        chunks = []
+        while select.select([master], [], [], 0.2)[0]:  # a pty read returns one write at a time
+            chunks.append(os.read(master, 65536))
+        drawn = b"".join(chunks).decode()
     os.close(master)
     assert "sweep" in drawn and "10/10" in drawn and "4/10" in drawn and "quiet" not in drawn
     read_end, write_end = os.pipe()
