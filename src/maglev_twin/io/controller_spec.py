@@ -48,6 +48,8 @@ _BY_KIND = {"pid": (), "modal": ("modes",),
             "transfer_function": ("vertical", "lateral", "channels"),
             "state_space": ("A", "B", "C", "D", "file", "dt")}
 _GAIN_KEYS = ("kp", "ki", "kd", "td")
+MAX_ENTRY = 1e15
+"""Largest magnitude of a state-space matrix entry or transfer-function coefficient."""
 
 
 def _suggest(name: str, options: Sequence[str]) -> str:
@@ -66,7 +68,10 @@ def _keys(key: str, table: Mapping[str, Any], allowed: Sequence[str]) -> None:
 def _coefficients(key: str, raw: Any) -> list[float]:
     if not isinstance(raw, list) or not raw:
         raise ParameterError(f"{key}: expected a non-empty list of numbers, got {raw!r}")
-    return [check_value(f"{key}[{n}]", v, "finite") for n, v in enumerate(raw)]
+    out = [check_value(f"{key}[{n}]", v, "finite") for n, v in enumerate(raw)]
+    if max(abs(v) for v in out) > MAX_ENTRY ** 2:
+        raise ParameterError(f"{key}: coefficients must be within +-{MAX_ENTRY ** 2:g}")
+    return out
 
 
 def _dt(key: str, raw: Any) -> float:
@@ -107,6 +112,9 @@ def _matrix(key: str, raw: Any) -> np.ndarray:
                              f"dimensions")
     if not np.all(np.isfinite(arr)):
         raise ParameterError(f"{key}: must be finite")
+    if arr.size and np.abs(arr).max() > MAX_ENTRY:
+        raise ParameterError(f"{key}: entries must be within +-{MAX_ENTRY:g} (a law that needs "
+                             f"more is not resolved in double precision at the twin's step)")
     return arr
 
 
@@ -124,7 +132,13 @@ def _state_space(table: Mapping[str, Any], base_dir: Path) -> control.StateSpace
             if k not in raw:
                 raise ParameterError(f"controller.file: {path} has no array {k!r}")
         mats = {k: _matrix(f"controller.file[{k}]", raw[k]) for k in ("A", "B", "C", "D")}
-        dt = float(raw["dt"]) if "dt" in raw else table.get("dt")
+        dt = table.get("dt")
+        if "dt" in raw:
+            try:
+                dt = float(np.asarray(raw["dt"]).item())
+            except (TypeError, ValueError):
+                raise ParameterError(f"controller.file: {path}: dt must be one number "
+                                     f"(s)") from None
     else:
         for k in ("A", "B", "C", "D"):
             if k not in table:

@@ -189,6 +189,9 @@ def sample_steps_of(ctl: Controller, dt: float) -> int:
     if not ctl.digital:
         return 0
     ratio = ctl.sample_time / dt
+    if not 1.0 - 1e-9 <= ratio <= 1e8:
+        raise ParameterError(f"controller.sample_time: {ctl.sample_time:g} s must lie between "
+                             f"the physics step ({dt:g} s) and 1e8 steps")
     steps = round(ratio)
     if steps < 1 or abs(ratio - steps) > 1e-6 * ratio:
         raise ParameterError(f"controller.sample_time: {ctl.sample_time:g} s is not a whole "
@@ -275,6 +278,10 @@ def realise(p: Parameters, ctl: Controller, dt: float,
                     int_weight.append(w)
     if ctl.anti_windup == "none":
         int_at, int_weight = [], []
+    for arr in (ad, bd, mx, mw, [cad], [cbd], [ccd], [cdd]):
+        if not all(np.all(np.isfinite(a)) for a in arr):
+            raise ParameterError(f"controller: its exact step at dt = {dt:g} s is not finite "
+                                 f"(the law's entries are too large for double precision)")
     return Realisation(
         ad=np.stack(ad), bd=np.stack(bd), mx=np.stack(mx), mw=np.stack(mw),
         ux=_pad([s.cu for s in systems], (no_, mx_)), uw=_pad([s.du for s in systems],

@@ -215,7 +215,7 @@ class Twin:
                 done = int(arrays.run[0]["n"])
                 block = CHECK_STEPS
                 row = int(arrays.run[0]["row"])
-                divergence = monitor.check(d, t_log, u_log, contact, checked, row)
+                divergence = monitor.check(d, t_log, arrays.log, u_log, contact, checked, row)
                 checked = row
                 if divergence is not None:
                     break
@@ -478,11 +478,12 @@ class _Monitor:
         self.prev_contact = True
         self.first_bad_row = 1 << 62
 
-    def check(self, d: mujoco.MjData, t: np.ndarray, u: np.ndarray, contact: np.ndarray,
-              start: int, stop: int) -> tuple[float, str] | None:
-        """(time s, reason) if rows start..stop (or the live state) show divergence."""
+    def check(self, d: mujoco.MjData, t: np.ndarray, log: np.ndarray, u: np.ndarray,
+              contact: np.ndarray, start: int, stop: int) -> tuple[float, str] | None:
+        """(time s, reason) if logged rows start..stop (any column) or the live state show
+        divergence; u are the magnet displacement columns of the log."""
         block = u[start:stop]
-        bad = ~np.isfinite(block).all(axis=1)
+        bad = ~np.isfinite(log[start:stop]).all(axis=1)
         warned = any(d.warning[w].number > 0 for w in _WARNINGS)
         if bad.any() or not np.isfinite(d.qpos).all() or warned:
             k = start + int(np.argmax(bad)) if bad.any() else stop
