@@ -70,6 +70,8 @@ def _run(argv: Sequence[str] | None) -> int:
         return 128 + signal.SIGPIPE
     except KeyboardInterrupt:
         print("maglev-twin: interrupted", file=sys.stderr)
+        # objects torn down half-way (e.g. Dask futures) must not print "Exception ignored"
+        sys.unraisablehook = lambda _unraisable: None
         return 130
 
 
