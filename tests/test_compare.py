@@ -130,6 +130,10 @@ def test_compare_cli_json_keys(tmp_path: Path, capsys: pytest.CaptureFixture[str
         assert key in report
     assert report["verdict_agreement"]["percent"] == 100.0
     assert report["eig_max_rel_err"] < 0.06
+    # a quick (0.05 s) lift-off is too short to confirm or refute the paper: no verdict on it
+    for statement in report["liftoff_statements"].values():
+        assert "too short to judge" in statement
+        assert "Confirmed" not in statement and "confirmed" not in statement
 
 
 @pytest.mark.parametrize("text, needle", [

@@ -529,6 +529,14 @@ def large_signal(scenario: Scenario, duration: float = LIFTOFF_DURATION,
         entry, _ = run_against_linear(run(sc))
         entry.update({"kp": kp, "kd": kd, "ki": ki, "paper_levitates": paper_ok})
         entry["statement"] = cause_statement(name, entry, paper_ok)
+        if duration < LIFTOFF_DURATION:  # a short run cannot confirm or refute the paper
+            entry["statement"] = (f"{name}: verdict {entry['verdict']} after a {duration:g} s "
+                                  f"run, too short to judge the lift-off (the paper's claims "
+                                  f"are checked over {LIFTOFF_DURATION:g} s; run without "
+                                  f"--quick)")
+            entry["judged"] = False
+        else:
+            entry["judged"] = True
         out[name] = entry
     return out
 
