@@ -78,7 +78,10 @@ def test_liftoff_c_levitates_in_the_twin_and_says_why(scenario_b: Scenario) -> N
     assert c["verdict"] == "levitated" and c["linear_stable"]
     assert c["touchdowns_after_liftoff"] == 0
     assert c["linear_predicts_saturation"]  # 0.2 mm off the pads asks for tens of amps
-    assert "Not confirmed" in c["statement"] and "the twin levitates" in c["statement"]
+    # a 30 ms run is too short to judge the paper's claim; the full-length wording says why
+    assert "too short to judge" in c["statement"] and not c["judged"]
+    full = cmp.cause_statement("C", c, paper_levitates=False)
+    assert "Not confirmed" in full and "the twin levitates" in full
 
 
 def _read(path: Path, entity: str) -> tuple[np.ndarray, np.ndarray]:
