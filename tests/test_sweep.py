@@ -427,9 +427,9 @@ def test_killed_worker_loses_nothing(reference, tmp_path, cluster):
             run_sweep(sweep, out, scheduler=cluster.scheduler_address, show_progress=False)))
         worker.start()
         deadline = time.time() + 60
-        while not list((out / "chunks").glob("*.parquet")) and time.time() < deadline:
-            time.sleep(0.02)
-        written_at_kill = len(list((out / "chunks").glob("*.parquet")))
+        while not list((out / "chunks").glob("chunk_*.parquet")) and time.time() < deadline:
+            time.sleep(0.02)  # finished chunks only, not the hidden staging files
+        written_at_kill = len(list((out / "chunks").glob("chunk_*.parquet")))
         os.kill(next(iter(pids.values())), signal.SIGKILL)
         worker.join(timeout=120)
         client.wait_for_workers(2, timeout=60)  # the nanny restarts it for the next tests
@@ -450,18 +450,18 @@ def test_ctrl_c_prints_one_line_and_the_sweep_resumes_to_the_same_table(tmp_path
                              "--out", str(out)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
     deadline = time.time() + 90
-    while len(list((out / "chunks").glob("*.parquet"))) < 2 and time.time() < deadline:
+    while len(list((out / "chunks").glob("chunk_*.parquet"))) < 2 and time.time() < deadline:
         time.sleep(0.01)
     os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: driver and workers
     stdout, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 130
     assert stderr.splitlines() == ["maglev-twin: interrupted"] and stdout == ""
-    kept = {p.name: p.stat().st_mtime_ns for p in (out / "chunks").glob("*.parquet")}
+    kept = {p.name: p.stat().st_mtime_ns for p in (out / "chunks").glob("chunk_*.parquet")}
     assert 2 <= len(kept) < 40 and not (out / "results.parquet").exists()
     result = run_sweep(load_sweep(path), out, scheduler=cluster.scheduler_address,
                        show_progress=False)
     assert (result["resumed_chunks"], result["computed_chunks"]) == (len(kept), 40 - len(kept))
-    assert {p.name: p.stat().st_mtime_ns for p in (out / "chunks").glob("*.parquet")
+    assert {p.name: p.stat().st_mtime_ns for p in (out / "chunks").glob("chunk_*.parquet")
             if p.name in kept} == kept  # nothing computed twice
     assert read_results(out) == read_results(reference)
 
