@@ -39,6 +39,8 @@ def test_two_power_losses_keep_the_power_off_until_the_longer_one_ends() -> None
     assert [rec["restore_time_s"] for rec in recs] == pytest.approx([0.04, 0.04])
     assert all(rec["relift_time_s"] > 0.04 for rec in recs)
     assert recs[0]["relift_delay_s"] > 0.0
+    restores = [e["time_s"] for e in s["events"] if e["kind"] == "power_restore"]
+    assert restores == pytest.approx([0.04])  # not at 20 ms, when the inner loss ends
 
 
 def test_power_restore_ends_every_earlier_loss() -> None:
@@ -57,6 +59,8 @@ def test_overlapping_amplifier_fails_keep_the_pair_dead_and_flagged() -> None:
     assert (ts["current"][dead, 0] == 0.0).all() and (ts["force"][dead, 0] == 0.0).all()
     assert ts["fault_active"][dead, 0].all() and not ts["fault_active"][~dead, 0].any()
     assert r.summary["verdict"] == "levitated"
+    cleared = [e["time_s"] for e in r.summary["events"] if e["kind"] == "fault_cleared"]
+    assert cleared == pytest.approx([0.04])
 
 
 def test_a_shorter_dropout_inside_a_stuck_sensor_gives_the_stuck_reading_back() -> None:

@@ -77,9 +77,10 @@ def run(args: argparse.Namespace) -> int:
 
     eig = cmp.eigen_comparison(scenario)
     small = cmp.small_signal(scenario)
-    large = cmp.large_signal(scenario, duration=liftoff)
+    pid = scenario.controller.kind == "pid"  # the A-D sets and the sweep vary the PID gains
+    large = cmp.large_signal(scenario, duration=liftoff) if pid else {}
     sweeps = {}
-    for d in Direction:
+    for d in Direction if pid else ():
         kp, kd = cmp.sweep_grid(d, *grid)
         sweeps[str(d)] = cmp.verdict_sweep(scenario, d, kp, kd)
     own = run_scenario(scenario)
@@ -102,6 +103,9 @@ def run(args: argparse.Namespace) -> int:
                                                 sweeps.items()}},
         "band": cmp.band_text(),
         "verdict_sweep": sweeps,
+        "not_compared": None if pid else (
+            f"the fig. 6 lift-offs A-D and the (K_p, K_d) verdict sweep vary the PID gains; "
+            f"this scenario's controller is {scenario.controller.kind!r}"),
     }
     report = _finite(report)
     with contextlib.ExitStack() as stack:  # all staged first, renamed into place together

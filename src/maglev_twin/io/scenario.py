@@ -298,15 +298,16 @@ def _vector(key: str, value: Any, specs: Sequence[Spec]) -> tuple[float, ...]:
 
 
 def scenario_from_dict(data: Mapping[str, Any], source: str = "<scenario>",
-                       name: str = "scenario") -> Scenario:
+                       name: str = "scenario", base_dir: Path | None = None) -> Scenario:
     """Validate `data` (a parsed TOML mapping); errors are prefixed with `source`."""
     try:
-        return _from_dict(data, name, source)
+        return _from_dict(data, name, source, base_dir)
     except ParameterError as exc:
         raise ParameterError(f"{source}: {exc}") from None
 
 
-def _from_dict(data: Mapping[str, Any], name: str, source: str) -> Scenario:
+def _from_dict(data: Mapping[str, Any], name: str, source: str,
+               base_dir: Path | None) -> Scenario:
     for key in data:
         if key not in _SECTIONS:
             raise ParameterError(f"{key}: unknown section{_suggest(key, _SECTIONS)}")
@@ -321,7 +322,8 @@ def _from_dict(data: Mapping[str, Any], name: str, source: str) -> Scenario:
     _check_simulation(sim, given)
     params = parameters_from_dict(data.get("parameters", {}), prefix="parameters.")
     _check_resolution(sim, params, given)
-    base_dir = Path(source).parent if not source.startswith("<") else Path.cwd()
+    if base_dir is None:  # files named in the scenario are relative to it
+        base_dir = Path(source).parent if not source.startswith("<") else Path.cwd()
     controller = controller_from_dict(data.get("controller"), params, legacy_digital(sim),
                                       base_dir)
     sample_steps_of(controller, sim.timestep)
@@ -526,4 +528,5 @@ def load_scenario(path: str | Path, sets: Sequence[str] = (),
         simulation = merged.setdefault("simulation", {})
         if isinstance(simulation, dict):  # else scenario_from_dict names the bad table
             simulation["duration"] = duration
-    return scenario_from_dict(merged, f"{path} (with --set/--duration)", path.stem)
+    return scenario_from_dict(merged, f"{path} (with --set/--duration)", path.stem,
+                              base_dir=path.parent)

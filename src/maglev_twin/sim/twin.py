@@ -189,9 +189,10 @@ class Twin:
         need = memory_estimate(self.scenario)
         if need > budget:
             raise ParameterError(
-                f"simulation: this run would keep {need / 2**20:.0f} MB of samples, over the "
-                f"memory limit of {sim.memory_limit_mb:g} MB (raise simulation.log_interval, "
-                f"shorten simulation.duration, or raise simulation.memory_limit_mb)")
+                f"{self.scenario.source}: simulation.memory_limit_mb: this run would keep "
+                f"{need / 2**20:.0f} MB of samples, over the memory limit of "
+                f"{sim.memory_limit_mb:g} MB (raise simulation.log_interval, shorten "
+                f"simulation.duration, or raise simulation.memory_limit_mb)")
         steps, every = sim.steps, sim.log_interval
         rows = (steps + every - 1) // every
         sched = self.schedule(steps)
@@ -295,12 +296,13 @@ class Twin:
             {"time_s": e.time, "kind": e.kind, "detail": e.detail or _detail(e)}
             for e in sc.events if e.time <= end
         ]
-        summary["events"] += [
+        summary["events"] += [  # an event's end, unless overlapping faults keep it in force
             {"time_s": rec["end_s"],
              "kind": "power_restore" if rec["kind"] == "power_loss" else "fault_cleared",
              "detail": f"{rec['kind']} ends"}
             for rec in sched.records if rec["kind"] != "power_restore"
             and rec["end_s"] is not None and rec["end_s"] <= end
+            and not _still_in_force(rec, sched, list(sc.events), dt)
         ]
         if sched.records:
             summary["faults"] = fl.summarize_faults(sched, t, u_m, ts["contact"],
@@ -457,6 +459,24 @@ class StepArrays:
             return
         self.noise[:count] = self.sched.noise_block(start, start + count)
         r["noise_start"], r["noise_rows"] = start, count
+
+
+def _still_in_force(rec: dict[str, Any], sched: fl.FaultSchedule, events: list[Any],
+                    dt: float) -> bool:
+    """True if, at the end of fault record `rec`, overlapping events keep its effect: the
+    power still off (a power_loss), or another event of its kind active on its channels."""
+    step = round(rec["end_s"] / dt)
+    if rec["kind"] == "power_loss":
+        return not sched.power_on[sched.index_at(np.array([step]))[0]]
+    chans = {CHANNELS.index(c) for c in rec["channels"]}
+    for e in events:
+        if e.kind != rec["kind"] or (e.time == rec["time_s"] and set(e.channels) == chans):
+            continue
+        on = round(e.time / dt)
+        off = None if e.duration is None else round((e.time + e.duration) / dt)
+        if on <= step and (off is None or step < off) and chans & set(e.channels):
+            return True
+    return False
 
 
 def _detail(e: Any) -> str:
