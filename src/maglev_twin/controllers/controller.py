@@ -134,6 +134,10 @@ class Controller:
         if not self.output_limit > 0:
             raise ParameterError(f"controller.output_limit: must be > 0, got "
                                  f"{self.output_limit}")
+        if math.isfinite(self.output_limit) and not self.digital:
+            raise ParameterError("controller.output_limit: only for a digital controller (an "
+                                 "analog output saturates through the amplifier's current "
+                                 "limit)")
 
     @property
     def digital(self) -> bool:

@@ -183,6 +183,9 @@ def controller_from_dict(raw: Any, params: Parameters, legacy: Mapping[str, Any]
     for key in ("discretisation", "anti_windup"):  # the choices are checked by Controller
         if key in table:
             options[key] = table[key]
+    if "discretisation" in table and "sample_time" not in options:
+        raise ParameterError("controller.discretisation: only for a digital controller (set "
+                             "controller.sample_time)")
     if "delay" in table:
         if not isinstance(table["delay"], bool):
             raise ParameterError(f"controller.delay: expected true or false, got "

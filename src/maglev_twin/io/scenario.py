@@ -327,6 +327,9 @@ def _from_dict(data: Mapping[str, Any], name: str, source: str,
     controller = controller_from_dict(data.get("controller"), params, legacy_digital(sim),
                                       base_dir)
     sample_steps_of(controller, sim.timestep)
+    if controller.digital and controller.sample_time > sim.duration:
+        raise ParameterError(f"controller.sample_time: {controller.sample_time:g} s is longer "
+                             f"than the run (simulation.duration = {sim.duration:g} s)")
     init_raw = _table(data, "initial", tuple(_INITIAL_CHECKS))
     initial = Initial(
         on_pads=check_value("initial.on_pads", init_raw.get("on_pads", False),
