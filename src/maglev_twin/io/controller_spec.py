@@ -100,7 +100,14 @@ def _gains(key: str, table: Mapping[str, Any], base: Gains) -> Gains:
     return Gains(**{**{k: getattr(base, k) for k in _GAIN_KEYS}, **values})
 
 
+def _flat(raw: Any) -> list[Any]:
+    return [x for row in raw for x in _flat(row)] if isinstance(raw, list) else [raw]
+
+
 def _matrix(key: str, raw: Any) -> np.ndarray:
+    if isinstance(raw, list) and any(isinstance(x, bool) or not isinstance(x, int | float)
+                                     for x in _flat(raw)):
+        raise ParameterError(f"{key}: expected a matrix of numbers (lists of rows)")
     try:
         arr = np.array(raw, dtype=float)
     except (TypeError, ValueError):
