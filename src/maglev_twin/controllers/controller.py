@@ -187,10 +187,6 @@ class Controller:
                           outputs=[f"uout_{ch}" for ch in CHANNELS], states=names,
                           name=f"controller_{self.kind}")
 
-    def integrating_mask(self) -> np.ndarray:
-        """Integrating flags of the stacked states of :meth:`as_statespace`."""
-        return np.array([f for b in self.blocks for f in b.integrating], dtype=bool)
-
 
 # ---------------------------------------------------------------------------- PID
 

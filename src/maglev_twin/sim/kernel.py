@@ -70,7 +70,7 @@ FAULT_CHANNEL = np.dtype([("s_mode", "i8"), ("s_value", "f8"), ("s_bias", "f8"),
 """A scheduled fault state from `step` on: global fields, and per channel (sim/faults.py)."""
 
 _ADDRESSES = ("site", "ctrl", "qpos", "qprev", "qvel", "xipos", "xfrc", "channels", "ad",
-              "bd", "mx", "mw", "ux", "uw", "nx", "nw", "no", "w_index", "out_channel", "z",
+              "bd", "mx", "mw", "ux", "nx", "nw", "no", "w_index", "out_channel", "z",
               "z_new",
               "cad", "cbd", "ccd", "cdd", "dx", "dn", "d_channel", "xd", "xd_new", "int_at",
               "int_weight", "int_prev", "fault_state", "fault_channel", "ev_step", "ev_value",
@@ -102,7 +102,7 @@ LOG_FIELDS = (("qpos", L_QPOS, 7), ("u_magnet", L_UM, 6), ("u_sensor", L_US, 6),
               ("u_read", L_UR, 6), ("x_reference", L_XREF, 1))
 
 Mj = namedtuple("Mj", "site ctrl qpos qprev qvel xipos xfrc")
-Analog = namedtuple("Analog", "ad bd mx mw ux uw nx nw no w_index out_channel z z_new amp_gain "
+Analog = namedtuple("Analog", "ad bd mx mw ux nx nw no w_index out_channel z z_new amp_gain "
                     "vs_at cur_at")
 Digital = namedtuple("Digital", "cad cbd ccd cdd dx dn d_channel xd xd_new")
 Windup = namedtuple("Windup", "int_at int_weight int_prev")
@@ -474,7 +474,7 @@ def run_step(addr):
     nb, nx, nw, no, nv = c.nb, c.nxmax, c.nwmax, c.nomax, c.nvariant
     an = Analog(_f64(c.a_ad, (nv, nb, nx, nx)), _f64(c.a_bd, (nv, nb, nx, nw)),
                 _f64(c.a_mx, (nv, nb, no, nx)), _f64(c.a_mw, (nv, nb, no, nw)),
-                _f64(c.a_ux, (nb, no, nx)), _f64(c.a_uw, (nb, no, nw)),
+                _f64(c.a_ux, (nb, no, nx)),
                 _i64(c.a_nx, (nb,)), _i64(c.a_nw, (nb,)), _i64(c.a_no, (nb,)),
                 _i64(c.a_w_index, (nb, nw)), _i64(c.a_out_channel, (nb, no)),
                 _f64(c.a_z, (nb, nx)), _f64(c.a_z_new, (nb, nx)),

@@ -51,7 +51,8 @@ def zoh_mean(a: np.ndarray, b: np.ndarray, dt: float
 
 @dataclass(frozen=True)
 class ChannelSystem:
-    """One analog block in continuous time: dz/dt = a z + b w; U_out = cu z + du w (V).
+    """One analog block in continuous time: dz/dt = a z + b w; U_out = cu z (V, analog
+    controller; a digital one holds its own output).
 
     channels: the channels whose sensor and amplifier it holds; vs, cur: state index of each
     one's sensor voltage and current; ctrl: slice of the controller states (analog controller);
@@ -61,7 +62,6 @@ class ChannelSystem:
     a: np.ndarray
     b: np.ndarray
     cu: np.ndarray
-    du: np.ndarray
     channels: tuple[int, ...]
     vs: tuple[int, ...]
     cur: tuple[int, ...]
@@ -104,14 +104,12 @@ def channel_system(p: Parameters, block: Block | None, channels: Sequence[int],
         b = np.zeros((n, 2 * nk))
         b[vs, :nk] = np.eye(nk) * e.sensor_gain / ts
         b[cur, nk:] = np.diag(gain / ta)
-        du = np.hstack([np.zeros((nk, nk)), np.eye(nk)])
         inputs = (*channels, *(N_CH + k for k in channels))
     else:
         b = np.zeros((n, nk))
         b[vs, :] = np.eye(nk) * e.sensor_gain / ts
-        du = np.zeros((nk, nk))
         inputs = tuple(channels)
-    return ChannelSystem(a, b, cu, du, tuple(channels), tuple(range(nk)),
+    return ChannelSystem(a, b, cu, tuple(channels), tuple(range(nk)),
                          tuple(range(nk + nc, n)), xc, inputs)
 
 
@@ -120,7 +118,7 @@ class Realisation:
     """Everything the kernel needs of the controller and electronics, as padded arrays.
 
     Analog blocks (nb): ad (V, nb, nx, nx), bd (V, nb, nx, nw), mean current rows mx (V, nb, no,
-    nx) and mw (V, nb, no, nw), U_out rows ux (nb, no, nx) and uw (nb, no, nw) (analog
+    nx) and mw (V, nb, no, nw), U_out rows ux (nb, no, nx) (analog
     controller), sizes nx/nw/no (nb,), input indices w_index (nb, nw), output channels
     out_channel (nb, no). Per channel (6): vs_at and cur_at = (block, state) of its sensor
     voltage and current. Integrating states (ni): int_at (ni, 2) = (block, state), in the analog
@@ -134,7 +132,6 @@ class Realisation:
     mx: np.ndarray
     mw: np.ndarray
     ux: np.ndarray
-    uw: np.ndarray
     nx: np.ndarray
     nw: np.ndarray
     no: np.ndarray
@@ -154,10 +151,6 @@ class Realisation:
     d_channel: np.ndarray
     sample_steps: int
     systems: tuple[ChannelSystem, ...]
-
-    @property
-    def n_blocks(self) -> int:
-        return int(self.nx.size)
 
     def stacked(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The nominal analog step as stacked matrices over all blocks (analog controller):
@@ -284,8 +277,7 @@ def realise(p: Parameters, ctl: Controller, dt: float,
                                  f"(the law's entries are too large for double precision)")
     return Realisation(
         ad=np.stack(ad), bd=np.stack(bd), mx=np.stack(mx), mw=np.stack(mw),
-        ux=_pad([s.cu for s in systems], (no_, mx_)), uw=_pad([s.du for s in systems],
-                                                               (no_, nw_)),
+        ux=_pad([s.cu for s in systems], (no_, mx_)),
         nx=nx.astype(np.int64), nw=nw.astype(np.int64), no=no.astype(np.int64),
         w_index=w_index, out_channel=out_channel, vs_at=vs_at, cur_at=cur_at,
         int_at=np.array(int_at, np.int64).reshape(-1, 2),

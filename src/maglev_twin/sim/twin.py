@@ -370,7 +370,7 @@ class StepArrays:
             "site": d.site_xpos, "ctrl": d.ctrl, "qpos": d.qpos, "qprev": self.qprev,
             "qvel": d.qvel,
             "xipos": d.xipos, "xfrc": d.xfrc_applied, "channels": ch, "ad": real.ad,
-            "bd": real.bd, "mx": real.mx, "mw": real.mw, "ux": real.ux, "uw": real.uw,
+            "bd": real.bd, "mx": real.mx, "mw": real.mw, "ux": real.ux,
             "nx": real.nx, "nw": real.nw, "no": real.no, "w_index": real.w_index,
             "out_channel": real.out_channel, "z": self.z, "z_new": self.z_new,
             "cad": real.cad, "cbd": real.cbd, "ccd": real.ccd, "cdd": real.cdd, "dx": real.dx,
