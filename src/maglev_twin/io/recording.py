@@ -333,6 +333,14 @@ def time_column(t: np.ndarray) -> rr.TimeColumn:
     return rr.TimeColumn(TIMELINE, duration=to_nanoseconds(t).astype("timedelta64[ns]"))
 
 
+def _open(path: Path, result: RunLike, exaggeration: float, name: str) -> rr.RecordingStream:
+    """A recording stream saving to `path` with the default blueprint, named `name`."""
+    rec = rr.RecordingStream("maglev_twin")
+    rec.save(path, default_blueprint=default_blueprint(exaggeration, has_faults(result)))
+    rec.send_recording_name(name)
+    return rec
+
+
 def write_recording(result: RunLike, path: str | Path, rate_hz: float | None = None, *,
                     exaggeration: float = GAP_EXAGGERATION) -> Path:
     """Write the run as a Rerun .rrd file at `path`, atomically; returns the path.
@@ -347,9 +355,7 @@ def write_recording(result: RunLike, path: str | Path, rate_hz: float | None = N
     rows = sample_indices(t, rate_hz)
     path = Path(path)
     with staged_file(path) as tmp:
-        rec = rr.RecordingStream("maglev_twin")
-        rec.save(tmp, default_blueprint=default_blueprint(exaggeration, has_faults(result)))
-        rec.send_recording_name(scenario_name(result))
+        rec = _open(tmp, result, exaggeration, scenario_name(result))
         times = time_column(t[rows])
         rec.log("description", rr.TextDocument(
             _describe(result, exaggeration, rate_hz, len(t), len(rows)),
@@ -385,9 +391,7 @@ def write_comparison_recording(result: RunLike, linear: Mapping[str, np.ndarray]
     rows = sample_indices(t, rate_hz)
     path = Path(path)
     with staged_file(path) as tmp:
-        rec = rr.RecordingStream("maglev_twin")
-        rec.save(tmp, default_blueprint=default_blueprint(exaggeration, has_faults(result)))
-        rec.send_recording_name(f"{scenario_name(result)}: twin vs linear")
+        rec = _open(tmp, result, exaggeration, f"{scenario_name(result)}: twin vs linear")
         times = time_column(t[rows])
         text = _describe(result, exaggeration, rate_hz, len(t), len(rows))
         text += (f"\n## Twin against the linear model\nEach signal panel also shows the linear "
