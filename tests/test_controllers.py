@@ -52,6 +52,23 @@ def test_separated_integrators_keep_the_transfer_function() -> None:
     np.testing.assert_allclose(response(sep), response(law), rtol=1e-8)
 
 
+def test_only_the_integrator_of_a_badly_scaled_law_is_integrating() -> None:
+    """PID x notch x low-pass as a transfer function: its companion form holds entries near
+    1e26 while its poles lie at 0 and beyond 9e4 rad/s; exactly one state integrates, and the
+    separated realisation keeps the transfer function."""
+    s = control.tf("s")
+    wn, wl = 2 * np.pi * 15e3, 2 * np.pi * 60e3
+    law = control.minreal((20 + 10 / s + 0.0073 * s / (3e-6 * s + 1))
+                          * (s**2 + 0.6 * wn * s + wn**2) / (s**2 + 1.4 * wn * s + wn**2)
+                          * wl**2 / (s**2 + 1.4 * wl * s + wl**2), verbose=False)
+    assert np.abs(control.ss(law).A).max() > 1e20
+    sep, flags = separate_integrators(control.ss(law))
+    assert flags == (True,) + (False,) * 5
+    w = 2 * np.pi * np.array([1.0, 1e2, 1e3, 15e3, 1e5])
+    np.testing.assert_allclose(sep(1j * w), law(1j * w), rtol=1e-10)
+    assert abs(sep.A[0, 0]) < 1e-9 and np.allclose(sep.A[0, 1:], 0) and np.allclose(sep.A[1:, 0], 0)
+
+
 @pytest.mark.parametrize("delta", [0.0, 0.01])
 def test_modal_maps_invert_the_geometry_and_never_command_warp(delta: float) -> None:
     p = scenario_from_dict({"parameters": {"geometry": {"delta": delta}}}, "t").params

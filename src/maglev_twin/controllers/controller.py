@@ -257,6 +257,10 @@ def separate_integrators(sys: control.StateSpace, rtol: float = 1e-9
     n = a.shape[0]
     if n == 0:
         return sys, ()
+    # balance first: a companion form from a transfer function can hold entries of 1e26
+    # while its poles lie near 1e5, and the integrator test is relative to the entries' size
+    a, (scaling, _) = scipy.linalg.matrix_balance(a, permute=False, separate=True)
+    b, c = b / scaling[:, None], c * scaling
     scale = max(1.0, float(np.abs(a).max()))
     discrete = bool(sys.dt)
 
@@ -266,7 +270,8 @@ def separate_integrators(sys: control.StateSpace, rtol: float = 1e-9
 
     t, z, k = scipy.linalg.schur(a, output="real", sort=integrating)
     if k == 0:
-        return sys, (False,) * n
+        return control.ss(a, b, c, d, sys.dt, inputs=sys.input_labels,
+                          outputs=sys.output_labels, name=sys.name), (False,) * n
     if k < n:
         x = scipy.linalg.solve_sylvester(t[:k, :k], -t[k:, k:], -t[:k, k:])
         left = np.eye(n)

@@ -71,7 +71,7 @@ FAULT_CHANNEL = np.dtype([("s_mode", "i8"), ("s_value", "f8"), ("s_bias", "f8"),
 
 _ADDRESSES = ("site", "ctrl", "qpos", "qprev", "qvel", "xipos", "xfrc", "channels", "ad",
               "bd", "mx", "mw", "ux", "nx", "nw", "no", "w_index", "out_channel", "z",
-              "z_new",
+              "z_new", "w",
               "cad", "cbd", "ccd", "cdd", "dx", "dn", "d_channel", "xd", "xd_new", "int_at",
               "int_weight", "int_prev", "fault_state", "fault_channel", "ev_step", "ev_value",
               "held", "log", "contact", "noise", "amp_gain", "vs_at", "cur_at", "p_step", "p_addr",
@@ -102,16 +102,20 @@ LOG_FIELDS = (("qpos", L_QPOS, 7), ("u_magnet", L_UM, 6), ("u_sensor", L_US, 6),
               ("u_read", L_UR, 6), ("x_reference", L_XREF, 1))
 
 Mj = namedtuple("Mj", "site ctrl qpos qprev qvel xipos xfrc")
-Analog = namedtuple("Analog", "ad bd mx mw ux nx nw no w_index out_channel z z_new amp_gain "
-                    "vs_at cur_at")
+Analog = namedtuple("Analog", "ad bd mx mw ux nx nw no w_index out_channel z z_new w "
+                    "amp_gain vs_at cur_at")
 Digital = namedtuple("Digital", "cad cbd ccd cdd dx dn d_channel xd xd_new")
 Windup = namedtuple("Windup", "int_at int_weight int_prev")
 Schedule = namedtuple("Schedule", "fault_state fault_channel ev_step ev_value noise held")
 Log = namedtuple("Log", "log contact")
 
-_jit = njit(cache=True, nogil=True, error_model="numpy")
-_stage = njit(cache=True, nogil=True, error_model="numpy", inline="always")
-"""Stages are inlined into :func:`step` (numba IR inlining): no call passes the array tuples."""
+_FAST = {"reassoc", "contract"}
+"""Floating-point licence: reassociated sums vectorise the dense rows (no nnan/ninf: NaN
+checks must still work)."""
+_jit = njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAST)
+_stage = njit(cache=True, nogil=True, error_model="numpy", inline="always", fastmath=_FAST)
+"""Stages, and :func:`step` itself, are inlined into :func:`run_step` (numba IR inlining): no
+call passes the array tuples, and LLVM keeps only the views a run's step reads."""
 _trapezoid = _stage(trapezoid_point)
 
 
@@ -249,34 +253,35 @@ def _input(ch, idx):
 
 
 @_stage
+def _dot(row, x, n):
+    """row[:n] . x[:n] (contiguous: vectorised under the fastmath licence)."""
+    acc = 0.0
+    for j in range(n):
+        acc += row[j] * x[j]
+    return acc
+
+
+@_stage
 def advance_analog(c, ch, an):
     """Each analog block by one exact step: the mean current over the step into `applied`,
     z <- A_d z + B_d w, and (analog controller) the new U_out."""
     v = c.amp_variant
+    w = an.w
     for b in range(an.nx.shape[0]):
         n, nw, no = an.nx[b], an.nw[b], an.no[b]
+        z = an.z[b]
+        for j in range(nw):
+            w[j] = _input(ch, an.w_index[b, j])
         for i in range(no):
-            mean = 0.0
-            for j in range(n):
-                mean += an.mx[v, b, i, j] * an.z[b, j]
-            for j in range(nw):
-                mean += an.mw[v, b, i, j] * _input(ch, an.w_index[b, j])
-            ch[an.out_channel[b, i]].applied = mean
+            ch[an.out_channel[b, i]].applied = (_dot(an.mx[v, b, i], z, n)
+                                                + _dot(an.mw[v, b, i], w, nw))
         for i in range(n):
-            acc = 0.0
-            for j in range(n):
-                acc += an.ad[v, b, i, j] * an.z[b, j]
-            for j in range(nw):
-                acc += an.bd[v, b, i, j] * _input(ch, an.w_index[b, j])
-            an.z_new[b, i] = acc
+            an.z_new[b, i] = _dot(an.ad[v, b, i], z, n) + _dot(an.bd[v, b, i], w, nw)
         for i in range(n):
-            an.z[b, i] = an.z_new[b, i]
+            z[i] = an.z_new[b, i]
         if c.sample_steps == 0:
             for i in range(no):
-                out = 0.0
-                for j in range(n):
-                    out += an.ux[b, i, j] * an.z[b, j]
-                ch[an.out_channel[b, i]].u_out = out
+                ch[an.out_channel[b, i]].u_out = _dot(an.ux[b, i], z, n)
 
 
 @_stage
@@ -378,7 +383,7 @@ def external_loads(c, mj, sched):
         c.event_i += 1
 
 
-@_jit
+@_stage
 def step(c, ch, mj, an, dg, aw, sched, lg):
     """One physics step of the electronics, in the order of the module docstring."""
     apply_faults(c, ch, sched)
@@ -477,7 +482,7 @@ def run_step(addr):
                 _f64(c.a_ux, (nb, no, nx)),
                 _i64(c.a_nx, (nb,)), _i64(c.a_nw, (nb,)), _i64(c.a_no, (nb,)),
                 _i64(c.a_w_index, (nb, nw)), _i64(c.a_out_channel, (nb, no)),
-                _f64(c.a_z, (nb, nx)), _f64(c.a_z_new, (nb, nx)),
+                _f64(c.a_z, (nb, nx)), _f64(c.a_z_new, (nb, nx)), _f64(c.a_w, (nw,)),
                 _f64(c.a_amp_gain, (nv, N_CH)), _i64(c.a_vs_at, (N_CH, 2)),
                 _i64(c.a_cur_at, (N_CH, 2)))
     nd, dx, dn = c.nd, c.dxmax, c.dnmax

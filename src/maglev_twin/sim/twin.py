@@ -339,6 +339,7 @@ class StepArrays:
         ch["hold_event"] = -1
         self.z = np.zeros(real.ad.shape[1:3])
         self.z_new = np.zeros_like(self.z)
+        self.w = np.zeros(real.bd.shape[3])
         self.xd = np.zeros(real.cad.shape[:2])
         self.xd_new = np.zeros_like(self.xd)
         self._settle(twin, real)
@@ -372,7 +373,7 @@ class StepArrays:
             "xipos": d.xipos, "xfrc": d.xfrc_applied, "channels": ch, "ad": real.ad,
             "bd": real.bd, "mx": real.mx, "mw": real.mw, "ux": real.ux,
             "nx": real.nx, "nw": real.nw, "no": real.no, "w_index": real.w_index,
-            "out_channel": real.out_channel, "z": self.z, "z_new": self.z_new,
+            "out_channel": real.out_channel, "z": self.z, "z_new": self.z_new, "w": self.w,
             "cad": real.cad, "cbd": real.cbd, "ccd": real.ccd, "cdd": real.cdd, "dx": real.dx,
             "dn": real.dn, "d_channel": real.d_channel, "xd": self.xd, "xd_new": self.xd_new,
             "int_at": real.int_at if len(real.int_at) else np.zeros((1, 2), np.int64),
