@@ -36,8 +36,10 @@ from __future__ import annotations
 import threading
 from collections import namedtuple
 
+import llvmlite.binding as llvm
 import mujoco
 import numpy as np
+from llvmlite import ir
 from numba import carray, cfunc, njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
@@ -435,7 +437,8 @@ _table = np.zeros((MAX_SLOTS, 2), dtype=np.int64)
 """Registry: (mjData address, RUN record address) of each stepping twin; 0 = free."""
 _lock = threading.Lock()
 _users = 0
-_callback = None
+_compiled = None
+REGISTRY_SYMBOL = "maglev_twin_kernel_registry"
 
 
 @_jit
@@ -506,28 +509,41 @@ def run_step(addr):
     step(c, ch, mj, an, dg, aw, sched, lg)
 
 
-def _build_callback():
-    """The mjcb_control cfunc (compiled once per process: the registry address is baked in)."""
-    table_addr = _table.ctypes.data
+@intrinsic
+def _registry(typingctx):
+    """The address of :data:`_table`, read from the external symbol REGISTRY_SYMBOL that
+    :func:`compile_callback` registers with LLVM: not baked into the code, so the compiled
+    callback can be cached on disk and reused by the next process."""
+    def codegen(context, builder, signature, args):
+        module = builder.module
+        try:
+            symbol = module.get_global(REGISTRY_SYMBOL)
+        except KeyError:
+            symbol = ir.GlobalVariable(module, ir.IntType(8), name=REGISTRY_SYMBOL)
+            symbol.linkage = "external"
+        return builder.ptrtoint(symbol, cgutils.intp_t)
+    return types.int64(), codegen
 
-    @cfunc(types.void(types.voidptr, types.voidptr), nogil=True, error_model="numpy")
-    def callback(m, d):
-        daddr = _as_int(d)
-        table = carray(_as_ptr(table_addr), (MAX_SLOTS, 2), dtype=np.int64)
-        for s in range(MAX_SLOTS):
-            if table[s, 0] == daddr:
-                run_step(table[s, 1])
-                return
 
-    return callback
+def _callback(m, d):
+    """mjcb_control: step the run registered for this mjData, if any (the others: nothing)."""
+    daddr = _as_int(d)
+    table = carray(_as_ptr(_registry()), (MAX_SLOTS, 2), dtype=np.int64)
+    for s in range(MAX_SLOTS):
+        if table[s, 0] == daddr:
+            run_step(table[s, 1])
+            return
 
 
 def compile_callback() -> None:
-    """Compile the callback once per process (the kernel itself is cached on disk)."""
-    global _callback
+    """Make the callback once per process: compiled on the first run ever, then loaded from
+    numba's on-disk cache (the registry address is resolved when the code is loaded)."""
+    global _compiled
     with _lock:
-        if _callback is None:
-            _callback = _build_callback()
+        if _compiled is None:
+            llvm.add_symbol(REGISTRY_SYMBOL, _table.ctypes.data)
+            _compiled = cfunc(types.void(types.voidptr, types.voidptr), nogil=True,
+                              error_model="numpy", cache=True)(_callback)
 
 
 class Installed:
@@ -548,7 +564,7 @@ class Installed:
                 if mujoco.get_mjcb_control() is not None:
                     raise RuntimeError("another mjcb_control callback is installed; the twin "
                                        "will not overwrite it")
-                mujoco.set_mjcb_control(_callback.ctypes)
+                mujoco.set_mjcb_control(_compiled.ctypes)
             _users += 1
             self.slot = int(free[0])
             _table[self.slot, 1] = self.run.ctypes.data
