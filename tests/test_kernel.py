@@ -45,7 +45,7 @@ def test_callback_is_removed_after_a_run_and_ignores_other_data() -> None:
     assert mujoco.get_mjcb_control() is None
     kn.compile_callback()
     tw = Twin(sc)
-    mujoco.set_mjcb_control(kn._callback.ctypes)  # installed, but tw.data is not registered
+    mujoco.set_mjcb_control(kn._compiled.ctypes)  # installed, but tw.data is not registered
     try:
         ctrl = tw.data.ctrl.copy()
         mujoco.mj_step(tw.model, tw.data, nstep=10)
@@ -57,7 +57,7 @@ def test_callback_is_removed_after_a_run_and_ignores_other_data() -> None:
 def test_run_refuses_to_overwrite_a_foreign_callback() -> None:
     sc = load_scenario(SCENARIOS / "liftoff_B.toml", duration=0.002)
     kn.compile_callback()
-    mujoco.set_mjcb_control(kn._callback.ctypes)
+    mujoco.set_mjcb_control(kn._compiled.ctypes)
     try:
         with pytest.raises(RuntimeError, match="another mjcb_control"):
             run_scenario(sc)
