@@ -38,7 +38,7 @@ from . import mjcf
 from .realisation import Realisation, realise
 from .summary import MAX_STRIKES, summarize
 
-CHECK_STEPS = 500
+CHECK_STEPS = 2000
 """Physics steps between divergence checks."""
 SEAT_DEPTH = 1e-7
 """Depth (m) a table starting on its pads is placed into them (about its static sink), so
@@ -208,7 +208,7 @@ class Twin:
         kn.compile_callback()  # once per process; wall_time_s times the stepping alone
         wall = time.perf_counter()
         with kn.Installed(d, arrays.run):
-            block = CHECK_STEPS + 1  # checks after steps 500, 1000, ...
+            block = CHECK_STEPS + 1  # checks after steps CHECK_STEPS, 2 CHECK_STEPS, ...
             while done < steps:
                 k = min(block, steps - done)
                 arrays.fill_noise(done, k)
@@ -494,7 +494,6 @@ class _Monitor:
     def __init__(self, bound: np.ndarray, power_on: np.ndarray | None = None) -> None:
         self.bound = bound
         self.power_on = power_on  # per logged row; strikes while the power is off do not count
-        self.lifted = False
         self.strikes = 0
         self.prev_contact = True
         self.first_bad_row = 1 << 62
@@ -513,16 +512,19 @@ class _Monitor:
         deep = np.flatnonzero((np.abs(block) > self.bound).any(axis=1))
         if deep.size:
             return float(t[start + deep[0]]), "a magnet point passed its pad (contact failed)"
-        for k in range(start, stop):
-            c = bool(contact[k])
-            if not c:
-                self.lifted = True
-            elif self.lifted and not self.prev_contact and (
-                    self.power_on is None or self.power_on[k]):
-                self.strikes += 1
-                if self.strikes >= MAX_STRIKES:
-                    return float(t[k]), f"{self.strikes} pad strikes after lift-off"
-            self.prev_contact = c
+        if stop <= start:
+            return None
+        # a strike: contact after a row without it (so the table had lifted), power on
+        c = contact[start:stop]
+        strike = c & ~np.concatenate([[self.prev_contact], c[:-1]])
+        if self.power_on is not None:
+            strike &= self.power_on[start:stop].astype(bool)
+        self.prev_contact = bool(c[-1])
+        hits = np.flatnonzero(strike)
+        if self.strikes + hits.size >= MAX_STRIKES:
+            k = start + int(hits[MAX_STRIKES - self.strikes - 1])
+            return float(t[k]), f"{MAX_STRIKES} pad strikes after lift-off"
+        self.strikes += hits.size
         return None
 
 
