@@ -1,9 +1,10 @@
 """The compiled step kernel: what happens to the table's electronics in one physics step.
 
-MuJoCo calls :func:`callback` as its ``mjcb_control`` inside ``mujoco.mj_step(m, d, nstep)``,
-after the position and velocity stages and before actuation, so the kernel sees the step's
-``site_xpos``, ``qvel`` and ``xipos``. Per step, in this order, each stage a small compiled
-function with one job (all of them read named record fields, no offsets):
+MuJoCo calls :func:`_callback` (compiled as a cfunc) as its ``mjcb_control`` inside
+``mujoco.mj_step(m, d, nstep)``, after the position and velocity stages and before actuation,
+so the kernel (:func:`step`) sees the step's ``site_xpos``, ``qvel`` and ``xipos``. Per step,
+in this order, each stage a small compiled function with one job (all of them read named record
+fields, no offsets):
 
 1. :func:`apply_faults`: the fault state scheduled for this step (sim/faults.py);
 2. :func:`read_points`: sensor and magnet displacements along the pair axes, pad contact;
@@ -116,8 +117,8 @@ _FAST = {"reassoc", "contract"}
 checks must still work)."""
 _jit = njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAST)
 _stage = njit(cache=True, nogil=True, error_model="numpy", inline="always", fastmath=_FAST)
-"""Stages, and :func:`step` itself, are inlined into :func:`run_step` (numba IR inlining): no
-call passes the array tuples, and LLVM keeps only the views a run's step reads."""
+"""Stages and the view builder are inlined into :func:`step` (numba IR inlining): no call
+passes the array tuples, and LLVM keeps only the views a run's step reads."""
 _trapezoid = _stage(trapezoid_point)
 
 
@@ -385,38 +386,6 @@ def external_loads(c, mj, sched):
         c.event_i += 1
 
 
-@_stage
-def step(c, ch, mj, an, dg, aw, sched, lg):
-    """One physics step of the electronics, in the order of the module docstring."""
-    apply_faults(c, ch, sched)
-    touching = read_points(ch, mj.site)
-    sensor_voltages(ch, an)
-    logging = c.n == c.next_log
-    if logging:
-        log_state(c, ch, mj, an, lg, touching)
-    keep_previous(ch, mj)
-    read_sensors(c, ch, sched)
-    save_integrators(c, an, dg, aw)
-    if c.sample_steps > 0 and c.count % c.sample_steps == 0:
-        sample_controller(c, ch, dg)
-    advance_analog(c, ch, an)
-    sensor_voltages(ch, an)
-    clamp_currents(c, ch, an, dg, aw)
-    c.count += 1
-    pair_forces(c, ch, mj.ctrl)
-    x_ref = motor_force(c, mj)
-    external_loads(c, mj, sched)
-    if logging:
-        r = c.row
-        for k in range(N_CH):
-            lg.log[r, L_UR + k] = ch[k].seen
-        lg.log[r, L_MOTOR] = mj.ctrl[c.motor_actuator]
-        lg.log[r, L_XREF] = x_ref
-        c.row = r + 1
-        c.next_log += c.every
-    c.n += 1
-
-
 # ---------------------------------------------------------------------------- the callback
 
 @intrinsic
@@ -451,7 +420,7 @@ def _i64(addr, shape):
     return carray(_as_ptr(addr), shape, dtype=np.int64)
 
 
-@_jit
+@_stage
 def patch_payload(c):
     """Copy a payload state's model bytes into the live MjModel at its step (faults.py)."""
     if c.payload_i >= c.n_payload:
@@ -469,12 +438,10 @@ def patch_payload(c):
         c.payload_i += 1
 
 
-@_jit
-def run_step(addr):
-    """Rebuild the views of one run from its RUN record at `addr`, and step it."""
+@_stage
+def views(addr):
+    """The record and array views of the run whose RUN record is at `addr`."""
     c = carray(_as_ptr(addr), (1,), dtype=RUN)[0]
-    if c.n >= c.steps:
-        return
     ch = carray(_as_ptr(c.a_channels), (N_CH,), dtype=CHANNEL)
     mj = Mj(_f64(c.a_site, (c.nsite * 3,)), _f64(c.a_ctrl, (c.nu,)), _f64(c.a_qpos, (c.nq,)),
             _f64(c.a_qprev, (c.nq,)), _f64(c.a_qvel, (c.nv,)), _f64(c.a_xipos, (c.nbody, 3)),
@@ -505,8 +472,46 @@ def run_step(addr):
                      _f64(c.a_held, (max(c.n_held, 1),)))
     lg = Log(_f64(c.a_log, (c.rows, N_LOG)),
              carray(_as_ptr(c.a_contact), (c.rows,), dtype=np.uint8))
+    return c, ch, mj, an, dg, aw, sched, lg
+
+
+@_jit
+def step(addr):
+    """One physics step of the electronics of the run whose RUN record is at `addr`, in the
+    order of the module docstring (nothing once the run has all its steps). The stages are
+    inlined here (not into a separate function taking the views): numba's IR inlining copies
+    a callee's whole scope per block, so inlining one large function costs minutes to compile."""
+    c, ch, mj, an, dg, aw, sched, lg = views(addr)
+    if c.n >= c.steps:
+        return
     patch_payload(c)
-    step(c, ch, mj, an, dg, aw, sched, lg)
+    apply_faults(c, ch, sched)
+    touching = read_points(ch, mj.site)
+    sensor_voltages(ch, an)
+    logging = c.n == c.next_log
+    if logging:
+        log_state(c, ch, mj, an, lg, touching)
+    keep_previous(ch, mj)
+    read_sensors(c, ch, sched)
+    save_integrators(c, an, dg, aw)
+    if c.sample_steps > 0 and c.count % c.sample_steps == 0:
+        sample_controller(c, ch, dg)
+    advance_analog(c, ch, an)
+    sensor_voltages(ch, an)
+    clamp_currents(c, ch, an, dg, aw)
+    c.count += 1
+    pair_forces(c, ch, mj.ctrl)
+    x_ref = motor_force(c, mj)
+    external_loads(c, mj, sched)
+    if logging:
+        r = c.row
+        for k in range(N_CH):
+            lg.log[r, L_UR + k] = ch[k].seen
+        lg.log[r, L_MOTOR] = mj.ctrl[c.motor_actuator]
+        lg.log[r, L_XREF] = x_ref
+        c.row = r + 1
+        c.next_log += c.every
+    c.n += 1
 
 
 @intrinsic
@@ -531,7 +536,7 @@ def _callback(m, d):
     table = carray(_as_ptr(_registry()), (MAX_SLOTS, 2), dtype=np.int64)
     for s in range(MAX_SLOTS):
         if table[s, 0] == daddr:
-            run_step(table[s, 1])
+            step(table[s, 1])
             return
 
 
