@@ -72,9 +72,9 @@ FAULT_CHANNEL = np.dtype([("s_mode", "i8"), ("s_value", "f8"), ("s_bias", "f8"),
                          align=True)
 """A scheduled fault state from `step` on: global fields, and per channel (sim/faults.py)."""
 
-_ADDRESSES = ("site", "ctrl", "qpos", "qprev", "qvel", "xipos", "xfrc", "channels", "ad",
-              "bd", "mx", "mw", "ux", "nx", "nw", "no", "w_index", "out_channel", "z",
-              "z_new", "w",
+_ADDRESSES = ("site", "ctrl", "qpos", "qprev", "qvel", "xipos", "xfrc", "channels", "rows",
+              "ux", "nx", "nw", "no", "w_index", "out_channel", "z",
+              "z_new",
               "cad", "cbd", "ccd", "cdd", "dx", "dn", "d_channel", "xd", "xd_new", "int_at",
               "int_weight", "int_prev", "fault_state", "fault_channel", "ev_step", "ev_value",
               "held", "log", "contact", "noise", "amp_gain", "vs_at", "cur_at", "p_step", "p_addr",
@@ -105,8 +105,8 @@ LOG_FIELDS = (("qpos", L_QPOS, 7), ("u_magnet", L_UM, 6), ("u_sensor", L_US, 6),
               ("u_read", L_UR, 6), ("x_reference", L_XREF, 1))
 
 Mj = namedtuple("Mj", "site ctrl qpos qprev qvel xipos xfrc")
-Analog = namedtuple("Analog", "ad bd mx mw ux nx nw no w_index out_channel z z_new w "
-                    "amp_gain vs_at cur_at")
+Analog = namedtuple("Analog", "rows ux nx nw no w_index out_channel z z_new amp_gain vs_at "
+                    "cur_at")
 Digital = namedtuple("Digital", "cad cbd ccd cdd dx dn d_channel xd xd_new")
 Windup = namedtuple("Windup", "int_at int_weight int_prev")
 Schedule = namedtuple("Schedule", "fault_state fault_channel ev_step ev_value noise held")
@@ -266,20 +266,20 @@ def _dot(row, x, n):
 
 @_stage
 def advance_analog(c, ch, an):
-    """Each analog block by one exact step: the mean current over the step into `applied`,
-    z <- A_d z + B_d w, and (analog controller) the new U_out."""
+    """Each analog block by one exact step over its vector z = [states; inputs] (the rows of
+    realisation.Realisation.step_rows): the mean current over the step into `applied`, the
+    states to z+ = A_d z + B_d w, and (analog controller) the new U_out."""
     v = c.amp_variant
-    w = an.w
     for b in range(an.nx.shape[0]):
         n, nw, no = an.nx[b], an.nw[b], an.no[b]
         z = an.z[b]
         for j in range(nw):
-            w[j] = _input(ch, an.w_index[b, j])
+            z[n + j] = _input(ch, an.w_index[b, j])
+        rows = an.rows[v, b]
         for i in range(no):
-            ch[an.out_channel[b, i]].applied = (_dot(an.mx[v, b, i], z, n)
-                                                + _dot(an.mw[v, b, i], w, nw))
+            ch[an.out_channel[b, i]].applied = _dot(rows[n + i], z, n + nw)
         for i in range(n):
-            an.z_new[b, i] = _dot(an.ad[v, b, i], z, n) + _dot(an.bd[v, b, i], w, nw)
+            an.z_new[b, i] = _dot(rows[i], z, n + nw)
         for i in range(n):
             z[i] = an.z_new[b, i]
         if c.sample_steps == 0:
@@ -447,12 +447,10 @@ def views(addr):
             _f64(c.a_qprev, (c.nq,)), _f64(c.a_qvel, (c.nv,)), _f64(c.a_xipos, (c.nbody, 3)),
             _f64(c.a_xfrc, (c.nbody, 6)))
     nb, nx, nw, no, nv = c.nb, c.nxmax, c.nwmax, c.nomax, c.nvariant
-    an = Analog(_f64(c.a_ad, (nv, nb, nx, nx)), _f64(c.a_bd, (nv, nb, nx, nw)),
-                _f64(c.a_mx, (nv, nb, no, nx)), _f64(c.a_mw, (nv, nb, no, nw)),
-                _f64(c.a_ux, (nb, no, nx)),
+    an = Analog(_f64(c.a_rows, (nv, nb, nx + no, nx + nw)), _f64(c.a_ux, (nb, no, nx)),
                 _i64(c.a_nx, (nb,)), _i64(c.a_nw, (nb,)), _i64(c.a_no, (nb,)),
                 _i64(c.a_w_index, (nb, nw)), _i64(c.a_out_channel, (nb, no)),
-                _f64(c.a_z, (nb, nx)), _f64(c.a_z_new, (nb, nx)), _f64(c.a_w, (nw,)),
+                _f64(c.a_z, (nb, nx + nw)), _f64(c.a_z_new, (nb, nx)),
                 _f64(c.a_amp_gain, (nv, N_CH)), _i64(c.a_vs_at, (N_CH, 2)),
                 _i64(c.a_cur_at, (N_CH, 2)))
     nd, dx, dn = c.nd, c.dxmax, c.dnmax

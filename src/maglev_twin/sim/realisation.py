@@ -176,6 +176,21 @@ class Realisation:
                     mu[k, int(self.w_index[b, j])] += self.mw[0, b, i, j]
         return ad, bu, m, mu
 
+    def step_rows(self) -> np.ndarray:
+        """The analog step of each variant and block as rows over the block's vector [z; w]
+        (its n states, then its nw inputs): rows 0..n-1 give z+, rows n..n+no-1 the mean
+        currents over the step; shape (V, nb, nx + no, nx + nw), zero-padded."""
+        nv, nb, nx = self.ad.shape[:3]
+        nw, no = self.bd.shape[3], self.mx.shape[2]
+        rows = np.zeros((nv, nb, nx + no, nx + nw))
+        for b in range(nb):
+            n, m, k = int(self.nx[b]), int(self.nw[b]), int(self.no[b])
+            rows[:, b, :n, :n] = self.ad[:, b, :n, :n]
+            rows[:, b, :n, n:n + m] = self.bd[:, b, :n, :m]
+            rows[:, b, n:n + k, :n] = self.mx[:, b, :k, :n]
+            rows[:, b, n:n + k, n:n + m] = self.mw[:, b, :k, :m]
+        return rows
+
 
 def sample_steps_of(ctl: Controller, dt: float) -> int:
     """Physics steps per controller sample (0 for an analog controller)."""

@@ -337,9 +337,9 @@ class StepArrays:
         ch["stop"], ch["gap"] = twin.stop, consts["gap"]
         ch["ks"], ch["ki"], ch["i_weight"] = consts["ks"], consts["ki"], consts["i_weight"]
         ch["hold_event"] = -1
-        self.z = np.zeros(real.ad.shape[1:3])
-        self.z_new = np.zeros_like(self.z)
-        self.w = np.zeros(real.bd.shape[3])
+        self.z = np.zeros((real.ad.shape[1], real.ad.shape[2] + real.bd.shape[3]))
+        self.z_new = np.zeros(real.ad.shape[1:3])
+        self.step_rows = real.step_rows()
         self.xd = np.zeros(real.cad.shape[:2])
         self.xd_new = np.zeros_like(self.xd)
         self._settle(twin, real)
@@ -370,10 +370,10 @@ class StepArrays:
         arrays = {
             "site": d.site_xpos, "ctrl": d.ctrl, "qpos": d.qpos, "qprev": self.qprev,
             "qvel": d.qvel,
-            "xipos": d.xipos, "xfrc": d.xfrc_applied, "channels": ch, "ad": real.ad,
-            "bd": real.bd, "mx": real.mx, "mw": real.mw, "ux": real.ux,
+            "xipos": d.xipos, "xfrc": d.xfrc_applied, "channels": ch, "rows": self.step_rows,
+            "ux": real.ux,
             "nx": real.nx, "nw": real.nw, "no": real.no, "w_index": real.w_index,
-            "out_channel": real.out_channel, "z": self.z, "z_new": self.z_new, "w": self.w,
+            "out_channel": real.out_channel, "z": self.z, "z_new": self.z_new,
             "cad": real.cad, "cbd": real.cbd, "ccd": real.ccd, "cdd": real.cdd, "dx": real.dx,
             "dn": real.dn, "d_channel": real.d_channel, "xd": self.xd, "xd_new": self.xd_new,
             "int_at": real.int_at if len(real.int_at) else np.zeros((1, 2), np.int64),
