@@ -10,8 +10,17 @@ the motor force ``f_motor`` (N). Outputs: pose, ``u_<ch>``, ``us_<ch>`` (m), ``i
 names, assembled in closed form (a test checks the two agree).
 
 Each state also carries a kind (``mechanical``, ``sensor lag``, ``amplifier``, ``integrator``,
-``derivative filter``, ``controller``) and the channel or mode it belongs to (or None), which the
-mode table uses to name the modes.
+``derivative filter``, ``controller``, ``delay``) and the channel or mode it belongs to (or
+None), which the mode table uses to name the modes.
+
+**Digital controllers.** For a controller with a sample time T the loop is the discrete-time
+one the twin runs, x[k+1] = A x[k] + B w[k] at the sample instants t_k = k T (``dt = T``): the
+analog plant (mechanics, sensor and amplifier lags) discretised exactly by zero-order hold over
+T (the held controller output drives the amplifiers; wrench and reference inputs are held over
+the sample too), the controller sampling the sensor voltages at t_k with the matrices the twin
+runs (:meth:`Controller.discretised`), and with ``delay`` one state ``<ch>.delay`` per output
+holding the previous sample's command (the computation delay). ``uout_<ch>`` is the command
+applied to the amplifier over [t_k, t_k+1).
 """
 
 from __future__ import annotations
@@ -19,6 +28,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import ClassVar
 
+import control
 import numpy as np
 import scipy.linalg
 
@@ -30,7 +40,11 @@ from ..model.plant import Plant, build_plant, dof_indices
 N_CH = len(CHANNELS)
 _KIND_OF_SUFFIX = {"integral": "integrator", "dfilter": "derivative filter"}
 
-__all__ = ["LinearModel", "build_linear_model", "dof_indices", "structural_zero_count"]
+__all__ = ["LinearModel", "build_linear_model", "continuous_equivalent", "dof_indices",
+           "loop_description", "loop_eigenvalues", "structural_zero_count"]
+Z_FLOOR = 1e-12
+"""Discrete eigenvalues with |z| below this (the computation delay's z = 0, or lags 28 times
+faster than the sample rate) have no meaningful continuous equivalent log(z)/T: dropped."""
 
 
 @dataclass(frozen=True)
@@ -41,8 +55,33 @@ class LinearModel(Plant):
     state_keys: tuple[str | None, ...]
     controller: Controller
     b_amp: np.ndarray
-    """(n, 6): where a voltage added at each amplifier input enters the closed loop."""
+    """(n, 6): where a voltage added at each amplifier input enters the closed loop (digital:
+    held over the sample)."""
+    dt: float = 0.0
+    """0 for the continuous loop; the sample time T (s) of a digital controller's loop."""
+    b_out: np.ndarray | None = None
+    """(n, 6): where a voltage added at each controller output, before the computation delay,
+    enters (None: at the amplifier input, b_amp)."""
     name: ClassVar[str] = "maglev_table"
+
+    @property
+    def discrete(self) -> bool:
+        return self.dt > 0
+
+    @property
+    def b_command(self) -> np.ndarray:
+        """b_out if the loop has a computation delay, else b_amp."""
+        return self.b_amp if self.b_out is None else self.b_out
+
+    def ss(self) -> control.StateSpace:
+        """python-control StateSpace with named signals (discrete with dt = T if digital)."""
+        return control.ss(self.a, self.b, self.c, self.d, self.dt, states=list(self.states),
+                          inputs=list(self.inputs), outputs=list(self.outputs),
+                          name=self.name)
+
+    def describe(self) -> str:
+        """What loop this is, in words (:func:`loop_description`)."""
+        return loop_description(self.controller)
 
     def state_index(self, name: str) -> int:
         return self.states.index(name)
@@ -70,17 +109,137 @@ def _controller_states(ctl: Controller) -> tuple[list[str], list[str], list[str 
     return names, kinds, keys
 
 
-def close_loop(plant: Plant, ctl: Controller) -> LinearModel:
-    """The plant with `ctl` in the loop, e = U_r - v_s, u_amp = U_out (closed form)."""
-    if ctl.digital:
-        raise ParameterError("linear model: a digital controller needs the discrete-time "
-                             "analysis (not available for this command yet)")
+def loop_description(ctl: Controller | None) -> str:
+    """'continuous-time loop' (analog controller, or None: the analog PID), or e.g.
+    'discrete-time loop at 20 kHz, zoh, delay 1 sample' (digital)."""
+    if ctl is None or not ctl.digital:
+        return "continuous-time loop"
+    delay = "delay 1 sample" if ctl.delay else "no delay"
+    return (f"discrete-time loop at {_rate(1.0 / ctl.sample_time)}, {ctl.discretisation}, "
+            f"{delay}")
+
+
+def _rate(hz: float) -> str:
+    """A sample rate for people: '20 kHz', '250 kHz', '1.5 MHz'."""
+    for scale, unit in ((1e6, "MHz"), (1e3, "kHz")):
+        if hz >= scale:
+            return f"{hz / scale:.4g} {unit}"
+    return f"{hz:.4g} Hz"
+
+
+def _controller_matrices(ctl: Controller) -> tuple[np.ndarray, ...]:
+    """(A, B, C, D) of the whole law as float arrays (discrete at T if digital)."""
     k = ctl.as_statespace()
-    ak, bk, ck, dk = (np.asarray(m, dtype=float) for m in (k.A, k.B, k.C, k.D))
-    ak = ak.reshape(k.nstates, k.nstates)
-    bk = bk.reshape(k.nstates, N_CH)
-    ck = ck.reshape(N_CH, k.nstates)
-    npl, nk = plant.a.shape[0], k.nstates
+    return (np.asarray(k.A, dtype=float).reshape(k.nstates, k.nstates),
+            np.asarray(k.B, dtype=float).reshape(k.nstates, N_CH),
+            np.asarray(k.C, dtype=float).reshape(N_CH, k.nstates),
+            np.asarray(k.D, dtype=float).reshape(N_CH, N_CH))
+
+
+def _plant_kinds(plant: Plant) -> tuple[list[str], list[str | None]]:
+    """Kind and channel of each plant state."""
+    kinds, keys = [], []
+    for s in plant.states:
+        owner, _, suffix = s.partition(".")
+        if suffix == "sensor_v":
+            kinds.append("sensor lag")
+            keys.append(owner)
+        elif suffix == "current":
+            kinds.append("amplifier")
+            keys.append(owner)
+        else:
+            kinds.append("mechanical")
+            keys.append(None)
+    return kinds, keys
+
+
+def zoh(a: np.ndarray, b: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact zero-order-hold discretisation (e^{a t}, int_0^t e^{a s} ds b) of dx/dt = a x + b w."""
+    n, m = a.shape[0], b.shape[1]
+    block = np.zeros((n + m, n + m))
+    block[:n, :n] = a * t
+    block[:n, n:] = b * t
+    phi = scipy.linalg.expm(block)
+    return phi[:n, :n], phi[:n, n:]
+
+
+def _close_loop_discrete(plant: Plant, ctl: Controller) -> LinearModel:
+    """The sampled loop of a digital controller at its sample time (module docstring).
+
+    x = [plant, controller, (delay)]; e[k] = U_r - v_s(t_k), y[k] = C_k x_k + D_k e[k],
+    x_k <- A_k x_k + B_k e[k]; the amplifiers get u[k] = y[k], or with the delay u[k] = h[k],
+    h <- y[k]; the plant advances by its exact ZOH transition over T with u[k] held.
+    """
+    t = float(ctl.sample_time)
+    ak, bk, ck, dk = _controller_matrices(ctl)
+    npl, nk = plant.a.shape[0], ak.shape[0]
+    phi, gam = zoh(plant.a, plant.b, t)
+    vs = plant.c[plant.rows([f"vs_{ch}" for ch in CHANNELS])]
+    amp = plant.columns([f"uamp_{ch}" for ch in CHANNELS])
+    wrench_cols = [j for j, name in enumerate(plant.inputs) if not name.startswith("uamp_")]
+    motor = [j for j in wrench_cols if plant.inputs[j] == "f_motor"]
+    order = [j for j in wrench_cols if j not in motor]
+    gu = gam[:, amp]
+    nd = N_CH if ctl.delay else 0
+    n = npl + nk + nd
+    p_, k_, h_ = slice(0, npl), slice(npl, npl + nk), slice(npl + nk, n)
+    y_x = np.zeros((N_CH, n))  # controller output y[k] = y_x x + D_k ref
+    y_x[:, p_] = -dk @ vs
+    y_x[:, k_] = ck
+    u_x = np.zeros((N_CH, n))  # command applied over the sample
+    if ctl.delay:
+        u_x[:, h_] = np.eye(N_CH)
+    else:
+        u_x[:] = y_x
+    a = np.zeros((n, n))
+    a[p_, p_] = phi
+    a[p_] += gu @ u_x
+    a[k_, p_] = -bk @ vs
+    a[k_, k_] = ak
+    n_in = len(wrench_cols) + N_CH
+    b = np.zeros((n, n_in))
+    b[p_, :len(order)] = gam[:, order]
+    refs = slice(len(order), len(order) + N_CH)
+    b[k_, refs] = bk
+    if ctl.delay:
+        a[h_] = y_x
+        b[h_, refs] = dk
+    else:
+        b[p_, refs] = gu @ dk
+    if motor:
+        b[p_, -1] = gam[:, motor[0]]
+    dofs = plant.dofs
+    keep = [*dofs, *(f"u_{ch}" for ch in CHANNELS), *(f"us_{ch}" for ch in CHANNELS),
+            *(f"i_{ch}" for ch in CHANNELS)]
+    c = np.vstack([np.hstack([plant.c[plant.rows(keep)], np.zeros((len(keep), n - npl))]),
+                   u_x])
+    d = np.zeros((c.shape[0], n_in))
+    if not ctl.delay:
+        d[-N_CH:, refs] = dk
+    inputs = (*[plant.inputs[j] for j in order], *(f"ref_{ch}" for ch in CHANNELS),
+              *(["f_motor"] if motor else []))
+    outputs = (*keep, *(f"uout_{ch}" for ch in CHANNELS))
+    names, kinds, keys = _controller_states(ctl)
+    plant_kinds, plant_keys = _plant_kinds(plant)
+    delay_names = [f"{ch}.delay" for ch in CHANNELS] if ctl.delay else []
+    b_amp = np.zeros((n, N_CH))
+    b_amp[p_] = gu
+    b_out = None
+    if ctl.delay:
+        b_out = np.zeros((n, N_CH))
+        b_out[h_] = np.eye(N_CH)
+    return LinearModel(a, b, c, d, (*plant.states, *names, *delay_names), inputs, outputs,
+                       dofs, (*plant_kinds, *kinds, *(["delay"] * nd)),
+                       (*plant_keys, *keys, *(CHANNELS if nd else ())), ctl, b_amp, t, b_out)
+
+
+def close_loop(plant: Plant, ctl: Controller) -> LinearModel:
+    """The plant with `ctl` in the loop, e = U_r - v_s, u_amp = U_out (closed form); for a
+    digital controller the sampled loop at its sample time (module docstring)."""
+    if ctl.digital:
+        return _close_loop_discrete(plant, ctl)
+    ak, bk, ck, dk = _controller_matrices(ctl)
+    npl, nk = plant.a.shape[0], ak.shape[0]
     vs = plant.c[plant.rows([f"vs_{ch}" for ch in CHANNELS])]  # (6, npl)
     bu = plant.b[:, plant.columns([f"uamp_{ch}" for ch in CHANNELS])]
     wrench_cols = [j for j, name in enumerate(plant.inputs) if not name.startswith("uamp_")]
@@ -112,18 +271,7 @@ def close_loop(plant: Plant, ctl: Controller) -> LinearModel:
               *(["f_motor"] if motor else []))
     outputs = (*keep, *(f"uout_{ch}" for ch in CHANNELS))
     names, kinds, keys = _controller_states(ctl)
-    plant_kinds, plant_keys = [], []
-    for s in plant.states:
-        owner, _, suffix = s.partition(".")
-        if suffix == "sensor_v":
-            plant_kinds.append("sensor lag")
-            plant_keys.append(owner)
-        elif suffix == "current":
-            plant_kinds.append("amplifier")
-            plant_keys.append(owner)
-        else:
-            plant_kinds.append("mechanical")
-            plant_keys.append(None)
+    plant_kinds, plant_keys = _plant_kinds(plant)
     b_amp = np.vstack([bu, np.zeros((nk, N_CH))])
     return LinearModel(a, b, c, d, (*plant.states, *names), inputs, outputs, dofs,
                        (*plant_kinds, *kinds), (*plant_keys, *keys), ctl, b_amp)
@@ -145,7 +293,7 @@ def structural_zero_count(model: LinearModel) -> int:
     modal controller). Counted as the zero eigenvalues (|lambda| below 1e-6 of the loop's
     scale) in which the mechanical states take no part (participation factors).
     """
-    lam, w, v = scipy.linalg.eig(model.a, left=True, right=True)
+    lam, w, v = loop_eigenvalues(model)
     scale = max(1.0, float(np.abs(lam).max())) ** 0.5
     near = np.flatnonzero(np.abs(lam) < 1e-6 * scale)
     if near.size == 0:
@@ -154,3 +302,24 @@ def structural_zero_count(model: LinearModel) -> int:
     part = np.abs(v[:, near] * w[:, near].conj())
     part /= part.sum(axis=0, keepdims=True)
     return int(np.sum(part[mech].sum(axis=0) < 1e-6))
+
+
+def continuous_equivalent(z: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """s = log(z)/dt (1/s) of discrete eigenvalues z at sample time dt (s), and the mask of the
+    z kept (|z| > Z_FLOOR; the others are dropped from s)."""
+    z = np.asarray(z).astype(complex)
+    keep = np.abs(z) > Z_FLOOR
+    return np.log(z[keep]) / dt, keep
+
+
+def loop_eigenvalues(model: LinearModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Eigenvalues (1/s) of the loop with left and right eigenvectors (columns).
+
+    Continuous loop: those of A. Discrete loop: the continuous equivalents s = log(z)/T, the
+    z ~ 0 dropped (with their vectors); a structural z = 1 is s = 0.
+    """
+    lam, w, v = scipy.linalg.eig(model.a, left=True, right=True)
+    if model.discrete:
+        lam, keep = continuous_equivalent(lam, model.dt)
+        w, v = w[:, keep], v[:, keep]
+    return lam, w, v

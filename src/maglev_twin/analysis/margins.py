@@ -17,6 +17,13 @@ sensitivity function: A below 3 (9.5 dB), B below 4 (12 dB), C below 5 (14 dB), 
 The limits are taken as the standard states them (ISO_ZONE_LIMITS); they are applied here to
 a magnetically levitated table, which the standard (written for rotor bearings) does not
 cover.
+
+A digital controller's loop is discrete-time (sample time T, see :mod:`.linear_model`): the
+loops are broken at the same places, L(z) is a discrete StateSpace (``dt = T``), evaluated on
+the unit circle z = e^{j omega T} from the grid's lowest frequency up to the Nyquist frequency
+pi/T (where L is real, so a negative L there is a phase crossover), and a loop is stable when
+every |z| < 1. With a computation delay the mode loops are broken before it (at the mode
+command); for a channel the delay is in series with the loop, so L is the same either side.
 """
 
 from __future__ import annotations
@@ -32,6 +39,7 @@ from ..controllers.controller import Controller
 from ..controllers.modal import MODES
 from ..model.parameters import CHANNELS, Parameters
 from .linear_model import LinearModel, build_linear_model, structural_zero_count
+from .modes import spectral_abscissa
 
 ISO_ZONE_LIMITS: tuple[tuple[float, str], ...] = ((3.0, "A"), (4.0, "B"), (5.0, "C"))
 """ISO 14839-3:2006 peak-sensitivity limits: zone A below 3 (9.5 dB), B below 4 (12 dB),
@@ -86,9 +94,10 @@ def _db(x: float) -> float | str:
 def broken_at(model: LinearModel, inject: np.ndarray, command: np.ndarray
               ) -> control.StateSpace:
     """L(s) = -y/w with the loop cut where command row `command` (y = command @ x) is added
-    to the plant through `inject` (n,): the closed loop less that one feedback path."""
+    to the plant through `inject` (n,): the closed loop less that one feedback path (L(z),
+    discrete at the model's dt, for a digital loop)."""
     a = model.a - np.outer(inject, command)
-    return control.ss(a, inject[:, None], -command[None, :], 0.0)
+    return control.ss(a, inject[:, None], -command[None, :], 0.0, model.dt)
 
 
 def channel_loop(model: LinearModel, channel: int) -> control.StateSpace:
@@ -110,18 +119,30 @@ def mode_loop(model: LinearModel, mode: int) -> control.StateSpace:
                     for ch in CHANNELS])
     command = -float(ld[0, 0]) * (st.sensor_to_mode[mode] @ vs)
     command[first:first + lc.shape[1]] += lc[0]
-    return broken_at(model, model.b_amp @ st.mode_to_channel[:, mode], command)
+    return broken_at(model, model.b_command @ st.mode_to_channel[:, mode], command)
 
 
 def frequency_response(sys: control.StateSpace, omega: np.ndarray) -> np.ndarray:
-    """SISO response at j omega by direct solves (accurate for non-normal A)."""
+    """SISO response at j omega (rad/s) by direct solves (accurate for non-normal A); for a
+    discrete system (dt > 0) at z = e^{j omega dt}."""
     a, b, c, d = (np.asarray(m, float) for m in (sys.A, sys.B, sys.C, sys.D))
     n = a.shape[0]
     eye = np.eye(n)
+    dt = float(sys.dt) if sys.dt else 0.0
+    points = np.exp(1j * omega * dt) if dt else 1j * omega
     out = np.empty(omega.size, complex)
-    for k, w in enumerate(omega):
-        out[k] = (c @ np.linalg.solve(1j * w * eye - a, b))[0, 0] + d[0, 0]
+    for k, p in enumerate(points):
+        out[k] = (c @ np.linalg.solve(p * eye - a, b))[0, 0] + d[0, 0]
     return out
+
+
+def nyquist_grid(omega: np.ndarray, dt: float) -> np.ndarray:
+    """`omega` (rad/s) for a continuous loop (dt = 0); for a discrete one its points below
+    the Nyquist frequency pi/dt, and pi/dt itself as the last point."""
+    if not dt:
+        return omega
+    top = np.pi / dt
+    return np.append(omega[omega < top * (1 - 1e-9)], top)
 
 
 def loop_margins(loop: control.LTI, channel: str = "", omega: np.ndarray = OMEGA,
@@ -129,9 +150,12 @@ def loop_margins(loop: control.LTI, channel: str = "", omega: np.ndarray = OMEGA
     """Gain window, phase margin and peak sensitivity of a SISO loop transfer L(s).
 
     Crossings are found on the grid and refined by linear interpolation; the sensitivity peak
-    is refined by a bounded search in log frequency.
+    is refined by a bounded search in log frequency. A discrete L(z) is evaluated up to its
+    Nyquist frequency (:func:`nyquist_grid`).
     """
     sys = control.ss(loop)
+    dt = float(sys.dt) if sys.dt else 0.0
+    omega = nyquist_grid(omega, dt)
 
     def resp(w: np.ndarray) -> np.ndarray:
         return frequency_response(sys, np.atleast_1d(w))
@@ -150,6 +174,12 @@ def loop_margins(loop: control.LTI, channel: str = "", omega: np.ndarray = OMEGA
                 gm_high = min(gm_high, factor)
             else:
                 gm_low = max(gm_low, factor)
+    if dt and abs(lw[-1].imag) <= 1e-9 * abs(lw[-1]) and lw[-1].real < 0:
+        factor = 1.0 / abs(lw[-1])  # L is real at Nyquist: a crossover without a sign change
+        if factor > 1:
+            gm_high = min(gm_high, factor)
+        else:
+            gm_low = max(gm_low, factor)
     # gain crossovers
     mag = np.abs(lw)
     pm, pm_w = np.inf, np.nan
@@ -173,7 +203,8 @@ def loop_margins(loop: control.LTI, channel: str = "", omega: np.ndarray = OMEGA
     ms, ms_w = (float(-res.fun), float(np.exp(res.x))) if -res.fun > sens[k] else (
         float(sens[k]), float(omega[k]))
     if closed_loop_stable is None:
-        closed_loop_stable = bool(np.all(control.poles(control.feedback(sys, 1)).real < 0))
+        poles = control.poles(control.feedback(sys, 1))
+        closed_loop_stable = bool(np.all(np.abs(poles) < 1) if dt else np.all(poles.real < 0))
     return Margins(channel, float(gm_high), float(gm_low), float(pm),
                    float(pm_w / (2 * np.pi)), ms, float(20 * np.log10(ms)),
                    ms_w / (2 * np.pi), iso_zone(ms) if closed_loop_stable else "D",
@@ -181,11 +212,9 @@ def loop_margins(loop: control.LTI, channel: str = "", omega: np.ndarray = OMEGA
 
 
 def closed_loop_stable(model: LinearModel) -> bool:
-    """True if every eigenvalue but the structural zeros has a negative real part."""
-    lam = np.linalg.eigvals(model.a)
-    n_struct = structural_zero_count(model)
-    lam = np.delete(lam, np.argsort(np.abs(lam))[:n_struct]) if n_struct else lam
-    return bool(lam.real.max() < 0)
+    """True if every eigenvalue but the structural zeros has a negative real part (a
+    discrete loop: every |z| < 1, the structural z = 1 excepted)."""
+    return spectral_abscissa(model.a, structural_zero_count(model), model.dt) < 0
 
 
 def channel_margins(p: Parameters, controller: Controller | None = None) -> list[Margins]:
@@ -215,19 +244,23 @@ def sensitivity_peaks(a_cl: np.ndarray, model: LinearModel, channels: list[int],
     S_k(s) = 1 + c_k (sI - A)^-1 b_k with b_k the channel's amplifier input and c_k its
     controller output: the transfer from a voltage added at the amplifier input to the
     amplifier input. Fast (one eigendecomposition for all channels and frequencies) for maps;
-    the structural modes (uncontrollable from any amplifier input) are dropped.
+    the structural modes (uncontrollable from any amplifier input) are dropped. A discrete loop
+    (model.dt > 0): z = e^{j omega T} up to the Nyquist frequency, structural modes at z = 1.
     """
+    dt = model.dt
     lam, v = np.linalg.eig(a_cl)
     vinv = np.linalg.inv(v)
     keep = np.ones(lam.size, bool)
     if n_structural:
-        keep[np.argsort(np.abs(lam))[:n_structural]] = False
+        keep[np.argsort(np.abs(lam - (1.0 if dt else 0.0)))[:n_structural]] = False
+    omega = nyquist_grid(omega, dt)
+    points = np.exp(1j * omega * dt) if dt else 1j * omega
     out = np.empty(len(channels))
     for j, k in enumerate(channels):
         c = model.output_row(f"uout_{CHANNELS[k]}")
         left = (c @ v)[keep]
         right = (vinv @ model.b_amp[:, k])[keep]
-        s = 1.0 + (left * right) @ (1.0 / (1j * omega[None, :] - lam[keep, None]))
+        s = 1.0 + (left * right) @ (1.0 / (points[None, :] - lam[keep, None]))
         out[j] = float(np.max(np.abs(s)))
     return out
 
@@ -237,21 +270,22 @@ MAP_OMEGA = 2 * np.pi * np.geomspace(10.0, 1e6, 800)
 
 
 def sensitivity_map(p: Parameters, direction: Any, kp: np.ndarray, kd: np.ndarray,
-                    omega: np.ndarray = MAP_OMEGA) -> np.ndarray:
+                    omega: np.ndarray = MAP_OMEGA, controller: Controller | None = None
+                    ) -> np.ndarray:
     """Worst peak sensitivity over the direction's channels, (len(kd), len(kp)); NaN where the
-    closed loop is unstable (the other direction keeps p's gains)."""
+    closed loop is unstable (the other direction keeps p's gains). `controller`: a (digital)
+    PID whose rate options the map keeps (default: the analog PID)."""
     from ..model.parameters import LATERAL, VERTICAL
-    from .stability import Direction
+    from .stability import Direction, pid_at
 
     chans = list(range(6))[VERTICAL if direction is Direction.VERTICAL else LATERAL]
-    n_struct = structural_zero_count(build_linear_model(p))
+    base = build_linear_model(p, controller=pid_at(p, controller))
+    n_struct = structural_zero_count(base)
     out = np.full((len(kd), len(kp)), np.nan)
     for i, b in enumerate(kd):
         for j, a in enumerate(kp):
             q = p.with_gains(direction.gains_key, kp=float(a), kd=float(b))
-            model = build_linear_model(q)
-            lam = np.linalg.eigvals(model.a)
-            lam = np.delete(lam, np.argsort(np.abs(lam))[:n_struct]) if n_struct else lam
-            if lam.real.max() < 0:
+            model = build_linear_model(q, controller=pid_at(q, controller))
+            if spectral_abscissa(model.a, n_struct, model.dt) < 0:
                 out[i, j] = sensitivity_peaks(model.a, model, chans, omega, n_struct).max()
     return out

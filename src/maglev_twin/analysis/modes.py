@@ -9,6 +9,10 @@ states). A mode dominated by a lag state (sensor, derivative filter, amplifier) 
 three times slower than that lag's own pole 1/T is the rigid-body mode seen through that state
 (an ideal-derivative loop makes the filter state carry the velocity), so it is labelled by its
 shape alone. For delta = 0 and equal gains per direction the rotation decouples the loop exactly.
+
+A digital controller's loop is discrete-time (:mod:`.linear_model`): its eigenvalues z are
+reported as their continuous equivalents s = log(z)/T (frequency and damping of s), with z
+kept; the computation delay's z = 0 has no continuous equivalent and is left out.
 """
 
 from __future__ import annotations
@@ -16,17 +20,21 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 from ..controllers.modal import MODES
 from ..model.parameters import CHANNELS, Parameters
-from .linear_model import LinearModel, structural_zero_count
+from .linear_model import (
+    LinearModel,
+    continuous_equivalent,
+    loop_eigenvalues,
+    structural_zero_count,
+)
 
 SHAPES: tuple[str, ...] = ("heave", "roll", "pitch", "warp", "lateral", "yaw")
 DOF_SHAPE = {"x": "travel", "y": "lateral", "z": "heave", "alpha": "roll", "beta": "pitch",
              "omega": "yaw"}
 KINDS: tuple[str, ...] = ("mechanical", "sensor lag", "integrator", "derivative filter",
-                         "controller", "amplifier")
+                         "controller", "amplifier", "delay")
 # rows: channel patterns of each shape (z1, z2, z3, z4, y1, y2), orthonormal
 SHAPE_PATTERNS = np.array([
     [0.5, 0.5, 0.5, 0.5, 0, 0],
@@ -48,6 +56,7 @@ class Mode:
     shape: str
     kind: str
     structural: bool
+    z: complex | None = None  # the discrete eigenvalue e^{lambda T} (digital loop), else None
 
     @property
     def label(self) -> str:
@@ -56,10 +65,13 @@ class Mode:
         return f"{base} (structural)" if self.structural else base
 
     def as_dict(self) -> dict[str, object]:
-        return {"real": self.eigenvalue.real, "imag": self.eigenvalue.imag,
-                "frequency_hz": self.frequency_hz, "damping": self.damping,
-                "label": self.label, "shape": self.shape, "kind": self.kind,
-                "structural": self.structural}
+        out: dict[str, object] = {
+            "real": self.eigenvalue.real, "imag": self.eigenvalue.imag,
+            "frequency_hz": self.frequency_hz, "damping": self.damping, "label": self.label,
+            "shape": self.shape, "kind": self.kind, "structural": self.structural}
+        if self.z is not None:
+            out.update({"z_real": self.z.real, "z_imag": self.z.imag, "z_abs": abs(self.z)})
+        return out
 
 
 def modal_transform(model: LinearModel) -> tuple[np.ndarray, list[str | None], list[str]]:
@@ -115,7 +127,7 @@ def mode_table(model: LinearModel, p: Parameters) -> list[Mode]:
     integrators' warp force fight of a decentralised PID): exact zeros of the model, not
     instabilities.
     """
-    lam, w, v = scipy.linalg.eig(model.a, left=True, right=True)
+    lam, w, v = loop_eigenvalues(model)
     t, shapes, kinds = modal_transform(model)
     vm = t @ v
     wm = t @ w  # T orthogonal: left vectors transform the same way
@@ -148,6 +160,7 @@ def mode_table(model: LinearModel, p: Parameters) -> list[Mode]:
             shape=shape_names[int(np.argmax(shape_p))] if shape_names else "controller",
             kind=kind,
             structural=bool(structural[j]),
+            z=complex(np.exp(ev * model.dt)) if model.discrete else None,
         ))
     return modes
 
@@ -163,9 +176,13 @@ def _lag_rates(p: Parameters, model: LinearModel) -> dict[str, float]:
     return rates
 
 
-def spectral_abscissa(a: np.ndarray, n_structural: int) -> float:
-    """Largest real part (1/s) of the eigenvalues of `a`, less the structural zeros."""
+def spectral_abscissa(a: np.ndarray, n_structural: int, dt: float = 0.0) -> float:
+    """Largest real part (1/s) of the eigenvalues of `a`, less the structural zeros; for a
+    discrete loop (sample time dt > 0) of their continuous equivalents, log(max |z|)/dt, so
+    that < 0 is |z| < 1 either way."""
     lam = np.linalg.eigvals(a)
+    if dt > 0:
+        lam, _ = continuous_equivalent(lam, dt)
     if n_structural:
         lam = np.delete(lam, np.argsort(np.abs(lam))[:n_structural])
     return float(lam.real.max())

@@ -13,6 +13,10 @@ Two independent routes:
   tested by Routh-Hurwitz, vectorised over a whole grid.
 * General: eigenvalues of the full 34 x 34 closed-loop matrix (any delta, any gains), less the
   structural zeros (see linear_model.structural_zero_count).
+* Digital PID (a controller with a sample time): eigenvalues z of the discrete-time closed loop
+  at the sample time (:mod:`.linear_model`), stable when every |z| < 1; the "largest real
+  part" is that of the continuous equivalents, log(max |z|)/T. The polynomial route is
+  continuous-time only and is not used.
 
 Bounds are found by root-finding on the largest real part crossing zero, not read off a grid.
 """
@@ -27,7 +31,7 @@ from enum import StrEnum
 import numpy as np
 from scipy.optimize import brentq, minimize_scalar
 
-from ..controllers.controller import Controller
+from ..controllers.controller import Controller, pid_from_parameters
 from ..controllers.modal import MODES, modal
 from ..model.parameters import Gains, ParameterError, Parameters
 from .linear_model import build_linear_model, structural_zero_count
@@ -129,6 +133,12 @@ def _direction_gains(p: Parameters, direction: Direction, ki: float | None,
     return p.with_gains(direction.gains_key, **gains) if gains else p
 
 
+def pid_at(p: Parameters, like: Controller | None) -> Controller | None:
+    """The decentralised PID of p's gains run as `like` runs (its sample time, delay, ...);
+    None (the analog PID of p) when `like` is None."""
+    return None if like is None else pid_from_parameters(p, **like.rate_options())
+
+
 def _roots(coeffs: np.ndarray) -> np.ndarray:
     """Roots of a stack of polynomials (rows, highest power first, leading coefficient > 0),
     as the eigenvalues of their companion matrices in one call."""
@@ -144,8 +154,11 @@ class GainPlane:
 
     A(K_p, K_d) = A0 + K_p A_p + K_d A_d: the controller matrices are affine in both gains for a
     fixed T_d, so three assemblies give every point of the plane. The pair is one direction's
-    PID gains (decentralised PID), or with `controller` and `mode`, one mode's PID of a modal
-    controller (its other mode laws kept).
+    PID gains (decentralised PID; a `controller` of kind "pid" gives the rate it runs at, e.g.
+    digital), or with `controller` and `mode`, one mode's PID of a modal controller (its other
+    mode laws kept). A digital controller's plane is its discrete-time loop (still affine: the
+    discretisation acts on the law's A and B, the gains sit in C and D), and `abscissa` the
+    largest log|z|/T.
     """
 
     def __init__(self, p: Parameters, direction: Direction,
@@ -156,8 +169,14 @@ class GainPlane:
         self.mode = mode
         if mode is not None and (controller is None or controller.modal is None):
             raise ParameterError("stability: a mode plane needs a modal controller")
-        self.n_structural = structural_zero_count(build_linear_model(p, controller=controller))
-        self.polynomial = mode is None and controller is None and structured(p)
+        if mode is None and controller is not None and controller.kind != "pid":
+            raise ParameterError(f"stability: a direction plane varies the PID gains, not a "
+                                 f"{controller.kind!r} controller's")
+        self.dt = float(controller.sample_time) if controller is not None and \
+            controller.digital else 0.0
+        base = controller if mode is not None else pid_at(p, controller)
+        self.n_structural = structural_zero_count(build_linear_model(p, controller=base))
+        self.polynomial = mode is None and not self.dt and structured(p)
         if self.polynomial:  # exact: the loop splits into the modal SISO loops
             g = getattr(p.control, direction.gains_key)
             loops = modal_loops(p, direction)
@@ -181,9 +200,10 @@ class GainPlane:
         self.a_kd = self._a(0.0, 1.0) - self.a0
 
     def controller_at(self, kp: float, kd: float) -> Controller | None:
-        """The controller at (kp, kd) of a mode plane (None for a direction plane)."""
+        """The controller at (kp, kd): a mode plane's modal law, a direction plane's PID at the
+        given controller's rate (None: the analog PID of the parameters at (kp, kd))."""
         if self.mode is None:
-            return None
+            return pid_at(self.at(kp, kd), self.controller)
         ctl = self.controller
         base = ctl.gains.get(self.mode, getattr(self.params.control,
                                                  "vertical" if self.direction is
@@ -192,9 +212,7 @@ class GainPlane:
         for m, blk in zip(MODES, ctl.modal.laws, strict=True):
             laws[m] = ctl.gains.get(m, blk.system)
         laws[self.mode] = Gains(kp=kp, ki=base.ki, kd=kd, td=base.td)
-        return modal(self.params, laws, sample_time=ctl.sample_time,
-                     discretisation=ctl.discretisation, delay=ctl.delay,
-                     output_limit=ctl.output_limit, anti_windup=ctl.anti_windup)
+        return modal(self.params, laws, **ctl.rate_options())
 
     def _a(self, kp: float, kd: float) -> np.ndarray:
         return build_linear_model(self.at(kp, kd), controller=self.controller_at(kp, kd)).a
@@ -205,11 +223,12 @@ class GainPlane:
     def abscissa(self, kp: float, kd: float) -> float:
         """Largest real part (1/s), structural zeros excluded: the roots of the modal loops'
         characteristic polynomials when the loop splits exactly (delta = 0, equal gains per
-        direction), else the eigenvalues of the closed-loop matrix."""
+        direction, analog), else the eigenvalues of the closed-loop matrix (discrete loop:
+        log(max |z|)/T)."""
         if self.polynomial:
             c = self._c0 + kp * self._c_kp + kd * self._c_kd
             return max(self._other, float(_roots(c).real.max()))
-        return spectral_abscissa(self.matrix(kp, kd), self.n_structural)
+        return spectral_abscissa(self.matrix(kp, kd), self.n_structural, self.dt)
 
     def abscissae(self, kp: Sequence[float], kd: Sequence[float]) -> list[float]:
         """abscissa at each (kp[j], kd[j]); one batched root computation on the polynomial
@@ -235,14 +254,21 @@ def stability_map(p: Parameters, direction: Direction, kp: np.ndarray, kd: np.nd
     """Stable mask (len(kd), len(kp)) over the grid; the other direction keeps p's gains.
 
     method: "routh" (structured only), "eig" (full eigenvalues, two threads) or "auto".
-    With a modal `controller` and `mode`, the plane is that mode's PID (eigenvalues).
+    With a modal `controller` and `mode`, the plane is that mode's PID (eigenvalues). With a
+    digital PID `controller` (no mode), the discrete-time loop's eigenvalues (method
+    "eig-discrete"; "routh" is refused: it is continuous-time only).
     Returns the mask and the method used.
     """
     kp, kd = np.asarray(kp, float), np.asarray(kd, float)
     if mode is not None:
         plane = GainPlane(p, direction, controller, mode)
-        return _eig_mask(plane, kp, kd), "eig"
+        return _eig_mask(plane, kp, kd), "eig-discrete" if plane.dt else "eig"
     q = _direction_gains(p, direction, ki, td)
+    if controller is not None and controller.digital:
+        if method == "routh":
+            raise ParameterError("stability: the Routh route is continuous-time only; a "
+                                 "digital controller's map uses the discrete-loop eigenvalues")
+        return _eig_mask(GainPlane(q, direction, controller), kp, kd), "eig-discrete"
     if method == "routh" and not structured(q):
         raise ParameterError("stability: the Routh route needs delta = 0 and equal gains")
     if method == "routh" or (method == "auto" and structured(q)):

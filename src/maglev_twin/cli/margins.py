@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
 
+from ..analysis.linear_model import loop_description
 from ..analysis.margins import (
     ISO_ZONE_LIMITS,
     channel_margins,
@@ -45,6 +47,10 @@ def run(args: argparse.Namespace) -> int:
                                                               for d in Direction)))
     p = scenario.params
     controller = scenario.controller
+    note = scenario.linear_note()
+    if note is not None:
+        print(f"note: {note}", file=sys.stderr)
+    loop = loop_description(controller)
     margins = channel_margins(p, controller)
     modal_margins = mode_margins(p, controller) if controller.modal is not None else []
     zone = worst_zone([m.zone for m in margins + modal_margins])
@@ -56,23 +62,28 @@ def run(args: argparse.Namespace) -> int:
         with staged_dir(args.maps) as tmp:
             for d in Direction:
                 top = 0.06 if d is Direction.VERTICAL else 0.12
-                kp, kd = region_grid(p)
+                kp, kd = region_grid(p, controller.digital)
+                like = controller if controller.digital else None
                 mask, method = stability_map(p, d, kp, kd, method="eig" if p.geometry.delta
-                                             else "auto")
+                                             else "auto", controller=like)
                 zkp, zkd = np.geomspace(0.3, 300.0, 32), np.geomspace(5e-5, top, 30)
-                ms = sensitivity_map(p, d, zkp, zkd)
+                ms = sensitivity_map(p, d, zkp, zkd, controller=like)
                 g = getattr(p.control, d.gains_key)
                 plot_region(mask, kp, kd, tmp / zone_map_name(d), zones=(zkp, zkd, ms),
                             method=method, points={scenario.name: (g.kp, g.kd)},
                             title=f"{scenario.name}: {d} stable region with ISO 14839-3 zone "
-                                  f"contours (peak sensitivity 3, 4, 5)")
+                                  f"contours (peak sensitivity 3, 4, 5), {loop}")
     if args.json:
-        print(json.dumps({"scenario": scenario.name, "zone": zone,
+        print(json.dumps({"scenario": scenario.name, "zone": zone, "loop": loop,
+                          "sample_time_s": controller.sample_time,
+                          "faults_analysed": note is None, "note": note,
                           "zone_limits": limits, "standard": "ISO 14839-3:2006",
                           "channels": [m.as_dict() for m in margins],
                           "modes": [m.as_dict() for m in modal_margins]}))
         return 0
-    print(f"{scenario.name}: loop at a time, broken at each amplifier input, others closed")
+    print(f"{scenario.name}: loop at a time, broken at each amplifier input, others closed; "
+          f"{loop}" + (" (L(z) on the unit circle up to Nyquist)" if controller.digital
+                       else ""))
     print(f"{'ch':4s} {'GM up':>9s} {'GM down':>9s} {'PM (deg)':>9s} {'at (Hz)':>9s} "
           f"{'Ms':>7s} {'Ms dB':>7s} {'at (Hz)':>9s}  zone")
     for m in margins + modal_margins:

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
+from ..analysis.linear_model import loop_description
 from ..analysis.stability import Direction, stability_bounds, stability_map
 from ..controllers.controller import Controller
 from ..controllers.modal import MODE_DIRECTION, MODES
@@ -38,7 +40,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def system(args: argparse.Namespace) -> tuple[Parameters, Controller | None]:
-    """The parameters (and, for a mode plane, the modal controller) the map is drawn for."""
+    """The parameters (and, for a mode plane, the modal controller; for a digital PID, that
+    PID) the map is drawn for."""
     if args.scenario is None:
         if args.mode is not None:
             raise ParameterError("--mode: needs --scenario with a modal controller")
@@ -47,10 +50,10 @@ def system(args: argparse.Namespace) -> tuple[Parameters, Controller | None]:
         raise ParameterError("--scenario: give the parameters in the scenario, not with "
                              "--params/--delta")
     scenario = load_scenario(args.scenario)
+    note = scenario.linear_note()
+    if note is not None:
+        print(f"note: {note}", file=sys.stderr)
     ctl = scenario.controller
-    if ctl.digital:
-        raise ParameterError(f"{args.scenario}: controller: the maps analyse analog "
-                             "controllers only")
     if ctl.kind == "modal":
         if args.mode is None:
             raise ParameterError(f"{args.scenario}: a modal controller: choose the plane "
@@ -65,7 +68,7 @@ def system(args: argparse.Namespace) -> tuple[Parameters, Controller | None]:
                              f"PID or one mode of a modal controller, not {ctl.kind!r}")
     if args.mode is not None:
         raise ParameterError("--mode: only for a modal controller")
-    return scenario.params, None
+    return scenario.params, ctl if ctl.digital else None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -73,9 +76,9 @@ def run(args: argparse.Namespace) -> int:
     if args.plot is not None:
         check_outputs(OutputFile("--plot", args.plot))
     direction = Direction(args.direction)
-    gains = (controller.gains[args.mode] if controller is not None
+    gains = (controller.gains[args.mode] if args.mode is not None
              else getattr(p.control, direction.gains_key))
-    if controller is not None and (args.ki is not None or args.td is not None):
+    if args.mode is not None and (args.ki is not None or args.td is not None):
         raise ParameterError("--ki/--td: a mode plane keeps its law's K_i and T_d")
     ki = gains.ki if args.ki is None else args.ki
     td = gains.td if args.td is None else args.td
@@ -89,24 +92,29 @@ def run(args: argparse.Namespace) -> int:
         **{name: b.value for name, b in bounds.items()},
         "limiting_mode": {name: b.limiting_mode for name, b in bounds.items()},
         "at": {name: {"kp": b.at_kp, "kd": b.at_kd} for name, b in bounds.items()},
+        "loop": loop_description(controller),
         "seconds": round(elapsed, 3),
     }
     if args.plot is not None:
         from ..io.region_plot import plot_region, region_grid
 
-        kp, kd = region_grid(p)
+        kp, kd = region_grid(p, controller is not None and controller.digital)
         mask, method = stability_map(p, direction, kp, kd, ki=ki, td=td,
                                      controller=controller, mode=args.mode)
         plot_region(mask, kp, kd, args.plot, bounds=bounds, method=method,
                     title=f"{args.mode or direction.value}: stable region, K_i = {ki:g} 1/s, "
-                          f"T_d = {td:g} s, delta = {p.geometry.delta:g} m")
+                          f"T_d = {td:g} s, delta = {p.geometry.delta:g} m, "
+                          f"{result['loop']}")
         result["plot"] = str(args.plot)
     if args.json:
         print(json.dumps(result))
     else:
         print(f"{args.mode + ' mode' if args.mode else direction.value + ' direction'}, "
               f"K_i = {ki:g} 1/s, T_d = {td:g} s, "
-              f"delta = {p.geometry.delta:g} m")
+              f"delta = {p.geometry.delta:g} m, {result['loop']}"
+              + (" (eigenvalues of the sampled loop, |z| < 1; the Routh route is "
+                 "continuous-time only)" if controller is not None and controller.digital
+                 else ""))
         for name, b in bounds.items():
             print(f"  {name:7s} = {b.value:10.5g}   at K_p = {b.at_kp:.5g}, K_d = {b.at_kd:.5g} s"
                   f"   limited by {b.limiting_mode}")

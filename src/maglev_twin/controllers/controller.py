@@ -152,6 +152,13 @@ class Controller:
     def nstates(self) -> int:
         return sum(b.system.nstates for b in self.blocks)
 
+    def rate_options(self) -> dict[str, Any]:
+        """How the law runs (sample_time, discretisation, delay, output_limit, anti_windup),
+        as keyword options of the constructors: the same law with other gains runs alike."""
+        return {"sample_time": self.sample_time, "discretisation": self.discretisation,
+                "delay": self.delay, "output_limit": self.output_limit,
+                "anti_windup": self.anti_windup}
+
     def discretised(self) -> Controller:
         """The digital controller with every block discrete at sample_time (as run)."""
         if self.sample_time is None:

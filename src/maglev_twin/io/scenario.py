@@ -94,6 +94,9 @@ class ControllerRate(StrEnum):
     DIGITAL = "digital"
 
 
+FAULTS_NOT_ANALYSED = "faults are not analysed: the linear model is the healthy machine"
+"""What the linear commands (modes, margins, stability, compare's linear part) say of a
+scenario with fault events."""
 EVENT_KINDS: dict[str, str] = {"force": "N", "torque": "N m", **FAULT_UNITS}
 """Timed event kinds and the unit of their value (fault kinds: faults.FAULT_KINDS)."""
 
@@ -211,6 +214,19 @@ class Scenario:
     events: tuple[Event, ...]
     controller: Controller
     data: Mapping[str, Any] = field(repr=False)
+
+    @property
+    def fault_kinds(self) -> tuple[str, ...]:
+        """The fault kinds among the events (FAULT_KINDS), sorted, each once."""
+        return tuple(sorted({e.kind for e in self.events if e.kind in FAULT_KINDS}))
+
+    def linear_note(self) -> str | None:
+        """The linear commands' note on faults (None without fault events): the linear model
+        is the healthy machine, so a fault is not analysed."""
+        if not self.fault_kinds:
+            return None
+        return (f"{self.source}: {FAULTS_NOT_ANALYSED} (this scenario's "
+                f"{', '.join(self.fault_kinds)} events are left out)")
 
 
 _SECTIONS = ("scenario", "simulation", "parameters", "controller", "initial", "motor", "events")
