@@ -54,7 +54,11 @@ Columns, besides ``point`` and the varied keys (empty = nothing measured):
   negative real part; empty if the model is not finite), ``least_damping_ratio`` and
   ``least_damped_mode`` (the non-structural mode with the least damping ratio, as in
   ``maglev-twin modes``), ``peak_sensitivity`` (worst loop-at-a-time peak |S| over the six
-  channels, as ``maglev-twin margins`` defines it, only when ``linear_stable``).
+  channels, as ``maglev-twin margins`` defines it, only when ``linear_stable``), and
+  ``linear_loop``, which loop these describe: "continuous-time loop", or for a digital
+  controller its discrete-time loop at the sample time (e.g. "discrete-time loop at 20 kHz,
+  zoh, delay 1 sample"; stable = every |z| < 1, damping that of s = ln(z)/T). Fault events are
+  not analysed: the linear model is the healthy machine.
 - twin run: ``verdict`` (levitated, saturated, touchdown, unstable; a run whose state or
   current goes non-finite is unstable), ``divergence`` (why the run was ended early),
   ``settling_time_s``, ``event_time_s`` (divergence, last touchdown, or the first non-finite
@@ -266,7 +270,8 @@ class Sweep:
             fields += [pa.field("linear_stable", pa.bool_()),
                        pa.field("least_damping_ratio", pa.float64()),
                        pa.field("least_damped_mode", pa.string()),
-                       pa.field("peak_sensitivity", pa.float64())]
+                       pa.field("peak_sensitivity", pa.float64()),
+                       pa.field("linear_loop", pa.string())]
         if "twin" in self.evaluate:
             fields += [pa.field("verdict", pa.string()), pa.field("divergence", pa.string()),
                        *(pa.field(name, pa.float64()) for name in (
@@ -443,14 +448,16 @@ def peak_sensitivity(model: LinearModel, n_structural: int, eigenvalues: np.ndar
 
 def linear_metrics(scenario: Scenario) -> dict[str, Any]:
     """Linear-model columns of one point (see the module docstring)."""
-    from ..analysis.linear_model import build_linear_model, structural_zero_count
+    from ..analysis.linear_model import (
+        build_linear_model,
+        loop_description,
+        structural_zero_count,
+    )
     from ..analysis.modes import mode_table
 
     p = scenario.params
     empty = {"linear_stable": None, "least_damping_ratio": None, "least_damped_mode": None,
-             "peak_sensitivity": None}
-    if scenario.controller.digital:  # the continuous-time model does not describe it
-        return empty
+             "peak_sensitivity": None, "linear_loop": loop_description(scenario.controller)}
     with np.errstate(all="ignore"):
         model = build_linear_model(p, controller=scenario.controller)
         if not np.isfinite(model.a).all():
@@ -462,7 +469,8 @@ def linear_metrics(scenario: Scenario) -> dict[str, Any]:
         ms = (peak_sensitivity(model, structural_zero_count(model), eigenvalues) if stable
               else None)
     return {"linear_stable": stable, "least_damping_ratio": _finite_or_none(least.damping),
-            "least_damped_mode": least.label, "peak_sensitivity": _finite_or_none(ms)}
+            "least_damped_mode": least.label, "peak_sensitivity": _finite_or_none(ms),
+            "linear_loop": model.describe()}
 
 
 def peak_after_arrival(u: np.ndarray) -> float:
