@@ -140,7 +140,8 @@ def test_compare_cli_json_keys(tmp_path: Path, capsys: pytest.CaptureFixture[str
 
 
 @pytest.mark.parametrize("text, needle", [
-    ("[simulation]\ncontroller_rate = \"digital\"\n", "analog controller"),
+    ("[[events]]\ntime = 0.01\nkind = \"amplifier_fail\"\nchannel = \"z1\"\n",
+     "faults are not analysed: the linear model is the healthy machine"),
     ("[simulation]\nduration = -1\n", "duration"),
 ])
 def test_compare_bad_input_one_line_nothing_written(tmp_path: Path, text: str, needle: str,

@@ -4,6 +4,7 @@ its limit T -> 0, and its verdicts against short twin runs."""
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 from pathlib import Path
 
@@ -24,7 +25,7 @@ from maglev_twin.io.scenario import FAULTS_NOT_ANALYSED, load_scenario
 from maglev_twin.io.sweep import linear_metrics
 from maglev_twin.model.parameters import Gains
 from maglev_twin.model.plant import build_plant
-from maglev_twin.sim.compare import twin_stable
+from maglev_twin.sim import compare as cmp
 from maglev_twin.sim.twin import run_scenario
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
@@ -78,7 +79,7 @@ def test_sampled_loop_tends_to_the_continuous_loop_as_the_sample_time_shrinks() 
         assert lam.size == cont.size
         errors.append(matched_error(cont, lam, np.maximum(np.abs(cont), 1.0)))
     assert errors[2] < 0.02  # 1.4 % at 1 us (an amplifier mode), 2.8 % at 2 us
-    for coarse, fine in zip(errors, errors[1:], strict=False):
+    for coarse, fine in itertools.pairwise(errors):
         assert 1.7 < coarse / fine < 2.3  # halves with T
 
 
@@ -96,7 +97,7 @@ def test_hand_discrete_loop_margins_at_nyquist() -> None:
 def twin_holds(sets: list[str]) -> bool:
     """A 20 ms twin run of the digital scenario from a small offset: compare's stable rule
     (levitated, no pad, no current at its limit in the last 20 %, the offset decays)."""
-    return twin_stable(run_scenario(load_scenario(DIGITAL, [*LEVITATED, *sets],
+    return cmp.twin_stable(run_scenario(load_scenario(DIGITAL, [*LEVITATED, *sets],
                                                   duration=0.02)))
 
 
@@ -163,3 +164,28 @@ def test_fault_scenarios_say_faults_are_not_analysed(
     assert not out["faults_analysed"] and FAULTS_NOT_ANALYSED in out["note"]
     assert FAULTS_NOT_ANALYSED in captured.err and "amplifier_fail" in captured.err
     assert load_scenario(DIGITAL).linear_note() is None
+
+
+def test_linearised_twin_is_the_sampled_loop_to_second_order_in_the_physics_step() -> None:
+    """The twin's own one-sample matrix (MuJoCo's linearisation, the kernel's order and
+    matrices) against the analytic sampled loop: the error falls 4x per halving of dt."""
+    errors = []
+    for dt in (2e-6, 1e-6):
+        sc = load_scenario(DIGITAL, [f"simulation.timestep={dt}"], duration=1e-3)
+        matches = cmp.match_eigenvalues(sc.params, sc.controller, cmp.twin_eigenvalues(sc))
+        slow = [m["rel_err"] for m in matches
+                if m["rel_err"] is not None and abs(complex(*m["analytic"])) < 2e4]
+        errors.append(max(slow))
+    assert errors[0] < 2e-4 and 3.5 < errors[0] / errors[1] < 4.5
+
+
+def test_twin_run_follows_the_sampled_loop_response() -> None:
+    """A 10 ms twin run from a 2 um heave offset against compare's linear response of the
+    sampled loop (held command, delay, loads switching at physics steps)."""
+    pose = cmp.pose_vector(z=2e-6)
+    sc = cmp.scenario_variant(load_scenario(DIGITAL), pose=pose, on_pads=False, events=[],
+                              duration=0.01, log_interval=1, keep_motor=False)
+    ts = run_scenario(sc).timeseries
+    lin = cmp.linear_response(sc, ts["t"], pose)
+    assert cmp.nrmse(ts["u_magnet"], lin["u_magnet"]) < 1e-4
+    assert cmp.nrmse(ts["controller_output"], lin["controller_output"]) < 1e-3

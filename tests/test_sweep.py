@@ -117,8 +117,8 @@ def test_table_has_inputs_informative_metrics_and_nothing_constant(reference, tm
     assert [r["point"] for r in reference] == list(range(6))
     assert set(reference[0]) == {
         "point", KP, KD, "linear_stable", "least_damping_ratio", "least_damped_mode",
-        "peak_sensitivity", "linear_loop", "verdict", "divergence", "settling_time_s", "event_time_s",
-        "peak_current_A", "peak_deviation_after_liftoff_m"}
+        "peak_sensitivity", "linear_loop", "verdict", "divergence", "settling_time_s",
+        "event_time_s", "peak_current_A", "peak_deviation_after_liftoff_m"}
     by_gain = {(r[KP], r[KD]): r for r in reference}
     assert by_gain[20.0, 0.03]["linear_stable"] and not by_gain[150.0, 0.03]["linear_stable"]
     # a point of the table equals the same scenario run directly

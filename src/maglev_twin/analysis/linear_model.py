@@ -34,7 +34,7 @@ import scipy.linalg
 
 from ..controllers.controller import Controller, pid_from_parameters
 from ..controllers.modal import MODES
-from ..model.parameters import CHANNELS, ParameterError, Parameters
+from ..model.parameters import CHANNELS, Parameters
 from ..model.plant import Plant, build_plant, dof_indices
 
 N_CH = len(CHANNELS)

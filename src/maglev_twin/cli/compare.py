@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from ..analysis.linear_model import loop_description
 from ..analysis.margins import sensitivity_map
 from ..analysis.stability import Direction, stability_map
 from ..io.files import (
@@ -62,9 +63,9 @@ def _finite(obj: Any) -> Any:
 
 def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
-    if scenario.controller.digital:
-        raise ParameterError(f"{args.scenario}: controller: compare needs an analog "
-                             "controller (the linearisation covers that rate only)")
+    if scenario.fault_kinds:
+        raise ParameterError(f"{args.scenario}: {scenario.linear_note()}; compare sets the "
+                             "twin against it, so it takes force and torque events only")
     outputs: list[OutputFile | OutputFolder] = []
     if args.out is not None:
         outputs.append(OutputFolder("--out", args.out, ("compare.json", *(
@@ -90,6 +91,8 @@ def run(args: argparse.Namespace) -> int:
                 if s["outside_band"])
     report = {
         "scenario": scenario.name, "source": scenario.source, "dt_s": eig["dt_s"],
+        "loop": loop_description(scenario.controller),
+        "sample_time_s": scenario.controller.sample_time,
         "eig_max_rel_err": eig["eig_max_rel_err"], "eig_per_mode": eig["eig_per_mode"],
         "eig_dt_sweep": eig["dt_sweep"], "eig_per_mode_detail": eig["per_mode_detail"],
         "eigenvalues": eig["eigenvalues"],
@@ -135,9 +138,10 @@ def _verdict_map(scenario: Any, direction: Direction, sweep: dict[str, Any], pat
     p = scenario.params
     kp = np.geomspace(0.1, 1000.0, 160)
     kd = np.geomspace(5e-5, 0.2, 140)
-    mask, method = stability_map(p, direction, kp, kd)
+    like = scenario.controller if scenario.controller.digital else None
+    mask, method = stability_map(p, direction, kp, kd, controller=like)
     zkp, zkd = np.geomspace(0.3, 500.0, 28), np.geomspace(1e-4, 0.15, 26)
-    ms = sensitivity_map(p, direction, zkp, zkd)
+    ms = sensitivity_map(p, direction, zkp, zkd, controller=like)
     plot_region(mask, kp, kd, path, method=method, title=(
         f"{scenario.name}: {direction} (K_p, K_d), linear verdict (shaded) vs twin runs "
         f"(markers); ISO 14839-3 zone contours\nagreement outside the band "
@@ -146,7 +150,7 @@ def _verdict_map(scenario: Any, direction: Direction, sweep: dict[str, Any], pat
 
 
 def _print(r: dict[str, Any], args: argparse.Namespace) -> None:
-    print(f"{r['scenario']}: twin vs linear model (dt = {r['dt_s']:g} s)")
+    print(f"{r['scenario']}: twin vs linear model (dt = {r['dt_s']:g} s; {r['loop']})")
     print(f"1. eigenvalues: largest relative error {r['eig_max_rel_err']:.3g} "
           f"(structural warp zero excluded)")
     for g, e in r["eig_per_mode"].items():

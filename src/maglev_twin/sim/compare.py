@@ -44,18 +44,26 @@ import mujoco
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from ..analysis.linear_model import LinearModel, build_linear_model, structural_zero_count
+from ..analysis.linear_model import (
+    LinearModel,
+    build_linear_model,
+    continuous_equivalent,
+    structural_zero_count,
+    zoh,
+)
 from ..analysis.modes import mode_table
 from ..analysis.reproduction import PAPER_LIFTOFF
 from ..analysis.stability import Direction, GainPlane
 from ..controllers.controller import Controller, pid_from_parameters
-from ..io.scenario import Scenario, scenario_from_dict
+from ..io.scenario import FAULTS_NOT_ANALYSED, Scenario, scenario_from_dict
 from ..model.geometry import POSE, build_geometry
 from ..model.parameters import CHANNELS, ParameterError, Parameters
+from ..model.plant import build_plant
 from .batch import run_batch
 from .realisation import realise
 from .twin import RunResult, Twin, run_scenario
 
+N_IN = len(CHANNELS)
 MODE_GROUPS: tuple[str, ...] = ("heave", "roll", "pitch", "lateral", "yaw", "electrical")
 DT_SWEEP: tuple[float, ...] = (4e-6, 2e-6, 1e-6, 5e-7)
 """Physics steps (s) at which the linearised twin is compared with the analytic model."""
@@ -186,40 +194,77 @@ def twin_mechanics(twin: Twin) -> TwinMechanics:
                          float(m.opt.timestep))
 
 
-def twin_transition(mech: TwinMechanics, p: Parameters, controller: Controller) -> np.ndarray:
-    """Closed-loop one-step matrix of [mechanical state (10), electronics states]."""
-    ad, bu, mean, mean_u = realise(p, controller, mech.dt).stacked()
+def twin_transition(mech: TwinMechanics, p: Parameters, controller: Controller
+                    ) -> tuple[np.ndarray, float]:
+    """The twin's closed loop over one period, and that period (s).
+
+    Analog controller: the one-step matrix of [mechanical state (10), electronics states],
+    period dt. Digital: the one-sample matrix of [mechanical state, channel sensor and
+    amplifier states, controller states, U_out (6), (the held output, 6, with the delay)]
+    over sample_steps physics steps, the controller sampling at the first (the kernel's
+    order), period T = sample_steps dt.
+    """
+    real = realise(p, controller, mech.dt)
+    ad, bw, mean, mean_w, vs = real.stacked()
     n = mech.a.shape[0]
     nc = ad.shape[0]
-    z = np.zeros((n + nc, n + nc))
-    z[:n, :n] = mech.a + mech.b @ (mech.du[:, None] * mech.h_magnet
-                                   + (mech.di[:, None] * mean_u) @ mech.h_sensor)
-    z[:n, n:] = mech.b @ (mech.di[:, None] * mean)
-    z[n:, :n] = bu @ mech.h_sensor
-    z[n:, n:] = ad
-    return z
+    mech_rows = mech.a + mech.b @ (mech.du[:, None] * mech.h_magnet
+                                   + (mech.di[:, None] * mean_w[:, :N_IN]) @ mech.h_sensor)
+    if not real.sample_steps:
+        z = np.zeros((n + nc, n + nc))
+        z[:n, :n] = mech_rows
+        z[:n, n:] = mech.b @ (mech.di[:, None] * mean)
+        z[n:, :n] = bw[:, :N_IN] @ mech.h_sensor
+        z[n:, n:] = ad
+        return z, mech.dt
+    k = controller.as_statespace()
+    ak, bk, ck, dk = (np.atleast_2d(np.asarray(m, float)) for m in (k.A, k.B, k.C, k.D))
+    nk = k.nstates
+    size = n + nc + nk + N_IN * (2 if controller.delay else 1)
+    zs, xc = slice(n, n + nc), slice(n + nc, n + nc + nk)
+    uo = slice(n + nc + nk, n + nc + nk + N_IN)
+    step = np.eye(size)  # one physics step, U_out held
+    step[:n, :n] = mech_rows
+    step[:n, zs] = mech.b @ (mech.di[:, None] * mean)
+    step[:n, uo] = mech.b @ (mech.di[:, None] * mean_w[:, N_IN:])
+    step[zs, :n] = bw[:, :N_IN] @ mech.h_sensor
+    step[zs, zs] = ad
+    step[zs, uo] = bw[:, N_IN:]
+    y = np.zeros((N_IN, size))  # the sample's output, from the sensor voltages at its start
+    y[:, n + vs] = -dk
+    y[:, xc] = ck.reshape(N_IN, nk)
+    sample = np.eye(size)
+    sample[xc] = 0.0
+    sample[xc, n + vs] = -bk.reshape(nk, N_IN)
+    sample[xc, xc] = ak.reshape(nk, nk)
+    if controller.delay:
+        held = slice(uo.stop, size)
+        sample[uo] = 0.0
+        sample[uo, held] = np.eye(N_IN)
+        sample[held] = y
+    else:
+        sample[uo] = y
+    period = np.linalg.matrix_power(step, real.sample_steps) @ sample
+    return period, mech.dt * real.sample_steps
 
 
 def discrete_to_continuous(z: np.ndarray, dt: float) -> np.ndarray:
     """Continuous-time eigenvalues log(z)/dt of a one-step matrix (z ~ 0 dropped)."""
-    mu = np.linalg.eigvals(z).astype(complex)
-    mu = mu[np.abs(mu) > 1e-12]
-    return np.log(mu) / dt
+    return continuous_equivalent(np.linalg.eigvals(z), dt)[0]
 
 
 def twin_eigenvalues(scenario: Scenario, controller: Controller | None = None,
                      mech: TwinMechanics | None = None) -> np.ndarray:
-    """Continuous-time closed-loop eigenvalues (1/s) of the twin at its physics step."""
+    """Continuous-time closed-loop eigenvalues (1/s) of the twin at its physics step (a
+    digital controller: of its one-sample matrix, log(z)/T)."""
     sim = scenario.simulation
     ctl = scenario.controller if controller is None else controller
-    if ctl.digital:
-        raise ParameterError("compare: the twin's linearisation covers analog controllers "
-                             "only (this scenario's controller is digital)")
     if mech is None:
         twin = Twin(scenario_variant(scenario, pose=[0.0] * 6, on_pads=False, events=[],
-                                     duration=max(sim.timestep * 10, 1e-4)))
+                                     duration=max(sim.timestep * 10, 1e-4,
+                                                  2 * (ctl.sample_time or 0.0))))
         mech = twin_mechanics(twin)
-    return discrete_to_continuous(twin_transition(mech, scenario.params, ctl), mech.dt)
+    return discrete_to_continuous(*twin_transition(mech, scenario.params, ctl))
 
 
 def mode_group(shape: str, kind: str) -> str:
@@ -283,6 +328,9 @@ def eigen_comparison(scenario: Scenario, dts: Sequence[float] = DT_SWEEP
     """Linearised twin against the analytic model at the scenario's dt and over `dts`."""
     p = scenario.params
     at_dt = {}
+    period = scenario.controller.sample_time
+    if period:  # a digital controller's sample time must stay a whole number of steps
+        dts = [dt for dt in dts if abs(period / dt - round(period / dt)) < 1e-6 * period / dt]
     for dt in sorted({*dts, scenario.simulation.timestep}, reverse=True):
         lam = twin_eigenvalues(scenario_variant(scenario, timestep=dt, keep_motor=False))
         matches = match_eigenvalues(p, scenario.controller, lam)
@@ -306,7 +354,8 @@ def eigen_comparison(scenario: Scenario, dts: Sequence[float] = DT_SWEEP
 
 def linear_initial_state(model: LinearModel, p: Parameters, pose: np.ndarray) -> np.ndarray:
     """Linear-model state for a table at rest at `pose`, the electronics settled as the twin
-    starts them (sensors at their readings, controller states at rest, currents 0)."""
+    starts them (sensors at their readings, controller states at rest, currents 0; a digital
+    law's discretised states at rest, its delayed output 0)."""
     geo = build_geometry(p)
     q = np.asarray(pose, float)
     x0 = np.zeros(model.a.shape[0])
@@ -315,7 +364,8 @@ def linear_initial_state(model: LinearModel, p: Parameters, pose: np.ndarray) ->
     vs = p.electronics.sensor_gain * (geo.sensor_map @ q)
     for k, ch in enumerate(CHANNELS):
         x0[model.state_index(f"{ch}.sensor_v")] = vs[k]
-    for blk in model.controller.blocks:
+    ctl = model.controller
+    for blk in (ctl.discretised() if model.discrete else ctl).blocks:
         x = blk.settled_state(-vs[list(blk.channels)])
         for label, value in zip(blk.system.state_labels, x, strict=True):
             x0[model.state_index(label)] = value
@@ -340,19 +390,25 @@ def linear_response(scenario: Scenario, t: np.ndarray, pose0: np.ndarray
     u = np.zeros((len(model.inputs), n_steps))
     for e in scenario.events:
         if e.kind not in ("force", "torque"):
-            raise ParameterError(f"{scenario.source}: events: the linear model has no "
-                                 f"{e.kind!r} fault (compare takes force/torque events only)")
+            raise ParameterError(f"{scenario.source}: events: {FAULTS_NOT_ANALYSED}, so "
+                                 f"compare, which sets the twin against it, takes force and "
+                                 f"torque events only (this scenario has {e.kind!r})")
         names = ("f_x", "f_y", "f_z") if e.kind == "force" else ("tau_alpha", "tau_beta",
                                                                  "tau_omega")
         on, off = round(e.time / dt), round((e.time + e.duration) / dt)
         for name, value in zip(names, e.value, strict=True):
             if name in model.inputs:
                 u[model.inputs.index(name), on:off] += value
-    sysd = control.c2d(model.ss(), dt, method="zoh")
-    resp = control.forced_response(sysd, timepts=np.arange(n_steps) * dt, inputs=u,
-                                   initial_state=linear_initial_state(model, p, pose0))
+    x0 = linear_initial_state(model, p, pose0)
     rows = np.arange(t.size) * every
-    y = np.atleast_2d(resp.outputs)[:, rows]
+    if model.discrete:
+        states, y = sampled_response(model, p, dt, u, x0, rows)
+    else:
+        sysd = control.c2d(model.ss(), dt, method="zoh")
+        resp = control.forced_response(sysd, timepts=np.arange(n_steps) * dt, inputs=u,
+                                       initial_state=x0)
+        y = np.atleast_2d(resp.outputs)[:, rows]
+        states = np.atleast_2d(resp.states)[:, rows]
     col = {name: y[k] for k, name in enumerate(model.outputs)}
     pose = np.full((t.size, 6), np.nan)
     for q in model.dofs:
@@ -362,7 +418,6 @@ def linear_response(scenario: Scenario, t: np.ndarray, pose0: np.ndarray
     cur = np.column_stack([col[f"i_{c}"] for c in CHANNELS])
     consts = p.channel_arrays()
     gap = consts["gap"]
-    states = np.atleast_2d(resp.states)[:, rows]
     return {
         "t": t, "pose": pose, "u_magnet": u_m, "u_sensor": u_s,
         "gap_magnet": gap - u_m, "gap_sensor": gap - u_s,
@@ -372,6 +427,43 @@ def linear_response(scenario: Scenario, t: np.ndarray, pose0: np.ndarray
         "current": cur, "force": consts["ki"] * (consts["i_weight"] + cur) + consts["ks"] * u_m,
         "pose_names": np.array(POSE), "channels": np.array(CHANNELS),
     }
+
+
+def sampled_response(model: LinearModel, p: Parameters, dt: float, u: np.ndarray,
+                     x0: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """States and outputs at physics steps `rows` of a digital controller's sampled loop
+    driven by inputs `u` (model inputs x physics steps) that switch at physics steps.
+
+    The controller and delay states update at each sample (every T/dt steps, from the state
+    there: the model's own rows), the command they give is held, and the analog plant advances
+    by its exact ZOH step dt under the held command and the step's loads (the twin's order).
+    A row holds the state and the held command at the start of its step, before that step's
+    sample, as the twin logs them.
+    """
+    plant = build_plant(p)
+    npl = plant.a.shape[0]
+    phi, gam = zoh(plant.a, plant.b, dt)
+    gu = gam[:, plant.columns([f"uamp_{c}" for c in CHANNELS])]
+    gw = gam[:, plant.columns([name for name in model.inputs if name in plant.inputs])]
+    w_rows = [j for j, name in enumerate(model.inputs) if name in plant.inputs]
+    uout = model.c[[model.outputs.index(f"uout_{c}") for c in CHANNELS]]
+    every = round(model.dt / dt)
+    x = np.array(x0, float)
+    held = np.zeros(N_IN)
+    states = np.empty((x.size, rows.size))
+    applied = np.empty((N_IN, rows.size))
+    want = {int(r): k for k, r in enumerate(rows)}
+    for n in range(int(rows[-1]) + 1 if rows.size else 0):
+        if n in want:  # logged at the step's start, before its sample (as the twin logs)
+            states[:, want[n]] = x
+            applied[:, want[n]] = held
+        if n % every == 0:  # the sample: command from the state, then the law's update
+            held = uout @ x
+            x[npl:] = model.a[npl:] @ x
+        x[:npl] = phi @ x[:npl] + gu @ held + gw @ u[w_rows, n]
+    y = model.c @ states
+    y[[model.outputs.index(f"uout_{c}") for c in CHANNELS]] = applied
+    return states, y
 
 
 def nrmse(twin: np.ndarray, linear: np.ndarray) -> float:
@@ -571,10 +663,12 @@ def twin_stable(result: RunResult) -> bool:
 
 def verdict_sweep(scenario: Scenario, direction: Direction, kp: np.ndarray, kd: np.ndarray,
                   duration: float = SWEEP_DURATION) -> dict[str, Any]:
-    """Twin runs over the grid against the eigenvalue verdict (analytic and linearised twin)."""
+    """Twin runs over the grid against the eigenvalue verdict (analytic and linearised twin;
+    for a digital PID both of the sampled loop at its rate)."""
     p = scenario.params
     key = direction.gains_key
-    plane = GainPlane(p, direction)
+    like = scenario.controller if scenario.controller.digital else None
+    plane = GainPlane(p, direction, like)
     offset = pose_vector(**SWEEP_OFFSET[direction])
     mech = twin_mechanics(Twin(scenario_variant(scenario, pose=[0.0] * 6, on_pads=False,
                                                 events=[], duration=1e-4, keep_motor=False)))
@@ -595,7 +689,8 @@ def verdict_sweep(scenario: Scenario, direction: Direction, kp: np.ndarray, kd: 
         near = slow or any((plane.abscissa(a * fa, b * fb) < 0) != eig
                    for fa in (1 / BAND_FACTOR, 1.0, BAND_FACTOR)
                    for fb in (1 / BAND_FACTOR, 1.0, BAND_FACTOR))
-        lam = twin_eigenvalues(scenario, pid_from_parameters(plane.at(a, b)), mech)
+        lam = twin_eigenvalues(scenario, plane.controller_at(a, b)
+                               or pid_from_parameters(plane.at(a, b)), mech)
         n_struct = plane.n_structural
         order = np.argsort(np.abs(lam))
         lam_ns = np.delete(lam, order[:n_struct])

@@ -152,29 +152,30 @@ class Realisation:
     sample_steps: int
     systems: tuple[ChannelSystem, ...]
 
-    def stacked(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The nominal analog step as stacked matrices over all blocks (analog controller):
-        z+ = A_d z + B_u u_s and the mean current over the step M z + M_u u_s, with z the
-        blocks' states in block order and u_s the six sensor readings."""
-        if self.sample_steps:
-            raise ValueError("stacked(): analog controllers only")
+    def stacked(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The nominal analog step as stacked matrices over all blocks: z+ = A_d z + B_w w and
+        the mean current over the step M z + M_w w, with z the blocks' states in block order
+        and w the kernel's inputs [u_s (6 sensor readings), U_held (6 digital outputs; zero
+        columns with an analog controller)]; and the index in z of each channel's sensor
+        voltage."""
         sizes = [int(n) for n in self.nx]
         off = np.concatenate([[0], np.cumsum(sizes)])
         nz = int(off[-1])
-        ad, bu = np.zeros((nz, nz)), np.zeros((nz, N_CH))
-        m, mu = np.zeros((N_CH, nz)), np.zeros((N_CH, N_CH))
+        ad, bw = np.zeros((nz, nz)), np.zeros((nz, 2 * N_CH))
+        m, mw = np.zeros((N_CH, nz)), np.zeros((N_CH, 2 * N_CH))
         for b, n in enumerate(sizes):
             rows = slice(off[b], off[b] + n)
             ad[rows, rows] = self.ad[0, b, :n, :n]
             for j in range(int(self.nw[b])):
                 k = int(self.w_index[b, j])
-                bu[rows, k] += self.bd[0, b, :n, j]
+                bw[rows, k] += self.bd[0, b, :n, j]
             for i in range(int(self.no[b])):
                 k = int(self.out_channel[b, i])
                 m[k, rows] = self.mx[0, b, i, :n]
                 for j in range(int(self.nw[b])):
-                    mu[k, int(self.w_index[b, j])] += self.mw[0, b, i, j]
-        return ad, bu, m, mu
+                    mw[k, int(self.w_index[b, j])] += self.mw[0, b, i, j]
+        vs = np.array([off[b] + s for b, s in self.vs_at], dtype=np.int64)
+        return ad, bw, m, mw, vs
 
 
 def sample_steps_of(ctl: Controller, dt: float) -> int:
