@@ -22,9 +22,12 @@ Four comparisons (`maglev-twin compare`):
    it is dropped. Each remaining eigenvalue is matched one-to-one (Hungarian assignment) to an
    eigenvalue of the analytic model (:mod:`maglev_twin.linear_model`) and named by its mode
    (mechanical modes by shape, every channel-dominated mode "electrical"); the structural warp-
-   integrator zero is excluded.
+   integrator zero is excluded. A digital controller: the one-step matrix with its output
+   held is composed over the sample's physics steps after the sample itself (the kernel's
+   order), and log(z)/T is matched to the analytic sampled loop (:mod:`..analysis.linear_model`).
 2. **Small signal.** Twin runs from small offsets in each suspended DOF and under a small force
-   impulse, against ``control.forced_response`` of the linear model from the same state.
+   impulse, against ``control.forced_response`` of the linear model from the same state (a
+   digital controller: :func:`sampled_response`, the sampled loop at the physics step).
 3. **Large signal.** The fig. 6 lift-offs A-D against the linear prediction, with time in
    current saturation, pad contacts and the force-law nonlinearity along the run.
 4. **Verdict sweep.** A (K_p, K_d) grid per direction: a short twin run per point classified
