@@ -149,6 +149,14 @@ def _verdict_map(scenario: Any, direction: Direction, sweep: dict[str, Any], pat
         zones=(zkp, zkd, ms), twin_points=sweep["points"])
 
 
+def _number(value: Any) -> str:
+    """A JSON-safe metric for print: 3 digits, or 'inf' / 'n/a (the linear response
+    diverged)' where _finite replaced a non-finite value."""
+    if isinstance(value, int | float):
+        return f"{value:.3g}"
+    return str(value) if value is not None else "n/a (the linear response diverged)"
+
+
 def _print(r: dict[str, Any], args: argparse.Namespace) -> None:
     print(f"{r['scenario']}: twin vs linear model (dt = {r['dt_s']:g} s; {r['loop']})")
     print(f"1. eigenvalues: largest relative error {r['eig_max_rel_err']:.3g} "
@@ -167,9 +175,9 @@ def _print(r: dict[str, Any], args: argparse.Namespace) -> None:
     print("3. lift-off:")
     for k, v in r["large_signal"].items():
         lin = "stable" if v["linear_stable"] else "UNSTABLE"
-        print(f"   {k}: twin {v['verdict']}, linear {lin}, z1 NRMSE {v['z1_gap_nrmse']:.3g}, "
-              f"saturated {v['saturation_time_s'] * 1e3:.3g} ms"
-              f" (linear peak {v['linear_peak_current_A']:.3g} A), touchdowns "
+        print(f"   {k}: twin {v['verdict']}, linear {lin}, z1 NRMSE "
+              f"{_number(v['z1_gap_nrmse'])}, saturated {v['saturation_time_s'] * 1e3:.3g} ms"
+              f" (linear peak {_number(v['linear_peak_current_A'])} A), touchdowns "
               f"{v['touchdowns_after_liftoff']}, force-law nonlinearity "
               f"{v['force_nonlinearity_rel']:.2g}")
     for k in ("C", "D"):

@@ -456,15 +456,16 @@ def sampled_response(model: LinearModel, p: Parameters, dt: float, u: np.ndarray
     states = np.empty((x.size, rows.size))
     applied = np.empty((N_IN, rows.size))
     want = {int(r): k for k, r in enumerate(rows)}
-    for n in range(int(rows[-1]) + 1 if rows.size else 0):
-        if n in want:  # logged at the step's start, before its sample (as the twin logs)
-            states[:, want[n]] = x
-            applied[:, want[n]] = held
-        if n % every == 0:  # the sample: command from the state, then the law's update
-            held = uout @ x
-            x[npl:] = model.a[npl:] @ x
-        x[:npl] = phi @ x[:npl] + gu @ held + gw @ u[w_rows, n]
-    y = model.c @ states
+    with np.errstate(over="ignore", invalid="ignore"):  # an unstable loop's run overflows
+        for n in range(int(rows[-1]) + 1 if rows.size else 0):
+            if n in want:  # logged at the step's start, before its sample (as the twin logs)
+                states[:, want[n]] = x
+                applied[:, want[n]] = held
+            if n % every == 0:  # the sample: command from the state, then the law's update
+                held = uout @ x
+                x[npl:] = model.a[npl:] @ x
+            x[:npl] = phi @ x[:npl] + gu @ held + gw @ u[w_rows, n]
+        y = model.c @ states
     y[[model.outputs.index(f"uout_{c}") for c in CHANNELS]] = applied
     return states, y
 
@@ -530,8 +531,14 @@ def spectral_abscissa_of(p: Parameters, controller: Controller) -> float:
     return float(modes[0].eigenvalue.real)
 
 
-def run_against_linear(result: RunResult) -> dict[str, Any]:
-    """A finished twin run against the linear prediction from the same initial state."""
+def run_against_linear(result: RunResult) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """A finished twin run against the linear prediction from the same initial state (a
+    diverging prediction gives NaN error measures, without warnings)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        return _run_against_linear(result)
+
+
+def _run_against_linear(result: RunResult) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     sc, ts, p = result.scenario, result.timeseries, result.params
     pose0 = Twin(sc).initial_pose() if len(ts["t"]) else np.zeros(6)
     lin = linear_response(sc, ts["t"], pose0)
