@@ -15,7 +15,7 @@ from scipy.optimize import linear_sum_assignment
 
 from maglev_twin import CHANNELS, Parameters
 from maglev_twin.analysis.linear_model import build_linear_model, continuous_equivalent
-from maglev_twin.analysis.margins import channel_margins, closed_loop_stable, loop_margins
+from maglev_twin.analysis.margins import channel_loop, closed_loop_stable, loop_margins
 from maglev_twin.analysis.modes import mode_table
 from maglev_twin.analysis.stability import Direction, GainPlane, stability_map
 from maglev_twin.cli import main
@@ -119,7 +119,9 @@ def test_digital_verdicts_against_short_twin_runs() -> None:
     digital = [m for m in mode_table(build_linear_model(own.params, controller=own.controller),
                                      own.params) if not m.structural]
     assert all(abs(m.z) < 1 for m in digital)
-    margins = channel_margins(own.params, own.controller)
+    model = build_linear_model(own.params, controller=own.controller)
+    stable = closed_loop_stable(model)  # z1 and y1 stand for their directions (symmetric)
+    margins = [loop_margins(channel_loop(model, k), closed_loop_stable=stable) for k in (0, 4)]
     assert max(m.ms for m in margins) < 3 and {m.zone for m in margins} == {"A"}
     assert twin_holds([])
     # the sweep's linear columns are the same sampled loop's
