@@ -153,3 +153,21 @@ def test_compare_bad_input_one_line_nothing_written(tmp_path: Path, text: str, n
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and needle in err
     assert not out.exists() and not (tmp_path / "x.rrd").exists()
+
+
+def test_compare_text_and_out_for_another_controller_kind(tmp_path: Path,
+                                                          capsys: pytest.CaptureFixture[str]
+                                                          ) -> None:
+    """A transfer-function scenario: no PID lift-offs or sweep, said in the text; --out
+    holds compare.json and no verdict maps."""
+    text = (Path(__file__).parents[1] / "scenarios" / "pid_notch.toml").read_text()
+    path = tmp_path / "notch.toml"
+    path.write_text(text.replace("duration = 0.15", "duration = 0.02"))
+    out = tmp_path / "out"
+    assert main(["compare", str(path), "--quick", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "not compared: the fig. 6 lift-offs A-D" in printed and "transfer_function" in printed
+    assert sorted(p.name for p in out.iterdir()) == ["compare.json"]
+    report = json.loads((out / "compare.json").read_text())
+    assert report["large_signal"] == {} and report["verdict_sweep"] == {}
+    assert report["eig_max_rel_err"] < 1e-3

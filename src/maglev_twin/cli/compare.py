@@ -66,10 +66,11 @@ def run(args: argparse.Namespace) -> int:
     if scenario.fault_kinds:
         raise ParameterError(f"{args.scenario}: {scenario.linear_note()}; compare sets the "
                              "twin against it, so it takes force and torque events only")
+    pid = scenario.controller.kind == "pid"  # the A-D sets and the sweep vary the PID gains
     outputs: list[OutputFile | OutputFolder] = []
     if args.out is not None:
         outputs.append(OutputFolder("--out", args.out, ("compare.json", *(
-            verdict_map_name(d) for d in Direction))))
+            verdict_map_name(d) for d in Direction if pid))))
     if args.rrd is not None:
         outputs.append(OutputFile("--rrd", args.rrd, RECORDING_MIN_FREE_BYTES))
     check_outputs(*outputs)
@@ -78,7 +79,6 @@ def run(args: argparse.Namespace) -> int:
 
     eig = cmp.eigen_comparison(scenario)
     small = cmp.small_signal(scenario)
-    pid = scenario.controller.kind == "pid"  # the A-D sets and the sweep vary the PID gains
     large = cmp.large_signal(scenario, duration=liftoff) if pid else {}
     sweeps = {}
     for d in Direction if pid else ():
@@ -115,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
         if args.out is not None:
             tmp = stack.enter_context(staged_dir(args.out))
             atomic_write_json(tmp / "compare.json", report)
-            for d in Direction:
+            for d in Direction if pid else ():
                 _verdict_map(scenario, d, sweeps[str(d)], tmp / verdict_map_name(d))
         if args.rrd is not None:
             series = sum(a.nbytes for a in own.timeseries.values())
@@ -172,7 +172,10 @@ def _print(r: dict[str, Any], args: argparse.Namespace) -> None:
             f"{row['per_mode'].get(g, float('nan')):7.2g}" for g in r["eig_per_mode"]))
     print("2. small signal NRMSE: " + ", ".join(
         f"{k} {v:.3g}" for k, v in r["small_signal_nrmse"].items()))
-    print("3. lift-off:")
+    if r["not_compared"]:
+        print(f"3.-4. not compared: {r['not_compared']}")
+    else:
+        print("3. lift-off:")
     for k, v in r["large_signal"].items():
         lin = "stable" if v["linear_stable"] else "UNSTABLE"
         print(f"   {k}: twin {v['verdict']}, linear {lin}, z1 NRMSE "
@@ -184,8 +187,9 @@ def _print(r: dict[str, Any], args: argparse.Namespace) -> None:
         if k in r["liftoff_statements"]:
             print("   " + r["liftoff_statements"][k])
     va = r["verdict_agreement"]
-    print(f"4. verdict agreement outside the band: {va['percent']:.1f} % of "
-          f"{va['points_outside_band']} points ({r['band']})")
+    if va["percent"] is not None:
+        print(f"4. verdict agreement outside the band: {va['percent']:.1f} % of "
+              f"{va['points_outside_band']} points ({r['band']})")
     for name, s in r["verdict_sweep"].items():
         for pt in s["disagreeing"]:
             print(f"   disagree {name}: K_p {pt['kp']:.4g}, K_d {pt['kd']:.4g}: eig "
