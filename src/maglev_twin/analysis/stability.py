@@ -22,27 +22,15 @@ from __future__ import annotations
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from enum import StrEnum
 
 import numpy as np
 from scipy.optimize import brentq, minimize_scalar
 
 from ..controllers.controller import Controller
 from ..controllers.modal import MODES, modal
-from ..model.parameters import Gains, ParameterError, Parameters
+from ..model.parameters import Direction, Gains, ParameterError, Parameters
 from .linear_model import build_linear_model, structural_zero_count
 from .modes import mode_table, spectral_abscissa
-
-
-class Direction(StrEnum):
-    VERTICAL = "vertical"
-    HORIZONTAL = "horizontal"
-
-    @property
-    def gains_key(self) -> str:
-        """The Parameters.control field holding this direction's gains."""
-        return "vertical" if self is Direction.VERTICAL else "lateral"
-
 
 BOUND_NAMES = ("kp_min", "kp_max", "kd_min", "kd_max")
 

@@ -11,8 +11,6 @@ from typing import Any
 
 import numpy as np
 
-from ..analysis.margins import sensitivity_map
-from ..analysis.stability import Direction, stability_map
 from ..io.files import (
     RECORDING_MIN_FREE_BYTES,
     OutputFile,
@@ -23,12 +21,7 @@ from ..io.files import (
     staged_dir,
     staged_file,
 )
-from ..io.recording import write_comparison_recording
-from ..io.region_plot import plot_region
-from ..io.scenario import load_scenario
-from ..model.parameters import ParameterError
-from ..sim import compare as cmp
-from ..sim.twin import run_scenario
+from ..model.parameters import Direction, ParameterError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -61,6 +54,11 @@ def _finite(obj: Any) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..io.recording import write_comparison_recording
+    from ..io.scenario import load_scenario
+    from ..sim import compare as cmp
+    from ..sim.twin import run_scenario
+
     scenario = load_scenario(args.scenario)
     if scenario.controller.digital:
         raise ParameterError(f"{args.scenario}: controller: compare needs an analog "
@@ -132,6 +130,10 @@ def verdict_map_name(direction: Direction) -> str:
 
 
 def _verdict_map(scenario: Any, direction: Direction, sweep: dict[str, Any], path: Path) -> None:
+    from ..analysis.margins import sensitivity_map
+    from ..analysis.stability import stability_map
+    from ..io.region_plot import plot_region
+
     p = scenario.params
     kp = np.geomspace(0.1, 1000.0, 160)
     kd = np.geomspace(5e-5, 0.2, 140)

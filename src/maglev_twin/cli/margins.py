@@ -8,18 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..analysis.margins import (
-    ISO_ZONE_LIMITS,
-    channel_margins,
-    mode_margins,
-    sensitivity_map,
-    worst_zone,
-)
-from ..analysis.stability import Direction, stability_map
 from ..io.files import OutputFolder, check_outputs, staged_dir
-from ..io.region_plot import plot_region, region_grid
-from ..io.scenario import load_scenario
-from ..model.parameters import ParameterError
+from ..model.parameters import Direction, ParameterError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -39,6 +29,17 @@ def zone_map_name(direction: Direction) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..analysis.margins import (
+        ISO_ZONE_LIMITS,
+        channel_margins,
+        mode_margins,
+        sensitivity_map,
+        worst_zone,
+    )
+    from ..analysis.stability import stability_map
+    from ..io.region_plot import plot_region, region_grid
+    from ..io.scenario import load_scenario
+
     scenario = load_scenario(args.scenario)
     if args.maps is not None:
         check_outputs(OutputFolder("--maps", args.maps, tuple(zone_map_name(d)

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
+from typing import TYPE_CHECKING
 
-from ..analysis.linear_model import build_linear_model
-from ..analysis.modes import mode_table
-from ..controllers.controller import Controller
 from ..model.parameters import Parameters
+
+if TYPE_CHECKING:
+    from ..controllers.controller import Controller
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -30,6 +31,9 @@ def scenario_system(path: str | None) -> tuple[Parameters, Controller | None]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..analysis.linear_model import build_linear_model
+    from ..analysis.modes import mode_table
+
     p, controller = scenario_system(args.scenario)
     modes = mode_table(build_linear_model(p, controller=controller), p)
     unstable = [m for m in modes if m.eigenvalue.real >= 0 and not m.structural]

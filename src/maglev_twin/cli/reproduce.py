@@ -7,22 +7,14 @@ import json
 import time
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from ..analysis.reproduction import (
-    PAPER_KI,
-    PAPER_LIFTOFF,
-    PAPER_RANGES,
-    liftoff_linear_rows,
-    liftoff_twin_verdicts,
-    range_rows,
-    weight_current_row,
-)
-from ..analysis.stability import Bound, Direction, stability_bounds, stability_map
 from ..io.files import OutputFolder, atomic_write_text, check_outputs, staged_dir
-from ..io.region_plot import plot_region, region_grid
-from ..model.parameters import Parameters
+from ..model.parameters import Direction, Parameters
 from .common import add_parameter_options, parameters_from_args
+
+if TYPE_CHECKING:
+    from ..analysis.stability import Bound
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -32,8 +24,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     cmd.set_defaults(run=run)
 
 
-FIGURE_KI = (0.1, PAPER_KI)
-"""The K_i of the paper's figs. 4 and 5 (1/s)."""
+FIGURE_KI = (0.1, 10.0)
+"""The K_i of the paper's figs. 4 and 5 (1/s); the second is fig. 6's, reproduction.PAPER_KI."""
 
 REPORT_FILES = ("report.md", "reproduction.json")
 """What reproduce writes into --out besides the region figures."""
@@ -47,6 +39,10 @@ def region_figure_name(direction: Direction, ki: float) -> str:
 def _region_figures(p: Parameters, folder: Path,
                     bounds: Mapping[tuple[Direction, float], Mapping[str, Bound]]) -> list[str]:
     """Figs. 4-5 analogues at K_i = 0.1 and 10, both directions, fig. 6 points on vertical."""
+    from ..analysis.reproduction import PAPER_LIFTOFF, PAPER_RANGES
+    from ..analysis.stability import stability_map
+    from ..io.region_plot import plot_region, region_grid
+
     names = []
     kp, kd = region_grid(p)
     for direction in Direction:
@@ -113,6 +109,15 @@ def render_report(data: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..analysis.reproduction import (
+        PAPER_KI,
+        liftoff_linear_rows,
+        liftoff_twin_verdicts,
+        range_rows,
+        weight_current_row,
+    )
+    from ..analysis.stability import stability_bounds
+
     p = parameters_from_args(args)
     out = args.out
     check_outputs(OutputFolder("--out", out, REPORT_FILES + tuple(

@@ -15,11 +15,8 @@ from ..io.files import (
     staged_dir,
     staged_file,
 )
-from ..io.recording import RECORDING_RATE_HZ, write_recording
-from ..io.scenario import load_scenario
+from ..io.recording import RECORDING_RATE_HZ
 from ..model.parameters import ParameterError
-from ..sim.summary import describe
-from ..sim.twin import run_scenario, write_run
 
 RUN_FILES = ("summary.json", "timeseries.npz")
 """What write_run puts into the output folder."""
@@ -47,6 +44,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the scenario; print the verdict line; exit status 0 whatever the verdict."""
+    from ..io.scenario import load_scenario
+    from ..sim.summary import describe
+    from ..sim.twin import run_scenario, write_run
+
     if args.rrd_rate is not None and not args.rrd_rate > 0:  # inf keeps every sample
         raise ParameterError(f"--rrd-rate: must be > 0 samples/s (inf: every sample), got "
                              f"{args.rrd_rate}")
@@ -61,6 +62,8 @@ def run(args: argparse.Namespace) -> int:
         if args.rrd is not None:  # first: its free space is checked for both outputs
             series = sum(a.nbytes for a in result.timeseries.values())
             staged = staged_file(args.rrd, recording_free_bytes(series, args.rrd, (out,)))
+            from ..io.recording import write_recording
+
             write_recording(result, stack.enter_context(staged), rate_hz=args.rrd_rate)
         write_run(result, stack.enter_context(staged_dir(out)))
     s = result.summary

@@ -6,14 +6,14 @@ import argparse
 import json
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from ..analysis.stability import Direction, stability_bounds, stability_map
-from ..controllers.controller import Controller
-from ..controllers.modal import MODE_DIRECTION, MODES
 from ..io.files import OutputFile, check_outputs
-from ..io.scenario import load_scenario
-from ..model.parameters import ParameterError, Parameters
+from ..model.parameters import MODE_DIRECTION, MODES, Direction, ParameterError, Parameters
 from .common import add_parameter_options, parameters_from_args, positive_float
+
+if TYPE_CHECKING:
+    from ..controllers.controller import Controller
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -46,6 +46,8 @@ def system(args: argparse.Namespace) -> tuple[Parameters, Controller | None]:
     if args.params is not None or args.delta is not None:
         raise ParameterError("--scenario: give the parameters in the scenario, not with "
                              "--params/--delta")
+    from ..io.scenario import load_scenario
+
     scenario = load_scenario(args.scenario)
     ctl = scenario.controller
     if ctl.digital:
@@ -69,6 +71,8 @@ def system(args: argparse.Namespace) -> tuple[Parameters, Controller | None]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..analysis.stability import stability_bounds, stability_map
+
     p, controller = system(args)
     if args.plot is not None:
         check_outputs(OutputFile("--plot", args.plot))

@@ -29,12 +29,9 @@ import numpy as np
 import scipy.linalg
 
 from ..model.geometry import SUSPENDED, build_geometry
-from ..model.parameters import CHANNELS, Gains, ParameterError, Parameters
+from ..model.parameters import CHANNELS, MODE_DIRECTION, MODES, Gains, ParameterError, Parameters
 from .controller import Block, Controller, ModalStructure, lti_block, pid_block
 
-MODES: tuple[str, ...] = ("heave", "roll", "pitch", "lateral", "yaw")
-MODE_DIRECTION = {"heave": "vertical", "roll": "vertical", "pitch": "vertical",
-                  "lateral": "lateral", "yaw": "lateral"}
 _POSE_OF_MODE = {"heave": 1, "roll": 2, "pitch": 3, "lateral": 0, "yaw": 4}
 """Index of each mode's coordinate within the suspended pose [y, z, alpha, beta, omega]."""
 PAIRS_PER_MODE = {"heave": 4, "roll": 4, "pitch": 4, "lateral": 2, "yaw": 2}

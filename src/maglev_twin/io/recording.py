@@ -18,17 +18,17 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
-import rerun as rr
-import rerun.blueprint as rrb
-from scipy.spatial.transform import Rotation
 
 from ..model.geometry import build_geometry
 from ..model.parameters import CHANNELS, LATERAL, VERTICAL, Parameters
-from ..sim.mjcf import RAIL_HALF_LENGTH
 from .files import staged_file
+
+if TYPE_CHECKING:
+    import rerun as rr
+    import rerun.blueprint as rrb
 
 TIMELINE = "sim_time"
 GAP_EXAGGERATION = 100.0
@@ -212,6 +212,8 @@ def _columns_text(signal: Signal) -> str:
 def default_blueprint(exaggeration: float, faults: bool = False) -> rrb.Blueprint:
     """3D view and event log on the left, rows of tabbed signal panels (PANEL_TABS) on the
     right; the fault and power panels only if `faults`."""
+    import rerun.blueprint as rrb
+
     titles: dict[str, str] = {}
     for path, sig in SIGNALS.items():
         if faults or not sig.faults_only:
@@ -232,6 +234,11 @@ def default_blueprint(exaggeration: float, faults: bool = False) -> rrb.Blueprin
 
 def _log_scene(rec: rr.RecordingStream, result: RunLike, exaggeration: float,
                rows: np.ndarray, times: rr.TimeColumn) -> None:
+    import rerun as rr
+    from scipy.spatial.transform import Rotation
+
+    from ..sim.mjcf import RAIL_HALF_LENGTH
+
     p, ts = result.params, result.timeseries
     geo = build_geometry(p)
     e = exaggeration
@@ -293,6 +300,8 @@ def _log_signals(rec: rr.RecordingStream, result: RunLike, rows: np.ndarray,
     Default: the run's own time series, all of them (a missing key is an error); a given `ts`
     (a prediction) may hold only some of the keys, and blocks it leaves NaN are skipped.
     """
+    import rerun as rr
+
     partial = ts is not None
     ts = result.timeseries if ts is None else ts
     for base, sig in recorded_signals(result).items():
@@ -311,6 +320,8 @@ def _log_signals(rec: rr.RecordingStream, result: RunLike, rows: np.ndarray,
 
 
 def _log_events(rec: rr.RecordingStream, events: list[dict[str, Any]]) -> None:
+    import rerun as rr
+
     if not events:
         return
     text = [f"{ev['kind']}: {ev.get('detail', '')}" for ev in events]
@@ -330,11 +341,15 @@ def time_column(t: np.ndarray) -> rr.TimeColumn:
     Rerun reads plain numbers given as `duration` as seconds (floats truncate to whole ns), so
     the nanoseconds are handed over as numpy timedelta64[ns].
     """
+    import rerun as rr
+
     return rr.TimeColumn(TIMELINE, duration=to_nanoseconds(t).astype("timedelta64[ns]"))
 
 
 def _open(path: Path, result: RunLike, exaggeration: float, name: str) -> rr.RecordingStream:
     """A recording stream saving to `path` with the default blueprint, named `name`."""
+    import rerun as rr
+
     rec = rr.RecordingStream("maglev_twin")
     rec.save(path, default_blueprint=default_blueprint(exaggeration, has_faults(result)))
     rec.send_recording_name(name)
@@ -349,6 +364,8 @@ def write_recording(result: RunLike, path: str | Path, rate_hz: float | None = N
     (or any rate at or above the logging rate) keeps every logged sample.
     `exaggeration` scales the drawn gaps and suspended motion in the 3D view only.
     """
+    import rerun as rr
+
     ts = result.timeseries
     t = np.asarray(ts["t"], dtype=np.float64)
     rate_hz = RECORDING_RATE_HZ if rate_hz is None else rate_hz
@@ -383,6 +400,8 @@ def write_comparison_recording(result: RunLike, linear: Mapping[str, np.ndarray]
     """The run's recording (as write_recording, same `rate_hz`) plus the linear model's
     prediction `linear` (time series with the run's keys and times) under `<signal>/linear`,
     same panels."""
+    import rerun as rr
+
     ts = result.timeseries
     t = np.asarray(ts["t"], dtype=np.float64)
     if len(linear["t"]) != len(t) or not np.allclose(linear["t"], t):

@@ -91,13 +91,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..model.parameters import ParameterError, read_toml
-from .scenario import Scenario, scenario_from_dict, set_dotted
 
 if TYPE_CHECKING:
     import pyarrow as pa
 
     from ..analysis.linear_model import LinearModel
     from ..sim.twin import RunResult
+    from .scenario import Scenario
 
 EVALUATIONS = ("twin", "linear")
 SWEEP_KEYS = ("scenario", "evaluate", "chunk_size", "duration")
@@ -155,6 +155,8 @@ def _encode(kind: str, value: Any) -> Any:
 def point_data(base: Mapping[str, Any], keys: Sequence[str], values: Sequence[Any],
                duration: float | None) -> dict[str, Any]:
     """The scenario data of one point: `base` with each key set to its value."""
+    from .scenario import set_dotted
+
     data = copy.deepcopy(dict(base))
     for key, value in zip(keys, values, strict=True):
         set_dotted(data, key.split("."), value)
@@ -189,6 +191,8 @@ class Chunk:
 
     def scenarios(self) -> list[Scenario]:
         """The validated scenario of each point (ParameterError naming the point)."""
+        from .scenario import scenario_from_dict
+
         return [scenario_from_dict(point_data(self.base, self.keys, values, self.duration),
                                    f"{self.source} point {i}", self.name)
                 for i, values in zip(self.point_ids, self.values, strict=True)]
@@ -409,6 +413,8 @@ def load_sweep(path: str | Path, upfront_points: int = UPFRONT_POINTS) -> Sweep:
     sweep = Sweep(str(path), scenario_path.stem, read_toml(scenario_path), keys,
                   evaluate=tuple(dict.fromkeys(evaluate)), chunk_size=chunk_size,
                   duration=duration, **rule)
+    from .scenario import scenario_from_dict
+
     for i in _upfront_ids(sweep, upfront_points):
         scenario_from_dict(point_data(sweep.base, keys, sweep.point(i), duration),
                            f"{path} point {i}", sweep.name)

@@ -23,6 +23,22 @@ CHANNELS: tuple[str, ...] = ("z1", "z2", "z3", "z4", "y1", "y2")
 """Channel (pair) names: 1-4 vertical, 5-6 (y1, y2) lateral, in the paper's order."""
 VERTICAL = slice(0, 4)
 LATERAL = slice(4, 6)
+MODES: tuple[str, ...] = ("heave", "roll", "pitch", "lateral", "yaw")
+"""The rigid-body coordinates of the suspended table a modal controller acts on."""
+MODE_DIRECTION = {"heave": "vertical", "roll": "vertical", "pitch": "vertical",
+                  "lateral": "lateral", "yaw": "lateral"}
+
+
+class Direction(StrEnum):
+    """A gain plane's direction: the vertical (z) or the horizontal (y) channels."""
+
+    VERTICAL = "vertical"
+    HORIZONTAL = "horizontal"
+
+    @property
+    def gains_key(self) -> str:
+        """The Parameters.control field holding this direction's gains."""
+        return "vertical" if self is Direction.VERTICAL else "lateral"
 
 
 class ParameterError(ValueError):
