@@ -67,12 +67,29 @@ CANDIDATES: dict[str, tuple[str, Callable[[Parameters, Direction, float], Parame
 }
 
 
-def _bound(p: Parameters, direction: Direction, name: str) -> float:
+SEARCH_RTOL = 1e-4
+"""Relative tolerance of a bound while root-finding the parameter change (the change is
+printed to 3 digits)."""
+SCAN_RTOL = 1e-2
+"""Relative tolerance of the bounds of the coarse scan that brackets the change; a scan point
+within SCAN_MARGIN of the target is recomputed at SEARCH_RTOL before its sign is trusted."""
+SCAN_MARGIN = 0.05
+
+
+def _bound(p: Parameters, direction: Direction, name: str, rtol: float = SEARCH_RTOL) -> float:
     try:
-        return stability_bounds(p, direction, names=(name,), grid=60, rtol=1e-4,
+        return stability_bounds(p, direction, names=(name,), grid=60, rtol=rtol,
                                 label=False)[name].value
     except (ParameterError, ValueError):
         return float("nan")
+
+
+def _scan_bound(p: Parameters, direction: Direction, name: str, target: float) -> float:
+    """The bound, coarse unless it lies near `target` (only its side of `target` matters)."""
+    value = _bound(p, direction, name, SCAN_RTOL)
+    if np.isfinite(value) and abs(value - target) <= SCAN_MARGIN * abs(target):
+        value = _bound(p, direction, name)
+    return value
 
 
 def explain(p: Parameters, direction: Direction, name: str, target: float) -> list[str]:
@@ -80,7 +97,8 @@ def explain(p: Parameters, direction: Direction, name: str, target: float) -> li
     found = []
     for text, change, (lo, hi) in CANDIDATES.values():
         xs = np.geomspace(lo, hi, 9)
-        vals = np.array([_bound(change(p, direction, x), direction, name) for x in xs]) - target
+        vals = np.array([_scan_bound(change(p, direction, x), direction, name, target)
+                         for x in xs]) - target
         for k in range(len(xs) - 1):
             if np.isfinite(vals[k]) and np.isfinite(vals[k + 1]) and vals[k] * vals[k + 1] < 0:
                 x = brentq(lambda v, c=change: _bound(c(p, direction, v), direction, name)
@@ -160,23 +178,21 @@ def liftoff_linear_rows(p: Parameters) -> list[dict[str, Any]]:
 
 
 def liftoff_twin_verdicts(p: Parameters, duration: float = 0.2) -> dict[str, dict[str, Any]]:
-    """Run the MuJoCo twin's lift-off for each fig. 6 gain set: verdict and key metrics."""
+    """Run the MuJoCo twin's lift-off (`duration` s) for each fig. 6 gain set, two at a time:
+    verdict and key metrics."""
     from ..io.scenario import scenario_from_dict
-    from ..sim.twin import run_scenario
+    from ..sim.batch import run_summaries
 
-    out = {}
-    for name, (kp, kd, ki, _) in PAPER_LIFTOFF.items():
-        q = p.with_gains("vertical", kp=kp, kd=kd, ki=ki)
-        scenario = scenario_from_dict({
-            "scenario": {"name": f"liftoff_{name}"},
-            "simulation": {"duration": duration},
-            "parameters": q.to_dict(),
-            "initial": {"on_pads": True},
-        }, source=f"reproduce lift-off {name}")
-        summary = run_scenario(scenario).summary
-        out[name] = {k: summary[k] for k in ("verdict", "settling_time_s", "event_time_s",
-                                             "saturation_fraction_final")}
-    return out
+    scenarios = [scenario_from_dict({
+        "scenario": {"name": f"liftoff_{name}"},
+        "simulation": {"duration": duration},
+        "parameters": p.with_gains("vertical", kp=kp, kd=kd, ki=ki).to_dict(),
+        "initial": {"on_pads": True},
+    }, source=f"reproduce lift-off {name}") for name, (kp, kd, ki, _) in PAPER_LIFTOFF.items()]
+    summaries = run_summaries(scenarios, nthread=2)  # the twins step in two threads
+    return {name: {k: summary[k] for k in ("verdict", "settling_time_s", "event_time_s",
+                                           "saturation_fraction_final")}
+            for name, summary in zip(PAPER_LIFTOFF, summaries, strict=True)}
 
 
 def weight_current_row(p: Parameters) -> dict[str, Any]:

@@ -19,6 +19,7 @@ Bounds are found by root-finding on the largest real part crossing zero, not rea
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -144,7 +145,6 @@ class GainPlane:
         self.mode = mode
         if mode is not None and (controller is None or controller.modal is None):
             raise ParameterError("stability: a mode plane needs a modal controller")
-        self.n_structural = structural_zero_count(build_linear_model(p, controller=controller))
         self.polynomial = mode is None and controller is None and structured(p)
         if self.polynomial:  # exact: the loop splits into the modal SISO loops
             g = getattr(p.control, direction.gains_key)
@@ -164,9 +164,28 @@ class GainPlane:
             self._other = max(float(_roots(characteristic_coefficients(
                 loop, p, og.kp, og.kd, og.ki, og.td)[None]).real.max())
                 for loop in modal_loops(p, other))
-        self.a0 = self._a(0.0, 0.0)
-        self.a_kp = self._a(1.0, 0.0) - self.a0
-        self.a_kd = self._a(0.0, 1.0) - self.a0
+
+    # The closed-loop matrices are assembled on first use: the polynomial route needs none.
+    @functools.cached_property
+    def n_structural(self) -> int:
+        """Exact zero eigenvalues of the loop by construction (not instabilities)."""
+        return structural_zero_count(build_linear_model(self.params,
+                                                        controller=self.controller))
+
+    @functools.cached_property
+    def a0(self) -> np.ndarray:
+        """Closed-loop A at K_p = K_d = 0 (1/s)."""
+        return self._a(0.0, 0.0)
+
+    @functools.cached_property
+    def a_kp(self) -> np.ndarray:
+        """dA/dK_p (1/s)."""
+        return self._a(1.0, 0.0) - self.a0
+
+    @functools.cached_property
+    def a_kd(self) -> np.ndarray:
+        """dA/dK_d (1/s^2)."""
+        return self._a(0.0, 1.0) - self.a0
 
     def controller_at(self, kp: float, kd: float) -> Controller | None:
         """The controller at (kp, kd) of a mode plane (None for a direction plane)."""
@@ -253,6 +272,10 @@ def _eig_mask(plane: GainPlane, kp: np.ndarray, kd: np.ndarray) -> np.ndarray:
     def row(kd_value: float) -> np.ndarray:
         return np.array([plane.abscissa(k, kd_value) < 0 for k in kp])
 
+    if not plane.polynomial:  # assemble the lazily built matrices once, before the threads
+        plane.matrix(0.0, 0.0)
+        _ = plane.n_structural
+
     with ThreadPoolExecutor(max_workers=2) as pool:
         rows = list(pool.map(row, kd))
     return np.array(rows)
@@ -298,6 +321,7 @@ def stability_bounds(p: Parameters, direction: Direction, ki: float | None = Non
     plane = GainPlane(q, direction, controller, mode)
     rows, cols = np.nonzero(mask)
     log_kp = np.log(kp_grid)
+    xatol = 1e-9 * max(1.0, rtol / 1e-5)  # of the inner minimum's y, as loose as rtol allows
     bounds: dict[str, Bound] = {}
     for name in names:
         along_kp = name.startswith("kp")
@@ -328,7 +352,7 @@ def stability_bounds(p: Parameters, direction: Direction, ki: float | None = Non
             k = int(np.argmin(vals))
             a, b = ys[max(k - 1, 0)], ys[min(k + 1, len(ys) - 1)]
             res = minimize_scalar(lambda y: plane.abscissa(*point(x, y)), bounds=(a, b),
-                                  method="bounded", options={"xatol": 1e-9 * max(1.0, abs(b))})
+                                  method="bounded", options={"xatol": xatol * max(1.0, abs(b))})
             return (float(res.fun), float(res.x)) if res.fun < vals[k] else (vals[k], float(ys[k]))
 
         outside_x = max(outside_x, 1e-12)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 from collections.abc import Callable
+from pathlib import Path
 
 from ..model.parameters import Parameters, check_value, load_parameters, parameters_from_dict
 
@@ -22,6 +23,14 @@ def positive_float(name: str, allow_zero: bool = False) -> Callable[[str], float
         return value
 
     return parse
+
+
+def output_path(text: str) -> Path:
+    """argparse type of every output option (--out, --rrd, --plot, --maps): a non-empty path
+    (Path("") would be the current folder)."""
+    if not text:
+        raise argparse.ArgumentTypeError("empty path (give a file or folder name)")
+    return Path(text)
 
 
 def add_parameter_options(cmd: argparse.ArgumentParser) -> None:

@@ -22,6 +22,7 @@ from ..io.files import (
     staged_file,
 )
 from ..model.parameters import Direction, ParameterError
+from .common import output_path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -30,9 +31,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                          description=__doc__)
     cmd.add_argument("scenario", type=Path, help="scenario TOML (parameters, gains, dt)")
     cmd.add_argument("--json", action="store_true", help="print one JSON object")
-    cmd.add_argument("--out", type=Path, default=None, metavar="DIR",
+    cmd.add_argument("--out", type=output_path, default=None, metavar="DIR",
                      help="write compare.json and the verdict maps (PNG) into DIR")
-    cmd.add_argument("--rrd", type=Path, default=None, metavar="FILE",
+    cmd.add_argument("--rrd", type=output_path, default=None, metavar="FILE",
                      help="write the scenario's twin run and the linear prediction into one "
                           "Rerun recording, same panels")
     cmd.add_argument("--quick", action="store_true",

@@ -10,6 +10,7 @@ import numpy as np
 
 from ..io.files import OutputFolder, check_outputs, staged_dir
 from ..model.parameters import Direction, ParameterError
+from .common import output_path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -18,7 +19,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                          description=__doc__)
     cmd.add_argument("scenario", type=Path, help="scenario TOML (its parameters and gains)")
     cmd.add_argument("--json", action="store_true", help="print one JSON object")
-    cmd.add_argument("--maps", type=Path, default=None, metavar="DIR",
+    cmd.add_argument("--maps", type=output_path, default=None, metavar="DIR",
                      help="write (K_p, K_d) stability maps with the zone contours into DIR")
     cmd.set_defaults(run=run)
 

@@ -10,7 +10,9 @@ from typing import Any
 
 import numpy as np
 
+from ..io.files import OutputFile, check_outputs
 from ..model.parameters import ParameterError
+from .common import output_path
 
 REQUIRED_SERIES: tuple[str, ...] = ("t", "pose", "pose_names", "u_magnet", "gap_magnet",
                                     "current", "force", "motor_force", "x_reference")
@@ -25,7 +27,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "against their limits, pair forces, the motor, events and faults.")
     parser.add_argument("run_dir", type=Path, metavar="RUN_DIR",
                         help="folder holding summary.json and timeseries.npz")
-    parser.add_argument("--out", type=Path, default=None, metavar="FILE",
+    parser.add_argument("--out", type=output_path, default=None, metavar="FILE",
                         help="PNG to write (default: RUN_DIR/plot.png)")
     parser.set_defaults(run=run)
 
@@ -101,6 +103,7 @@ def run(args: argparse.Namespace) -> int:
         raise ParameterError(f"{run_dir}: not a folder")
     out: Path = args.out or run_dir / "plot.png"
     check_png_path(out)
+    check_outputs(OutputFile("--out", out))
     summary = read_summary(run_dir / "summary.json")
     ts = read_timeseries(run_dir / "timeseries.npz")
     print(plot_run(summary, ts, out))

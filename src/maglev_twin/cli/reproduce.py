@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Any
 
 from ..io.files import OutputFolder, atomic_write_text, check_outputs, staged_dir
 from ..model.parameters import Direction, Parameters
-from .common import add_parameter_options, parameters_from_args
+from .common import add_parameter_options, output_path, parameters_from_args
 
 if TYPE_CHECKING:
     from ..analysis.stability import Bound
@@ -19,7 +19,8 @@ if TYPE_CHECKING:
 
 def register(sub: argparse._SubParsersAction) -> None:
     cmd = sub.add_parser("reproduce", help="the paper's numbers against the twin's: report")
-    cmd.add_argument("--out", type=Path, default=Path("runs/reproduce"), help="output folder")
+    cmd.add_argument("--out", type=output_path, default=Path("runs/reproduce"),
+                     help="output folder")
     add_parameter_options(cmd)
     cmd.set_defaults(run=run)
 

@@ -17,6 +17,7 @@ from ..io.files import (
 )
 from ..io.recording import RECORDING_RATE_HZ
 from ..model.parameters import ParameterError
+from .common import output_path
 
 RUN_FILES = ("summary.json", "timeseries.npz")
 """What write_run puts into the output folder."""
@@ -27,13 +28,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sp = subparsers.add_parser("simulate", help="run a scenario in the MuJoCo twin",
                                description=__doc__)
     sp.add_argument("scenario", type=Path, help="scenario TOML file (see scenarios/)")
-    sp.add_argument("--out", type=Path, default=None,
+    sp.add_argument("--out", type=output_path, default=None,
                     help="output folder (default: runs/<scenario file stem>)")
     sp.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                     help="override a scenario key, e.g. parameters.control.vertical.kp=150")
     sp.add_argument("--duration", type=float, default=None, help="simulated time (s)")
     # Rerun recording (maglev_twin.recording)
-    sp.add_argument("--rrd", type=Path, default=None, metavar="FILE",
+    sp.add_argument("--rrd", type=output_path, default=None, metavar="FILE",
                     help="also write a Rerun recording of the run to FILE (.rrd)")
     sp.add_argument("--rrd-rate", type=float, default=None, metavar="HZ",
                     help=f"samples per simulated second in the recording (default "

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 
 from ..io.files import OutputFile, check_outputs
 from ..model.parameters import MODE_DIRECTION, MODES, Direction, ParameterError, Parameters
-from .common import add_parameter_options, parameters_from_args, positive_float
+from .common import add_parameter_options, output_path, parameters_from_args, positive_float
 
 if TYPE_CHECKING:
     from ..controllers.controller import Controller
@@ -31,7 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     cmd.add_argument("--mode", choices=list(MODES), default=None,
                      help="modal controller: map this mode's (K_p, K_d) plane")
     cmd.add_argument("--json", action="store_true", help="print one JSON object")
-    cmd.add_argument("--plot", type=Path, default=None,
+    cmd.add_argument("--plot", type=output_path, default=None,
                      help="write the region figure to this PNG")
     add_parameter_options(cmd)
     cmd.set_defaults(run=run)

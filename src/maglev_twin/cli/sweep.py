@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from ..io.sweep import CONNECT_TIMEOUT_S, load_sweep, parse_scheduler_address, run_sweep
+from .common import output_path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -15,7 +16,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help="existing Dask scheduler, tcp://HOST:PORT or HOST:PORT (must answer "
                           f"within {CONNECT_TIMEOUT_S:g} s; default: a LocalCluster of two "
                           "workers on this machine)")
-    cmd.add_argument("--out", type=Path, default=None,
+    cmd.add_argument("--out", type=output_path, default=None,
                      help="output folder (default runs/sweep_<stem>); rerun to resume")
     cmd.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
     cmd.set_defaults(run=run)

@@ -57,12 +57,34 @@ def _suggest(name: str, options: Sequence[str]) -> str:
     return f" (did you mean '{close[0]}'?)" if close else f" (valid: {', '.join(options)})"
 
 
+class UnknownKeyError(ParameterError):
+    """A key that the table it is in does not have; `key` is its dotted name."""
+
+    def __init__(self, key: str, message: str) -> None:
+        super().__init__(message)
+        self.key = key
+
+
 def _keys(key: str, table: Mapping[str, Any], allowed: Sequence[str]) -> None:
     if not isinstance(table, Mapping):
         raise ParameterError(f"{key}: expected a table, got {table!r}")
     for k in table:
         if k not in allowed:
-            raise ParameterError(f"{key}.{k}: unknown key{_suggest(k, allowed)}")
+            raise UnknownKeyError(f"{key}.{k}", f"{key}.{k}: unknown key{_suggest(k, allowed)}")
+
+
+def _owner(key: str) -> str | None:
+    """The controller kind a top-level [controller] key belongs to (None: every kind)."""
+    return next((k for k, keys in _BY_KIND.items() if key in keys), None)
+
+
+def _not_this_kind(key: str, kind: str) -> ParameterError:
+    """`controller.<key>` belongs to another kind than `kind`."""
+    owner = _owner(key)
+    hint = (" (a PID's gains are [parameters.control.vertical|lateral] and "
+            "[parameters.control.channels.<ch>])" if kind == "pid" else "")
+    return ParameterError(f"controller.{key}: only for kind {owner!r} (this controller is "
+                          f"{kind!r}){hint}")
 
 
 def _coefficients(key: str, raw: Any) -> list[float]:
@@ -201,14 +223,20 @@ def controller_from_dict(raw: Any, params: Parameters, legacy: Mapping[str, Any]
     if "output_limit" in table:
         options["output_limit"] = check_value("controller.output_limit",
                                                table["output_limit"], "positive")
-    laws = _mode_laws(table, params) if "modes" in table else {}
-    systems = _transfer_functions(table)
+    # Another kind's sub-tables are read first, so that a value out of range names its leaf
+    # (as the schema does); a key unknown there means the table is not this kind's at all.
+    try:
+        laws = _mode_laws(table, params) if "modes" in table else {}
+        systems = _transfer_functions(table)
+    except UnknownKeyError as exc:
+        top = exc.key.split(".")[1]
+        if _owner(top) != kind:
+            raise _not_this_kind(top, kind) from None
+        raise
     mimo = _state_space(table, base_dir) if kind == "state_space" else None
     for key in table:
-        owner = next((k for k, keys in _BY_KIND.items() if key in keys), kind)
-        if owner != kind and not (owner == "state_space" and kind == "state_space"):
-            raise ParameterError(f"controller.{key}: only for kind {owner!r} (this controller "
-                                 f"is {kind!r})")
+        if _owner(key) not in (None, kind):
+            raise _not_this_kind(key, kind)
     if kind == "pid":
         return pid_from_parameters(params, **options)
     if kind == "modal":

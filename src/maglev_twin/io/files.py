@@ -20,6 +20,7 @@ import re
 import secrets
 import shutil
 import socket
+import stat
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -146,9 +147,26 @@ def same_file_system(a: Path, b: Path) -> bool:
     return os.stat(_nearest_existing(a)).st_dev == os.stat(_nearest_existing(b)).st_dev
 
 
+_SPECIAL_KINDS = ((stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+                  (stat.S_ISFIFO, "a FIFO"), (stat.S_ISSOCK, "a socket"))
+
+
+def _check_not_special(option: str, path: Path) -> None:
+    """Refuse an existing `path` (followed if a symlink) that is not a regular file or folder:
+    the staged rename would replace a device node, FIFO or socket with a file."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return  # absent (or a dangling symlink): a new file is created
+    for test, kind in _SPECIAL_KINDS:
+        if test(mode):
+            raise OutputError(f"{option}: {path} is {kind}, not a regular file")
+
+
 def _check_file(out: OutputFile) -> None:
     if out.path.is_dir():
         raise OutputError(f"{out.option}: {out.path} is a folder, expected a file name")
+    _check_not_special(out.option, out.path)
     _check_creatable(out.option, out.path.parent)
     _check_free(out.option, out.path.parent, out.min_free_bytes)
 
@@ -161,12 +179,14 @@ def _check_folder(out: OutputFolder) -> None:
         if (out.path / name).is_dir():
             raise OutputError(f"{out.option}: {out.path / name} is a folder, and this command "
                               "writes a file of that name")
+        _check_not_special(out.option, out.path / name)
 
 
 def check_outputs(*outputs: OutputFile | OutputFolder) -> None:
     """Refuse, with an OutputError, any output the command could not write (call it before the
-    work): a folder where a file goes or the reverse, an unwritable or read-only place, a path
-    below a file, or two outputs of the command at one path."""
+    work): a folder where a file goes or the reverse, a device, FIFO or socket where a file
+    goes, an unwritable or read-only place, a path below a file, or two outputs of the command
+    at one path."""
     files: list[tuple[Path, str, Path]] = []  # (resolved, option, path as given)
     folders: list[tuple[Path, str, Path]] = []
     for out in outputs:

@@ -59,13 +59,16 @@ class ModelCache:
         return model
 
 
-def _map(scenarios: Sequence[Scenario], nthread: int,
-         finish: Callable[[RunResult], Any]) -> list[Any]:
+def _map(scenarios: Sequence[Scenario], nthread: int, finish: Callable[[RunResult], Any],
+         done: Callable[[], object] | None) -> list[Any]:
     compile_callback()  # once, before the threads start
     cache = ModelCache()
 
     def one(sc: Scenario) -> Any:
-        return finish(Twin(sc, cache.get(sc.params, sc.simulation.timestep)).run())
+        out = finish(Twin(sc, cache.get(sc.params, sc.simulation.timestep)).run())
+        if done is not None:
+            done()
+        return out
 
     if nthread <= 1:
         return [one(sc) for sc in scenarios]
@@ -73,17 +76,20 @@ def _map(scenarios: Sequence[Scenario], nthread: int,
         return list(pool.map(one, scenarios))
 
 
-def run_batch(scenarios: Sequence[Scenario], nthread: int | None = 2) -> list[RunResult]:
+def run_batch(scenarios: Sequence[Scenario], nthread: int | None = 2,
+              done: Callable[[], object] | None = None) -> list[RunResult]:
     """Run every scenario on the compiled path, `nthread` at a time (None: all cores).
 
     Results come back in the order of `scenarios`; each equals ``run_scenario(sc)``.
+    `done` is called (from the run's thread) as each run ends, e.g. a progress bar's update.
     """
-    return _map(scenarios, nthread or os.cpu_count() or 1, lambda r: r)
+    return _map(scenarios, nthread or os.cpu_count() or 1, lambda r: r, done)
 
 
-def run_summaries(scenarios: Sequence[Scenario], nthread: int | None = 2) -> list[dict[str, Any]]:
+def run_summaries(scenarios: Sequence[Scenario], nthread: int | None = 2,
+                  done: Callable[[], object] | None = None) -> list[dict[str, Any]]:
     """As run_batch, but keep only each run's summary dict (lean for large grids)."""
-    return _map(scenarios, nthread or os.cpu_count() or 1, lambda r: r.summary)
+    return _map(scenarios, nthread or os.cpu_count() or 1, lambda r: r.summary, done)
 
 
 __all__ = ["ModelCache", "run_batch", "run_summaries"]

@@ -54,7 +54,7 @@ from ..model.geometry import POSE, build_geometry
 from ..model.parameters import CHANNELS, ParameterError, Parameters
 from .batch import run_batch
 from .realisation import realise
-from .twin import RunResult, Twin, run_scenario
+from .twin import RunResult, Twin
 
 MODE_GROUPS: tuple[str, ...] = ("heave", "roll", "pitch", "lateral", "yaw", "electrical")
 DT_SWEEP: tuple[float, ...] = (4e-6, 2e-6, 1e-6, 5e-7)
@@ -385,9 +385,10 @@ def nrmse(twin: np.ndarray, linear: np.ndarray) -> float:
 # ---------------------------------------------------------------------------- 2. small signal
 
 def small_signal(scenario: Scenario, duration: float = SMALL_DURATION,
-                 run: Callable[[Scenario], RunResult] = run_scenario) -> dict[str, Any]:
+                 done: Callable[[], object] | None = None) -> dict[str, Any]:
     """Twin runs from an offset in each suspended DOF, and one impulse run, against the linear
-    model; NRMSE per pose channel over all runs together, and per run its excited channel."""
+    model; NRMSE per pose channel over all runs together, and per run its excited channel.
+    The runs step two at a time; `done` is called as each ends."""
     runs: list[tuple[str, Scenario, np.ndarray]] = []
     for q, v in SMALL_OFFSETS.items():
         pose = pose_vector(**{q: v})
@@ -402,8 +403,8 @@ def small_signal(scenario: Scenario, duration: float = SMALL_DURATION,
     twin_all: dict[str, list[np.ndarray]] = {q: [] for q in SUSPENDED}
     lin_all: dict[str, list[np.ndarray]] = {q: [] for q in SUSPENDED}
     per_run = {}
-    for label, sc, pose0 in runs:
-        res = run(sc)
+    results = run_batch([sc for _, sc, _ in runs], nthread=2, done=done)
+    for (label, sc, pose0), res in zip(runs, results, strict=True):
         ts = res.timeseries
         lin = linear_response(sc, ts["t"], pose0)
         entry: dict[str, Any] = {"verdict": res.summary["verdict"]}
@@ -518,15 +519,20 @@ def cause_statement(name: str, entry: Mapping[str, Any], paper_levitates: bool) 
 
 def large_signal(scenario: Scenario, duration: float = LIFTOFF_DURATION,
                  sets: Sequence[str] = tuple(PAPER_LIFTOFF),
-                 run: Callable[[Scenario], RunResult] = run_scenario) -> dict[str, Any]:
-    """Fig. 6 lift-offs (vertical gains A-D, the scenario's other settings) against linear."""
+                 done: Callable[[], object] | None = None) -> dict[str, Any]:
+    """Fig. 6 lift-offs (vertical gains A-D, the scenario's other settings) against linear,
+    two at a time; `done` is called as each run ends."""
     out: dict[str, Any] = {}
+    variants = []
     for name in sets:
+        kp, kd, ki, _ = PAPER_LIFTOFF[name]
+        variants.append(scenario_variant(
+            scenario, name=f"liftoff_{name}", on_pads=True, pose=[0.0] * 6, events=[],
+            duration=duration, keep_motor=False,
+            gains={"vertical": {"kp": kp, "kd": kd, "ki": ki}}))
+    for name, res in zip(sets, run_batch(variants, nthread=2, done=done), strict=True):
         kp, kd, ki, paper_ok = PAPER_LIFTOFF[name]
-        sc = scenario_variant(scenario, name=f"liftoff_{name}", on_pads=True, pose=[0.0] * 6,
-                              events=[], duration=duration, keep_motor=False,
-                              gains={"vertical": {"kp": kp, "kd": kd, "ki": ki}})
-        entry, _ = run_against_linear(run(sc))
+        entry, _ = run_against_linear(res)
         entry.update({"kp": kp, "kd": kd, "ki": ki, "paper_levitates": paper_ok})
         entry["statement"] = cause_statement(name, entry, paper_ok)
         if duration < LIFTOFF_DURATION:  # a short run cannot confirm or refute the paper
@@ -570,8 +576,10 @@ def twin_stable(result: RunResult) -> bool:
 
 
 def verdict_sweep(scenario: Scenario, direction: Direction, kp: np.ndarray, kd: np.ndarray,
-                  duration: float = SWEEP_DURATION) -> dict[str, Any]:
-    """Twin runs over the grid against the eigenvalue verdict (analytic and linearised twin)."""
+                  duration: float = SWEEP_DURATION, done: Callable[[], object] | None = None
+                  ) -> dict[str, Any]:
+    """Twin runs over the grid against the eigenvalue verdict (analytic and linearised twin);
+    `done` is called as each run ends."""
     p = scenario.params
     key = direction.gains_key
     plane = GainPlane(p, direction)
@@ -586,7 +594,7 @@ def verdict_sweep(scenario: Scenario, direction: Direction, kp: np.ndarray, kd: 
                 on_pads=False, events=[], duration=duration, log_interval=5, keep_motor=False,
                 gains={key: {"kp": a, "kd": b}}))
             points.append((float(a), float(b)))
-    results = run_batch(scenarios, nthread=2)
+    results = run_batch(scenarios, nthread=2, done=done)
     rows = []
     for (a, b), res in zip(points, results, strict=True):
         alpha = plane.abscissa(a, b)

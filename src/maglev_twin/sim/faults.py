@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import copy
 import difflib
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -463,7 +464,11 @@ def summarize_faults(plan: FaultSchedule, t: np.ndarray, u_magnet: np.ndarray,
     """Fault records for summary.json; power_loss ones get touchdown time, impact speed and,
     if power came back, the re-lift time.
 
-    Touchdown = first logged sample in contact at or after the loss; impact speed = the
+    The table falls once per outage: a loss that starts while an earlier one still holds the
+    power off (nested in it) gets `within_outage_from_s` (the start of the outage) and no
+    touchdown, fall or impact of its own; its restore is the outage's.
+    Touchdown = first logged sample in contact at or after the loss; fall time = touchdown
+    minus the loss (the power goes at the loss, the table falls from there); impact speed = the
     largest downward speed of a vertical magnet point over the last logged interval before it
     (backward difference of u, m/s; the interval that ends in contact is already braked by
     the pads); relift = first sample after the restore with every skid
@@ -473,17 +478,19 @@ def summarize_faults(plan: FaultSchedule, t: np.ndarray, u_magnet: np.ndarray,
     from .summary import SETTLING_BAND
 
     out = []
-    for rec in plan.records:
+    nested = _nested_losses(plan.records)
+    for n, rec in enumerate(plan.records):
         rec = dict(rec)
         if rec["kind"] == "power_loss":
             loss = rec["time_s"]
             k0 = int(np.searchsorted(t, loss - dt / 4))
             hits = np.flatnonzero(contact[k0:]) + k0
+            outage = nested[n]
             rec.update({"touchdown_time_s": None, "fall_time_s": None,
                         "impact_speed_m_s": None, "restore_time_s": None,
                         "relift_time_s": None, "relift_delay_s": None,
-                        "resettle_time_s": None})
-            if hits.size and hits[0] > 1:
+                        "resettle_time_s": None, "within_outage_from_s": outage})
+            if hits.size and hits[0] > 1 and outage is None:  # nested: the table fell already
                 k = int(hits[0])
                 v = (u_magnet[k - 1, VERTICAL] - u_magnet[k - 2, VERTICAL]) / (
                     t[k - 1] - t[k - 2])
@@ -504,6 +511,26 @@ def summarize_faults(plan: FaultSchedule, t: np.ndarray, u_magnet: np.ndarray,
                         last = out_band[-1] + 1 if out_band.size else 0
                         rec["resettle_time_s"] = float(t[kr + last] - t[kr])
         out.append(rec)
+    return out
+
+
+def _nested_losses(records: Sequence[Mapping[str, Any]]) -> dict[int, float | None]:
+    """For each power_loss record (by index): the start (s) of the outage that already holds
+    the power off when it starts, or None if the power is on then (it starts an outage). The
+    power is off over the union of the losses' [time_s, end_s) intervals (end_s None: never
+    restored); of losses at one time the first listed starts the outage."""
+    losses = sorted((r["time_s"], j) for j, r in enumerate(records) if r["kind"] == "power_loss")
+    out: dict[int, float | None] = {}
+    start, end = None, -math.inf
+    for t, j in losses:
+        stop = records[j]["end_s"]
+        stop = math.inf if stop is None else stop
+        if start is not None and t < end:
+            out[j] = start
+            end = max(end, stop)
+        else:
+            out[j] = None
+            start, end = t, stop
     return out
 
 

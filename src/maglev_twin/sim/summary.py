@@ -190,7 +190,9 @@ def _verdict_reason(s: Mapping[str, Any]) -> str:
 def _power_loss_outcome(rec: Mapping[str, Any]) -> str:
     """Touchdown, restore, re-lift and resettling of one power_loss record."""
     text = f"power lost at {_ms(rec['time_s'])}: "
-    if rec["touchdown_time_s"] is None:
+    if rec.get("within_outage_from_s") is not None:
+        text += f"power already off (outage from {_ms(rec['within_outage_from_s'])}, no new fall)"
+    elif rec["touchdown_time_s"] is None:
         text += "no touchdown"
     else:
         text += (f"touchdown at {_ms(rec['touchdown_time_s'])} ({_ms(rec['fall_time_s'])} fall, "
