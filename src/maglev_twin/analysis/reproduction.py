@@ -114,8 +114,10 @@ def relative_difference(twin: float, paper: float) -> float | None:
 
 
 def range_rows(p: Parameters, bounds_at_paper_ki: Mapping[Direction, Mapping[str, Bound]],
-               with_explanations: bool = True) -> list[dict[str, Any]]:
-    """One row per stated range bound (8 in all), from each direction's bounds at K_i = 10."""
+               with_explanations: bool = True, done: Callable[[], object] | None = None
+               ) -> list[dict[str, Any]]:
+    """One row per stated range bound (8 in all), from each direction's bounds at K_i = 10;
+    `done` is called as each row is finished (the explanations take seconds)."""
     rows = []
     for direction, stated in PAPER_RANGES.items():
         bounds = bounds_at_paper_ki[direction]
@@ -142,6 +144,8 @@ def range_rows(p: Parameters, bounds_at_paper_ki: Mapping[Direction, Mapping[str
             if name == "kp_min":
                 row["explanation"] += " " + _kp_min_note(p, direction)
             rows.append(row)
+            if done is not None:
+                done()
     return rows
 
 
@@ -177,9 +181,11 @@ def liftoff_linear_rows(p: Parameters) -> list[dict[str, Any]]:
     return rows
 
 
-def liftoff_twin_verdicts(p: Parameters, duration: float = 0.2) -> dict[str, dict[str, Any]]:
+def liftoff_twin_verdicts(p: Parameters, duration: float = 0.2,
+                          done: Callable[[], object] | None = None
+                          ) -> dict[str, dict[str, Any]]:
     """Run the MuJoCo twin's lift-off (`duration` s) for each fig. 6 gain set, two at a time:
-    verdict and key metrics."""
+    verdict and key metrics. `done` is called as each run ends."""
     from ..io.scenario import scenario_from_dict
     from ..sim.batch import run_summaries
 
@@ -189,7 +195,7 @@ def liftoff_twin_verdicts(p: Parameters, duration: float = 0.2) -> dict[str, dic
         "parameters": p.with_gains("vertical", kp=kp, kd=kd, ki=ki).to_dict(),
         "initial": {"on_pads": True},
     }, source=f"reproduce lift-off {name}") for name, (kp, kd, ki, _) in PAPER_LIFTOFF.items()]
-    summaries = run_summaries(scenarios, nthread=2)  # the twins step in two threads
+    summaries = run_summaries(scenarios, nthread=2, done=done)  # twins step in 2 threads
     return {name: {k: summary[k] for k in ("verdict", "settling_time_s", "event_time_s",
                                            "saturation_fraction_final")}
             for name, summary in zip(PAPER_LIFTOFF, summaries, strict=True)}

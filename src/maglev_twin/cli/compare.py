@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import json
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                           "Rerun recording, same panels")
     cmd.add_argument("--quick", action="store_true",
                      help="short lift-offs (0.05 s) and a 5 x 4 verdict grid (for smoke tests)")
+    cmd.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
     cmd.set_defaults(run=run)
 
 
@@ -55,7 +57,7 @@ def _finite(obj: Any) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..io.recording import write_comparison_recording
+    from ..io.progress import progress
     from ..io.scenario import load_scenario
     from ..sim import compare as cmp
     from ..sim.twin import run_scenario
@@ -74,16 +76,37 @@ def run(args: argparse.Namespace) -> int:
     liftoff = 0.05 if args.quick else cmp.LIFTOFF_DURATION
     grid = (5, 4) if args.quick else (8, 7)
 
-    eig = cmp.eigen_comparison(scenario)
-    small = cmp.small_signal(scenario)
     pid = scenario.controller.kind == "pid"  # the A-D sets and the sweep vary the PID gains
-    large = cmp.large_signal(scenario, duration=liftoff) if pid else {}
-    sweeps = {}
-    for d in Direction if pid else ():
-        kp, kd = cmp.sweep_grid(d, *grid)
-        sweeps[str(d)] = cmp.verdict_sweep(scenario, d, kp, kd)
-    own = run_scenario(scenario)
-    own_entry, linear = cmp.run_against_linear(own)
+    # progress in twin runs (the eigenvalue comparison and each map count as one)
+    total = 1 + len(cmp.SMALL_OFFSETS) + 1 + 1 + (
+        len(cmp.PAPER_LIFTOFF) + 2 * grid[0] * grid[1] if pid else 0) + (
+        2 if args.out is not None else 0)
+    with progress(total, "compare", not args.quiet, unit="run") as bar:
+        eig = cmp.eigen_comparison(scenario)
+        bar.update()
+        small = cmp.small_signal(scenario, done=bar.update)
+        large = cmp.large_signal(scenario, duration=liftoff, done=bar.update) if pid else {}
+        sweeps = {}
+        for d in Direction if pid else ():
+            kp, kd = cmp.sweep_grid(d, *grid)
+            sweeps[str(d)] = cmp.verdict_sweep(scenario, d, kp, kd, done=bar.update)
+        own = run_scenario(scenario)
+        own_entry, linear = cmp.run_against_linear(own)
+        bar.update()
+        report = _report(scenario, eig, small, large, sweeps, own_entry, pid)
+        _write(args, scenario, report, sweeps, own, linear, own_entry, bar.update)
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    _print(report, args)
+    return 0
+
+
+def _report(scenario: Any, eig: dict[str, Any], small: dict[str, Any], large: dict[str, Any],
+            sweeps: dict[str, Any], own_entry: dict[str, Any], pid: bool) -> dict[str, Any]:
+    """The JSON report (NaN as null) of the four comparisons and the scenario's own run."""
+    from ..sim import compare as cmp
+
     outside = sum(s["outside_band"] for s in sweeps.values())
     agree = sum(s["agreement_pct"] * s["outside_band"] / 100 for s in sweeps.values()
                 if s["outside_band"])
@@ -106,23 +129,28 @@ def run(args: argparse.Namespace) -> int:
             f"the fig. 6 lift-offs A-D and the (K_p, K_d) verdict sweep vary the PID gains; "
             f"this scenario's controller is {scenario.controller.kind!r}"),
     }
-    report = _finite(report)
-    with contextlib.ExitStack() as stack:  # all staged first, renamed into place together
+    return _finite(report)
+
+
+def _write(args: argparse.Namespace, scenario: Any, report: dict[str, Any],
+           sweeps: dict[str, Any], own: Any, linear: dict[str, Any], own_entry: dict[str, Any],
+           done: Callable[[], object]) -> None:
+    """--out (compare.json and the verdict maps, `done` after each map) and --rrd, staged
+    first and renamed into place together."""
+    from ..io.recording import write_comparison_recording
+
+    with contextlib.ExitStack() as stack:
         if args.out is not None:
             tmp = stack.enter_context(staged_dir(args.out))
             atomic_write_json(tmp / "compare.json", report)
             for d in Direction:
                 _verdict_map(scenario, d, sweeps[str(d)], tmp / verdict_map_name(d))
+                done()
         if args.rrd is not None:
             series = sum(a.nbytes for a in own.timeseries.values())
             staged = staged_file(args.rrd, recording_free_bytes(2 * series, args.rrd))
             write_comparison_recording(own, linear, stack.enter_context(staged), note=(
                 f"Gap NRMSE twin vs linear over this run: {own_entry['gap_nrmse']:.3g}."))
-    if args.json:
-        print(json.dumps(report))
-        return 0
-    _print(report, args)
-    return 0
 
 
 def verdict_map_name(direction: Direction) -> str:

@@ -21,6 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     cmd.add_argument("--json", action="store_true", help="print one JSON object")
     cmd.add_argument("--maps", type=output_path, default=None, metavar="DIR",
                      help="write (K_p, K_d) stability maps with the zone contours into DIR")
+    cmd.add_argument("--quiet", action="store_true", help="no progress bar on stderr (--maps)")
     cmd.set_defaults(run=run)
 
 
@@ -38,6 +39,7 @@ def run(args: argparse.Namespace) -> int:
         worst_zone,
     )
     from ..analysis.stability import stability_map
+    from ..io.progress import progress
     from ..io.region_plot import plot_region, region_grid
     from ..io.scenario import load_scenario
 
@@ -55,7 +57,8 @@ def run(args: argparse.Namespace) -> int:
         raise ParameterError(f"--maps: (K_p, K_d) zone maps are drawn for the PID controller "
                              f"only; {args.scenario} has a {controller.kind} controller")
     if args.maps is not None:
-        with staged_dir(args.maps) as tmp:
+        with staged_dir(args.maps) as tmp, progress(len(Direction), "zone maps",
+                                                    not args.quiet, unit="map") as bar:
             for d in Direction:
                 top = 0.06 if d is Direction.VERTICAL else 0.12
                 kp, kd = region_grid(p)
@@ -68,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
                             method=method, points={scenario.name: (g.kp, g.kd)},
                             title=f"{scenario.name}: {d} stable region with ISO 14839-3 zone "
                                   f"contours (peak sensitivity 3, 4, 5)")
+                bar.update()
     if args.json:
         print(json.dumps({"scenario": scenario.name, "zone": zone,
                           "zone_limits": limits, "standard": "ISO 14839-3:2006",

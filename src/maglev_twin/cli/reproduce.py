@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -21,6 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     cmd = sub.add_parser("reproduce", help="the paper's numbers against the twin's: report")
     cmd.add_argument("--out", type=output_path, default=Path("runs/reproduce"),
                      help="output folder")
+    cmd.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
     add_parameter_options(cmd)
     cmd.set_defaults(run=run)
 
@@ -38,7 +39,8 @@ def region_figure_name(direction: Direction, ki: float) -> str:
 
 
 def _region_figures(p: Parameters, folder: Path,
-                    bounds: Mapping[tuple[Direction, float], Mapping[str, Bound]]) -> list[str]:
+                    bounds: Mapping[tuple[Direction, float], Mapping[str, Bound]],
+                    done: Callable[[], object]) -> list[str]:
     """Figs. 4-5 analogues at K_i = 0.1 and 10, both directions, fig. 6 points on vertical."""
     from ..analysis.reproduction import PAPER_LIFTOFF, PAPER_RANGES
     from ..analysis.stability import stability_map
@@ -60,6 +62,7 @@ def _region_figures(p: Parameters, folder: Path,
                         title=f"{direction.value} stable region (shaded), K_i = {ki:g} 1/s, "
                               f"T_d = {td:g} s, delta = {p.geometry.delta:g} m")
             names.append(name)
+            done()
     return names
 
 
@@ -118,29 +121,37 @@ def run(args: argparse.Namespace) -> int:
         weight_current_row,
     )
     from ..analysis.stability import stability_bounds
+    from ..io.progress import progress
 
     p = parameters_from_args(args)
     out = args.out
     check_outputs(OutputFolder("--out", out, REPORT_FILES + tuple(
         region_figure_name(d, ki) for d in Direction for ki in FIGURE_KI)))
     start = time.perf_counter()
-    bounds = {(d, ki): stability_bounds(p, d, ki=ki) for d in Direction for ki in FIGURE_KI}
-    data: dict[str, Any] = {
-        "td_vertical": p.control.vertical.td, "td_lateral": p.control.lateral.td,
-        "delta": p.geometry.delta, "gravity": p.table.gravity,
-        "ranges": range_rows(p, {d: bounds[d, PAPER_KI] for d in Direction}),
-        "weight_current": weight_current_row(p),
-        "liftoff": liftoff_linear_rows(p),
-    }
-    twin = liftoff_twin_verdicts(p)
-    for row in data["liftoff"]:
-        row["twin"] = twin[row["gain_set"]]
-        row["twin_verdict"] = twin[row["gain_set"]]["verdict"]
-    with staged_dir(out) as tmp:
-        data["figures"] = _region_figures(p, tmp, bounds)
-        data["seconds"] = round(time.perf_counter() - start, 2)
-        atomic_write_text(tmp / "reproduction.json", json.dumps(data, indent=2) + "\n")
-        atomic_write_text(tmp / "report.md", render_report(data))
+    # progress in parts: 4 bound sets, 8 range rows, 4 lift-offs, 4 figures
+    with progress(20, "reproduce", not args.quiet, unit="part") as bar:
+        bounds = {}
+        for d in Direction:
+            for ki in FIGURE_KI:
+                bounds[d, ki] = stability_bounds(p, d, ki=ki)
+                bar.update()
+        data: dict[str, Any] = {
+            "td_vertical": p.control.vertical.td, "td_lateral": p.control.lateral.td,
+            "delta": p.geometry.delta, "gravity": p.table.gravity,
+            "ranges": range_rows(p, {d: bounds[d, PAPER_KI] for d in Direction},
+                                 done=bar.update),
+            "weight_current": weight_current_row(p),
+            "liftoff": liftoff_linear_rows(p),
+        }
+        twin = liftoff_twin_verdicts(p, done=bar.update)
+        for row in data["liftoff"]:
+            row["twin"] = twin[row["gain_set"]]
+            row["twin_verdict"] = twin[row["gain_set"]]["verdict"]
+        with staged_dir(out) as tmp:
+            data["figures"] = _region_figures(p, tmp, bounds, bar.update)
+            data["seconds"] = round(time.perf_counter() - start, 2)
+            atomic_write_text(tmp / "reproduction.json", json.dumps(data, indent=2) + "\n")
+            atomic_write_text(tmp / "report.md", render_report(data))
     print(f"reproduction written to {out}/report.md, {out}/reproduction.json and "
           f"{len(data['figures'])} region figures ({data['seconds']} s)")
     return 0

@@ -257,8 +257,10 @@ def separate_integrators(sys: control.StateSpace, rtol: float = 1e-9
     n = a.shape[0]
     if n == 0:
         return sys, ()
-    scale = max(1.0, float(np.abs(a).max()))
     discrete = bool(sys.dt)
+    # relative to the fastest pole (a discrete law's poles lie within the unit circle): the
+    # largest entry of A is no measure, a companion form's reaches 1e12 with a 500 Hz notch
+    scale = 1.0 if discrete else max(1.0, float(np.abs(np.linalg.eigvals(a)).max()))
 
     def integrating(re: float, im: float = 0.0) -> bool:
         lam = complex(re, im)

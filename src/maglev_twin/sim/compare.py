@@ -349,10 +349,10 @@ def linear_response(scenario: Scenario, t: np.ndarray, pose0: np.ndarray
             if name in model.inputs:
                 u[model.inputs.index(name), on:off] += value
     sysd = control.c2d(model.ss(), dt, method="zoh")
-    resp = control.forced_response(sysd, timepts=np.arange(n_steps) * dt, inputs=u,
-                                   initial_state=linear_initial_state(model, p, pose0))
+    ad, bd, cd, dd = (np.asarray(m, dtype=float) for m in (sysd.A, sysd.B, sysd.C, sysd.D))
     rows = np.arange(t.size) * every
-    y = np.atleast_2d(resp.outputs)[:, rows]
+    states = zoh_states(ad, bd, linear_initial_state(model, p, pose0), u, every, t.size).T
+    y = cd @ states + dd @ u[:, rows]
     col = {name: y[k] for k, name in enumerate(model.outputs)}
     pose = np.full((t.size, 6), np.nan)
     for q in model.dofs:
@@ -362,7 +362,6 @@ def linear_response(scenario: Scenario, t: np.ndarray, pose0: np.ndarray
     cur = np.column_stack([col[f"i_{c}"] for c in CHANNELS])
     consts = p.channel_arrays()
     gap = consts["gap"]
-    states = np.atleast_2d(resp.states)[:, rows]
     return {
         "t": t, "pose": pose, "u_magnet": u_m, "u_sensor": u_s,
         "gap_magnet": gap - u_m, "gap_sensor": gap - u_s,
@@ -372,6 +371,35 @@ def linear_response(scenario: Scenario, t: np.ndarray, pose0: np.ndarray
         "current": cur, "force": consts["ki"] * (consts["i_weight"] + cur) + consts["ks"] * u_m,
         "pose_names": np.array(POSE), "channels": np.array(CHANNELS),
     }
+
+
+def zoh_states(ad: np.ndarray, bd: np.ndarray, x0: np.ndarray, u: np.ndarray, every: int,
+               n_rows: int) -> np.ndarray:
+    """States x_k at k = 0, every, 2 every, ... (n_rows of them) of x_{k+1} = ad x_k + bd u_k
+    (u: inputs x steps). Over a stretch of `every` steps with constant input the state jumps
+    by ad^every and the summed input matrix at once (exact, as scipy's dlsim step by step,
+    which loops in Python over every step)."""
+    ae = np.linalg.matrix_power(ad, every)
+    ge = sum((np.linalg.matrix_power(ad, j) for j in range(every)),
+             np.zeros_like(ad)) @ bd
+    n_steps = u.shape[1]
+    changes = np.zeros(n_steps + 1, dtype=np.int64)
+    changes[1:n_steps] = np.cumsum(np.any(u[:, 1:] != u[:, :-1], axis=0))
+    changes[n_steps] = changes[n_steps - 1]
+    out = np.empty((n_rows, ad.shape[0]))
+    x = np.asarray(x0, dtype=float)
+    for r in range(n_rows):
+        out[r] = x
+        k = r * every
+        if r == n_rows - 1:
+            break
+        end = min(k + every, n_steps)
+        if end - k == every and changes[end - 1] == changes[k]:  # one input all stretch long
+            x = ae @ x + ge @ u[:, k]
+        else:
+            for j in range(k, end):
+                x = ad @ x + bd @ u[:, j]
+    return out
 
 
 def nrmse(twin: np.ndarray, linear: np.ndarray) -> float:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.linalg import expm
@@ -199,6 +200,18 @@ def _pad(arrays: list[np.ndarray], shape: tuple[int, ...]) -> np.ndarray:
     return out
 
 
+def _zoh_means(systems: Sequence[ChannelSystem], dt: float,
+               memo: dict[tuple[Any, ...], tuple[np.ndarray, ...]]) -> list[tuple[np.ndarray, ...]]:
+    """zoh_mean of each system; equal systems (z1-z4 under one law) share one expm via `memo`."""
+    out = []
+    for s in systems:
+        key = (s.a.shape, s.b.shape, s.a.tobytes(), s.b.tobytes())
+        if key not in memo:
+            memo[key] = zoh_mean(s.a, s.b, dt)
+        out.append(memo[key])
+    return out
+
+
 def realise(p: Parameters, ctl: Controller, dt: float,
             amp_variants: Sequence[np.ndarray] | None = None) -> Realisation:
     """The per-step realisation of controller `ctl` with the electronics of `p` at step dt.
@@ -221,8 +234,9 @@ def realise(p: Parameters, ctl: Controller, dt: float,
     no = np.array([len(s.channels) for s in systems])
     mx_, nw_, no_ = int(nx.max()), int(nw.max()), int(no.max())
     ad, bd, mx, mw = [], [], [], []
+    memo: dict[tuple[Any, ...], tuple[np.ndarray, ...]] = {}
     for sys_list in per_variant:
-        mats = [zoh_mean(s.a, s.b, dt) for s in sys_list]
+        mats = _zoh_means(sys_list, dt, memo)
         ad.append(_pad([m[0] for m in mats], (mx_, mx_)))
         bd.append(_pad([m[1] for m in mats], (mx_, nw_)))
         mx.append(_pad([m[2][list(s.cur)] for m, s in zip(mats, sys_list, strict=True)],
