@@ -41,11 +41,14 @@ def commands_imported() -> None:
 
 @pytest.fixture
 def place(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
-    """The current folder: a file `afile`, a folder `adir`, and `o/summary.json/` a folder."""
+    """The current folder: a file `afile`, a folder `adir`, `o/summary.json/` a folder, and
+    FIFOs `fifo` and `fifo.png`."""
     monkeypatch.chdir(tmp_path)
     (tmp_path / "afile").write_text("x")
     (tmp_path / "adir").mkdir()
     (tmp_path / "o" / "summary.json").mkdir(parents=True)
+    os.mkfifo(tmp_path / "fifo")
+    os.mkfifo(tmp_path / "fifo.png")
     return tmp_path
 
 
@@ -67,6 +70,19 @@ BAD_OUTPUTS = [
     (["compare", LIFTOFF, "--out", "afile"], "--out: afile exists and is not a folder"),
     (["compare", LIFTOFF, "--out", "n", "--rrd", "n/compare.json"],
      "--rrd: n/compare.json is also written by --out"),
+    (["liftoff-figure", "--out", "afile"], "--out: afile exists and is not a folder"),
+    # a FIFO (or device, socket) would be replaced by the staged rename
+    (["simulate", LIFTOFF, "--out", "n", "--rrd", "fifo"],
+     "--rrd: fifo is a FIFO, not a regular file"),
+    (["plot", "adir", "--out", "fifo.png"], "--out: fifo.png is a FIFO, not a regular file"),
+    (["stability", "--direction", "vertical", "--plot", "fifo.png"], "--plot: fifo.png is a FIFO"),
+    # an empty path would be the current folder
+    *[(args, f"argument {args[-2]}: empty path") for args in (
+        ["simulate", LIFTOFF, "--out", ""], ["simulate", LIFTOFF, "--rrd", ""],
+        ["stability", "--direction", "vertical", "--plot", ""], ["margins", LIFTOFF, "--maps", ""],
+        ["reproduce", "--out", ""], ["compare", LIFTOFF, "--out", ""],
+        ["compare", LIFTOFF, "--rrd", ""], ["liftoff-figure", "--out", ""],
+        ["plot", "adir", "--out", ""], ["sweep", "s.toml", "--out", ""])],
 ]
 
 
@@ -85,7 +101,8 @@ def test_read_only_file_system_fails_before_the_work(mount_tmpfs, capfd):
     ro = mount_tmpfs("ro", ro=True)
     for args in (["simulate", LIFTOFF, "--out", str(ro / "run")],
                  ["stability", "--direction", "vertical", "--plot", str(ro / "r.png")],
-                 ["reproduce", "--out", str(ro)]):
+                 ["reproduce", "--out", str(ro)], ["liftoff-figure", "--out", str(ro)],
+                 ["plot", str(ROOT / "scenarios"), "--out", str(ro / "p.png")]):
         line = one_error_line(capfd, main(args))
         assert line.endswith(f"cannot write in {ro}: read-only file system")
 

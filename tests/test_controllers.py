@@ -140,6 +140,13 @@ def test_transfer_function_scenario_twin_linearisation_matches_the_analytic_mode
     assert worst < 1e-6
     modes = mode_table(build_linear_model(sc.params, controller=sc.controller), sc.params)
     assert max(m.eigenvalue.real for m in modes if not m.structural) < 0
+    # the law's only integrator is the PID's: the 500 Hz notch poles (|s| = 3142 1/s, once
+    # within the old 1e-9 x max|A| = 3290 of zero) are controller states, not integrators
+    assert [b.integrating for b in sc.controller.blocks[:4]] == [(True, False, False, False)] * 4
+    integrators = [m for m in modes if m.kind == "integrator"]
+    assert len(integrators) == 6 and all(abs(m.eigenvalue) < 1.0 for m in integrators)
+    notch = [m for m in modes if abs(m.frequency_hz - 500.0) < 1.0]
+    assert notch and all(m.kind == "controller" for m in notch)
     short = load_scenario(SCENARIOS / "pid_notch.toml", duration=0.02)
     assert run_scenario(short).summary["verdict"] == "levitated"
 
@@ -239,6 +246,14 @@ def test_older_digital_keys_still_select_a_digital_pid() -> None:
      "controller.output_limit: must be > 0"),
     (["controller.sample_time=1e-5", "simulation.controller_rate=digital"],
      "give one of them"),
+    # another kind's table: named with its kind, not "unknown key (valid: num, den, dt)"
+    (["controller.vertical.kp=20"], "controller.vertical: only for kind 'transfer_function' "
+                                    "(this controller is 'pid') (a PID's gains are "
+                                    "[parameters.control.vertical|lateral]"),
+    (['controller.kind="modal"', "controller.channels.z1.kd=0.01"],
+     "controller.channels: only for kind 'transfer_function' (this controller is 'modal')"),
+    (['controller.kind="transfer_function"', "controller.vertical.kp=20"],
+     "controller.vertical.kp: unknown key (valid: num, den, dt)"),
 ])
 def test_bad_controller_tables_name_the_key(sets: list[str], needle: str) -> None:
     with pytest.raises(ParameterError, match=None) as err:

@@ -10,6 +10,7 @@ import pytest
 
 from maglev_twin.io.scenario import load_scenario
 from maglev_twin.sim.faults import S_HOLD, S_NORMAL, S_VALUE, build_schedule
+from maglev_twin.sim.summary import describe
 from maglev_twin.sim.twin import RunResult, Twin, run_scenario
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
@@ -41,6 +42,14 @@ def test_two_power_losses_keep_the_power_off_until_the_longer_one_ends() -> None
     assert recs[0]["relift_delay_s"] > 0.0
     restores = [e["time_s"] for e in s["events"] if e["kind"] == "power_restore"]
     assert restores == pytest.approx([0.04])  # not at 20 ms, when the inner loss ends
+    # the table falls once, from 10 ms (sqrt(2 x 0.2 mm / g) = 6.39 ms); the loss nested at
+    # 15 ms starts no fall of its own (it had reported a "1.39 ms fall" to the same touchdown)
+    outer, inner = recs
+    assert outer["fall_time_s"] == pytest.approx(6.39e-3, abs=0.05e-3)
+    assert outer["within_outage_from_s"] is None and inner["within_outage_from_s"] == 0.01
+    assert inner["touchdown_time_s"] is None and inner["fall_time_s"] is None
+    assert "power lost at 15 ms: power already off (outage from 10 ms, no new fall)" in \
+        describe(s)
 
 
 def test_power_restore_ends_every_earlier_loss() -> None:

@@ -35,10 +35,13 @@ def tree(root: Path) -> list[str]:
 
 @pytest.fixture
 def place(tmp_path: Path) -> Path:
-    """A folder holding a file `afile`, a folder `adir` and a folder `o/summary.json/`."""
+    """A folder holding a file `afile`, a folder `adir`, a folder `o/summary.json/` and a FIFO
+    `f/summary.json`."""
     (tmp_path / "afile").write_text("x")
     (tmp_path / "adir").mkdir()
     (tmp_path / "o" / "summary.json").mkdir(parents=True)
+    (tmp_path / "f").mkdir()
+    os.mkfifo(tmp_path / "f" / "summary.json")
     return tmp_path
 
 
@@ -72,6 +75,11 @@ REFUSED = [
      "--out: {p}/n/o lies below {p}/n, a file this command writes (--rrd)"),
     ("too_little_free_space", lambda p: [OutputFile("--rrd", p / "r.rrd", 1 << 62)],
      "--rrd: No space left on device in {p}: "),
+    # the staged rename would replace the device node (as root); check_outputs only looks
+    ("character_device", lambda p: [OutputFile("--rrd", Path("/dev/full"))],
+     "--rrd: /dev/full is a character device, not a regular file"),
+    ("fifo_named_like_a_written_file", lambda p: [OutputFolder("--out", p / "f", RUN)],
+     "--out: {p}/f/summary.json is a FIFO, not a regular file"),
 ]
 
 
