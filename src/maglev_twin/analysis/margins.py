@@ -113,14 +113,21 @@ def mode_loop(model: LinearModel, mode: int) -> control.StateSpace:
     return broken_at(model, model.b_amp @ st.mode_to_channel[:, mode], command)
 
 
+FREQUENCY_CHUNK = 256
+"""Frequencies solved in one stacked call by frequency_response (256 x n^2 complex numbers)."""
+
+
 def frequency_response(sys: control.StateSpace, omega: np.ndarray) -> np.ndarray:
     """SISO response at j omega by direct solves (accurate for non-normal A)."""
     a, b, c, d = (np.asarray(m, float) for m in (sys.A, sys.B, sys.C, sys.D))
     n = a.shape[0]
     eye = np.eye(n)
+    omega = np.asarray(omega, dtype=float).reshape(-1)
     out = np.empty(omega.size, complex)
-    for k, w in enumerate(omega):
-        out[k] = (c @ np.linalg.solve(1j * w * eye - a, b))[0, 0] + d[0, 0]
+    for start in range(0, omega.size, FREQUENCY_CHUNK):  # stacked solves, bounded memory
+        w = omega[start:start + FREQUENCY_CHUNK]
+        x = np.linalg.solve(1j * w[:, None, None] * eye - a, np.broadcast_to(b, (w.size, *b.shape)))
+        out[start:start + w.size] = (c @ x)[:, 0, 0] + d[0, 0]
     return out
 
 
