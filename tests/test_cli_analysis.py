@@ -38,21 +38,21 @@ def test_modes_json(capsys):
     (["stability", "--direction", "vertical", "--params", "/"], "is a directory"),
     (["modes", "/bin/sh"], "/bin/sh"),
 ])
-def test_bad_input_is_one_line_and_exit_2(args, needle):
-    proc = run_cli(*args)
-    assert proc.returncode == 2
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and needle in lines[0]
-    assert "Traceback" not in proc.stderr
+def test_bad_input_is_one_line_and_exit_2(args, needle, capfd):
+    assert main(args) == 2
+    out, err = capfd.readouterr()  # fd level: C libraries' output would show too
+    lines = err.strip().splitlines()
+    assert out == "" and len(lines) == 1 and needle in lines[0]
 
 
-def test_bad_parameter_file_names_key(tmp_path):
+def test_bad_parameter_file_names_key_in_a_real_process(tmp_path):
+    """The one subprocess case: exit status and the whole of stderr of a fresh interpreter."""
     bad = tmp_path / "p.toml"
     bad.write_text("[table]\nmass = -3\n")
     proc = run_cli("stability", "--direction", "vertical", "--params", str(bad))
-    assert proc.returncode == 2
-    assert proc.stderr.strip() == ("maglev-twin: error: table.mass: must be in "
-                                   "[0.1, 1000] kg, got -3")
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert proc.stderr == ("maglev-twin: error: table.mass: must be in "
+                           "[0.1, 1000] kg, got -3\n")
 
 
 def test_reproduce_writes_report_json_and_figures(tmp_path):

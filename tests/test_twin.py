@@ -180,7 +180,8 @@ def test_digital_controller_lifts_off_and_sampling_delay_costs_damping() -> None
 
 def test_step_mean_matrices_are_the_exact_mean_over_the_step() -> None:
     """zoh_mean's Phi_bar, Gamma_bar against the mean of the exact solution over the step
-    (Simpson, 2000 intervals), for the PID channel chain the twin steps."""
+    (Simpson, 200 intervals: its error, about (|a| dt / 200)^4 / 180 < 1e-11 with |a| dt up to
+    1.3, is far below the 1e-9 asserted), for the PID channel chain the twin steps."""
     from scipy.integrate import simpson
     from scipy.linalg import expm
 
@@ -194,7 +195,7 @@ def test_step_mean_matrices_are_the_exact_mean_over_the_step() -> None:
     dt = 4e-6
     ad, bd, phibar, gammabar = zoh_mean(a, b, dt)
     n, m = a.shape[0], b.shape[1]
-    tau = np.linspace(0.0, dt, 2001)
+    tau = np.linspace(0.0, dt, 201)
     blocks = [expm(np.block([[a * t, b * t], [np.zeros((m, n + m))]])) for t in tau]
     x_state = np.stack([blk[:n, :n] for blk in blocks])  # e^{a t}
     x_input = np.stack([blk[:n, n:] for blk in blocks])  # int_0^t e^{a s} ds b

@@ -71,11 +71,10 @@ def system(args: argparse.Namespace) -> tuple[Parameters, Controller | None]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..analysis.stability import stability_bounds, stability_map
-
     p, controller = system(args)
     if args.plot is not None:
         check_outputs(OutputFile("--plot", args.plot))
+    from ..analysis.stability import stability_bounds, stability_map  # after the input checks
     direction = Direction(args.direction)
     gains = (controller.gains[args.mode] if controller is not None
              else getattr(p.control, direction.gains_key))
