@@ -26,16 +26,19 @@ For the PID this is conditional integration of the integrator alone. ``"none"`` 
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import control
 import numpy as np
 import scipy.linalg
 
 from ..model.parameters import CHANNELS, Gains, ParameterError, Parameters
+
+if TYPE_CHECKING:
+    import control
 
 N_CH = len(CHANNELS)
 KINDS = ("pid", "modal", "transfer_function", "state_space")
@@ -43,18 +46,70 @@ DISCRETISATIONS = ("zoh", "tustin")
 ANTI_WINDUP = ("conditional", "none")
 
 
+@dataclass(frozen=True, eq=False)
+class StateMatrices:
+    """A continuous state-space law as plain arrays, with its signal names: what a PID Block
+    holds until a python-control StateSpace is asked for (importing python-control takes
+    about a second, and a twin run does not need it)."""
+
+    a: np.ndarray
+    b: np.ndarray
+    c: np.ndarray
+    d: np.ndarray
+    state_labels: tuple[str, ...]
+    input_labels: tuple[str, ...]
+    output_labels: tuple[str, ...]
+    name: str
+    dt: float = 0.0
+
+    @property
+    def nstates(self) -> int:
+        return self.a.shape[0]
+
+    def statespace(self) -> control.StateSpace:
+        """The same law as a python-control StateSpace."""
+        import control
+
+        return control.ss(self.a, self.b, self.c, self.d, self.dt,
+                          states=list(self.state_labels), inputs=list(self.input_labels),
+                          outputs=list(self.output_labels), name=self.name)
+
+
 @dataclass(frozen=True)
 class Block:
     """One LTI piece of a controller: it reads the errors of `channels` and drives their
-    commands. `integrating[j]` is True for state j that anti-windup may freeze."""
+    commands. `integrating[j]` is True for state j that anti-windup may freeze.
 
-    system: control.StateSpace
+    source: a python-control StateSpace, or the StateMatrices of one (then `system` builds
+    the StateSpace on first use).
+    """
+
+    source: control.StateSpace | StateMatrices
     channels: tuple[int, ...]
     integrating: tuple[bool, ...]
 
+    @functools.cached_property
+    def system(self) -> control.StateSpace:
+        """The block's law as a python-control StateSpace."""
+        src = self.source
+        return src.statespace() if isinstance(src, StateMatrices) else src
+
+    @property
+    def dt(self) -> float:
+        """Sample time (s) of a discrete law, 0 for a continuous one."""
+        return float(self.source.dt or 0.0)
+
+    @property
+    def state_labels(self) -> list[str]:
+        return list(self.source.state_labels)
+
+    @property
+    def nstates(self) -> int:
+        return int(self.source.nstates)
+
     @property
     def discrete(self) -> bool:
-        return bool(self.system.dt)
+        return bool(self.dt)
 
     def settled_state(self, e0: np.ndarray) -> np.ndarray:
         """The state at rest under a constant error e0 (V): integrating states 0, the others
@@ -70,7 +125,9 @@ class Block:
 
     def matrices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(A, B, C, D) as float arrays."""
-        s = self.system
+        s = self.source
+        if isinstance(s, StateMatrices):
+            return s.a, s.b, s.c, s.d
         return tuple(np.asarray(m, dtype=float).reshape(shape) for m, shape in (
             (s.A, (s.nstates, s.nstates)), (s.B, (s.nstates, s.ninputs)),
             (s.C, (s.noutputs, s.nstates)), (s.D, (s.noutputs, s.ninputs))))
@@ -113,7 +170,7 @@ class Controller:
         seen = sorted(k for b in self.blocks for k in b.channels)
         if seen != list(range(N_CH)):
             raise ParameterError("controller: the blocks must cover each channel exactly once")
-        dts = {float(b.system.dt) for b in self.blocks if b.discrete}
+        dts = {b.dt for b in self.blocks if b.discrete}
         if dts:
             if len(dts) > 1 or any(not b.discrete for b in self.blocks):
                 raise ParameterError("controller: all blocks must share one sample time")
@@ -150,15 +207,17 @@ class Controller:
 
     @property
     def nstates(self) -> int:
-        return sum(b.system.nstates for b in self.blocks)
+        return sum(b.nstates for b in self.blocks)
 
     def discretised(self) -> Controller:
         """The digital controller with every block discrete at sample_time (as run)."""
         if self.sample_time is None:
             raise ParameterError("controller: an analog controller has no sample time")
+        import control
+
         method = "zoh" if self.discretisation == "zoh" else "bilinear"
         blocks = tuple(b if b.discrete else replace(
-            b, system=control.c2d(b.system, self.sample_time, method=method))
+            b, source=control.c2d(b.system, self.sample_time, method=method))
             for b in self.blocks)
         return replace(self, blocks=blocks)
 
@@ -167,6 +226,8 @@ class Controller:
 
         Block states are stacked in block order; a digital controller is returned discrete.
         """
+        import control
+
         ctl = self.discretised() if self.digital else self
         a_s, b_s, c_s, d_s, names = [], [], [], [], []
         for n, blk in enumerate(ctl.blocks):
@@ -177,7 +238,7 @@ class Controller:
             b_s.append(b @ pick)
             c_s.append(pick.T @ c)
             d_s.append(pick.T @ d @ pick)
-            names += [f"b{n}.{s}" for s in blk.system.state_labels]
+            names += [f"b{n}.{s}" for s in blk.state_labels]
         a = scipy.linalg.block_diag(*a_s) if a_s else np.zeros((0, 0))
         b = np.vstack(b_s)
         c = np.hstack(c_s)
@@ -210,9 +271,9 @@ def pid_block(gains: Gains, channel: int | None, name: str) -> Block:
         states = [f"{name}.dfilter"]
         integrating = (False,)
     d = np.array([[kp + kd / td]])
-    sys = control.ss(a, b, c, d, inputs=[f"e_{name}"], outputs=[f"uout_{name}"],
-                     states=states, name=f"pid_{name}")
-    return Block(sys, () if channel is None else (channel,), integrating)
+    law = StateMatrices(a, b, c, d, tuple(states), (f"e_{name}",), (f"uout_{name}",),
+                        f"pid_{name}")
+    return Block(law, () if channel is None else (channel,), integrating)
 
 
 def pid(kp: float | Sequence[float], ki: float | Sequence[float],
@@ -253,6 +314,8 @@ def separate_integrators(sys: control.StateSpace, rtol: float = 1e-9
     the coupling block, so A becomes block diagonal and the integrating states are exactly the
     ones conditional anti-windup may freeze.
     """
+    import control
+
     a, b, c, d = (np.asarray(m, dtype=float) for m in (sys.A, sys.B, sys.C, sys.D))
     n = a.shape[0]
     if n == 0:
@@ -289,6 +352,8 @@ def separate_integrators(sys: control.StateSpace, rtol: float = 1e-9
 def lti_block(system: control.LTI, channels: Sequence[int], name: str) -> Block:
     """A Block from any python-control LTI (TransferFunction or StateSpace) over `channels`,
     with its integrating modes separated."""
+    import control
+
     sys = control.ss(system)
     if sys.ninputs != len(channels) or sys.noutputs != len(channels):
         raise ParameterError(f"controller {name}: expected {len(channels)} inputs and "
@@ -307,6 +372,8 @@ def from_lti(systems: control.LTI | Sequence[control.LTI] | Mapping[str, control
              kind: str = "transfer_function", **options: Any) -> Controller:
     """A controller from python-control systems: one 6 x 6 system (MIMO), six SISO systems
     (CHANNELS order), or a mapping by channel name or by "vertical"/"lateral" (SISO each)."""
+    import control
+
     if isinstance(systems, Mapping):
         per = {}
         for n, ch in enumerate(CHANNELS):
@@ -327,11 +394,11 @@ def from_lti(systems: control.LTI | Sequence[control.LTI] | Mapping[str, control
             raise ParameterError(f"controller: expected six SISO laws, got {len(seq)}")
         blocks = tuple(lti_block(s, (n,), ch) for n, (s, ch) in enumerate(
             zip(seq, CHANNELS, strict=True)))
-    dts = {float(b.system.dt) for b in blocks if b.discrete}
+    dts = {b.dt for b in blocks if b.discrete}
     if dts and "sample_time" not in options:
         options["sample_time"] = dts.pop()
     return Controller(kind, blocks, **options)
 
 
-__all__ = ["Block", "Controller", "ModalStructure", "from_lti", "lti_block", "pid",
+__all__ = ["Block", "Controller", "ModalStructure", "StateMatrices", "from_lti", "lti_block", "pid",
            "pid_block", "pid_from_gains", "pid_from_parameters", "separate_integrators"]

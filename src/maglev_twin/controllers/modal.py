@@ -22,15 +22,17 @@ against each other (it is ignored, and the rigid pose carries the rest of the of
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import control
 import numpy as np
 import scipy.linalg
 
 from ..model.geometry import SUSPENDED, build_geometry
 from ..model.parameters import CHANNELS, MODE_DIRECTION, MODES, Gains, ParameterError, Parameters
 from .controller import Block, Controller, ModalStructure, lti_block, pid_block
+
+if TYPE_CHECKING:
+    import control
 
 _POSE_OF_MODE = {"heave": 1, "roll": 2, "pitch": 3, "lateral": 0, "yaw": 4}
 """Index of each mode's coordinate within the suspended pose [y, z, alpha, beta, omega]."""
@@ -68,18 +70,20 @@ def modal(p: Parameters, laws: Mapping[str, Gains | control.LTI], **options: Any
             gains[m] = law
         else:
             blk = lti_block(law, (0,), m)
-            blocks.append(Block(blk.system, (), blk.integrating))
+            blocks.append(Block(blk.source, (), blk.integrating))
     t_in, t_out = mode_maps(p)
     mats = [b.matrices() for b in blocks]
     a = scipy.linalg.block_diag(*[x[0] for x in mats])
     b = scipy.linalg.block_diag(*[x[1] for x in mats]) @ t_in
     c = t_out @ scipy.linalg.block_diag(*[x[2] for x in mats])
     d = t_out @ np.diag([float(x[3][0, 0]) for x in mats]) @ t_in
-    dts = {float(blk.system.dt) for blk in blocks}
+    dts = {blk.dt for blk in blocks}
     if len(dts) > 1:
         raise ParameterError("controller.modes: all mode laws must share one sample time")
     dt = dts.pop()
-    states = [s for blk in blocks for s in blk.system.state_labels]
+    states = [s for blk in blocks for s in blk.state_labels]
+    import control
+
     sys = control.ss(a, b, c, d, dt, inputs=[f"e_{ch}" for ch in CHANNELS],
                      outputs=[f"uout_{ch}" for ch in CHANNELS], states=states, name="modal")
     flags = tuple(f for blk in blocks for f in blk.integrating)

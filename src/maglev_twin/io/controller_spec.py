@@ -34,14 +34,16 @@ import difflib
 from collections.abc import Mapping, Sequence
 from dataclasses import fields
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import control
 import numpy as np
 
 from ..controllers.controller import KINDS, Controller, from_lti, pid_from_parameters
 from ..controllers.modal import MODES, modal
 from ..model.parameters import CHANNELS, Gains, ParameterError, Parameters, check_value
+
+if TYPE_CHECKING:
+    import control
 
 _COMMON = ("kind", "sample_time", "discretisation", "delay", "output_limit", "anti_windup")
 _BY_KIND = {"pid": (), "modal": ("modes",),
@@ -102,6 +104,8 @@ def _dt(key: str, raw: Any) -> float:
 
 def transfer_function(key: str, table: Mapping[str, Any]) -> control.TransferFunction:
     """num/den (and optional dt, s) of `table` as a python-control TransferFunction."""
+    import control
+
     _keys(key, table, ("num", "den", "dt"))
     for k in ("num", "den"):
         if k not in table:
@@ -148,6 +152,8 @@ def _matrix(key: str, raw: Any) -> np.ndarray:
 
 
 def _state_space(table: Mapping[str, Any], base_dir: Path) -> control.StateSpace:
+    import control
+
     if "file" in table:
         if any(k in table for k in ("A", "B", "C", "D")):
             raise ParameterError("controller.file: give either file or A, B, C, D inline")

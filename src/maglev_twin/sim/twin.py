@@ -237,11 +237,11 @@ class Twin:
                 out[f"{CHANNELS[k]}.sensor_v"] = float(arrays.z[b, s.vs[j]])
                 out[f"{CHANNELS[k]}.current"] = float(arrays.z[b, s.cur[j]])
             if not arrays.real.sample_steps:
-                labels = ctl.blocks[b].system.state_labels
+                labels = ctl.blocks[b].state_labels
                 out.update(zip(labels, map(float, arrays.z[b, s.ctrl]), strict=True))
         if arrays.real.sample_steps:
             for b, blk in enumerate(ctl.blocks):
-                labels = blk.system.state_labels
+                labels = blk.state_labels
                 out.update(zip(labels, map(float, arrays.xd[b, :len(labels)]), strict=True))
         return out
 
