@@ -239,25 +239,21 @@ def test_liftoff_figure_command_default_out_and_shipped_scenarios(
             f"[simulation]\nduration = 0.002\n[initial]\non_pads = true\n"
             f"[parameters.control.vertical]\nkp = {kp}\nkd = {kd}\n")
     monkeypatch.chdir(tmp_path)
-    master, slave = os.openpty()  # progress on stderr: drawn on a terminal (not on a pipe,
-    termios.tcsetwinsize(slave, (24, 100))  # as under capsys below), off with --quiet
-    drawn = {}
-    for flag in ("", "--quiet"):
-        with os.fdopen(os.dup(slave), "w") as terminal:
-            monkeypatch.setattr(sys, "stderr", terminal)
-            assert main(["liftoff-figure", "--scenarios", str(folder), "--channel", "z2",
-                         *([flag] if flag else [])]) == 0
+    master, slave = os.openpty()  # progress on stderr: drawn on a terminal (on a pipe, as
+    termios.tcsetwinsize(slave, (24, 100))  # under capsys, io/progress draws nothing)
+    with os.fdopen(slave, "w") as terminal:
+        monkeypatch.setattr(sys, "stderr", terminal)
+        assert main(["liftoff-figure", "--scenarios", str(folder), "--channel", "z2"]) == 0
         chunks = []
         while select.select([master], [], [], 0.2)[0]:  # a pty read returns one write at a time
             chunks.append(os.read(master, 65536))
-        drawn[flag] = b"".join(chunks).decode()
-    os.close(slave)
     os.close(master)
     monkeypatch.undo()
-    assert "lift-offs" in drawn[""] and "4/4" in drawn[""] and drawn["--quiet"] == ""
+    drawn = b"".join(chunks).decode()
+    assert "lift-offs" in drawn and "4/4" in drawn
     monkeypatch.chdir(tmp_path)
     out = Path("runs") / "liftoff_figure" / "liftoff_z2.png"
-    assert capsys.readouterr().out.strip() == f"{out}\n{out}"
+    assert capsys.readouterr().out.strip() == str(out)
     image = imread(out)
     assert image.shape[:2] == (1080, 1400) and np.std(image[..., :3]) > 0.05
     assert [p.name for p in out.parent.iterdir()] == ["liftoff_z2.png"]

@@ -74,6 +74,8 @@ SCAN_RTOL = 1e-2
 """Relative tolerance of the bounds of the coarse scan that brackets the change; a scan point
 within SCAN_MARGIN of the target is recomputed at SEARCH_RTOL before its sign is trusted."""
 SCAN_MARGIN = 0.05
+"""Relative distance from the target within which a coarse scan bound is recomputed (five
+times SCAN_RTOL)."""
 
 
 def _bound(p: Parameters, direction: Direction, name: str, rtol: float = SEARCH_RTOL) -> float:
