@@ -122,17 +122,25 @@ def mode_loop(model: LinearModel, mode: int) -> control.StateSpace:
     return broken_at(model, model.b_command @ st.mode_to_channel[:, mode], command)
 
 
+FREQUENCY_CHUNK = 256
+"""Frequencies solved in one stacked call by frequency_response (256 x n^2 complex numbers)."""
+
+
 def frequency_response(sys: control.StateSpace, omega: np.ndarray) -> np.ndarray:
     """SISO response at j omega (rad/s) by direct solves (accurate for non-normal A); for a
     discrete system (dt > 0) at z = e^{j omega dt}."""
     a, b, c, d = (np.asarray(m, float) for m in (sys.A, sys.B, sys.C, sys.D))
     n = a.shape[0]
     eye = np.eye(n)
+    omega = np.asarray(omega, dtype=float).reshape(-1)
     dt = float(sys.dt) if sys.dt else 0.0
-    points = np.exp(1j * omega * dt) if dt else 1j * omega
     out = np.empty(omega.size, complex)
-    for k, p in enumerate(points):
-        out[k] = (c @ np.linalg.solve(p * eye - a, b))[0, 0] + d[0, 0]
+    for start in range(0, omega.size, FREQUENCY_CHUNK):  # stacked solves, bounded memory
+        w = omega[start:start + FREQUENCY_CHUNK]
+        points = np.exp(1j * w * dt) if dt else 1j * w
+        x = np.linalg.solve(points[:, None, None] * eye - a,
+                            np.broadcast_to(b, (w.size, *b.shape)))
+        out[start:start + w.size] = (c @ x)[:, 0, 0] + d[0, 0]
     return out
 
 

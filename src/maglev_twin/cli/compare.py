@@ -6,14 +6,12 @@ import argparse
 import contextlib
 import json
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ..analysis.linear_model import loop_description
-from ..analysis.margins import sensitivity_map
-from ..analysis.stability import Direction, stability_map
 from ..io.files import (
     RECORDING_MIN_FREE_BYTES,
     OutputFile,
@@ -24,12 +22,8 @@ from ..io.files import (
     staged_dir,
     staged_file,
 )
-from ..io.recording import write_comparison_recording
-from ..io.region_plot import plot_region
-from ..io.scenario import load_scenario
-from ..model.parameters import ParameterError
-from ..sim import compare as cmp
-from ..sim.twin import run_scenario
+from ..model.parameters import Direction, ParameterError
+from .common import output_path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -38,13 +32,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                          description=__doc__)
     cmd.add_argument("scenario", type=Path, help="scenario TOML (parameters, gains, dt)")
     cmd.add_argument("--json", action="store_true", help="print one JSON object")
-    cmd.add_argument("--out", type=Path, default=None, metavar="DIR",
+    cmd.add_argument("--out", type=output_path, default=None, metavar="DIR",
                      help="write compare.json and the verdict maps (PNG) into DIR")
-    cmd.add_argument("--rrd", type=Path, default=None, metavar="FILE",
+    cmd.add_argument("--rrd", type=output_path, default=None, metavar="FILE",
                      help="write the scenario's twin run and the linear prediction into one "
                           "Rerun recording, same panels")
     cmd.add_argument("--quick", action="store_true",
                      help="short lift-offs (0.05 s) and a 5 x 4 verdict grid (for smoke tests)")
+    cmd.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
     cmd.set_defaults(run=run)
 
 
@@ -62,6 +57,11 @@ def _finite(obj: Any) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..io.progress import progress
+    from ..io.scenario import load_scenario
+    from ..sim import compare as cmp
+    from ..sim.twin import run_scenario
+
     scenario = load_scenario(args.scenario)
     if scenario.fault_kinds:
         raise ParameterError(f"{args.scenario}: {scenario.linear_note()}; compare sets the "
@@ -77,15 +77,37 @@ def run(args: argparse.Namespace) -> int:
     liftoff = 0.05 if args.quick else cmp.LIFTOFF_DURATION
     grid = (5, 4) if args.quick else (8, 7)
 
-    eig = cmp.eigen_comparison(scenario)
-    small = cmp.small_signal(scenario)
-    large = cmp.large_signal(scenario, duration=liftoff) if pid else {}
-    sweeps = {}
-    for d in Direction if pid else ():
-        kp, kd = cmp.sweep_grid(d, *grid)
-        sweeps[str(d)] = cmp.verdict_sweep(scenario, d, kp, kd)
-    own = run_scenario(scenario)
-    own_entry, linear = cmp.run_against_linear(own)
+    # progress in twin runs (the eigenvalue comparison and each map count as one)
+    total = 1 + len(cmp.SMALL_OFFSETS) + 1 + 1 + (
+        len(cmp.PAPER_LIFTOFF) + 2 * grid[0] * grid[1] if pid else 0) + (
+        2 if args.out is not None and pid else 0)
+    with progress(total, "compare", not args.quiet, unit="run") as bar:
+        eig = cmp.eigen_comparison(scenario)
+        bar.update()
+        small = cmp.small_signal(scenario, done=bar.update)
+        large = cmp.large_signal(scenario, duration=liftoff, done=bar.update) if pid else {}
+        sweeps = {}
+        for d in Direction if pid else ():
+            kp, kd = cmp.sweep_grid(d, *grid)
+            sweeps[str(d)] = cmp.verdict_sweep(scenario, d, kp, kd, done=bar.update)
+        own = run_scenario(scenario)
+        own_entry, linear = cmp.run_against_linear(own)
+        bar.update()
+        report = _report(scenario, eig, small, large, sweeps, own_entry, pid)
+        _write(args, scenario, report, sweeps, own, linear, own_entry, bar.update)
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    _print(report, args)
+    return 0
+
+
+def _report(scenario: Any, eig: dict[str, Any], small: dict[str, Any], large: dict[str, Any],
+            sweeps: dict[str, Any], own_entry: dict[str, Any], pid: bool) -> dict[str, Any]:
+    """The JSON report (NaN as null) of the four comparisons and the scenario's own run."""
+    from ..analysis.linear_model import loop_description
+    from ..sim import compare as cmp
+
     outside = sum(s["outside_band"] for s in sweeps.values())
     agree = sum(s["agreement_pct"] * s["outside_band"] / 100 for s in sweeps.values()
                 if s["outside_band"])
@@ -110,23 +132,29 @@ def run(args: argparse.Namespace) -> int:
             f"the fig. 6 lift-offs A-D and the (K_p, K_d) verdict sweep vary the PID gains; "
             f"this scenario's controller is {scenario.controller.kind!r}"),
     }
-    report = _finite(report)
-    with contextlib.ExitStack() as stack:  # all staged first, renamed into place together
+    return _finite(report)
+
+
+def _write(args: argparse.Namespace, scenario: Any, report: dict[str, Any],
+           sweeps: dict[str, Any], own: Any, linear: dict[str, Any], own_entry: dict[str, Any],
+           done: Callable[[], object]) -> None:
+    """--out (compare.json and the verdict maps, `done` after each map) and --rrd, staged
+    first and renamed into place together."""
+    from ..io.recording import write_comparison_recording
+
+    with contextlib.ExitStack() as stack:
         if args.out is not None:
             tmp = stack.enter_context(staged_dir(args.out))
             atomic_write_json(tmp / "compare.json", report)
-            for d in Direction if pid else ():
-                _verdict_map(scenario, d, sweeps[str(d)], tmp / verdict_map_name(d))
+            for d in Direction:
+                if str(d) in sweeps:  # the PID's sweep only
+                    _verdict_map(scenario, d, sweeps[str(d)], tmp / verdict_map_name(d))
+                    done()
         if args.rrd is not None:
             series = sum(a.nbytes for a in own.timeseries.values())
             staged = staged_file(args.rrd, recording_free_bytes(2 * series, args.rrd))
             write_comparison_recording(own, linear, stack.enter_context(staged), note=(
                 f"Gap NRMSE twin vs linear over this run: {own_entry['gap_nrmse']:.3g}."))
-    if args.json:
-        print(json.dumps(report))
-        return 0
-    _print(report, args)
-    return 0
 
 
 def verdict_map_name(direction: Direction) -> str:
@@ -135,6 +163,10 @@ def verdict_map_name(direction: Direction) -> str:
 
 
 def _verdict_map(scenario: Any, direction: Direction, sweep: dict[str, Any], path: Path) -> None:
+    from ..analysis.margins import sensitivity_map
+    from ..analysis.stability import stability_map
+    from ..io.region_plot import plot_region
+
     p = scenario.params
     kp = np.geomspace(0.1, 1000.0, 160)
     kd = np.geomspace(5e-5, 0.2, 140)

@@ -9,19 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..analysis.linear_model import loop_description
-from ..analysis.margins import (
-    ISO_ZONE_LIMITS,
-    channel_margins,
-    mode_margins,
-    sensitivity_map,
-    worst_zone,
-)
-from ..analysis.stability import Direction, stability_map
 from ..io.files import OutputFolder, check_outputs, staged_dir
-from ..io.region_plot import plot_region, region_grid
-from ..io.scenario import load_scenario
-from ..model.parameters import ParameterError
+from ..model.parameters import Direction, ParameterError
+from .common import output_path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -30,8 +20,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                          description=__doc__)
     cmd.add_argument("scenario", type=Path, help="scenario TOML (its parameters and gains)")
     cmd.add_argument("--json", action="store_true", help="print one JSON object")
-    cmd.add_argument("--maps", type=Path, default=None, metavar="DIR",
+    cmd.add_argument("--maps", type=output_path, default=None, metavar="DIR",
                      help="write (K_p, K_d) stability maps with the zone contours into DIR")
+    cmd.add_argument("--quiet", action="store_true", help="no progress bar on stderr (--maps)")
     cmd.set_defaults(run=run)
 
 
@@ -41,6 +32,19 @@ def zone_map_name(direction: Direction) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..analysis.linear_model import loop_description
+    from ..analysis.margins import (
+        ISO_ZONE_LIMITS,
+        channel_margins,
+        mode_margins,
+        sensitivity_map,
+        worst_zone,
+    )
+    from ..analysis.stability import stability_map
+    from ..io.progress import progress
+    from ..io.region_plot import plot_region, region_grid
+    from ..io.scenario import load_scenario
+
     scenario = load_scenario(args.scenario)
     if args.maps is not None:
         check_outputs(OutputFolder("--maps", args.maps, tuple(zone_map_name(d)
@@ -59,7 +63,8 @@ def run(args: argparse.Namespace) -> int:
         raise ParameterError(f"--maps: (K_p, K_d) zone maps are drawn for the PID controller "
                              f"only; {args.scenario} has a {controller.kind} controller")
     if args.maps is not None:
-        with staged_dir(args.maps) as tmp:
+        with staged_dir(args.maps) as tmp, progress(len(Direction), "zone maps",
+                                                    not args.quiet, unit="map") as bar:
             for d in Direction:
                 top = 0.06 if d is Direction.VERTICAL else 0.12
                 kp, kd = region_grid(p, controller.digital)
@@ -73,6 +78,7 @@ def run(args: argparse.Namespace) -> int:
                             method=method, points={scenario.name: (g.kp, g.kd)},
                             title=f"{scenario.name}: {d} stable region with ISO 14839-3 zone "
                                   f"contours (peak sensitivity 3, 4, 5), {loop}")
+                bar.update()
     if args.json:
         print(json.dumps({"scenario": scenario.name, "zone": zone, "loop": loop,
                           "sample_time_s": controller.sample_time,

@@ -5,9 +5,12 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from typing import TYPE_CHECKING
 
-from ..controllers.controller import Controller
 from ..model.parameters import Parameters
+
+if TYPE_CHECKING:
+    from ..controllers.controller import Controller
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -15,11 +15,9 @@ from ..io.files import (
     staged_dir,
     staged_file,
 )
-from ..io.recording import RECORDING_RATE_HZ, write_recording
-from ..io.scenario import load_scenario
+from ..io.recording import RECORDING_RATE_HZ
 from ..model.parameters import ParameterError
-from ..sim.summary import describe
-from ..sim.twin import run_scenario, write_run
+from .common import output_path
 
 RUN_FILES = ("summary.json", "timeseries.npz")
 """What write_run puts into the output folder."""
@@ -30,13 +28,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sp = subparsers.add_parser("simulate", help="run a scenario in the MuJoCo twin",
                                description=__doc__)
     sp.add_argument("scenario", type=Path, help="scenario TOML file (see scenarios/)")
-    sp.add_argument("--out", type=Path, default=None,
+    sp.add_argument("--out", type=output_path, default=None,
                     help="output folder (default: runs/<scenario file stem>)")
     sp.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                     help="override a scenario key, e.g. parameters.control.vertical.kp=150")
     sp.add_argument("--duration", type=float, default=None, help="simulated time (s)")
     # Rerun recording (maglev_twin.recording)
-    sp.add_argument("--rrd", type=Path, default=None, metavar="FILE",
+    sp.add_argument("--rrd", type=output_path, default=None, metavar="FILE",
                     help="also write a Rerun recording of the run to FILE (.rrd)")
     sp.add_argument("--rrd-rate", type=float, default=None, metavar="HZ",
                     help=f"samples per simulated second in the recording (default "
@@ -47,6 +45,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the scenario; print the verdict line; exit status 0 whatever the verdict."""
+    from ..io.scenario import load_scenario
+    from ..sim.summary import describe
+    from ..sim.twin import run_scenario, write_run
+
     if args.rrd_rate is not None and not args.rrd_rate > 0:  # inf keeps every sample
         raise ParameterError(f"--rrd-rate: must be > 0 samples/s (inf: every sample), got "
                              f"{args.rrd_rate}")
@@ -61,6 +63,8 @@ def run(args: argparse.Namespace) -> int:
         if args.rrd is not None:  # first: its free space is checked for both outputs
             series = sum(a.nbytes for a in result.timeseries.values())
             staged = staged_file(args.rrd, recording_free_bytes(series, args.rrd, (out,)))
+            from ..io.recording import write_recording
+
             write_recording(result, stack.enter_context(staged), rate_hz=args.rrd_rate)
         write_run(result, stack.enter_context(staged_dir(out)))
     s = result.summary

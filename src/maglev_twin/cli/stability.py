@@ -7,15 +7,14 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from ..analysis.linear_model import loop_description
-from ..analysis.stability import Direction, stability_bounds, stability_map
-from ..controllers.controller import Controller
-from ..controllers.modal import MODE_DIRECTION, MODES
 from ..io.files import OutputFile, check_outputs
-from ..io.scenario import load_scenario
-from ..model.parameters import ParameterError, Parameters
-from .common import add_parameter_options, parameters_from_args, positive_float
+from ..model.parameters import MODE_DIRECTION, MODES, Direction, ParameterError, Parameters
+from .common import add_parameter_options, output_path, parameters_from_args, positive_float
+
+if TYPE_CHECKING:
+    from ..controllers.controller import Controller
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -33,7 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     cmd.add_argument("--mode", choices=list(MODES), default=None,
                      help="modal controller: map this mode's (K_p, K_d) plane")
     cmd.add_argument("--json", action="store_true", help="print one JSON object")
-    cmd.add_argument("--plot", type=Path, default=None,
+    cmd.add_argument("--plot", type=output_path, default=None,
                      help="write the region figure to this PNG")
     add_parameter_options(cmd)
     cmd.set_defaults(run=run)
@@ -49,6 +48,8 @@ def system(args: argparse.Namespace) -> tuple[Parameters, Controller | None]:
     if args.params is not None or args.delta is not None:
         raise ParameterError("--scenario: give the parameters in the scenario, not with "
                              "--params/--delta")
+    from ..io.scenario import load_scenario
+
     scenario = load_scenario(args.scenario)
     note = scenario.linear_note()
     if note is not None:
@@ -75,6 +76,9 @@ def run(args: argparse.Namespace) -> int:
     p, controller = system(args)
     if args.plot is not None:
         check_outputs(OutputFile("--plot", args.plot))
+    # after the input checks
+    from ..analysis.linear_model import loop_description
+    from ..analysis.stability import stability_bounds, stability_map
     direction = Direction(args.direction)
     gains = (controller.gains[args.mode] if args.mode is not None
              else getattr(p.control, direction.gains_key))

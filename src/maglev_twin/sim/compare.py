@@ -64,7 +64,7 @@ from ..model.parameters import CHANNELS, ParameterError, Parameters
 from ..model.plant import build_plant
 from .batch import run_batch
 from .realisation import realise
-from .twin import RunResult, Twin, run_scenario
+from .twin import RunResult, Twin
 
 N_IN = len(CHANNELS)
 MODE_GROUPS: tuple[str, ...] = ("heave", "roll", "pitch", "lateral", "yaw", "electrical")
@@ -408,10 +408,9 @@ def linear_response(scenario: Scenario, t: np.ndarray, pose0: np.ndarray
         states, y = sampled_response(model, p, dt, u, x0, rows)
     else:
         sysd = control.c2d(model.ss(), dt, method="zoh")
-        resp = control.forced_response(sysd, timepts=np.arange(n_steps) * dt, inputs=u,
-                                       initial_state=x0)
-        y = np.atleast_2d(resp.outputs)[:, rows]
-        states = np.atleast_2d(resp.states)[:, rows]
+        ad, bd, cd, dd = (np.asarray(m, dtype=float) for m in (sysd.A, sysd.B, sysd.C, sysd.D))
+        states = zoh_states(ad, bd, x0, u, every, t.size).T
+        y = cd @ states + dd @ u[:, rows]
     col = {name: y[k] for k, name in enumerate(model.outputs)}
     pose = np.full((t.size, 6), np.nan)
     for q in model.dofs:
@@ -470,6 +469,35 @@ def sampled_response(model: LinearModel, p: Parameters, dt: float, u: np.ndarray
     return states, y
 
 
+def zoh_states(ad: np.ndarray, bd: np.ndarray, x0: np.ndarray, u: np.ndarray, every: int,
+               n_rows: int) -> np.ndarray:
+    """States x_k at k = 0, every, 2 every, ... (n_rows of them) of x_{k+1} = ad x_k + bd u_k
+    (u: inputs x steps). Over a stretch of `every` steps with constant input the state jumps
+    by ad^every and the summed input matrix at once (exact, as scipy's dlsim step by step,
+    which loops in Python over every step)."""
+    ae = np.linalg.matrix_power(ad, every)
+    ge = sum((np.linalg.matrix_power(ad, j) for j in range(every)),
+             np.zeros_like(ad)) @ bd
+    n_steps = u.shape[1]
+    changes = np.zeros(n_steps + 1, dtype=np.int64)
+    changes[1:n_steps] = np.cumsum(np.any(u[:, 1:] != u[:, :-1], axis=0))
+    changes[n_steps] = changes[n_steps - 1]
+    out = np.empty((n_rows, ad.shape[0]))
+    x = np.asarray(x0, dtype=float)
+    for r in range(n_rows):
+        out[r] = x
+        k = r * every
+        if r == n_rows - 1:
+            break
+        end = min(k + every, n_steps)
+        if end - k == every and changes[end - 1] == changes[k]:  # one input all stretch long
+            x = ae @ x + ge @ u[:, k]
+        else:
+            for j in range(k, end):
+                x = ad @ x + bd @ u[:, j]
+    return out
+
+
 def nrmse(twin: np.ndarray, linear: np.ndarray) -> float:
     """rms(twin - linear) / rms(linear) over all samples (NaN if the linear signal is zero)."""
     den = float(np.sqrt(np.mean(np.square(linear))))
@@ -481,9 +509,10 @@ def nrmse(twin: np.ndarray, linear: np.ndarray) -> float:
 # ---------------------------------------------------------------------------- 2. small signal
 
 def small_signal(scenario: Scenario, duration: float = SMALL_DURATION,
-                 run: Callable[[Scenario], RunResult] = run_scenario) -> dict[str, Any]:
+                 done: Callable[[], object] | None = None) -> dict[str, Any]:
     """Twin runs from an offset in each suspended DOF, and one impulse run, against the linear
-    model; NRMSE per pose channel over all runs together, and per run its excited channel."""
+    model; NRMSE per pose channel over all runs together, and per run its excited channel.
+    The runs step two at a time; `done` is called as each ends."""
     runs: list[tuple[str, Scenario, np.ndarray]] = []
     for q, v in SMALL_OFFSETS.items():
         pose = pose_vector(**{q: v})
@@ -498,8 +527,8 @@ def small_signal(scenario: Scenario, duration: float = SMALL_DURATION,
     twin_all: dict[str, list[np.ndarray]] = {q: [] for q in SUSPENDED}
     lin_all: dict[str, list[np.ndarray]] = {q: [] for q in SUSPENDED}
     per_run = {}
-    for label, sc, pose0 in runs:
-        res = run(sc)
+    results = run_batch([sc for _, sc, _ in runs], nthread=2, done=done)
+    for (label, sc, pose0), res in zip(runs, results, strict=True):
         ts = res.timeseries
         lin = linear_response(sc, ts["t"], pose0)
         entry: dict[str, Any] = {"verdict": res.summary["verdict"]}
@@ -620,15 +649,20 @@ def cause_statement(name: str, entry: Mapping[str, Any], paper_levitates: bool) 
 
 def large_signal(scenario: Scenario, duration: float = LIFTOFF_DURATION,
                  sets: Sequence[str] = tuple(PAPER_LIFTOFF),
-                 run: Callable[[Scenario], RunResult] = run_scenario) -> dict[str, Any]:
-    """Fig. 6 lift-offs (vertical gains A-D, the scenario's other settings) against linear."""
+                 done: Callable[[], object] | None = None) -> dict[str, Any]:
+    """Fig. 6 lift-offs (vertical gains A-D, the scenario's other settings) against linear,
+    two at a time; `done` is called as each run ends."""
     out: dict[str, Any] = {}
+    variants = []
     for name in sets:
+        kp, kd, ki, _ = PAPER_LIFTOFF[name]
+        variants.append(scenario_variant(
+            scenario, name=f"liftoff_{name}", on_pads=True, pose=[0.0] * 6, events=[],
+            duration=duration, keep_motor=False,
+            gains={"vertical": {"kp": kp, "kd": kd, "ki": ki}}))
+    for name, res in zip(sets, run_batch(variants, nthread=2, done=done), strict=True):
         kp, kd, ki, paper_ok = PAPER_LIFTOFF[name]
-        sc = scenario_variant(scenario, name=f"liftoff_{name}", on_pads=True, pose=[0.0] * 6,
-                              events=[], duration=duration, keep_motor=False,
-                              gains={"vertical": {"kp": kp, "kd": kd, "ki": ki}})
-        entry, _ = run_against_linear(run(sc))
+        entry, _ = run_against_linear(res)
         entry.update({"kp": kp, "kd": kd, "ki": ki, "paper_levitates": paper_ok})
         entry["statement"] = cause_statement(name, entry, paper_ok)
         if duration < LIFTOFF_DURATION:  # a short run cannot confirm or refute the paper
@@ -672,9 +706,11 @@ def twin_stable(result: RunResult) -> bool:
 
 
 def verdict_sweep(scenario: Scenario, direction: Direction, kp: np.ndarray, kd: np.ndarray,
-                  duration: float = SWEEP_DURATION) -> dict[str, Any]:
+                  duration: float = SWEEP_DURATION, done: Callable[[], object] | None = None
+                  ) -> dict[str, Any]:
     """Twin runs over the grid against the eigenvalue verdict (analytic and linearised twin;
-    for a digital PID both of the sampled loop at its rate)."""
+    for a digital PID both of the sampled loop at its rate); `done` is called as each run
+    ends."""
     p = scenario.params
     key = direction.gains_key
     like = scenario.controller if scenario.controller.digital else None
@@ -690,7 +726,7 @@ def verdict_sweep(scenario: Scenario, direction: Direction, kp: np.ndarray, kd: 
                 on_pads=False, events=[], duration=duration, log_interval=5, keep_motor=False,
                 gains={key: {"kp": a, "kd": b}}))
             points.append((float(a), float(b)))
-    results = run_batch(scenarios, nthread=2)
+    results = run_batch(scenarios, nthread=2, done=done)
     rows = []
     for (a, b), res in zip(points, results, strict=True):
         alpha = plane.abscissa(a, b)
