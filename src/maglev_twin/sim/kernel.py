@@ -8,7 +8,8 @@ function with one job (all of them read named record fields, no offsets):
 1. :func:`apply_faults`: the fault state scheduled for this step (sim/faults.py);
 2. :func:`read_points`: sensor and magnet displacements along the pair axes, pad contact;
 3. :func:`log_state`: every `every` steps, a row of the state at the step's start time;
-4. :func:`read_sensors`: what the sensors report (fault modes, bias, noise);
+4. :func:`read_sensors`: what the sensors report (fault modes, bias, noise), and
+   :func:`inject`: a test voltage added at one channel's sensor output (ISO 14839-3);
 5. :func:`sample_controller`: a digital controller's update every `sample_steps` steps;
 6. :func:`advance_analog`: the analog blocks (sensor and amplifier lags, an analog controller)
    by one exact step, and the mean current over the step;
@@ -58,10 +59,11 @@ CHANNEL = np.dtype([
     ("dead", "i8"), ("hold_event", "i8"), ("last", "f8"), ("us", "f8"), ("um", "f8"),
     ("us_prev", "f8"), ("um_prev", "f8"), ("seen", "f8"),
     ("vs", "f8"), ("u_out", "f8"), ("held", "f8"), ("applied", "f8"), ("over", "i8"),
-    ("under", "i8"),
+    ("under", "i8"), ("inj", "f8"),
 ], align=True)
 """One channel (pair): site indices, nominal coordinates, force-law constants, limits and
-fault modifiers in force, and the step's working values."""
+fault modifiers in force, and the step's working values (`inj`: the voltage injected at its
+sensor output this step, V)."""
 
 FAULT_STATE = np.dtype([("step", "i8"), ("power_on", "i8"), ("amp_variant", "i8")], align=True)
 FAULT_CHANNEL = np.dtype([("s_mode", "i8"), ("s_value", "f8"), ("s_bias", "f8"),
@@ -75,7 +77,7 @@ _ADDRESSES = ("site", "ctrl", "qpos", "qprev", "qvel", "xipos", "xfrc", "channel
               "cad", "cbd", "ccd", "cdd", "dx", "dn", "d_channel", "xd", "xd_new", "int_at",
               "int_weight", "int_prev", "fault_state", "fault_channel", "ev_step", "ev_value",
               "held", "log", "contact", "noise", "amp_gain", "vs_at", "cur_at", "p_step", "p_addr",
-              "p_value")
+              "p_value", "inj_noise")
 RUN = np.dtype(
     [(f"a_{name}", "i8") for name in _ADDRESSES]
     + [(name, "i8") for name in (
@@ -84,13 +86,19 @@ RUN = np.dtype(
         "nwmax", "nomax", "nvariant", "nd", "dxmax", "dnmax", "ni", "int_digital",
         "fault_i", "n_faults", "event_i", "n_events", "noise_start",
         "noise_rows", "n_held", "power_on", "amp_variant", "payload_i", "n_payload", "n_pfields",
-        "p_total", "n_pvariants")]
+        "p_total", "n_pvariants", "inj_channel", "inj_start", "inj_hold", "inj_rows",
+        "clamped")]
     + [(name, "f8") for name in (
         "dt", "bias", "k", "motor_mass", "motor_kp", "motor_kd", "motor_limit",
         "move_distance", "move_accel_time", "move_cruise_time", "move_amax", "move_start",
-        "output_limit")],
+        "output_limit", "inj_amplitude", "inj_omega", "inj_offset")],
     align=True)
-"""Everything scalar of one run (counters, sizes, constants) and the addresses of its arrays."""
+"""Everything scalar of one run (counters, sizes, constants) and the addresses of its arrays.
+
+Injection (ISO 14839-3 sensitivity measurement, :func:`inject`): channel `inj_channel` (-1:
+none) from step `inj_start` on gets inj_amplitude sin(inj_omega (j + inj_offset) dt) V at step
+j of the injection, or (inj_rows > 0) the sequence inj_noise, each value held `inj_hold` steps
+and 0 V after its end. `clamped` counts the channel-steps whose current state was clipped."""
 
 # log columns
 L_QPOS, L_UM, L_US, L_V, L_OUT, L_I, L_F, L_MOTOR, L_UR, L_XREF = (0, 7, 13, 19, 25, 31, 37,
@@ -106,7 +114,8 @@ Analog = namedtuple("Analog", "ad bd mx mw ux nx nw no w_index out_channel z z_n
                     "vs_at cur_at")
 Digital = namedtuple("Digital", "cad cbd ccd cdd dx dn d_channel xd xd_new")
 Windup = namedtuple("Windup", "int_at int_weight int_prev")
-Schedule = namedtuple("Schedule", "fault_state fault_channel ev_step ev_value noise held")
+Schedule = namedtuple("Schedule", "fault_state fault_channel ev_step ev_value noise held "
+                      "inj_noise")
 Log = namedtuple("Log", "log contact")
 
 _jit = njit(cache=True, nogil=True, error_model="numpy")
@@ -213,9 +222,24 @@ def read_sensors(c, ch, sched):
 
 
 @_stage
+def inject(c, ch, sched):
+    """The voltage (V) added at channel inj_channel's sensor output over this step."""
+    j = c.n - c.inj_start
+    if j < 0:
+        return
+    k = c.inj_channel
+    if c.inj_rows > 0:
+        r = j // c.inj_hold
+        ch[k].inj = sched.inj_noise[r] if r < c.inj_rows else 0.0
+    else:
+        ch[k].inj = c.inj_amplitude * np.sin(c.inj_omega * (j + c.inj_offset) * c.dt)
+
+
+@_stage
 def sample_controller(c, ch, dg):
-    """A digital controller's sample: e = -v_s, y = C x + D e, x <- A x + B e, the output
-    clipped to +-output_limit and held (or delayed by one sample)."""
+    """A digital controller's sample: e = -(v_s + injected voltage), y = C x + D e,
+    x <- A x + B e, the output clipped to +-output_limit and held (or delayed by one
+    sample)."""
     for b in range(dg.dx.shape[0]):
         n, m = dg.dx[b], dg.dn[b]
         for i in range(m):
@@ -224,7 +248,8 @@ def sample_controller(c, ch, dg):
             for j in range(n):
                 y += dg.ccd[b, i, j] * dg.xd[b, j]
             for j in range(m):
-                y -= dg.cdd[b, i, j] * ch[dg.d_channel[b, j]].vs
+                kj = dg.d_channel[b, j]
+                y -= dg.cdd[b, i, j] * (ch[kj].vs + ch[kj].inj)
             lim = c.output_limit
             ch[k].over = 1 if y > lim else 0
             ch[k].under = 1 if y < -lim else 0
@@ -236,7 +261,8 @@ def sample_controller(c, ch, dg):
             for j in range(n):
                 acc += dg.cad[b, i, j] * dg.xd[b, j]
             for j in range(m):
-                acc -= dg.cbd[b, i, j] * ch[dg.d_channel[b, j]].vs
+                kj = dg.d_channel[b, j]
+                acc -= dg.cbd[b, i, j] * (ch[kj].vs + ch[kj].inj)
             dg.xd_new[b, i] = acc
         for i in range(n):
             dg.xd[b, i] = dg.xd_new[b, i]
@@ -244,8 +270,11 @@ def sample_controller(c, ch, dg):
 
 @_stage
 def _input(ch, idx):
-    """Kernel input idx: the sensor reading of channel idx (< 6) or its held output."""
-    return ch[idx].seen if idx < N_CH else ch[idx - N_CH].u_out
+    """Kernel input idx: the sensor reading of channel idx (< 6), its held output (< 12) or
+    the voltage injected at its sensor output."""
+    if idx < N_CH:
+        return ch[idx].seen
+    return ch[idx - N_CH].u_out if idx < 2 * N_CH else ch[idx - 2 * N_CH].inj
 
 
 @_stage
@@ -276,6 +305,10 @@ def advance_analog(c, ch, an):
                 out = 0.0
                 for j in range(n):
                     out += an.ux[b, i, j] * an.z[b, j]
+                if c.inj_channel >= 0:  # an injected voltage feeds through as v_s does
+                    k = c.inj_channel
+                    if an.vs_at[k, 0] == b:
+                        out += an.ux[b, i, an.vs_at[k, 1]] * ch[k].inj
                 ch[an.out_channel[b, i]].u_out = out
 
 
@@ -299,8 +332,10 @@ def clamp_currents(c, ch, an, dg, aw):
         i = an.z[b, s]
         if i > high:
             ch[k].over = 1
+            c.clamped += 1
         if i < low:
             ch[k].under = 1
+            c.clamped += 1
         a = ch[k].applied
         ch[k].applied = low if a < low else (high if a > high else a)
         an.z[b, s] = low if i < low else (high if i > high else i)
@@ -389,6 +424,8 @@ def step(c, ch, mj, an, dg, aw, sched, lg):
         log_state(c, ch, mj, an, lg, touching)
     keep_previous(ch, mj)
     read_sensors(c, ch, sched)
+    if c.inj_channel >= 0:
+        inject(c, ch, sched)
     save_integrators(c, an, dg, aw)
     if c.sample_steps > 0 and c.count % c.sample_steps == 0:
         sample_controller(c, ch, dg)
@@ -494,7 +531,8 @@ def run_step(addr):
                      carray(_as_ptr(c.a_fault_channel), (nf, N_CH), dtype=FAULT_CHANNEL),
                      _i64(c.a_ev_step, (ne,)), _f64(c.a_ev_value, (ne, 6)),
                      _f64(c.a_noise, (max(c.noise_rows, 1), N_CH)),
-                     _f64(c.a_held, (max(c.n_held, 1),)))
+                     _f64(c.a_held, (max(c.n_held, 1),)),
+                     _f64(c.a_inj_noise, (max(c.inj_rows, 1),)))
     lg = Log(_f64(c.a_log, (c.rows, N_LOG)),
              carray(_as_ptr(c.a_contact), (c.rows,), dtype=np.uint8))
     patch_payload(c)
