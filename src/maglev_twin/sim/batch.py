@@ -30,6 +30,7 @@ import mujoco
 from ..io.scenario import Scenario
 from ..model.parameters import Parameters
 from . import mjcf
+from .injection import Injection
 from .kernel import compile_callback
 from .twin import RunResult, Twin
 
@@ -60,17 +61,22 @@ class ModelCache:
 
 
 def _map(scenarios: Sequence[Scenario], nthread: int,
-         finish: Callable[[RunResult], Any]) -> list[Any]:
+         finish: Callable[[RunResult], Any],
+         injections: Sequence[Injection | None] | None = None) -> list[Any]:
     compile_callback()  # once, before the threads start
     cache = ModelCache()
+    inj = [None] * len(scenarios) if injections is None else list(injections)
+    if len(inj) != len(scenarios):
+        raise ValueError("injections: one per scenario (or None)")
 
-    def one(sc: Scenario) -> Any:
-        return finish(Twin(sc, cache.get(sc.params, sc.simulation.timestep)).run())
+    def one(k: int) -> Any:
+        sc = scenarios[k]
+        return finish(Twin(sc, cache.get(sc.params, sc.simulation.timestep), inj[k]).run())
 
     if nthread <= 1:
-        return [one(sc) for sc in scenarios]
+        return [one(k) for k in range(len(scenarios))]
     with ThreadPoolExecutor(max_workers=nthread) as pool:
-        return list(pool.map(one, scenarios))
+        return list(pool.map(one, range(len(scenarios))))
 
 
 def run_batch(scenarios: Sequence[Scenario], nthread: int | None = 2) -> list[RunResult]:
@@ -81,9 +87,17 @@ def run_batch(scenarios: Sequence[Scenario], nthread: int | None = 2) -> list[Ru
     return _map(scenarios, nthread or os.cpu_count() or 1, lambda r: r)
 
 
+def map_runs(scenarios: Sequence[Scenario], finish: Callable[[RunResult], Any],
+             injections: Sequence[Injection | None] | None = None,
+             nthread: int | None = 2) -> list[Any]:
+    """finish(result) of each scenario's run (in order), with an optional test-voltage
+    injection per run; each run's arrays are dropped once `finish` returns."""
+    return _map(scenarios, nthread or os.cpu_count() or 1, finish, injections)
+
+
 def run_summaries(scenarios: Sequence[Scenario], nthread: int | None = 2) -> list[dict[str, Any]]:
     """As run_batch, but keep only each run's summary dict (lean for large grids)."""
     return _map(scenarios, nthread or os.cpu_count() or 1, lambda r: r.summary)
 
 
-__all__ = ["ModelCache", "run_batch", "run_summaries"]
+__all__ = ["ModelCache", "map_runs", "run_batch", "run_summaries"]

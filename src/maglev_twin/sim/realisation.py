@@ -14,8 +14,10 @@ than offsets. Variants: one set of analog matrices per amplifier-gain configurat
 needs (0 = nominal; ``amplifier_gain`` faults switch between them).
 
 State of an analog block, for a controller block over channels K (analog controller):
-[v_s (K), controller states, i (K)]; inputs w = [u_seen (K)]. Digital: one block per channel,
-[v_s, i], inputs [u_seen, U_out].
+[v_s (K), controller states, i (K)]; inputs w = [u_seen (K)], and with `inject` also the
+voltages E (K) added at the sensor outputs (the controller reads v_s + E; ISO 14839-3
+sensitivity measurement). Digital: one block per channel, [v_s, i], inputs [u_seen, U_out]
+(an injected voltage is added where the controller samples v_s).
 """
 
 from __future__ import annotations
@@ -56,7 +58,8 @@ class ChannelSystem:
 
     channels: the channels whose sensor and amplifier it holds; vs, cur: state index of each
     one's sensor voltage and current; ctrl: slice of the controller states (analog controller);
-    inputs: index of each input in the kernel's input vector [u_seen (6), U_held (6)].
+    inputs: index of each input in the kernel's input vector [u_seen (6), U_held (6),
+    E (6)].
     """
 
     a: np.ndarray
@@ -70,9 +73,14 @@ class ChannelSystem:
 
 
 def channel_system(p: Parameters, block: Block | None, channels: Sequence[int],
-                   amp_gain: np.ndarray) -> ChannelSystem:
+                   amp_gain: np.ndarray, inject: bool = False) -> ChannelSystem:
     """The analog chain of `channels`: sensor lags, the analog controller `block` (None: the
-    controller is digital and U_out is an input), amplifier lags with gains amp_gain (A/V)."""
+    controller is digital and U_out is an input), amplifier lags with gains amp_gain (A/V).
+
+    inject (analog controller): the voltages E (V) added at the sensor outputs are inputs too;
+    they enter wherever the controller reads v_s (every column of a on v_s but the sensor
+    lag's own), so the controller sees v_s + E.
+    """
     e = p.electronics
     ts, ta = e.sensor_time_constant, e.amplifier_time_constant
     nk = len(channels)
@@ -109,6 +117,11 @@ def channel_system(p: Parameters, block: Block | None, channels: Sequence[int],
         b = np.zeros((n, nk))
         b[vs, :] = np.eye(nk) * e.sensor_gain / ts
         inputs = tuple(channels)
+        if inject:
+            b_e = a[:, vs].copy()
+            b_e[vs] = 0.0
+            b = np.hstack([b, b_e])
+            inputs = (*inputs, *(2 * N_CH + k for k in channels))
     return ChannelSystem(a, b, cu, tuple(channels), tuple(range(nk)),
                          tuple(range(nk + nc, n)), xc, inputs)
 
@@ -158,6 +171,8 @@ class Realisation:
         blocks' states in block order and u_s the six sensor readings."""
         if self.sample_steps:
             raise ValueError("stacked(): analog controllers only")
+        if int(self.w_index.max()) >= N_CH:
+            raise ValueError("stacked(): realisations without injection inputs only")
         sizes = [int(n) for n in self.nx]
         off = np.concatenate([[0], np.cumsum(sizes)])
         nz = int(off[-1])
@@ -200,11 +215,13 @@ def _pad(arrays: list[np.ndarray], shape: tuple[int, ...]) -> np.ndarray:
 
 
 def realise(p: Parameters, ctl: Controller, dt: float,
-            amp_variants: Sequence[np.ndarray] | None = None) -> Realisation:
+            amp_variants: Sequence[np.ndarray] | None = None, inject: bool = False
+            ) -> Realisation:
     """The per-step realisation of controller `ctl` with the electronics of `p` at step dt.
 
     amp_variants: the amplifier-gain vectors (A/V per channel) the run switches between; the
-    first is the nominal one (default: A_a on every channel).
+    first is the nominal one (default: A_a on every channel). inject: the analog blocks also
+    take the voltages injected at the sensor outputs (see channel_system).
     """
     nominal = np.full(N_CH, p.electronics.amplifier_gain)
     variants = [nominal] if amp_variants is None else [np.asarray(g, float) for g in amp_variants]
@@ -213,7 +230,7 @@ def realise(p: Parameters, ctl: Controller, dt: float,
         groups: list[tuple[Block | None, tuple[int, ...]]] = [(None, (k,)) for k in range(N_CH)]
     else:
         groups = [(b, b.channels) for b in ctl.blocks]
-    per_variant = [[channel_system(p, blk, chans, g) for blk, chans in groups]
+    per_variant = [[channel_system(p, blk, chans, g, inject) for blk, chans in groups]
                    for g in variants]
     systems = per_variant[0]
     nx = np.array([s.a.shape[0] for s in systems])

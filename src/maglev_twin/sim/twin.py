@@ -35,6 +35,7 @@ from ..model.parameters import CHANNELS, VERTICAL, ParameterError, Parameters
 from . import faults as fl
 from . import kernel as kn
 from . import mjcf
+from .injection import Injection
 from .realisation import Realisation, realise
 from .summary import MAX_STRIKES, summarize
 
@@ -93,10 +94,13 @@ def memory_estimate(scenario: Scenario) -> int:
 class Twin:
     """One simulated table: MjModel/MjData, controller, electronics and motor of a scenario."""
 
-    def __init__(self, scenario: Scenario, model: mujoco.MjModel | None = None) -> None:
+    def __init__(self, scenario: Scenario, model: mujoco.MjModel | None = None,
+                 injection: Injection | None = None) -> None:
         """`model`: a prebuilt mjcf.build_model of the same parameters and timestep (shared
-        read-only by batched runs); built here if None."""
+        read-only by batched runs); built here if None. `injection`: a test voltage at one
+        sensor output (sensitivity measurement), none if None."""
         self.scenario = scenario
+        self.injection = injection
         sim = scenario.simulation
         p = self.params = scenario.params
         self.controller: Controller = scenario.controller
@@ -180,7 +184,7 @@ class Twin:
     def realisation(self, amp_variants: list[np.ndarray] | None = None) -> Realisation:
         """The controller and electronics as this twin steps them (its timestep)."""
         return realise(self.params, self.controller, self.scenario.simulation.timestep,
-                       amp_variants)
+                       amp_variants, inject=self.injection is not None)
 
     def run(self) -> RunResult:
         """Step the scenario to its end (or to divergence) and summarise it."""
@@ -317,7 +321,10 @@ class Twin:
             "steps": steps_done, "sim_time_s": steps_done * dt, "wall_time_s": wall,
             "us_per_step": 1e6 * wall / max(steps_done, 1), "dt_s": dt,
             "log_interval_steps": every, "weight_current_A": p.weight_current,
+            "clamped_channel_steps": int(arrays.run[0]["clamped"]),
         })
+        if self.injection is not None:
+            ts["injection"] = self.injection.values(np.arange(rows) * every, dt)
         return RunResult(summary, ts, sc, p)
 
 
@@ -360,6 +367,9 @@ class StepArrays:
         self.contact = np.zeros(max(rows, 1), dtype=np.uint8)
         self.noise = np.zeros((CHECK_STEPS + 1, len(CHANNELS)))
         self.amp_gain = np.array(sched.amp_variants, dtype=float)
+        inj = twin.injection
+        self.inj_noise = np.ascontiguousarray(
+            inj.noise if inj is not None and inj.noise is not None else np.zeros(1), float)
         self.sched = sched
         self._payload(m, sched)
         self.run = np.zeros(1, kn.RUN)
@@ -382,7 +392,7 @@ class StepArrays:
             "ev_value": self.ev_value, "held": self.held, "log": self.log,
             "contact": self.contact, "noise": self.noise, "amp_gain": self.amp_gain,
             "vs_at": real.vs_at, "cur_at": real.cur_at, "p_step": self.p_step,
-            "p_addr": self.p_addr, "p_value": self.p_value,
+            "p_addr": self.p_addr, "p_value": self.p_value, "inj_noise": self.inj_noise,
         }
         self._keep = arrays  # the kernel holds raw addresses: keep every array alive
         for name, arr in arrays.items():
@@ -410,9 +420,21 @@ class StepArrays:
             "move_cruise_time": mv.cruise_time, "move_amax": mv.amax, "move_start": mv.start,
             "output_limit": twin.controller.output_limit if math.isfinite(
                 twin.controller.output_limit) else 1e300,
+            **self._injection(twin.injection),
         }
         for key, value in sizes.items():
             r[key] = value
+
+    @staticmethod
+    def _injection(inj: Injection | None) -> dict[str, float]:
+        """The RUN fields of an injection (channel -1: none)."""
+        if inj is None:
+            return {"inj_channel": -1}
+        return {"inj_channel": inj.channel, "inj_start": inj.start,
+                "inj_hold": inj.hold_steps,
+                "inj_rows": 0 if inj.noise is None else inj.noise.size,
+                "inj_amplitude": inj.amplitude, "inj_omega": 2 * np.pi * inj.frequency_hz,
+                "inj_offset": inj.offset}
 
     def _settle(self, twin: Twin, real: Realisation) -> None:
         """Sensors settled to the initial gaps, controller states at rest, currents 0 A."""
