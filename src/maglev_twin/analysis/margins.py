@@ -97,6 +97,20 @@ def channel_loop(model: LinearModel, channel: int) -> control.StateSpace:
                      model.output_row(f"uout_{CHANNELS[channel]}"))
 
 
+def sensor_loop(model: LinearModel, channel: int) -> control.StateSpace:
+    """L(s) of channel `channel` cut at its sensor output (ISO 14839-3's injection point),
+    the others closed.
+
+    The controller reads w in place of that channel's sensor voltage v_s (e = U_r - w) and L =
+    -v_s/w, so a voltage E added at the sensor output gives the controller v_s + E =
+    E/(1 + L) = S E. For a decentralised controller this is the loop of :func:`channel_loop`
+    (one scalar path, cut at another point); for a MIMO law it differs.
+    """
+    ref = model.b[:, model.inputs.index(f"ref_{CHANNELS[channel]}")]
+    vs = np.eye(1, model.a.shape[0], model.states.index(f"{CHANNELS[channel]}.sensor_v"))[0]
+    return broken_at(model, -ref, vs)
+
+
 def mode_loop(model: LinearModel, mode: int) -> control.StateSpace:
     """L(s) of mode `mode` (MODES order) of a modal controller, cut at its mode command."""
     ctl = model.controller

@@ -32,6 +32,7 @@ COMMANDS: tuple[str, ...] = (
     "sweep",
     "compare",
     "margins",
+    "sensitivity",
     "schema",
 )
 
