@@ -116,9 +116,11 @@ def run(args: argparse.Namespace) -> int:
         grid = sen.log_grid(f_low, f_high, ss.PER_DECADE if args.per_decade is None
                             else args.per_decade)
         passes = ss.REFINE_PASSES if args.refine is None else args.refine
-        total = len(channels) * (grid.size + passes * 2 * ss.REFINE_POINTS)
-        with progress(total, "sensitivity", not args.quiet, unit="point") as bar:
+        bound = len(channels) * (grid.size + passes * 2 * ss.REFINE_POINTS)  # refinement
+        with progress(bound, "sensitivity", not args.quiet, unit="point") as bar:
             points = ss.measure_sine(pl, channels, grid, amplitude, passes, tick=bar.update)
+            bar.total = bar.n  # the refinement passes may have added fewer points
+            bar.refresh()
     else:
         with progress(len(channels), "sensitivity", not args.quiet, unit="run") as bar:
             points = ss.measure_noise(pl, channels, amplitude, f_low, f_high, args.seed,
@@ -126,8 +128,8 @@ def run(args: argparse.Namespace) -> int:
     m = ss.assemble(pl, args.method, amplitude, channels, points)
     wall = time.perf_counter() - wall
     report = _report(m, scenario, names, wall)
-    dense = np.geomspace(m.frequency_hz.min(), m.frequency_hz.max(), 400)
-    s_dense, _ = ss.analytic(pl, channels, dense)
+    dense = np.geomspace(m.frequency_hz.min(), m.frequency_hz.max(), 250)
+    s_dense = ss.analytic(pl, channels, dense)
     with contextlib.ExitStack() as stack:  # all staged first, renamed into place together
         if args.rrd is not None:
             worst = max(names, key=lambda c: report["channels"][c]["ms_measured"])

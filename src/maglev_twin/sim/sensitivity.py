@@ -162,24 +162,31 @@ def _check_run(result: RunResult, what: str) -> None:
                              f"measured there (lower --amplitude)")
 
 
+def settle_rows(pl: Plan, every: int) -> int:
+    """Logged rows (every `every` steps) within the settling time: the first measured row."""
+    return math.ceil(pl.settle_s / (every * pl.dt))
+
+
 def sine_run(pl: Plan, channel: int, frequency_hz: float, amplitude: float
-             ) -> tuple[Scenario, Injection, int, int]:
-    """(scenario, injection, first measured row, log interval) of one stepped-sine point."""
+             ) -> tuple[Scenario, Injection]:
+    """(scenario, injection) of one stepped-sine point."""
     every = pl.log_every(frequency_hz)
     row_dt = every * pl.dt
-    settle_rows = math.ceil(pl.settle_s / row_dt)
+    first = settle_rows(pl, every)
     periods = max(MEASURE_CYCLES, math.ceil(MEASURE_FLOOR_S * frequency_hz))
     measure_rows = max(1, round(periods / (frequency_hz * row_dt)))
-    steps = (settle_rows + measure_rows) * every
+    steps = (first + measure_rows) * every
     sc = scenario_variant(pl.scenario, duration=steps * pl.dt, log_interval=every,
                           name=f"{pl.scenario.name}_{CHANNELS[channel]}_{frequency_hz:.6g}Hz")
     inj = Injection(channel, 0, amplitude, frequency_hz, 0.0 if pl.sample_steps else 0.5)
-    return sc, inj, settle_rows, every
+    return sc, inj
 
 
-def sine_estimate(pl: Plan, result: RunResult, inj: Injection, first_row: int) -> Point:
-    """The stepped-sine point of a finished run."""
+def sine_estimate(pl: Plan, result: RunResult) -> Point:
+    """The stepped-sine point of a finished injection run."""
+    inj = result.injection
     _check_run(result, f"{inj.frequency_hz:g} Hz")
+    first_row = settle_rows(pl, int(result.summary["log_interval_steps"]))
     ts = result.timeseries
     t, vs = ts["t"][first_row:], ts["sensor_voltage"][first_row:, inj.channel]
     w = 2 * np.pi * inj.frequency_hz
@@ -200,11 +207,9 @@ def measure_sine(pl: Plan, channels: Sequence[int], frequencies: np.ndarray,
     points: list[Point] = []
     todo = np.unique(np.asarray(frequencies, float))
     for _ in range(refine_passes + 1):
-        jobs = [(k, f) for k in channels for f in todo]
-        runs = [sine_run(pl, k, f, amplitude) for k, f in jobs]
-        results = map_runs([r[0] for r in runs], _lean(tick), [r[1] for r in runs], nthread)
-        points += [sine_estimate(pl, res, r[1], r[2]) for res, r in zip(results, runs,
-                                                                         strict=True)]
+        runs = [sine_run(pl, k, f, amplitude) for k in channels for f in todo]
+        points += map_runs([r[0] for r in runs], _counted(lambda r: sine_estimate(pl, r), tick),
+                           [r[1] for r in runs], nthread)
         done = np.unique([p.frequency_hz for p in points])
         new: list[np.ndarray] = []
         for k in channels:
@@ -218,38 +223,37 @@ def measure_sine(pl: Plan, channels: Sequence[int], frequencies: np.ndarray,
     return sorted(points, key=lambda p: (p.channel, p.frequency_hz))
 
 
-def _lean(tick: Callable[[int], None] | None) -> Callable[[RunResult], RunResult]:
-    """A run's finish: keep only the time series an estimate reads (a pass's runs are held
-    together), and count it done."""
-    keep = ("t", "sensor_voltage", "current", "injection")
+def _counted(estimate: Callable[[RunResult], Any], tick: Callable[[int], None] | None
+             ) -> Callable[[RunResult], Any]:
+    """A run's finish: its estimate (the run's arrays are dropped with it), counted done."""
 
-    def finish(result: RunResult) -> RunResult:
-        result.timeseries = {k: v for k, v in result.timeseries.items() if k in keep}
+    def finish(result: RunResult) -> Any:
+        out = estimate(result)
         if tick is not None:
             tick(1)
-        return result
+        return out
 
     return finish
 
 
 def noise_run(pl: Plan, channel: int, amplitude: float, seed: int,
-              duration: float = NOISE_DURATION_S) -> tuple[Scenario, Injection, int, int]:
-    """(scenario, injection, first measured row, log interval) of a broadband-noise run: E
-    Gaussian with rms `amplitude` (V), held `hold` steps, for settle + duration seconds."""
+              duration: float = NOISE_DURATION_S) -> tuple[Scenario, Injection]:
+    """(scenario, injection) of a broadband-noise run: E Gaussian with rms `amplitude` (V),
+    each value held (and logged) `hold` steps, for the settling time + duration seconds."""
     hold = pl.sample_steps or NOISE_HOLD_STEPS
-    settle_rows = math.ceil(pl.settle_s / (hold * pl.dt))
-    rows = settle_rows + math.ceil(duration / (hold * pl.dt))
+    rows = settle_rows(pl, hold) + math.ceil(duration / (hold * pl.dt))
     rng = np.random.default_rng([seed, channel])
     inj = Injection(channel, 0, noise=amplitude * rng.standard_normal(rows), hold_steps=hold)
     sc = scenario_variant(pl.scenario, duration=rows * hold * pl.dt, log_interval=hold,
                           name=f"{pl.scenario.name}_{CHANNELS[channel]}_noise")
-    return sc, inj, settle_rows, hold
+    return sc, inj
 
 
-def noise_estimate(pl: Plan, result: RunResult, inj: Injection, first_row: int,
-                   f_low: float, f_high: float) -> list[Point]:
+def noise_estimate(pl: Plan, result: RunResult, f_low: float, f_high: float) -> list[Point]:
     """The H1 points (Welch bins within f_low..f_high Hz) of a finished noise run."""
+    inj = result.injection
     _check_run(result, "noise")
+    first_row = settle_rows(pl, inj.hold_steps)
     ts = result.timeseries
     e = ts["injection"][first_row:]
     ec = ts["sensor_voltage"][first_row:, inj.channel] + e
@@ -272,26 +276,31 @@ def measure_noise(pl: Plan, channels: Sequence[int], amplitude: float, f_low: fl
                   duration: float = NOISE_DURATION_S) -> list[Point]:
     """Broadband-noise H1 on every channel, one run each of `duration` s after settling."""
     runs = [noise_run(pl, k, amplitude, seed, duration) for k in channels]
-    results = map_runs([r[0] for r in runs], _lean(tick), [r[1] for r in runs], nthread)
-    return [pt for res, r in zip(results, runs, strict=True)
-            for pt in noise_estimate(pl, res, r[1], r[2], f_low, f_high)]
+    estimate = _counted(lambda r: noise_estimate(pl, r, f_low, f_high), tick)
+    return [pt for pts in map_runs([r[0] for r in runs], estimate, [r[1] for r in runs],
+                                   nthread) for pt in pts]
 
 
-def analytic(pl: Plan, channels: Sequence[int], frequency_hz: np.ndarray
-             ) -> tuple[np.ndarray, list[Peak]]:
+def analytic(pl: Plan, channels: Sequence[int], frequency_hz: np.ndarray) -> np.ndarray:
     """S (len(channels), n) of the linear model at the sensor outputs (digital: the sampled
-    loop's) and each channel's peak."""
+    loop's)."""
     p, ctl = pl.scenario.params, pl.scenario.controller
     if pl.sample_steps:
-        s = np.array([sen.sampled_sensitivity(p, ctl, k, frequency_hz) for k in channels])
-        peaks = [Peak(*pk, iso_zone(pk[0])) for pk in (sen.sampled_peak(p, ctl, k)
-                                                       for k in channels)]
-        return s, peaks
+        return np.array([sen.sampled_sensitivity(p, ctl, k, frequency_hz) for k in channels])
+    model = build_linear_model(p, controller=ctl)
+    return np.array([sen.analytic_sensitivity(model, k, frequency_hz) for k in channels])
+
+
+def analytic_peaks(pl: Plan, channels: Sequence[int]) -> list[Peak]:
+    """Each channel's analytic peak (digital: the sampled loop's)."""
+    p, ctl = pl.scenario.params, pl.scenario.controller
+    if pl.sample_steps:
+        return [Peak(*pk, iso_zone(pk[0])) for pk in (sen.sampled_peak(p, ctl, k)
+                                                      for k in channels)]
     model = build_linear_model(p, controller=ctl)
     stable = closed_loop_stable(model)
-    s = np.array([sen.analytic_sensitivity(model, k, frequency_hz) for k in channels])
-    margins = [sen.analytic_margins(model, k, stable) for k in channels]
-    return s, [Peak(m.ms, m.ms_frequency_hz, m.zone) for m in margins]
+    return [Peak(m.ms, m.ms_frequency_hz, m.zone) for m in
+            (sen.analytic_margins(model, k, stable) for k in channels)]
 
 
 def continuous_peaks(pl: Plan, channels: Sequence[int]) -> list[Peak] | None:
@@ -346,7 +355,7 @@ def assemble(pl: Plan, method: str, amplitude: float, channels: Sequence[int],
         raise RuntimeError("sensitivity: every channel must be measured at every frequency")
     steps = sum({(p.channel, p.frequency_hz): p.steps for p in points}.values()) if (
         method == "sine") else sum({p.channel: p.steps for p in points}.values())
-    sa, peaks = analytic(pl, channels, f)
+    sa, peaks = analytic(pl, channels, f), analytic_peaks(pl, channels)
     cont = continuous_peaks(pl, channels)
     return Measurement(pl, method, amplitude, tuple(channels), f, s, sa, coh, frac, clamped,
                        steps, tuple(peaks), None if cont is None else tuple(cont))
@@ -389,10 +398,11 @@ def channel_report(m: Measurement, i: int) -> dict[str, Any]:
 def injection_run(pl: Plan, channel: int, frequency_hz: float, amplitude: float
                   ) -> RunResult:
     """The full run (all time series) of one stepped-sine point, e.g. for a recording."""
-    sc, inj, _, _ = sine_run(pl, channel, frequency_hz, amplitude)
+    sc, inj = sine_run(pl, channel, frequency_hz, amplitude)
     return Twin(sc, injection=inj).run()
 
 
-__all__ = ["Measurement", "Peak", "Plan", "Point", "analytic", "assemble", "channel_report",
-           "continuous_counterpart", "continuous_peaks", "injection_run", "measure_noise",
-           "measure_sine", "noise_estimate", "noise_run", "plan", "sine_estimate", "sine_run"]
+__all__ = ["Measurement", "Peak", "Plan", "Point", "analytic", "analytic_peaks", "assemble",
+           "channel_report", "continuous_counterpart", "continuous_peaks", "injection_run",
+           "measure_noise", "measure_sine", "noise_estimate", "noise_run", "plan",
+           "settle_rows", "sine_estimate", "sine_run"]

@@ -53,12 +53,14 @@ _WARNINGS = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS,
 
 @dataclass
 class RunResult:
-    """A finished run: summary (JSON-ready dict), time series (arrays), its inputs."""
+    """A finished run: summary (JSON-ready dict), time series (arrays), its inputs (and the
+    test-voltage injection, if any)."""
 
     summary: dict[str, Any]
     timeseries: dict[str, np.ndarray]
     scenario: Scenario
     params: Parameters
+    injection: Injection | None = None
 
 
 def rotvec_to_quat(r: np.ndarray) -> np.ndarray:
@@ -325,7 +327,7 @@ class Twin:
         })
         if self.injection is not None:
             ts["injection"] = self.injection.values(np.arange(rows) * every, dt)
-        return RunResult(summary, ts, sc, p)
+        return RunResult(summary, ts, sc, p, self.injection)
 
 
 class StepArrays:
