@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 
 from maglev_twin.analysis import sensitivity as sen
+from maglev_twin.analysis.linear_model import build_linear_model
+from maglev_twin.analysis.margins import channel_loop, loop_margins
 from maglev_twin.cli import main
 from maglev_twin.io.scenario import load_scenario
 from maglev_twin.sim import sensitivity as ss
@@ -38,6 +40,10 @@ def test_set_b_measured_peak_within_2_percent(plan_b: ss.Plan, channel: int, ms:
     m, e = _report(plan_b, channel, np.geomspace(0.9 * f, 1.1 * f, 4))
     assert e["ms_analytic"] == pytest.approx(ms, rel=1e-3)  # README's margins table
     assert e["peak_hz_analytic"] == pytest.approx(f, rel=1e-3)
+    # a decentralised law: cut at the sensor output or at the amplifier input, the same loop
+    model = build_linear_model(plan_b.scenario.params, controller=plan_b.scenario.controller)
+    assert loop_margins(channel_loop(model, channel)).ms == pytest.approx(e["ms_analytic"],
+                                                                          rel=1e-9)
     assert abs(e["ms_error_rel"]) < 0.02 and abs(e["peak_hz_error_rel"]) < 0.02
     assert e["zone_measured"] == e["zone_analytic"] == zone
     assert not e["saturated_points"] and e["max_limit_fraction"] < 0.5

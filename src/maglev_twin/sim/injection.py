@@ -17,9 +17,9 @@ import numpy as np
 from ..model.parameters import CHANNELS, ParameterError
 
 DEFAULT_AMPLITUDE = 1e-4
-"""Default injected amplitude (V; 10 nm of gap at the sensor's 10 V/mm). Gain set B's
-currents answer E with up to about 1.5e3 A/V (z channels, high frequency: the derivative's
-K_d/T_d = 1e4 V/V is cut only by the amplifier lag), so they stay near 15 % of the limit."""
+"""Default injected amplitude (V; 10 nm of gap at the sensor's 10 V/mm). Gain set B's z
+currents answer E with up to 1.49e3 A/V (measured, at its 2.97 kHz sensitivity peak), so they
+stay at 15 % of their limit; the modal scenario's at 4 % or less."""
 
 
 @dataclass(frozen=True)
