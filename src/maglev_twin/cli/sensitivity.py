@@ -149,7 +149,8 @@ def run(args: argparse.Namespace) -> int:
                      coherence=m.coherence if m.method == "noise" else np.ones_like(m.coherence),
                      fundamental_fraction=m.coherence if m.method == "sine" else
                      np.ones_like(m.coherence),
-                     limit_fraction=m.limit_fraction, clamped_channel_steps=m.clamped,
+                     limit_fraction=m.limit_fraction, peak_current_A=m.peak_current,
+                     clamped_channel_steps=m.clamped,
                      method=np.array(m.method), amplitude_V=np.array(amplitude))
         for i, c in enumerate(names):
             e = report["channels"][c]

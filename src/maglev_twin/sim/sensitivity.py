@@ -319,7 +319,8 @@ def continuous_peaks(pl: Plan, channels: Sequence[int]) -> list[Peak] | None:
 class Measurement:
     """A finished measurement on one shared grid: frequency_hz (n,), channel indices (m,),
     measured and analytic S (m, n) complex, coherence (m, n) (stepped sine: the fundamental
-    fraction), limit_fraction and clamped channel-steps (m, n), the analytic margins."""
+    fraction), limit_fraction, peak_current (A) and clamped channel-steps (m, n), the analytic
+    peaks (and a digital law's continuous ones)."""
 
     plan: Plan
     method: str
@@ -330,6 +331,7 @@ class Measurement:
     s_analytic: np.ndarray
     coherence: np.ndarray
     limit_fraction: np.ndarray
+    peak_current: np.ndarray
     clamped: np.ndarray
     steps: int
     peaks: tuple[Peak, ...]
@@ -343,13 +345,15 @@ def assemble(pl: Plan, method: str, amplitude: float, channels: Sequence[int],
     index = {v: j for j, v in enumerate(f)}
     row = {k: i for i, k in enumerate(channels)}
     shape = (len(channels), f.size)
-    s, coh, frac = np.zeros(shape, complex), np.zeros(shape), np.zeros(shape)
+    s, coh, frac, amps = (np.zeros(shape, complex), np.zeros(shape), np.zeros(shape),
+                          np.zeros(shape))
     clamped = np.zeros(shape, np.int64)
     seen = np.zeros(shape, bool)
     for p in points:
         i, j = row[p.channel], index[p.frequency_hz]
-        s[i, j], coh[i, j], frac[i, j], clamped[i, j] = (p.s, p.coherence, p.limit_fraction,
-                                                          p.clamped)
+        s[i, j], coh[i, j], frac[i, j], amps[i, j] = (p.s, p.coherence, p.limit_fraction,
+                                                       p.peak_current)
+        clamped[i, j] = p.clamped
         seen[i, j] = True
     if not seen.all():
         raise RuntimeError("sensitivity: every channel must be measured at every frequency")
@@ -357,8 +361,8 @@ def assemble(pl: Plan, method: str, amplitude: float, channels: Sequence[int],
         method == "sine") else sum({p.channel: p.steps for p in points}.values())
     sa, peaks = analytic(pl, channels, f), analytic_peaks(pl, channels)
     cont = continuous_peaks(pl, channels)
-    return Measurement(pl, method, amplitude, tuple(channels), f, s, sa, coh, frac, clamped,
-                       steps, tuple(peaks), None if cont is None else tuple(cont))
+    return Measurement(pl, method, amplitude, tuple(channels), f, s, sa, coh, frac, amps,
+                       clamped, steps, tuple(peaks), None if cont is None else tuple(cont))
 
 
 def channel_report(m: Measurement, i: int) -> dict[str, Any]:
@@ -379,6 +383,7 @@ def channel_report(m: Measurement, i: int) -> dict[str, Any]:
         "max_coherence_loss": float(np.max(1.0 - m.coherence[i])),
         "max_limit_fraction": float(m.limit_fraction[i, worst]),
         "max_limit_fraction_at_hz": float(f[worst]),
+        "max_current_A": float(m.peak_current[i].max()),
         "linear_limit_amplitude_V": m.amplitude / float(m.limit_fraction[i, worst]),
         "saturated_points": [],
     }
