@@ -91,14 +91,18 @@ def broken_at(model: LinearModel, inject: np.ndarray, command: np.ndarray
     return control.ss(a, inject[:, None], -command[None, :], 0.0)
 
 
+def channel_cut(model: LinearModel, channel: int) -> tuple[np.ndarray, np.ndarray]:
+    """(inject, command) of channel `channel`'s cut at its amplifier input (see broken_at)."""
+    return model.b_amp[:, channel], model.output_row(f"uout_{CHANNELS[channel]}")
+
+
 def channel_loop(model: LinearModel, channel: int) -> control.StateSpace:
     """L(s) of channel `channel`, cut at its amplifier input, the others closed."""
-    return broken_at(model, model.b_amp[:, channel],
-                     model.output_row(f"uout_{CHANNELS[channel]}"))
+    return broken_at(model, *channel_cut(model, channel))
 
 
-def mode_loop(model: LinearModel, mode: int) -> control.StateSpace:
-    """L(s) of mode `mode` (MODES order) of a modal controller, cut at its mode command."""
+def mode_cut(model: LinearModel, mode: int) -> tuple[np.ndarray, np.ndarray]:
+    """(inject, command) of mode `mode`'s cut at its mode command (modal controller)."""
     ctl = model.controller
     if ctl.modal is None:
         raise ValueError("mode loops need a modal controller")
@@ -110,18 +114,37 @@ def mode_loop(model: LinearModel, mode: int) -> control.StateSpace:
                     for ch in CHANNELS])
     command = -float(ld[0, 0]) * (st.sensor_to_mode[mode] @ vs)
     command[first:first + lc.shape[1]] += lc[0]
-    return broken_at(model, model.b_amp @ st.mode_to_channel[:, mode], command)
+    return model.b_amp @ st.mode_to_channel[:, mode], command
+
+
+def mode_loop(model: LinearModel, mode: int) -> control.StateSpace:
+    """L(s) of mode `mode` (MODES order) of a modal controller, cut at its mode command."""
+    return broken_at(model, *mode_cut(model, mode))
+
+
+RESPONSE_CHUNK = 256
+"""Frequencies solved at once by `responses` (bounds its (chunk, n, n) complex work array)."""
+
+
+def responses(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray,
+              omega: np.ndarray) -> np.ndarray:
+    """C (jωI - A)^-1 B + D at each ω (rad/s), shape (outputs, inputs, len(ω)), by direct
+    solves (accurate for non-normal A), RESPONSE_CHUNK frequencies at a time."""
+    a, b, c, d = (np.atleast_2d(np.asarray(m, float)) for m in (a, b, c, d))
+    n = a.shape[0]
+    out = np.empty((c.shape[0], b.shape[1], omega.size), complex)
+    eye = np.eye(n)
+    for start in range(0, omega.size, RESPONSE_CHUNK):
+        w = omega[start:start + RESPONSE_CHUNK]
+        x = np.linalg.solve(1j * w[:, None, None] * eye - a,
+                            np.broadcast_to(b, (w.size, *b.shape)))
+        out[:, :, start:start + w.size] = np.einsum("ij,wjk->ikw", c, x) + d[:, :, None]
+    return out
 
 
 def frequency_response(sys: control.StateSpace, omega: np.ndarray) -> np.ndarray:
     """SISO response at j omega by direct solves (accurate for non-normal A)."""
-    a, b, c, d = (np.asarray(m, float) for m in (sys.A, sys.B, sys.C, sys.D))
-    n = a.shape[0]
-    eye = np.eye(n)
-    out = np.empty(omega.size, complex)
-    for k, w in enumerate(omega):
-        out[k] = (c @ np.linalg.solve(1j * w * eye - a, b))[0, 0] + d[0, 0]
-    return out
+    return responses(sys.A, sys.B, sys.C, sys.D, np.atleast_1d(omega))[0, 0]
 
 
 def loop_margins(loop: control.LTI, channel: str = "", omega: np.ndarray = OMEGA,

@@ -32,6 +32,8 @@ COMMANDS: tuple[str, ...] = (
     "sweep",
     "compare",
     "margins",
+    "frequency",
+    "tune",
     "schema",
 )
 
