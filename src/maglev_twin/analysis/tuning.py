@@ -7,9 +7,10 @@ GAIN_BOUNDS.
 
 Objective (``worst``, the default): the largest peak sensitivity M_s over the loop-at-a-time
 channel loops and, for a modal controller, the mode loops (``channels`` or ``modes`` take one
-set only). Constraints: the closed loop is stable, and the compliance peak of every
-rigid-body DOF is at most (1 - COMPLIANCE_MARGIN) times the scenario's own, so the accurate
-check afterwards (direct solves, refined peaks) cannot find it above. A candidate that breaks
+set only), plus SECONDARY_WEIGHT times their mean. Constraints: the closed loop is stable, and
+the compliance peak of every rigid-body DOF is at most (1 - COMPLIANCE_MARGIN) times the
+scenario's own, so the accurate check afterwards (direct solves, refined peaks; the gains
+written to 4 significant digits) cannot find it above. A candidate that breaks
 a constraint scores PENALTY plus its violation, so every candidate has a finite score.
 
 The search is scipy's differential evolution (seeded; ``tol`` on the population's spread of
@@ -59,6 +60,16 @@ COMPLIANCE_MARGIN = 1e-3
 PENALTY = 100.0
 """Score of a candidate that breaks a constraint, plus its violation."""
 POLISH_EVALUATIONS = 300
+SECONDARY_WEIGHT = 0.01
+"""Weight of the mean M_s in the score: the worst loop decides, and among gains with (almost)
+the same worst M_s the other loops' M_s are made small too, so gains that do not set the
+worst loop are still well defined."""
+
+
+def objective_value(ms: Mapping[str, float], loops: list[str]) -> float:
+    """The score of loop peak sensitivities `ms`: max + SECONDARY_WEIGHT x mean over `loops`."""
+    values = [ms[n] for n in loops]
+    return max(values) + SECONDARY_WEIGHT * float(np.mean(values))
 
 
 @dataclass(frozen=True)
@@ -80,6 +91,11 @@ class GainSpace:
     def keys(self, group: str) -> tuple[str, ...]:
         """The tuned gains of `group`."""
         return GAIN_KEYS if self.start[group].ki > 0 else ("kp", "kd")
+
+    def written(self, controller: Controller) -> dict[str, Gains]:
+        """The gains by group of a controller of this space's kind (e.g. as read back)."""
+        rep = {"vertical": "z1", "lateral": "y1"}
+        return {g: controller.gains[rep.get(g, g)] for g in self.groups}
 
     @property
     def bounds(self) -> list[tuple[float, float]]:
@@ -257,13 +273,14 @@ def assess(p: Parameters, controller: Controller) -> Assessment:
 
 @dataclass(frozen=True)
 class TuneResult:
-    """The tuned gains (by group), their controller, and the search's record: score (the
-    objective's worst M_s, fast path), the compliance bounds (the scenario's own peaks)."""
+    """The tuned gains (by group), their controller, and the search's record; `bounds`: the
+    compliance bounds (the scenario's own peaks, fast path)."""
 
     space: GainSpace
     gains: dict[str, Gains]
     controller: Controller
     score: float
+    """max + SECONDARY_WEIGHT x mean M_s over the objective's loops (fast path)."""
     improved: bool
     """False when no candidate beat the scenario's own gains (then `gains` are those)."""
     bounds: dict[str, float]
@@ -297,8 +314,7 @@ def tune(p: Parameters, controller: Controller, *, per_channel: bool = False,
         if not stable:
             return 2 * PENALTY
         violation = max(comp[k] / bound[k] - 1.0 for k in bound)
-        worst = max(ms[n] for n in loops)
-        return PENALTY + violation if violation > 0 else worst
+        return PENALTY + violation if violation > 0 else objective_value(ms, loops)
 
     generation = [0]
 
@@ -312,12 +328,14 @@ def tune(p: Parameters, controller: Controller, *, per_channel: bool = False,
                                  maxiter=maxiter, tol=tol, atol=atol, polish=False, x0=x0,
                                  init="latinhypercube", callback=callback)
     lo, hi = np.array(space.bounds).T
-    polished = minimize(lambda x: score(np.clip(x, lo, hi)), res.x, method="Nelder-Mead",
-                        options={"xatol": 1e-4, "fatol": 1e-5, "maxfev": polish})
-    x_best = np.clip(polished.x, lo, hi) if polished.fun < res.fun else res.x
-    best = min(polished.fun, res.fun)
-    start_worst = max(ms0[n] for n in loops)
-    improved = best < start_worst
+    x_best, best = res.x, float(res.fun)
+    if polish > 0:
+        polished = minimize(lambda x: score(np.clip(x, lo, hi)), res.x, method="Nelder-Mead",
+                            options={"xatol": 1e-4, "fatol": 1e-5, "maxfev": polish})
+        if polished.fun < best:
+            x_best, best = np.clip(polished.x, lo, hi), float(polished.fun)
+    start_worst = objective_value(ms0, loops)
+    improved = bool(best < start_worst)
     order = np.argsort(res.population_energies)
     candidates = [space.gains(res.population[k]) for k in order
                   if res.population_energies[k] < start_worst]

@@ -34,6 +34,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     cmd.add_argument("--tol", type=positive_float("--tol"), default=1e-3,
                      help="stop when the population's spread of scores is below tol times "
                           "their mean (default 1e-3)")
+    cmd.add_argument("--polish", type=int, default=300,
+                     help="most Nelder-Mead evaluations polishing the best candidate "
+                          "(default 300)")
     cmd.add_argument("--json", action="store_true", help="print the report as one JSON object")
     cmd.add_argument("--quiet", action="store_true", help="no progress bar")
     cmd.set_defaults(run=run)
@@ -52,20 +55,22 @@ def _liftoff(data: dict[str, Any], source: str, base_dir: Path) -> dict[str, Any
 
 
 def run(args: argparse.Namespace) -> int:
+    import contextlib
     import json
 
     import tomli_w
 
     from ..analysis import tuning
-    from ..io.files import OutputFile, atomic_write_json, atomic_write_text, check_outputs
+    from ..io.files import OutputFile, check_outputs, staged_file
     from ..io.progress import progress
     from ..io.scenario import load_scenario, scenario_from_dict
     from ..io.tuned_scenario import gains_dict, tuned_scenario_data
     from ..model.parameters import ParameterError
 
-    for name in ("maxiter", "popsize"):
-        if getattr(args, name) < 1:
-            raise ParameterError(f"--{name}: must be at least 1, got {getattr(args, name)}")
+    for name, least in (("maxiter", 1), ("popsize", 1), ("polish", 0)):
+        if getattr(args, name) < least:
+            raise ParameterError(f"--{name}: must be at least {least}, got "
+                                 f"{getattr(args, name)}")
     scenario = load_scenario(args.scenario)
     out = args.out or Path("runs") / f"{args.scenario.stem}_tuned.toml"
     report_path = out.with_name(f"{out.stem}.report.json")
@@ -75,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     with progress(args.maxiter, "tune", not args.quiet, unit="generation") as bar:
         result = tuning.tune(p, scenario.controller, per_channel=args.per_channel,
                              objective=args.objective, seed=args.seed, popsize=args.popsize,
-                             maxiter=args.maxiter, tol=args.tol,
+                             maxiter=args.maxiter, tol=args.tol, polish=args.polish,
                              on_generation=lambda _k: bar.update(1))
     base_dir = args.scenario.parent
     before = tuning.assess(p, scenario.controller)
@@ -98,18 +103,20 @@ def run(args: argparse.Namespace) -> int:
     report = {
         "scenario": scenario.name, "source": str(args.scenario), "tuned_scenario": str(out),
         "objective": args.objective, "objective_loops": loops, "kind": space.kind,
-        "groups": list(space.groups), "improved": result.improved,
+        "groups": list(space.groups), "improved": bool(result.improved),
         "search": {"method": "scipy.optimize.differential_evolution (best1bin, latin "
                              "hypercube, scenario's gains in the first population), then "
                              "Nelder-Mead polish", "seed": args.seed,
                    "popsize": args.popsize, "maxiter": args.maxiter, "tol": args.tol,
                    "atol": 1e-4, "polish": {"xatol": 1e-4, "fatol": 1e-5,
-                                            "maxfev": tuning.POLISH_EVALUATIONS},
+                                            "maxfev": args.polish},
+                   "secondary_weight": tuning.SECONDARY_WEIGHT,
                    "gain_bounds": tuning.GAIN_BOUNDS, "ki_floor": "the scenario's own K_i",
                    "compliance_margin": tuning.COMPLIANCE_MARGIN,
                    "evaluations": result.evaluations, "generations": result.generations,
                    "liftoff_candidates_tried": len(tried)},
-        "gains": {"before": gains_dict(space.start), "after": gains_dict(gains)},
+        "gains": {"before": gains_dict(space.start),
+                  "after": gains_dict(space.written(tuned.controller))},
         "before": {**before.as_dict(), "objective_ms": before.worst_ms(loops),
                    "zone": tuning.zone_of(before, loops), "liftoff": lift_before},
         "after": {**after.as_dict(), "objective_ms": after.worst_ms(loops),
@@ -117,8 +124,11 @@ def run(args: argparse.Namespace) -> int:
         "compliance_ratio": {k: after.compliance_peaks[k] / before.compliance_peaks[k]
                              for k in before.compliance_peaks},
     }
-    atomic_write_text(out, tomli_w.dumps(data))
-    atomic_write_json(report_path, report)
+    texts = {out: tomli_w.dumps(data),
+             report_path: json.dumps(report, indent=2, allow_nan=False) + "\n"}
+    with contextlib.ExitStack() as stack:  # both staged first, renamed into place together
+        for path, text in texts.items():
+            stack.enter_context(staged_file(path)).write_text(text, encoding="utf-8")
     if args.json:
         print(json.dumps(report))
         return 0

@@ -11,6 +11,8 @@ from typing import Any
 from ..model.parameters import CHANNELS, Gains
 
 TUNED_KEYS = ("kp", "ki", "kd")
+DIGITS = 4
+"""Significant digits of the written gains."""
 LIFTOFF_DURATION = 0.2
 """s: length of the lift-off check (the paper's fig. 6 runs)."""
 
@@ -23,15 +25,15 @@ def _table(node: dict[str, Any], *path: str) -> dict[str, Any]:
 
 def tuned_scenario_data(data: Mapping[str, Any], kind: str, gains: Mapping[str, Gains],
                         note: str) -> dict[str, Any]:
-    """A copy of scenario `data` with `gains` (by group: vertical/lateral, channel or mode)
-    written where the scenario's controller reads them; `note` is appended to the
-    description and "_tuned" to the name."""
+    """A copy of scenario `data` with `gains` (by group: vertical/lateral, channel or mode;
+    DIGITS significant digits) written where the scenario's controller reads them; `note` is
+    appended to the description and "_tuned" to the name."""
     out = copy.deepcopy(dict(data))
     head = _table(out, "scenario")
     head["name"] = f"{head.get('name', 'scenario')}_tuned"
     head["description"] = (f"{head.get('description', '')} | {note}".strip(" |"))
     for group, g in gains.items():
-        values = {k: float(getattr(g, k)) for k in TUNED_KEYS}
+        values = {k: float(f"{getattr(g, k):.{DIGITS}g}") for k in TUNED_KEYS}
         if kind == "modal":
             _table(out, "controller", "modes", group).update({**values, "td": g.td})
         elif group in CHANNELS:
