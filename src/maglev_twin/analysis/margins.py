@@ -127,24 +127,28 @@ RESPONSE_CHUNK = 256
 
 
 def responses(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray,
-              omega: np.ndarray) -> np.ndarray:
-    """C (jωI - A)^-1 B + D at each ω (rad/s), shape (outputs, inputs, len(ω)), by direct
-    solves (accurate for non-normal A), RESPONSE_CHUNK frequencies at a time."""
+              omega: np.ndarray, dt: float = 0.0) -> np.ndarray:
+    """C (pI - A)^-1 B + D at p = jω (ω in rad/s), or p = e^{jω dt} for a discrete system
+    (dt > 0), shape (outputs, inputs, len(ω)), by direct solves (accurate for non-normal A),
+    RESPONSE_CHUNK frequencies at a time."""
     a, b, c, d = (np.atleast_2d(np.asarray(m, float)) for m in (a, b, c, d))
     n = a.shape[0]
     out = np.empty((c.shape[0], b.shape[1], omega.size), complex)
     eye = np.eye(n)
+    points = np.exp(1j * omega * dt) if dt else 1j * omega
     for start in range(0, omega.size, RESPONSE_CHUNK):
-        w = omega[start:start + RESPONSE_CHUNK]
-        x = np.linalg.solve(1j * w[:, None, None] * eye - a,
+        w = points[start:start + RESPONSE_CHUNK]
+        x = np.linalg.solve(w[:, None, None] * eye - a,
                             np.broadcast_to(b, (w.size, *b.shape)))
         out[:, :, start:start + w.size] = np.einsum("ij,wjk->ikw", c, x) + d[:, :, None]
     return out
 
 
 def frequency_response(sys: control.StateSpace, omega: np.ndarray) -> np.ndarray:
-    """SISO response at j omega by direct solves (accurate for non-normal A)."""
-    return responses(sys.A, sys.B, sys.C, sys.D, np.atleast_1d(omega))[0, 0]
+    """SISO response at j omega (rad/s) by direct solves (accurate for non-normal A); for a
+    discrete system (dt > 0) at z = e^{j omega dt}."""
+    return responses(sys.A, sys.B, sys.C, sys.D, np.atleast_1d(omega),
+                     float(sys.dt) if sys.dt else 0.0)[0, 0]
 
 
 def loop_margins(loop: control.LTI, channel: str = "", omega: np.ndarray = OMEGA,

@@ -94,7 +94,7 @@ class GainSpace:
 
     def written(self, controller: Controller) -> dict[str, Gains]:
         """The gains by group of a controller of this space's kind (e.g. as read back)."""
-        rep = {"vertical": "z1", "lateral": "y1"}
+        rep = {"vertical": "z1", "lateral": "y1"} if self.kind == "pid" else {}
         return {g: controller.gains[rep.get(g, g)] for g in self.groups}
 
     @property
