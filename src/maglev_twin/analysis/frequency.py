@@ -29,7 +29,7 @@ reported in numbers are then refined by a bounded search between the grid neighb
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import control
@@ -170,7 +170,6 @@ class FrequencyViews:
     compliance_peaks: dict[str, Peak]
     stiffness: dict[str, np.ndarray]
     stable: bool
-    poles: np.ndarray = field(repr=False)
 
     @property
     def sensitivity(self) -> dict[str, np.ndarray]:
@@ -253,7 +252,7 @@ def frequency_views(p: Parameters, controller: Controller, name: str = "",
     comp, peaks = compliances(model, omega)
     kw = pair_stiffness(p, controller, omega)
     stiffness = {ch: kw[n] for n, ch in enumerate(CHANNELS)}
-    return FrequencyViews(name, omega, lw, margins, comp, peaks, stiffness, stable, poles[0])
+    return FrequencyViews(name, omega, lw, margins, comp, peaks, stiffness, stable)
 
 
 __all__ = ["COMPLIANCE_DOFS", "COMPLIANCE_UNITS", "FrequencyViews", "Peak", "compliance_system",

@@ -10,8 +10,8 @@ channel loops and, for a modal controller, the mode loops (``channels`` or ``mod
 set only), plus SECONDARY_WEIGHT times their mean. Constraints: the closed loop is stable, and
 the compliance peak of every rigid-body DOF is at most (1 - COMPLIANCE_MARGIN) times the
 scenario's own, so the accurate check afterwards (direct solves, refined peaks; the gains
-written to 4 significant digits) cannot find it above. A candidate that breaks
-a constraint scores PENALTY plus its violation, so every candidate has a finite score.
+written to 6 significant digits) cannot find it above. A candidate over a bound scores its
+objective plus PENALTY_SLOPE times its relative violation; an unstable one UNSTABLE_SCORE.
 
 The search is scipy's differential evolution (seeded; ``tol`` on the population's spread of
 scores relative to their mean, ``atol`` absolute; at most ``maxiter`` generations of
@@ -55,10 +55,16 @@ GAIN_BOUNDS = {"kp": (1.0, 300.0), "ki": (1.0, 1000.0), "kd": (1e-4, 0.1)}
 K_i's lower bound is the scenario's own (GainSpace)."""
 GAIN_KEYS = ("kp", "ki", "kd")
 OBJECTIVES = ("worst", "channels", "modes")
-COMPLIANCE_MARGIN = 1e-3
+COMPLIANCE_MARGIN = 2e-5
 """Relative margin the search keeps below each compliance bound."""
-PENALTY = 100.0
-"""Score of a candidate that breaks a constraint, plus its violation."""
+PENALTY_SLOPE = 100.0
+"""Exact (L1) penalty: a candidate scores its objective plus this times its largest relative
+compliance violation (far above the M_s gained per unit of compliance, so the penalised
+minimum is the constrained one, and the search still sees how far out a candidate is)."""
+UNSTABLE_SCORE = 1e3
+"""Score of a candidate whose closed loop is unstable."""
+FALLBACKS = 8
+"""Best members of the final population re-checked as lift-off fallbacks."""
 POLISH_EVALUATIONS = 300
 SECONDARY_WEIGHT = 0.01
 """Weight of the mean M_s in the score: the worst loop decides, and among gains with (almost)
@@ -308,13 +314,18 @@ def tune(p: Parameters, controller: Controller, *, per_channel: bool = False,
     bound = {k: v * (1 - COMPLIANCE_MARGIN) for k, v in comp0.items()}
     count = [0]
 
-    def score(x: np.ndarray) -> float:
+    def judge(x: np.ndarray) -> tuple[float, float]:
+        """(objective, compliance violation) of variables x; (inf, inf) if unstable."""
         count[0] += 1
         stable, ms, comp = fast.peaks(space.controller(p, space.gains(x)), n_struct)
         if not stable:
-            return 2 * PENALTY
-        violation = max(comp[k] / bound[k] - 1.0 for k in bound)
-        return PENALTY + violation if violation > 0 else objective_value(ms, loops)
+            return np.inf, np.inf
+        violation = max(0.0, max(comp[k] / bound[k] - 1.0 for k in bound))
+        return objective_value(ms, loops), violation
+
+    def score(x: np.ndarray) -> float:
+        value, violation = judge(x)
+        return UNSTABLE_SCORE if not np.isfinite(value) else value + PENALTY_SLOPE * violation
 
     generation = [0]
 
@@ -334,15 +345,19 @@ def tune(p: Parameters, controller: Controller, *, per_channel: bool = False,
                             options={"xatol": 1e-4, "fatol": 1e-5, "maxfev": polish})
         if polished.fun < best:
             x_best, best = np.clip(polished.x, lo, hi), float(polished.fun)
-    start_worst = objective_value(ms0, loops)
-    improved = bool(best < start_worst)
+    start_value = objective_value(ms0, loops)
+    value, violation = judge(x_best)
+    improved = bool(violation == 0 and value < start_value)
     order = np.argsort(res.population_energies)
-    candidates = [space.gains(res.population[k]) for k in order
-                  if res.population_energies[k] < start_worst]
+    candidates = []  # feasible and better than the start, best first (lift-off fallbacks)
+    for k in order[:FALLBACKS]:
+        v, viol = judge(res.population[k])
+        if viol == 0 and v < start_value:
+            candidates.append(space.gains(res.population[k]))
     gains = space.gains(x_best) if improved else dict(space.start)
-    return TuneResult(space, gains, space.controller(p, gains), float(min(best, start_worst)),
-                      improved, comp0, count[0], generation[0],
-                      [gains, *candidates] if improved else [gains])
+    return TuneResult(space, gains, space.controller(p, gains),
+                      float(value if improved else start_value), improved, comp0, count[0],
+                      generation[0], [gains, *candidates] if improved else [gains])
 
 
 def zone_of(assessment: Assessment, loops: list[str]) -> str:

@@ -64,5 +64,8 @@ def run(args: argparse.Namespace) -> int:
     for k, p in views.compliance_peaks.items():
         print(f"  {k:8s} {p.value:10.4g} {data['compliance'][k]['unit']:10s} at "
               f"{p.frequency_hz:.4g} Hz")
+    if not views.stable:
+        print("closed loop UNSTABLE: every loop is zone D, and the compliance and stiffness "
+              "curves are formal transfer functions, not steady-state responses")
     print(f"-> {len(names) - 1} PNGs and {JSON_NAME} in {out}")
     return 0

@@ -11,7 +11,7 @@ from typing import Any
 from ..model.parameters import CHANNELS, Gains
 
 TUNED_KEYS = ("kp", "ki", "kd")
-DIGITS = 4
+DIGITS = 6
 """Significant digits of the written gains."""
 LIFTOFF_DURATION = 0.2
 """s: length of the lift-off check (the paper's fig. 6 runs)."""
