@@ -22,6 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     cmd.add_argument("--json", action="store_true",
                      help="print the peaks and margins as one JSON object (the curves are in "
                           f"{JSON_NAME})")
+    cmd.add_argument("--quiet", action="store_true", help="no progress bar")
     cmd.set_defaults(run=run)
 
 
@@ -31,6 +32,7 @@ def run(args: argparse.Namespace) -> int:
     from ..controllers.modal import MODES
     from ..io.files import OutputFolder, atomic_write_json, check_outputs, staged_dir
     from ..io.frequency_plot import FIGURES, write_figures
+    from ..io.progress import progress
     from ..io.scenario import load_scenario
     from ..model.parameters import CHANNELS
 
@@ -39,11 +41,14 @@ def run(args: argparse.Namespace) -> int:
     build_linear_model(scenario.params, controller=scenario.controller)  # refuses digital
     names = (*FIGURES, JSON_NAME)
     check_outputs(OutputFolder("--out", out, names))
-    views = frequency_views(scenario.params, scenario.controller, scenario.name)
-    data = views.as_dict()
-    with staged_dir(out) as tmp:
-        write_figures(views, tmp)
-        atomic_write_json(tmp / JSON_NAME, data)
+    with progress(len(names) + 1, "frequency", not args.quiet, unit="step") as bar:
+        views = frequency_views(scenario.params, scenario.controller, scenario.name)
+        bar.update(1)
+        data = views.as_dict()
+        with staged_dir(out) as tmp:
+            write_figures(views, tmp, done=lambda: bar.update(1))
+            atomic_write_json(tmp / JSON_NAME, data)
+            bar.update(1)
     summary = {"scenario": scenario.name, "stable": views.stable,
                "grid_points": int(views.omega.size), "out": str(out),
                "loops": {k: m.as_dict() for k, m in views.margins.items()},

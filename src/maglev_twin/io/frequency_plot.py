@@ -12,7 +12,7 @@ Identical curves (z1..z4 of a symmetric table) are drawn once with a joint label
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -213,12 +213,16 @@ def stiffness_figure(views: FrequencyViews) -> Figure:
     return fig
 
 
-def write_figures(views: FrequencyViews, folder: str | Path) -> list[Path]:
-    """Write every PNG of `views` into `folder` (figure_names order)."""
+def write_figures(views: FrequencyViews, folder: str | Path,
+                  done: Callable[[], None] = lambda: None) -> list[Path]:
+    """Write every PNG of `views` into `folder` (FIGURES order), calling done() after each."""
     folder = Path(folder)
-    figs = (loops_figure(views), sensitivity_figure(views), compliance_figure(views),
-            stiffness_figure(views))
-    return [save_png(fig, folder / name, DPI) for fig, name in zip(figs, FIGURES, strict=True)]
+    paths = []
+    for make, name in zip((loops_figure, sensitivity_figure, compliance_figure,
+                           stiffness_figure), FIGURES, strict=True):
+        paths.append(save_png(make(views), folder / name, DPI))
+        done()
+    return paths
 
 
 __all__ = ["FIGURES", "write_figures"]
