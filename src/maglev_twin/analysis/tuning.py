@@ -16,12 +16,12 @@ objective plus PENALTY_SLOPE times its relative violation; an unstable one UNSTA
 The search is scipy's differential evolution (seeded; ``tol`` on the population's spread of
 scores relative to their mean, ``atol`` absolute; at most ``maxiter`` generations of
 ``popsize`` x variables candidates, the scenario's gains among the first), without its own
-polish; the best candidate is then polished by Nelder-Mead (xatol 1e-4 in log10 gain, fatol
-1e-5, at most POLISH_EVALUATIONS). Each candidate is scored on the fast path (one
-eigendecomposition of the closed loop, every transfer as a sum over its modes on the adaptive
-grid); the result is re-assessed on the accurate path (:func:`assess`: loop_margins and
-compliance by direct solves). The lift-off check (the twin) is the caller's, see
-``maglev_twin.cli.tune``.
+polish; then Nelder-Mead (xatol 1e-4 in log10 gain, fatol 1e-5, at most POLISH_EVALUATIONS
+each) polishes from the best candidate and from the scenario's own gains. Each candidate is
+scored on the fast path (one eigendecomposition of the closed loop, every transfer as a sum
+over its modes on the adaptive grid); the result is re-assessed on the accurate path
+(:func:`assess`: loop_margins and compliance by direct solves). The lift-off check (the twin)
+is the caller's, see ``maglev_twin.cli.tune``.
 """
 
 from __future__ import annotations
@@ -340,8 +340,8 @@ def tune(p: Parameters, controller: Controller, *, per_channel: bool = False,
                                  init="latinhypercube", callback=callback)
     lo, hi = np.array(space.bounds).T
     x_best, best = res.x, float(res.fun)
-    if polish > 0:
-        polished = minimize(lambda x: score(np.clip(x, lo, hi)), res.x, method="Nelder-Mead",
+    for start in (res.x, x0) if polish > 0 else ():  # the start: improve the other loops
+        polished = minimize(lambda x: score(np.clip(x, lo, hi)), start, method="Nelder-Mead",
                             options={"xatol": 1e-4, "fatol": 1e-5, "maxfev": polish})
         if polished.fun < best:
             x_best, best = np.clip(polished.x, lo, hi), float(polished.fun)
