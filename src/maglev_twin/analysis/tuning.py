@@ -65,6 +65,8 @@ UNSTABLE_SCORE = 1e3
 """Score of a candidate whose closed loop is unstable."""
 FALLBACKS = 8
 """Best members of the final population re-checked as lift-off fallbacks."""
+REFINE_POINTS = 21
+"""Points of each of the fast path's two zooms on a peak."""
 POLISH_EVALUATIONS = 300
 SECONDARY_WEIGHT = 0.01
 """Weight of the mean M_s in the score: the worst loop decides, and among gains with (almost)
@@ -203,12 +205,33 @@ class FastLoop:
         left = np.array(rows) @ v[:, keep]
         right = (vinv[keep] @ np.array(cols).T).T
         omega = frequency_grid([lam[keep]], per_decade=self.per_decade)
-        resolvent = 1.0 / (1j * omega[None, :] - lam[keep, None])
-        # einsum, not a BLAS product: threaded BLAS on these small shapes is slower on a
-        # loaded machine than the product itself
-        h = np.abs(np.einsum("ij,jk->ik", left * right, resolvent)
-                   + np.r_[np.ones(len(loops)), np.zeros(len(COMPLIANCE_DOFS))][:, None])
+        residues = left * right
+        offset = np.r_[np.ones(len(loops)), np.zeros(len(COMPLIANCE_DOFS))]
+
+        def magnitude(w: np.ndarray) -> np.ndarray:
+            """|transfer| of each row at the frequencies w (rows, len(w)), or at w[row] (rows,
+            points) when w is 2-D. einsum, not a BLAS product: threaded BLAS on these small
+            shapes is slower on a loaded machine than the product itself."""
+            if w.ndim == 1:
+                res = 1.0 / (1j * w[None, :] - lam[keep, None])
+                return np.abs(np.einsum("ij,jk->ik", residues, res) + offset[:, None])
+            res = 1.0 / (1j * w[:, None, :] - lam[keep][None, :, None])
+            return np.abs(np.einsum("ij,ijk->ik", residues, res) + offset[:, None])
+
+        h = magnitude(omega)
+        # zoom twice on each row's maximum (REFINE_POINTS between the grid neighbours): the
+        # grid's own error, up to 3e-4, would otherwise decide between nearly equal gains
+        k = h.argmax(axis=1)
+        lo, hi = omega[np.maximum(k - 1, 0)], omega[np.minimum(k + 1, omega.size - 1)]
         peaks = h.max(axis=1)
+        for _ in range(2):
+            w = np.geomspace(lo, hi, REFINE_POINTS, axis=1)
+            hw = magnitude(w)
+            j = hw.argmax(axis=1)
+            rows = np.arange(w.shape[0])
+            peaks = np.maximum(peaks, hw[rows, j])
+            lo = w[rows, np.maximum(j - 1, 0)]
+            hi = w[rows, np.minimum(j + 1, REFINE_POINTS - 1)]
         ms = dict(zip(loops, peaks[:len(loops)], strict=True))
         comp = {d[0]: float(x) for d, x in zip(COMPLIANCE_DOFS, peaks[len(loops):],
                                                strict=True)}
