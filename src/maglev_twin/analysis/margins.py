@@ -100,10 +100,14 @@ def broken_at(model: LinearModel, inject: np.ndarray, command: np.ndarray
     return control.ss(a, inject[:, None], -command[None, :], 0.0, model.dt)
 
 
+def channel_cut(model: LinearModel, channel: int) -> tuple[np.ndarray, np.ndarray]:
+    """(inject, command) of channel `channel`'s cut at its amplifier input (see broken_at)."""
+    return model.b_amp[:, channel], model.output_row(f"uout_{CHANNELS[channel]}")
+
+
 def channel_loop(model: LinearModel, channel: int) -> control.StateSpace:
     """L(s) of channel `channel`, cut at its amplifier input, the others closed."""
-    return broken_at(model, model.b_amp[:, channel],
-                     model.output_row(f"uout_{CHANNELS[channel]}"))
+    return broken_at(model, *channel_cut(model, channel))
 
 
 def sensor_loop(model: LinearModel, channel: int) -> control.StateSpace:
@@ -120,8 +124,8 @@ def sensor_loop(model: LinearModel, channel: int) -> control.StateSpace:
     return broken_at(model, -ref, vs)
 
 
-def mode_loop(model: LinearModel, mode: int) -> control.StateSpace:
-    """L(s) of mode `mode` (MODES order) of a modal controller, cut at its mode command."""
+def mode_cut(model: LinearModel, mode: int) -> tuple[np.ndarray, np.ndarray]:
+    """(inject, command) of mode `mode`'s cut at its mode command (modal controller)."""
     ctl = model.controller
     if ctl.modal is None:
         raise ValueError("mode loops need a modal controller")
@@ -133,29 +137,41 @@ def mode_loop(model: LinearModel, mode: int) -> control.StateSpace:
                     for ch in CHANNELS])
     command = -float(ld[0, 0]) * (st.sensor_to_mode[mode] @ vs)
     command[first:first + lc.shape[1]] += lc[0]
-    return broken_at(model, model.b_command @ st.mode_to_channel[:, mode], command)
+    return model.b_command @ st.mode_to_channel[:, mode], command
 
 
-FREQUENCY_CHUNK = 256
-"""Frequencies solved in one stacked call by frequency_response (256 x n^2 complex numbers)."""
+def mode_loop(model: LinearModel, mode: int) -> control.StateSpace:
+    """L(s) of mode `mode` (MODES order) of a modal controller, cut at its mode command."""
+    return broken_at(model, *mode_cut(model, mode))
+
+
+RESPONSE_CHUNK = 256
+"""Frequencies solved at once by `responses` (bounds its (chunk, n, n) complex work array)."""
+
+
+def responses(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray,
+              omega: np.ndarray, dt: float = 0.0) -> np.ndarray:
+    """C (pI - A)^-1 B + D at p = jω (ω in rad/s), or p = e^{jω dt} for a discrete system
+    (dt > 0), shape (outputs, inputs, len(ω)), by direct solves (accurate for non-normal A),
+    RESPONSE_CHUNK frequencies at a time."""
+    a, b, c, d = (np.atleast_2d(np.asarray(m, float)) for m in (a, b, c, d))
+    n = a.shape[0]
+    out = np.empty((c.shape[0], b.shape[1], omega.size), complex)
+    eye = np.eye(n)
+    points = np.exp(1j * omega * dt) if dt else 1j * omega
+    for start in range(0, omega.size, RESPONSE_CHUNK):
+        w = points[start:start + RESPONSE_CHUNK]
+        x = np.linalg.solve(w[:, None, None] * eye - a,
+                            np.broadcast_to(b, (w.size, *b.shape)))
+        out[:, :, start:start + w.size] = np.einsum("ij,wjk->ikw", c, x) + d[:, :, None]
+    return out
 
 
 def frequency_response(sys: control.StateSpace, omega: np.ndarray) -> np.ndarray:
     """SISO response at j omega (rad/s) by direct solves (accurate for non-normal A); for a
     discrete system (dt > 0) at z = e^{j omega dt}."""
-    a, b, c, d = (np.asarray(m, float) for m in (sys.A, sys.B, sys.C, sys.D))
-    n = a.shape[0]
-    eye = np.eye(n)
-    omega = np.asarray(omega, dtype=float).reshape(-1)
-    dt = float(sys.dt) if sys.dt else 0.0
-    out = np.empty(omega.size, complex)
-    for start in range(0, omega.size, FREQUENCY_CHUNK):  # stacked solves, bounded memory
-        w = omega[start:start + FREQUENCY_CHUNK]
-        points = np.exp(1j * w * dt) if dt else 1j * w
-        x = np.linalg.solve(points[:, None, None] * eye - a,
-                            np.broadcast_to(b, (w.size, *b.shape)))
-        out[start:start + w.size] = (c @ x)[:, 0, 0] + d[0, 0]
-    return out
+    return responses(sys.A, sys.B, sys.C, sys.D, np.atleast_1d(omega),
+                     float(sys.dt) if sys.dt else 0.0)[0, 0]
 
 
 def nyquist_grid(omega: np.ndarray, dt: float) -> np.ndarray:

@@ -33,6 +33,8 @@ COMMANDS: tuple[str, ...] = (
     "compare",
     "margins",
     "sensitivity",
+    "frequency",
+    "tune",
     "schema",
 )
 
