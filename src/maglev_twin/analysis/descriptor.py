@@ -75,7 +75,7 @@ def paper_descriptor(p: Parameters) -> DescriptorSystem:
     eye = np.eye(n)
     zero = np.zeros((n, n))
     ts, ta = e.sensor_time_constant * eye, e.amplifier_time_constant * eye
-    as_, aa = e.sensor_gain * eye, e.amplifier_gain * eye
+    as_, aa = np.diag(e.sensor_gains), e.amplifier_gain * eye
     m = paper_mass_matrix(p)
     kb, kii = paper_stiffness(p)
     lsb = paper_sensor_from_magnet(p)

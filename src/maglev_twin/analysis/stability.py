@@ -116,8 +116,10 @@ def routh_stable(coeffs: np.ndarray) -> np.ndarray:
 
 
 def structured(p: Parameters) -> bool:
-    """True when the modal decoupling is exact: delta = 0, equal gains within each direction."""
-    if p.geometry.delta != 0.0:
+    """True when the modal decoupling is exact: delta = 0, equal gains within each direction
+    (controller gains and sensor gains)."""
+    e = p.electronics
+    if p.geometry.delta != 0.0 or np.any(e.sensor_gains != e.sensor_gain):
         return False
     g = p.control.arrays()
     return all(np.all(v[:4] == v[0]) and np.all(v[4:] == v[4]) for v in g.values())

@@ -407,3 +407,39 @@ def write_comparison_recording(result: RunLike, linear: Mapping[str, np.ndarray]
         rec.flush()
         rec.disconnect()
     return path
+
+
+# ---- identification recording (maglev-twin identify --rrd): the calibrated twin and the
+# measured signals on the same panels
+
+MEASURED_SUFFIX = "/measured"
+"""Child entity of each signal that holds the measurement (same panel as the twin's)."""
+
+
+def write_identification_recording(result: RunLike, measured: Mapping[str, np.ndarray],
+                                   path: str | Path, *, note: str = "") -> Path:
+    """The calibrated run's recording (every logged sample) plus the measured signals
+    `measured` (time-series keys of the run, at the run's times, NaN where not measured)
+    under `<signal>/measured`, same panels."""
+    ts = result.timeseries
+    t = np.asarray(ts["t"], dtype=np.float64)
+    rows = np.arange(t.size)
+    path = Path(path)
+    with staged_file(path) as tmp:
+        rec = _open(tmp, result, GAP_EXAGGERATION, f"{scenario_name(result)}: calibrated twin "
+                                                    f"vs measured")
+        times = time_column(t)
+        text = _describe(result, GAP_EXAGGERATION, math.inf, len(t), len(rows))
+        text += (f"\n## Calibrated twin against the measurement\nEach measured signal is the "
+                 f"child entity `<signal>{MEASURED_SUFFIX}` of the twin's signal (names end in "
+                 f"`measured`), on the same panel.\n{note}\n")
+        rec.log("description", rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN),
+                static=True)
+        _log_scene(rec, result, GAP_EXAGGERATION, rows, times)
+        _log_signals(rec, result, rows, times)
+        _log_signals(rec, result, rows, times, ts=measured, suffix=MEASURED_SUFFIX,
+                     tag=" measured")
+        _log_events(rec, list(result.summary.get("events", [])))
+        rec.flush()
+        rec.disconnect()
+    return path

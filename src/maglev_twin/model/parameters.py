@@ -204,6 +204,24 @@ class Geometry:
     )
 
 
+def _scale_field(channel: str) -> Any:
+    return field(default=1.0, metadata=_spec(
+        "1", f"factor on the sensor gain A_s of channel {channel} (1 = nominal; a calibration "
+        f"error of that one sensor head)", 0.1, 10.0))
+
+
+@dataclass(frozen=True)
+class SensorScale:
+    """Per-channel factors on the sensor gain A_s: channel k reads A_s s_k u (V)."""
+
+    z1: float = _scale_field("z1")
+    z2: float = _scale_field("z2")
+    z3: float = _scale_field("z3")
+    z4: float = _scale_field("z4")
+    y1: float = _scale_field("y1")
+    y2: float = _scale_field("y2")
+
+
 @dataclass(frozen=True)
 class Electronics:
     """Gap sensors and power amplifiers (paper §5), first-order lags."""
@@ -220,6 +238,12 @@ class Electronics:
     amplifier_time_constant: float = field(
         default=6.3e-5, metadata=_spec("s", "amplifier lag T_a", 1e-7, 1.0)
     )
+    sensor_scale: SensorScale = field(default_factory=SensorScale)
+
+    @property
+    def sensor_gains(self) -> np.ndarray:
+        """Each channel's sensor gain A_s s_k (V/m), CHANNELS order."""
+        return self.sensor_gain * np.array([getattr(self.sensor_scale, c) for c in CHANNELS])
 
 
 @dataclass(frozen=True)

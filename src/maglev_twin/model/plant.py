@@ -9,7 +9,7 @@ line). States: the pose q (``y``, ``z``, ``alpha``, ``beta``, ``omega``; m, rad)
 ``i_<ch>`` (A), and the magnet and sensor-point displacements ``u_<ch>``, ``us_<ch>`` (m).
 
     M q'' = H^T (k_s (H q) + k_i i) + w_ext
-    T_s dv_s/dt = A_s H_s q - v_s
+    T_s dv_s/dt = diag(A_s s_k) H_s q - v_s     (s_k: electronics.sensor_scale)
     T_a di/dt = A_a u_amp - i
 
 A controller closes the loop from e = U_r - v_s to u_amp (see
@@ -85,7 +85,7 @@ def build_plant(p: Parameters, include_x: bool = False) -> Plant:
     a[:n, n:nm] = np.eye(n)
     a[n:nm, :n] = minv[:, None] * (h.T @ (consts["ks"][:, None] * h))
     a[n:nm, cur] = minv[:, None] * (h.T * consts["ki"][None, :])
-    a[vs, :n] = e.sensor_gain / e.sensor_time_constant * hs
+    a[vs, :n] = (e.sensor_gains / e.sensor_time_constant)[:, None] * hs
     a[vs, vs] = -np.eye(N_CH) / e.sensor_time_constant
     a[cur, cur] = -np.eye(N_CH) / e.amplifier_time_constant
 

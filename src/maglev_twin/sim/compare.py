@@ -312,7 +312,7 @@ def linear_initial_state(model: LinearModel, p: Parameters, pose: np.ndarray) ->
     x0 = np.zeros(model.a.shape[0])
     for name in model.dofs:
         x0[model.state_index(name)] = q[POSE.index(name)]
-    vs = p.electronics.sensor_gain * (geo.sensor_map @ q)
+    vs = p.electronics.sensor_gains * (geo.sensor_map @ q)
     for k, ch in enumerate(CHANNELS):
         x0[model.state_index(f"{ch}.sensor_v")] = vs[k]
     for blk in model.controller.blocks:

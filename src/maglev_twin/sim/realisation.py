@@ -102,12 +102,12 @@ def channel_system(p: Parameters, block: Block | None, channels: Sequence[int],
     a[cur, cur] -= np.eye(nk) / ta
     if block is None:  # inputs [u_seen, U_held]
         b = np.zeros((n, 2 * nk))
-        b[vs, :nk] = np.eye(nk) * e.sensor_gain / ts
+        b[vs, :nk] = np.diag(e.sensor_gains[list(channels)] / ts)
         b[cur, nk:] = np.diag(gain / ta)
         inputs = (*channels, *(N_CH + k for k in channels))
     else:
         b = np.zeros((n, nk))
-        b[vs, :] = np.eye(nk) * e.sensor_gain / ts
+        b[vs, :] = np.diag(e.sensor_gains[list(channels)] / ts)
         inputs = tuple(channels)
     return ChannelSystem(a, b, cu, tuple(channels), tuple(range(nk)),
                          tuple(range(nk + nc, n)), xc, inputs)

@@ -417,7 +417,7 @@ class StepArrays:
     def _settle(self, twin: Twin, real: Realisation) -> None:
         """Sensors settled to the initial gaps, controller states at rest, currents 0 A."""
         e = twin.params.electronics
-        vs = e.sensor_gain * twin.sensor_displacement()
+        vs = e.sensor_gains * twin.sensor_displacement()
         ch = self.channels
         for b, s in enumerate(real.systems):
             for j, k in enumerate(s.channels):

@@ -1,0 +1,451 @@
+"""Parameter identification: weighted least squares of a model's response against measured data.
+
+Pure numerics: the model is a callable that maps a batch of parameter vectors (SI, in the order
+of the fitted keys) to predicted signals, so the same code fits the MuJoCo twin to time series
+and the linear model to frequency responses (:mod:`maglev_twin.sim.calibration` builds both).
+
+Method
+  * Variables are scaled, z_k = value_k / scale_k (scale: |start value|, or a stated fallback
+    when the start is 0), and bounded by each key's Spec range.
+  * Residuals are stacked per signal and divided by that signal's noise level sigma_j. Stage 1
+    takes sigma_j as the RMS misfit at the start (at least the scatter of the data's first
+    differences, MAD/(0.6745 sqrt 2): the RMS of white noise on a smooth signal), so each
+    signal counts about equally; stage 2 re-weights with the RMS residual of each signal at the
+    stage-1 optimum and refits from there.
+  * ``scipy.optimize.least_squares`` (trust-region reflective, bounded) with a forward-difference
+    Jacobian in z of relative step `step` (default 1e-3); the p+1 evaluations of one Jacobian
+    are handed to the model as one batch (the twin runs them on two threads).
+  * Covariance: the sandwich (J'J)^-1 (J' Omega J) (J'J)^-1 with Omega the Bartlett-weighted
+    (Newey-West) autocovariance of each signal's residuals, bandwidth twice the lag at which the
+    residual's autocorrelation first falls below 0.05. For white residuals this is the usual
+    s^2 (J'J)^-1; for residuals correlated in time (lag-filtered noise, loop response to
+    noise) it widens the intervals by the right amount. 95 % intervals: value +- t(0.975, N-p)
+    stderr.
+  * Identifiability, from the Jacobian with unit-norm columns: a key whose column is zero has
+    no effect on the data; a singular value below RCOND times the largest (structural: the
+    data see only a combination), or a correlation |r| > MAX_CORRELATION, makes a group, and a
+    key whose 95 % interval is wider than POORLY times its scale is undetermined. The
+    group is the keys with the largest entries of that right singular vector. Before fitting,
+    each group is reduced to its first key (the others held at their start values), so a
+    combination is never fitted to noise; the held keys have no estimate. For each group the
+    unmeasured signals that change most along the group's null direction are named as the
+    measurement that would separate its keys.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy import stats
+from scipy.optimize import least_squares
+
+RCOND = 1e-6
+"""Singular value (of the unit-column Jacobian) below this times the largest: a combination of
+keys the data cannot resolve."""
+MAX_CORRELATION = 0.999
+"""|correlation| of two estimates above which they are reported as not identifiable."""
+ZERO_SCALE = 1e-3
+"""Scale of a variable whose start value is 0 (SI units: 1 mm, 1 ms, ...)."""
+DEFAULT_STEP = 1e-3
+"""Forward-difference step in scaled variables (relative to each key's scale)."""
+POORLY = 1.0
+"""A key whose 95 % half-interval exceeds this times its scale is reported as undetermined."""
+REWEIGHT = 1.5
+"""Stage 2 (re-weighting) runs when some signal's noise estimate moved by more than this
+factor."""
+SEPARATES = 1e-3
+"""Relative change (RMS along the null direction over the signal's RMS) above which an
+unmeasured signal is named as separating a group."""
+
+Model = Callable[[Sequence[np.ndarray]], list[dict[str, np.ndarray]]]
+"""Parameter vectors (SI, fitted-key order) -> per vector, a prediction for every signal the
+model can give (measured or not), each shaped as the measured one."""
+
+
+@dataclass(frozen=True)
+class FitKey:
+    """One fitted parameter: dotted key, start value and bounds (SI), scale of its variable."""
+
+    key: str
+    start: float
+    low: float
+    high: float
+    scale: float = 0.0
+
+    @property
+    def unit_scale(self) -> float:
+        """The scale used: `scale`, else |start|, else ZERO_SCALE."""
+        return self.scale or abs(self.start) or ZERO_SCALE
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """One key's result: value (SI) and, if identified, its standard error and 95 % interval."""
+
+    value: float
+    stderr: float | None
+    ci95: tuple[float, float] | None
+    identifiable: bool
+    note: str = ""
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"value": self.value, "stderr": self.stderr,
+                "ci95": list(self.ci95) if self.ci95 is not None else None,
+                "identifiable": self.identifiable, "note": self.note}
+
+
+@dataclass
+class Identification:
+    """The result of :func:`identify` (values SI; residual RMS in each signal's unit)."""
+
+    keys: tuple[str, ...]
+    estimates: dict[str, Estimate]
+    not_identifiable: list[list[str]]
+    suggestions: list[str]
+    residual_rms: dict[str, float]
+    initial_rms: dict[str, float]
+    noise_sigma: dict[str, float]
+    correlation: np.ndarray
+    condition: float
+    singular_values: np.ndarray
+    evaluations: int
+    converged: bool
+    message: str
+    prediction: dict[str, np.ndarray] = field(repr=False)
+    start_prediction: dict[str, np.ndarray] = field(repr=False)
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready (no NaN or inf: an undefined number is null)."""
+        return {
+            "estimates": {k: e.as_dict() for k, e in self.estimates.items()},
+            "not_identifiable": self.not_identifiable,
+            "suggestions": self.suggestions,
+            "residual_rms": self.residual_rms,
+            "initial_residual_rms": self.initial_rms,
+            "noise_sigma": self.noise_sigma,
+            "correlation": {"keys": list(self.keys),
+                            "matrix": [[_finite(x) for x in row] for row in self.correlation]},
+            "condition": _finite(self.condition),
+            "singular_values": [_finite(x) for x in self.singular_values],
+            "evaluations": self.evaluations,
+            "converged": self.converged,
+            "message": self.message,
+        }
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def noise_level(y: np.ndarray) -> float:
+    """RMS of white noise on a smooth sequence `y`: MAD of its first differences/(0.6745 sqrt 2),
+    never below 1e-9 of its RMS (a noise-free signal still gets a finite weight)."""
+    y = np.asarray(y, dtype=float).ravel()
+    d = np.diff(y)
+    mad = float(np.median(np.abs(d - np.median(d)))) / 0.6745 / math.sqrt(2.0) if d.size else 0.0
+    floor = 1e-9 * float(np.sqrt(np.mean(y**2))) + 1e-300
+    return max(mad, floor)
+
+
+def decorrelation_lag(r: np.ndarray, level: float = 0.05) -> int:
+    """First lag (samples) at which the autocorrelation of `r` falls below `level`."""
+    r = r - r.mean()
+    n = r.size
+    spec = np.fft.rfft(r, 2 * n)
+    acf = np.fft.irfft(spec * np.conj(spec))[:n]
+    if acf[0] <= 0:
+        return 0
+    below = np.flatnonzero(acf / acf[0] < level)
+    return int(below[0]) if below.size else n
+
+
+def hac_meat(jac: np.ndarray, r: np.ndarray, lag: int) -> np.ndarray:
+    """Bartlett-weighted sum of the score outer products g_t g_{t-l}' (g_t = jac_t r_t) to
+    `lag`: Newey-West's estimate of J' Omega J for one time-ordered signal."""
+    g = jac * r[:, None]
+    meat = g.T @ g
+    for lg in range(1, min(lag, r.size - 1) + 1):
+        w = 1.0 - lg / (lag + 1.0)
+        c = g[lg:].T @ g[:-lg]
+        meat += w * (c + c.T)
+    return meat
+
+
+def _groups(jn: np.ndarray, corr: np.ndarray | None) -> tuple[list[list[int]], list[np.ndarray]]:
+    """Non-identifiable groups (index lists) and their null directions in unit-column space."""
+    p = jn.shape[1]
+    norms = np.linalg.norm(jn, axis=0)
+    groups: list[list[int]] = [[k] for k in range(p) if norms[k] == 0.0]
+    dirs = [np.eye(p)[k] for k in range(p) if norms[k] == 0.0]
+    live = [k for k in range(p) if norms[k] > 0.0]
+    if live:
+        sub = jn[:, live] / norms[live]
+        _, s, vt = np.linalg.svd(sub, full_matrices=False)
+        for i in np.flatnonzero(s < RCOND * s[0]):
+            v = vt[i]
+            members = [live[j] for j in np.flatnonzero(np.abs(v) > 0.1 * np.abs(v).max())]
+            full = np.zeros(p)
+            full[live] = v
+            groups.append(members)
+            dirs.append(full)
+    if corr is not None:
+        for a in range(p):
+            for b in range(a + 1, p):
+                if abs(corr[a, b]) > MAX_CORRELATION and not any(
+                        a in g and b in g for g in groups):
+                    groups.append([a, b])
+                    d = np.zeros(p)
+                    d[a], d[b] = 1.0, -math.copysign(1.0, corr[a, b])
+                    dirs.append(d / math.sqrt(2))
+    return _merge(groups, dirs)
+
+
+def _merge(groups: list[list[int]], dirs: list[np.ndarray]
+           ) -> tuple[list[list[int]], list[np.ndarray]]:
+    """Groups sharing a key joined (their first direction kept)."""
+    out: list[list[int]] = []
+    out_dirs: list[np.ndarray] = []
+    for g, d in zip(groups, dirs, strict=True):
+        for k, h in enumerate(out):
+            if set(g) & set(h):
+                out[k] = sorted(set(h) | set(g))
+                break
+        else:
+            out.append(sorted(g))
+            out_dirs.append(d)
+    return out, out_dirs
+
+
+class _Evaluator:
+    """Model evaluations with a cache by parameter vector, counted, reported to `on_eval`."""
+
+    def __init__(self, model: Model, on_eval: Callable[[int], None] | None) -> None:
+        self.model = model
+        self.on_eval = on_eval
+        self.cache: dict[bytes, dict[str, np.ndarray]] = {}
+        self.count = 0
+
+    def __call__(self, values: Sequence[np.ndarray]) -> list[dict[str, np.ndarray]]:
+        todo = [v for v in values if v.tobytes() not in self.cache]
+        unique = list({v.tobytes(): v for v in todo}.values())
+        if unique:
+            for v, out in zip(unique, self.model(unique), strict=True):
+                self.cache[v.tobytes()] = out
+            self.count += len(unique)
+            if self.on_eval is not None:
+                self.on_eval(len(unique))
+        if len(self.cache) > 64:  # bounded memory: keep the newest entries
+            for k in list(self.cache)[:-32]:
+                del self.cache[k]
+        return [self.cache[v.tobytes()] for v in values]
+
+
+@dataclass
+class _Problem:
+    """Scaled least squares over the free keys (the others held at their start values)."""
+
+    evaluate: _Evaluator
+    keys: Sequence[FitKey]
+    free: list[int]
+    measured: Mapping[str, np.ndarray]
+    sigma: dict[str, float]
+    step: float
+
+    @property
+    def scales(self) -> np.ndarray:
+        return np.array([k.unit_scale for k in self.keys])
+
+    def values(self, z: np.ndarray) -> np.ndarray:
+        full = np.array([k.start for k in self.keys], dtype=float)
+        full[self.free] = z * self.scales[self.free]
+        return full
+
+    def residual(self, pred: Mapping[str, np.ndarray]) -> np.ndarray:
+        return np.concatenate([((pred[s] - y) / self.sigma[s]).ravel()
+                               for s, y in self.measured.items()])
+
+    def fun(self, z: np.ndarray) -> np.ndarray:
+        return self.residual(self.evaluate([self.values(z)])[0])
+
+    def steps(self, z: np.ndarray, high: np.ndarray) -> np.ndarray:
+        h = np.full(z.size, self.step)
+        return np.where(z + h > high, -h, h)  # step inwards at an upper bound
+
+    def jac_all(self, z: np.ndarray, high: np.ndarray
+                ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Jacobian of the residual, and of every predicted signal, in z (forward differences)."""
+        h = self.steps(z, high)
+        points = [self.values(z)] + [self.values(z + h[i] * np.eye(z.size)[i])
+                                     for i in range(z.size)]
+        preds = self.evaluate(points)
+        r0 = self.residual(preds[0])
+        jac = np.column_stack([(self.residual(p) - r0) / h[i]
+                               for i, p in enumerate(preds[1:])])
+        signals = {s: np.column_stack([((p[s] - preds[0][s]) / h[i]).ravel()
+                                       for i, p in enumerate(preds[1:])]) for s in preds[0]}
+        return jac, signals
+
+
+def identify(model: Model, measured: Mapping[str, np.ndarray], keys: Sequence[FitKey], *,
+             step: float = DEFAULT_STEP, max_evaluations: int = 200,
+             on_eval: Callable[[int], None] | None = None) -> Identification:
+    """Fit `keys` so that `model` reproduces `measured` (signal -> array, any shape, ordered
+    in time or frequency when raveled). See the module docstring for the method."""
+    evaluate = _Evaluator(model, on_eval)
+    p = len(keys)
+    prob = _Problem(evaluate, keys, list(range(p)), measured, {}, step)
+    scales = prob.scales
+    z0 = np.array([k.start for k in keys]) / scales
+    bounds = (np.array([k.low for k in keys]) / scales, np.array([k.high for k in keys]) / scales)
+    initial = evaluate([prob.values(z0)])[0]
+    prob.sigma = {s: max(_rms(initial[s] - y), noise_level(y)) for s, y in measured.items()}
+    jac0, sig0 = prob.jac_all(z0, bounds[1])
+    groups, dirs = _groups(jac0, None)
+    held = sorted({k for g in groups for k in g[1:]} | {g[0] for g in groups if len(g) == 1})
+    prob.free = [k for k in range(p) if k not in held]
+    z_fit, message, converged = _fit(prob, z0, bounds, max_evaluations)
+    zf = prob.values(z_fit) / scales
+    free, prob.free = prob.free, list(range(p))  # the final Jacobian over every key
+    jac, sig = prob.jac_all(zf, bounds[1])
+    pred = evaluate([prob.values(zf)])[0]
+    r = prob.residual(pred)
+    cov = np.full((p, p), np.nan)
+    cov[np.ix_(free, free)] = _covariance(jac[:, free], r, measured)
+    sd = np.sqrt(np.diag(cov))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = cov / np.outer(sd, sd)
+    for g, d in zip(*_groups(jac[:, free], corr[np.ix_(free, free)]), strict=True):
+        full = np.zeros(p)
+        full[free] = d
+        groups.append([free[k] for k in g])
+        dirs.append(full)
+    values = prob.values(zf)
+    tq = float(stats.t.ppf(0.975, max(r.size - len(free), 1)))
+    half = tq * sd * scales
+    for k in free:  # the data leave it undetermined: its interval is wider than its scale
+        if not any(k in g for g in groups) and not half[k] <= POORLY * keys[k].unit_scale:
+            groups.append([k])
+            dirs.append(np.eye(p)[k])
+    groups, dirs = _merge(groups, dirs)
+    suggestions = [_suggest([keys[k].key for k in g], d, sig0 if g[0] in held else sig, pred,
+                            jac0 if g[0] in held else jac, set(measured))
+                   for g, d in zip(groups, dirs, strict=True)]
+    estimates = _estimates(keys, values, sd * scales, half, held, groups)
+    jn = jac / np.where(np.linalg.norm(jac, axis=0) > 0, np.linalg.norm(jac, axis=0), 1.0)
+    sv = np.linalg.svd(jn, compute_uv=False) if jn.size else np.zeros(0)
+    return Identification(
+        keys=tuple(k.key for k in keys), estimates=estimates,
+        not_identifiable=[[keys[k].key for k in g] for g in groups], suggestions=suggestions,
+        residual_rms={s: _rms(pred[s] - y) for s, y in measured.items()},
+        initial_rms={s: _rms(initial[s] - y) for s, y in measured.items()},
+        noise_sigma=prob.sigma, correlation=corr,
+        condition=float(sv[0] / sv[-1]) if sv.size and sv[-1] > 0 else math.inf,
+        singular_values=sv, evaluations=evaluate.count, converged=converged, message=message,
+        prediction=pred, start_prediction=initial)
+
+
+def _fit(prob: _Problem, z0: np.ndarray, bounds: tuple[np.ndarray, np.ndarray],
+         max_evaluations: int) -> tuple[np.ndarray, str, bool]:
+    """Stage 1 from z0 with the starting weights, stage 2 re-weighted by the stage-1 residual
+    RMS per signal (only if some weight changed by more than REWEIGHT); the free variables."""
+    f = prob.free
+    if not f:
+        return np.zeros(0), "no identifiable key to fit", True
+    low, high = bounds[0][f], bounds[1][f]
+    z = z0[f]
+    res = None
+    for _stage in range(2):
+        budget = max(max_evaluations - prob.evaluate.count, 2 * (len(f) + 1))
+        res = least_squares(prob.fun, z, jac=lambda x: prob.jac_all(x, high)[0],
+                            bounds=(low, high), method="trf", x_scale=1.0,
+                            max_nfev=max(budget // (len(f) + 1), 2), xtol=1e-6, ftol=1e-6)
+        z = res.x
+        pred = prob.evaluate([prob.values(z)])[0]
+        sigma = {s: max(_rms(pred[s] - y), noise_level(y)) for s, y in prob.measured.items()}
+        ratio = [sigma[s] / prob.sigma[s] for s in sigma]
+        prob.sigma = sigma
+        if max(ratio) < REWEIGHT and min(ratio) > 1 / REWEIGHT:
+            break
+    assert res is not None
+    return z, str(res.message), bool(res.status > 0)
+
+
+def _estimates(keys: Sequence[FitKey], values: np.ndarray, sd: np.ndarray, half: np.ndarray,
+               held: Sequence[int], groups: list[list[int]]) -> dict[str, Estimate]:
+    """Each key's Estimate (SI): held keys have none; keys in a group are marked."""
+    out: dict[str, Estimate] = {}
+    for k, key in enumerate(keys):
+        v = float(values[k])
+        if k in held:
+            out[key.key] = Estimate(v, None, None, False,
+                                    "held at its start value: not identifiable from these data")
+            continue
+        ok = math.isfinite(sd[k])
+        group = next((g for g in groups if k in g), None)
+        note = "" if group is None else (
+            "the data leave it undetermined: its 95 % interval is wider than its scale"
+            if len(group) == 1 else "fitted for its group (the others held): the value "
+            "carries the group's combination" if group[0] == k else
+            "strongly correlated with its group: see not_identifiable")
+        out[key.key] = Estimate(v, float(sd[k]) if ok else None,
+                                (v - float(half[k]), v + float(half[k])) if ok else None,
+                                ok and group is None, note)
+    return out
+
+
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.abs(x) ** 2)))
+
+
+def _covariance(jac: np.ndarray, r: np.ndarray, measured: Mapping[str, np.ndarray]
+                ) -> np.ndarray:
+    """Sandwich covariance (in z) with a Newey-West estimate per signal (module docstring)."""
+    bread = np.linalg.pinv(jac.T @ jac)
+    meat = np.zeros_like(bread)
+    start = 0
+    for y in measured.values():
+        n = np.asarray(y).size
+        rows = slice(start, start + n)
+        start += n
+        lag = min(2 * decorrelation_lag(r[rows]), n // 4)
+        meat += hac_meat(jac[rows], r[rows], lag)
+    return bread @ meat @ bread
+
+
+def _suggest(group: list[str], direction: np.ndarray, sig: Mapping[str, np.ndarray],
+             pred: Mapping[str, np.ndarray], jac: np.ndarray, measured: set[str]) -> str:
+    """Which unmeasured signals change along the group's null direction (so would separate it)."""
+    norms = np.linalg.norm(jac, axis=0)
+    dz = direction / np.where(norms > 0, norms, 1.0)
+    dz = dz / max(float(np.abs(dz).max()), 1e-300)  # a unit change of the dominant key
+    effect = {}
+    for s, j in sig.items():
+        if s in measured:
+            continue
+        scale = _rms(pred[s] - np.mean(pred[s])) or _rms(pred[s])
+        if scale > 0:
+            effect[s] = _rms(j @ dz) / scale
+    names = [s for s, e in sorted(effect.items(), key=lambda kv: -kv[1]) if e > SEPARATES]
+    if len(group) == 1:
+        head = f"{group[0]} has no effect on the measured signals"
+    else:
+        head = f"{', '.join(group)} enter the measured signals only as a combination"
+    if not names:
+        return f"{head}; none of the model's other signals separates them either"
+    kinds = sorted({_kind(s) for s in names[:6]})
+    return f"{head}; measuring {' or '.join(kinds)} would separate them ({', '.join(names[:3])})"
+
+
+def _kind(signal: str) -> str:
+    """'vs_z1' -> 'vs_*' (a signal family), pose names as they are."""
+    head, sep, _ = signal.partition("_")
+    return f"{head}_*" if sep else signal
+
+
+__all__ = ["DEFAULT_STEP", "MAX_CORRELATION", "RCOND", "ZERO_SCALE", "Estimate", "FitKey",
+           "Identification", "Model", "decorrelation_lag", "hac_meat", "identify",
+           "noise_level"]

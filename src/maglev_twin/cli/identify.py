@@ -1,0 +1,124 @@
+"""`maglev-twin identify DATA --scenario S --fit KEY ...`: calibrate the twin to a measurement.
+
+DATA is a measured time series (CSV or .npz, e.g. a `simulate` timeseries.npz) or frequency
+response (loop-at-a-time sensitivity per channel); see maglev_twin.io.measurements for the
+columns. Time series are fitted with the MuJoCo twin, frequency responses with the linear
+model. Writes DIR/calibrated.toml (the scenario with the estimates), DIR/identification.json
+and DIR/comparison.png; with --rrd a Rerun recording of the calibrated twin with the measured
+signals on the same panels.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from ..model.parameters import ParameterError
+
+if TYPE_CHECKING:
+    from ..sim.calibration import Calibration
+
+OUT_FILES = ("calibrated.toml", "identification.json", "comparison.png")
+"""What identify writes into its --out folder."""
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the `identify` subcommand."""
+    sp = subparsers.add_parser("identify", help="calibrate the twin's parameters to measured "
+                                                "data (least squares)", description=__doc__)
+    sp.add_argument("data", type=Path, help="measured time series or frequency response "
+                                            "(.csv or .npz)")
+    sp.add_argument("--scenario", type=Path, required=True,
+                    help="scenario TOML of the experiment (its loads, start, controller)")
+    sp.add_argument("--fit", nargs="+", required=True, metavar="KEY",
+                    help="parameter keys to fit, e.g. table.mass "
+                         "electronics.amplifier_time_constant geometry.delta "
+                         "electronics.sensor_scale.z1")
+    sp.add_argument("--signals", nargs="+", default=None, metavar="NAME",
+                    help="measured signals to fit (names or families such as gap_* vs_* i_*; "
+                         "default: all in DATA)")
+    sp.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a scenario key before fitting")
+    sp.add_argument("--out", type=Path, default=None,
+                    help="output folder (default: runs/identify_<DATA stem>)")
+    sp.add_argument("--rrd", type=Path, default=None, metavar="FILE",
+                    help="also write a Rerun recording: calibrated twin and measurement "
+                         "(time series only)")
+    sp.add_argument("--max-evaluations", type=int, default=200, metavar="N",
+                    help="model evaluations allowed (default 200)")
+    sp.add_argument("--json", action="store_true", help="print one JSON object")
+    sp.add_argument("--quiet", action="store_true", help="no progress bar")
+    sp.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Read, check outputs, fit, write; print the estimates (or the JSON object)."""
+    import tomli_w
+
+    from ..io.files import (
+        OutputFile,
+        OutputFolder,
+        atomic_write_json,
+        atomic_write_text,
+        check_outputs,
+        staged_dir,
+    )
+    from ..io.identification_plot import plot_identification
+    from ..io.measurements import read_measurement
+    from ..io.progress import progress
+    from ..io.scenario import load_scenario
+    from ..sim.calibration import TimeSeriesData, calibrate
+
+    if args.max_evaluations < 1:
+        raise ParameterError(f"--max-evaluations: must be >= 1, got {args.max_evaluations}")
+    scenario = load_scenario(args.scenario, args.sets)
+    data = read_measurement(args.data)
+    if args.rrd is not None and not isinstance(data, TimeSeriesData):
+        raise ParameterError(f"--rrd: {args.data} is a frequency response; a recording needs "
+                             f"a time series")
+    out = args.out or Path("runs") / f"identify_{args.data.stem}"
+    outputs: list[OutputFile | OutputFolder] = [OutputFolder("--out", out, OUT_FILES)]
+    if args.rrd is not None:
+        outputs.append(OutputFile("--rrd", args.rrd))
+    check_outputs(*outputs)
+    with progress(args.max_evaluations, "identify", not args.quiet, unit="run") as bar:
+        cal = calibrate(scenario, data, args.fit, signals=args.signals,
+                        max_evaluations=args.max_evaluations, on_eval=bar.update)
+    ident = cal.identification
+    report = {**ident.as_dict(), "calibrated_scenario": str(out / OUT_FILES[0]),
+              "data": str(args.data), "scenario": str(args.scenario),
+              "signals": list(cal.measured)}
+    with contextlib.ExitStack() as stack:
+        if args.rrd is not None:
+            _recording(cal, args.rrd, stack)
+        tmp = stack.enter_context(staged_dir(out))
+        atomic_write_text(tmp / OUT_FILES[0], tomli_w.dumps(cal.scenario_data()))
+        atomic_write_json(tmp / OUT_FILES[1], report)
+        plot_identification(cal, tmp / OUT_FILES[2])
+    if args.json:
+        print(json.dumps(report, indent=1))
+        return 0
+    for key, e in ident.estimates.items():
+        span = (f" ± {e.ci95[1] - e.value:.3g} (95 %)" if e.ci95 is not None else "")
+        print(f"{key} = {e.value:.6g}{span}{'' if e.identifiable else '  [' + e.note + ']'}")
+    for text in ident.suggestions:
+        print(f"not identifiable: {text}")
+    worst = max(ident.residual_rms, key=lambda s: ident.residual_rms[s] / ident.noise_sigma[s])
+    written = [str(out / f) for f in OUT_FILES] + ([str(args.rrd)] if args.rrd else [])
+    print(f"{ident.evaluations} model runs, condition {ident.condition:.3g}, largest residual "
+          f"{worst} RMS {ident.residual_rms[worst]:.3g} -> {', '.join(written)}")
+    return 0
+
+
+def _recording(cal: Calibration, path: Path, stack: contextlib.ExitStack) -> None:
+    """Stage the Rerun recording of the calibrated twin and the measurement at `path`."""
+    from ..io.files import staged_file
+    from ..io.recording import write_identification_recording
+    from ..sim.calibration import calibrated_run, measured_timeseries
+
+    run = calibrated_run(cal)
+    tmp = stack.enter_context(staged_file(path))
+    write_identification_recording(run, measured_timeseries(cal, run.timeseries["t"]), tmp)

@@ -1,0 +1,195 @@
+"""Measured data for `maglev-twin identify`: time series or frequency responses, CSV or .npz.
+
+Time series (SI units; t in s from the scenario's start, uniform or not):
+
+* CSV with a header row: ``t`` then any of the signals of
+  :data:`~maglev_twin.sim.calibration.TIME_SIGNALS`: ``gap_<ch>`` (m), ``vs_<ch>`` (V),
+  ``i_<ch>`` (A) for ch in z1..z4, y1, y2, and the pose ``x``, ``y``, ``z`` (m), ``alpha``,
+  ``beta``, ``omega`` (rad, from the nominal pose).
+* .npz: a ``timeseries.npz`` written by ``maglev-twin simulate`` (keys ``t``, ``gap_read``,
+  ``sensor_voltage``, ``current``, ``pose``), or arrays named as the CSV columns.
+
+Frequency responses (the loop-at-a-time sensitivity S of each channel, complex, 1):
+
+* .npz from the sensitivity measurement: ``frequency_hz`` (n,), ``channels`` (m,) str,
+  ``s_measured`` (m, n) complex.
+* CSV: ``frequency_hz`` then ``<ch>_re``, ``<ch>_im`` pairs.
+
+Every problem is a ParameterError of one line naming the file and, where it applies, the
+column and row.
+"""
+
+from __future__ import annotations
+
+import csv
+import difflib
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from ..model.geometry import POSE
+from ..model.parameters import CHANNELS, ParameterError
+from ..sim.calibration import SIGNAL_FAMILIES, TIME_SIGNALS, FrequencyData, TimeSeriesData
+
+MIN_SAMPLES = 3
+"""Fewest samples (rows) a measurement may have."""
+
+
+def read_measurement(path: str | Path) -> TimeSeriesData | FrequencyData:
+    """The measurement in `path` (.csv or .npz; module docstring for the formats)."""
+    path = Path(path)
+    if not path.exists():
+        raise ParameterError(f"{path}: no such file")
+    if path.is_dir():
+        raise ParameterError(f"{path}: is a directory, expected a .csv or .npz file")
+    suffix = path.suffix.lower()
+    if suffix == ".npz":
+        return _read_npz(path)
+    if suffix == ".csv":
+        return _read_csv(path)
+    raise ParameterError(f"{path}: expected a .csv or .npz file, got '{path.suffix}'")
+
+
+def _read_npz(path: Path) -> TimeSeriesData | FrequencyData:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, ValueError, zipfile.BadZipFile) as exc:
+        raise ParameterError(f"{path}: not a readable .npz file ({exc})") from None
+    if "frequency_hz" in arrays:
+        for key in ("channels", "s_measured"):
+            if key not in arrays:
+                raise ParameterError(f"{path}: frequency data need '{key}' next to "
+                                     f"'frequency_hz'")
+        names = [str(c) for c in arrays["channels"]]
+        s = np.asarray(arrays["s_measured"])
+        if s.shape != (len(names), arrays["frequency_hz"].size):
+            raise ParameterError(f"{path}: s_measured has shape {s.shape}, expected "
+                                 f"({len(names)}, {arrays['frequency_hz'].size})")
+        return _frequency(path, arrays["frequency_hz"], dict(zip(names, s, strict=True)))
+    if "t" not in arrays:
+        raise ParameterError(f"{path}: needs 't' (time series) or 'frequency_hz' "
+                             f"(frequency response)")
+    signals: dict[str, np.ndarray] = {}
+    for fam, (key, _, _) in SIGNAL_FAMILIES.items():
+        if key in arrays:
+            block = _block(path, key, arrays[key], arrays["t"].size, len(CHANNELS))
+            signals.update({f"{fam}_{ch}": block[:, k] for k, ch in enumerate(CHANNELS)})
+    if "pose" in arrays:
+        block = _block(path, "pose", arrays["pose"], arrays["t"].size, len(POSE))
+        signals.update({name: block[:, k] for k, name in enumerate(POSE)})
+    for name in TIME_SIGNALS:
+        if name in arrays:
+            signals[name] = np.asarray(arrays[name], dtype=float)
+    return _time_series(path, np.asarray(arrays["t"]), signals)
+
+
+def _block(path: Path, key: str, a: np.ndarray, n: int, width: int) -> np.ndarray:
+    a = np.asarray(a)
+    if a.shape != (n, width) or not np.issubdtype(a.dtype, np.number):
+        raise ParameterError(f"{path}: '{key}' has shape {a.shape}, expected ({n}, {width}) "
+                             f"numbers")
+    return a.astype(float)
+
+
+def _read_csv(path: Path) -> TimeSeriesData | FrequencyData:
+    try:
+        with open(path, newline="", encoding="utf-8") as handle:
+            rows = list(csv.reader(handle))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ParameterError(f"{path}: cannot read as CSV text ({exc})") from None
+    rows = [r for r in rows if r and any(c.strip() for c in r)]
+    if not rows:
+        raise ParameterError(f"{path}: empty file, expected a header row")
+    header = [c.strip() for c in rows[0]]
+    if len(set(header)) != len(header):
+        dup = next(c for c in header if header.count(c) > 1)
+        raise ParameterError(f"{path}: column '{dup}' appears twice")
+    frequency = header[0] == "frequency_hz"
+    if header[0] not in ("t", "frequency_hz"):
+        raise ParameterError(f"{path}: the first column must be 't' (s) or 'frequency_hz' "
+                             f"(Hz), got '{header[0]}'")
+    allowed = ([f"{ch}_{part}" for ch in CHANNELS for part in ("re", "im")] if frequency
+               else list(TIME_SIGNALS))
+    for col in header[1:]:
+        if col not in allowed:
+            close = difflib.get_close_matches(col, allowed, n=1)
+            hint = f" (did you mean '{close[0]}'?)" if close else ""
+            raise ParameterError(f"{path}: unknown column '{col}'{hint}")
+    values = np.empty((len(rows) - 1, len(header)))
+    for i, row in enumerate(rows[1:], start=2):
+        if len(row) != len(header):
+            raise ParameterError(f"{path}: row {i} has {len(row)} fields, the header "
+                                 f"{len(header)}")
+        for j, cell in enumerate(row):
+            try:
+                values[i - 2, j] = float(cell)
+            except ValueError:
+                raise ParameterError(f"{path}: column '{header[j]}', row {i}: not a number: "
+                                     f"{cell.strip()!r}") from None
+    cols = {name: values[:, j] for j, name in enumerate(header)}
+    if not frequency:
+        return _time_series(path, cols.pop("t"), cols)
+    s = {}
+    for ch in CHANNELS:
+        re, im = cols.get(f"{ch}_re"), cols.get(f"{ch}_im")
+        if (re is None) != (im is None):
+            raise ParameterError(f"{path}: column '{ch}_re' needs '{ch}_im' and the reverse")
+        if re is not None and im is not None:
+            s[ch] = re + 1j * im
+    return _frequency(path, cols["frequency_hz"], s)
+
+
+def _axis(path: Path, name: str, x: np.ndarray, positive: bool) -> np.ndarray:
+    x = np.asarray(x, dtype=float).ravel()
+    if x.size < MIN_SAMPLES:
+        raise ParameterError(f"{path}: {x.size} samples, at least {MIN_SAMPLES} needed")
+    if not np.all(np.isfinite(x)):
+        raise ParameterError(f"{path}: column '{name}': not finite at row "
+                             f"{int(np.argmax(~np.isfinite(x))) + 2}")
+    if np.any(np.diff(x) <= 0):
+        raise ParameterError(f"{path}: column '{name}' must increase, it does not at row "
+                             f"{int(np.argmax(np.diff(x) <= 0)) + 3}")
+    if x[0] < 0 or (positive and x[0] <= 0):
+        raise ParameterError(f"{path}: column '{name}' must be {'> 0' if positive else '>= 0'}, "
+                             f"starts at {x[0]:g}")
+    return x
+
+
+def _check(path: Path, name: str, y: np.ndarray, n: int) -> np.ndarray:
+    if y.shape != (n,):
+        raise ParameterError(f"{path}: '{name}' has shape {y.shape}, expected ({n},)")
+    bad = ~np.isfinite(y)
+    if bad.any():
+        raise ParameterError(f"{path}: column '{name}': not finite at row "
+                             f"{int(np.argmax(bad)) + 2}")
+    return y
+
+
+def _time_series(path: Path, t: np.ndarray, signals: dict[str, np.ndarray]) -> TimeSeriesData:
+    t = _axis(path, "t", t, positive=False)
+    if not signals:
+        raise ParameterError(f"{path}: no measured signal (columns gap_<ch>, vs_<ch>, i_<ch> or "
+                             f"the pose names)")
+    return TimeSeriesData(t, {k: _check(path, k, np.asarray(v, float), t.size)
+                              for k, v in signals.items()}, str(path))
+
+
+def _frequency(path: Path, f: np.ndarray, s: dict[str, np.ndarray]) -> FrequencyData:
+    f = _axis(path, "frequency_hz", f, positive=True)
+    for ch in s:
+        if ch not in CHANNELS:
+            raise ParameterError(f"{path}: unknown channel '{ch}' (valid: {', '.join(CHANNELS)})")
+    if not s:
+        raise ParameterError(f"{path}: no channel's response (columns <ch>_re, <ch>_im)")
+    out = {}
+    for ch, v in s.items():
+        v = np.asarray(v, dtype=complex)
+        if v.shape != f.shape or not np.all(np.isfinite(v)):
+            raise ParameterError(f"{path}: channel '{ch}': expected {f.size} finite values")
+        out[f"S_{ch}"] = v
+    return FrequencyData(f, out, str(path))
+
+
+__all__ = ["read_measurement"]

@@ -1,0 +1,315 @@
+"""Calibrating the twin to a machine: the model responses that identification fits.
+
+Two models of one scenario with some parameter keys changed:
+
+* time series: the compiled MuJoCo twin, every batch of parameter vectors run on `nthread`
+  threads (:func:`~maglev_twin.sim.batch.run_batch`), sampled at the data's times (linear
+  interpolation of the logged samples; the log interval is the data's sample interval when
+  that is a whole number of physics steps). The scenario's ``sensor_noise`` events are left
+  out: the deterministic response is fitted, the noise is what the residual is.
+* frequency responses: the linear model's loop-at-a-time sensitivity of each channel,
+  S = 1/(1 + L) with L cut at the amplifier input (:func:`~maglev_twin.analysis.margins.
+  channel_loop`), at the data's frequencies.
+
+:func:`calibrate` fits with :func:`~maglev_twin.analysis.identification.identify` and returns
+the estimates, the calibrated scenario (its TOML data) and the measured and calibrated signals.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..analysis.identification import DEFAULT_STEP, FitKey, Identification, Model, identify
+from ..io.scenario import LAG_RESOLUTION, Scenario, scenario_from_dict, set_dotted
+from ..model.geometry import POSE
+from ..model.parameters import CHANNELS, ParameterError, Parameters, Spec
+from .batch import run_batch
+from .twin import RunResult
+
+SIGNAL_FAMILIES: dict[str, tuple[str, str, str]] = {
+    "gap": ("gap_read", "m", "air gap to the upper core at the sensor point, as the sensor "
+                             "head sees it (before its gain and lag; the twin's gap_read)"),
+    "vs": ("sensor_voltage", "V", "sensor output voltage U_s"),
+    "i": ("current", "A", "control current of the pair (added to the upper coil)"),
+}
+"""Per-channel signal families: name prefix -> (timeseries.npz key, unit, meaning)."""
+POSE_UNITS = {"x": "m", "y": "m", "z": "m", "alpha": "rad", "beta": "rad", "omega": "rad"}
+TIME_SIGNALS: tuple[str, ...] = tuple(
+    f"{fam}_{ch}" for fam in SIGNAL_FAMILIES for ch in CHANNELS) + POSE
+"""Every time-series signal a DATA file may hold (besides the time t, s)."""
+
+
+def signal_unit(name: str) -> str:
+    """SI unit of a signal name (time series: gap_z1 -> m; frequency: S_z1 -> 1)."""
+    if name in POSE_UNITS:
+        return POSE_UNITS[name]
+    return SIGNAL_FAMILIES[name.split("_")[0]][1] if name.split("_")[0] in SIGNAL_FAMILIES \
+        else "1"
+
+
+@dataclass(frozen=True)
+class TimeSeriesData:
+    """Measured time series: times t (s, from the scenario's start) and signals (SI)."""
+
+    t: np.ndarray
+    signals: dict[str, np.ndarray]
+    source: str
+
+
+@dataclass(frozen=True)
+class FrequencyData:
+    """Measured sensitivity S_<ch>(j 2 pi f) per channel, at frequencies f (Hz)."""
+
+    frequency_hz: np.ndarray
+    s: dict[str, np.ndarray]
+    source: str
+
+
+def _spec_of(p: Parameters, key: str) -> tuple[Spec, float]:
+    """The Spec and current value of dotted parameter `key` (control.channels.<ch>.<gain> too)."""
+    parts = key.split(".")
+    node: Any = p
+    if parts[:2] == ["control", "channels"] and len(parts) == 4 and parts[2] in CHANNELS:
+        node = p.control.channel_gains()[CHANNELS.index(parts[2])]
+        parts = parts[3:]
+    for k, part in enumerate(parts):
+        if not dataclasses.is_dataclass(node):
+            break
+        found = {f.name: f for f in dataclasses.fields(node)}.get(part)
+        if found is None:
+            break
+        value = getattr(node, part)
+        if k == len(parts) - 1 and "spec" in found.metadata:
+            spec = found.metadata["spec"]
+            if spec.kind == "number":
+                return spec, float(value)
+            break
+        node = value
+    raise ParameterError(f"--fit {key}: not a numeric parameter key (e.g. table.mass, "
+                         f"electronics.sensor_time_constant, geometry.delta, "
+                         f"electronics.sensor_scale.z1)")
+
+
+_LAGS = ("electronics.sensor_time_constant", "electronics.amplifier_time_constant")
+
+
+def fit_keys(scenario: Scenario, keys: Sequence[str]) -> list[FitKey]:
+    """FitKeys of dotted parameter keys ("parameters." prefix optional), starting at the
+    scenario's values and bounded by their Spec ranges."""
+    out = []
+    for raw in keys:
+        key = raw.removeprefix("parameters.")
+        if any(k.key == key for k in out):
+            raise ParameterError(f"--fit {raw}: given twice")
+        spec, value = _spec_of(scenario.params, key)
+        low = math.nextafter(spec.low, math.inf) if spec.low_open else spec.low
+        if key in _LAGS:  # the timestep must resolve the lags (io.scenario LAG_RESOLUTION)
+            low = max(low, LAG_RESOLUTION * scenario.simulation.timestep)
+        out.append(FitKey(key, value, low, spec.high))
+    if not out:
+        raise ParameterError("--fit: name at least one parameter key")
+    return out
+
+
+def scenario_with(scenario: Scenario, keys: Sequence[str], values: Sequence[float],
+                  simulation: Mapping[str, Any] | None = None, drop_noise: bool = False
+                  ) -> Scenario:
+    """`scenario` with parameter `keys` set to `values` (and [simulation] keys replaced),
+    validated again; `drop_noise` leaves its sensor_noise events out."""
+    data = copy.deepcopy(dict(scenario.data))
+    for key, value in zip(keys, values, strict=True):
+        set_dotted(data, ["parameters", *key.split(".")], float(value))
+    if simulation:
+        data.setdefault("simulation", {}).update(simulation)
+    if drop_noise:
+        data["events"] = [e for e in data.get("events", []) if e.get("kind") != "sensor_noise"]
+    return scenario_from_dict(data, scenario.source, scenario.name, base_dir=base_dir(scenario))
+
+
+def base_dir(scenario: Scenario) -> Path:
+    """The folder the scenario's own file names are relative to."""
+    source = scenario.source.split(" (with ")[0]
+    return Path(source).parent if not source.startswith("<") else Path.cwd()
+
+
+def log_interval_for(t: np.ndarray, timestep: float) -> int:
+    """Physics steps per data sample when the samples are uniform whole steps apart, else 1."""
+    if t.size < 2:
+        return 1
+    d = np.diff(t)
+    k = round(float(np.median(d)) / timestep)
+    uniform = k >= 1 and np.allclose(d, k * timestep, rtol=1e-6, atol=1e-3 * timestep)
+    return k if uniform else 1
+
+
+def time_signals(ts: Mapping[str, np.ndarray], t: np.ndarray) -> dict[str, np.ndarray]:
+    """Every TIME_SIGNALS signal of a run's time series at times `t` (linear interpolation;
+    past the end of a run that diverged, its last sample)."""
+    t_run = np.asarray(ts["t"])
+    out: dict[str, np.ndarray] = {}
+    for fam, (key, _, _) in SIGNAL_FAMILIES.items():
+        for k, ch in enumerate(CHANNELS):
+            out[f"{fam}_{ch}"] = np.interp(t, t_run, ts[key][:, k])
+    for k, name in enumerate(POSE):
+        out[name] = np.interp(t, t_run, ts["pose"][:, k])
+    return out
+
+
+def twin_model(scenario: Scenario, keys: Sequence[str], t: np.ndarray, nthread: int = 2
+               ) -> Model:
+    """The twin's response at times `t` as a Model."""
+    dt = scenario.simulation.timestep
+    every = log_interval_for(t, dt)
+    sim = {"duration": float(t[-1]) + every * dt, "log_interval": every}
+
+    def build(values: Sequence[float]) -> Scenario:
+        return scenario_with(scenario, keys, values, sim, drop_noise=True)
+
+    def model(vectors: Sequence[np.ndarray]) -> list[dict[str, np.ndarray]]:
+        runs = run_batch([build(v) for v in vectors], nthread=nthread)
+        return [time_signals(r.timeseries, t) for r in runs]
+
+    return model
+
+
+def sensitivity(scenario: Scenario, frequency_hz: np.ndarray,
+                channels: Sequence[str] = CHANNELS) -> dict[str, np.ndarray]:
+    """Loop-at-a-time S = 1/(1 + L) (complex) of each channel of the scenario's linear model."""
+    from ..analysis.linear_model import build_linear_model
+    from ..analysis.margins import channel_loop, frequency_response
+
+    lm = build_linear_model(scenario.params, controller=scenario.controller)
+    omega = 2 * np.pi * np.asarray(frequency_hz, dtype=float)
+    return {f"S_{ch}": 1.0 / (1.0 + frequency_response(channel_loop(lm, CHANNELS.index(ch)),
+                                                        omega)) for ch in channels}
+
+
+def as_real(s: np.ndarray) -> np.ndarray:
+    """Complex (n,) -> real (2, n): real part, then imaginary part."""
+    return np.vstack([s.real, s.imag])
+
+
+def frequency_model(scenario: Scenario, keys: Sequence[str], frequency_hz: np.ndarray,
+                    channels: Sequence[str]) -> Model:
+    """The linear model's sensitivities at `frequency_hz` as a Model (each as_real)."""
+
+    def model(vectors: Sequence[np.ndarray]) -> list[dict[str, np.ndarray]]:
+        return [{k: as_real(v) for k, v in sensitivity(
+            scenario_with(scenario, keys, x), frequency_hz, channels).items()} for x in vectors]
+
+    return model
+
+
+@dataclass
+class Calibration:
+    """identify's result with the calibrated scenario and what the comparison figure draws."""
+
+    identification: Identification
+    scenario: Scenario
+    data: TimeSeriesData | FrequencyData
+    measured: dict[str, np.ndarray]
+    axis: np.ndarray
+
+    @property
+    def estimates(self) -> dict[str, Any]:
+        return self.identification.estimates
+
+    def scenario_data(self) -> dict[str, Any]:
+        """The calibrated scenario as TOML-ready data (the input scenario with the estimates,
+        a state-space file named absolutely)."""
+        data = copy.deepcopy(dict(self.scenario.data))
+        ctl = data.get("controller")
+        if isinstance(ctl, dict) and isinstance(ctl.get("file"), str):
+            ctl["file"] = str((base_dir(self.scenario) / ctl["file"]).resolve())
+        head = data.setdefault("scenario", {})
+        fitted = ", ".join(f"{k} = {e.value:.6g}" for k, e in self.estimates.items())
+        head["description"] = (f"{head.get('description', '')} [calibrated to "
+                               f"{self.data.source}: {fitted}]").strip()
+        return data
+
+
+def calibrated_run(cal: Calibration, nthread: int = 2) -> RunResult:
+    """The calibrated scenario run in the twin (without its sensor noise) over the measured
+    times, logged at their interval (time series only)."""
+    if not isinstance(cal.data, TimeSeriesData):
+        raise ParameterError(f"{cal.data.source}: a recording needs time-series data")
+    t = cal.data.t
+    every = log_interval_for(t, cal.scenario.simulation.timestep)
+    sim = {"duration": float(t[-1]) + every * cal.scenario.simulation.timestep,
+           "log_interval": every}
+    return run_batch([scenario_with(cal.scenario, [], [], sim, drop_noise=True)],
+                     nthread=nthread)[0]
+
+
+RECORDED_AS = {"gap": "gap_sensor", "vs": "sensor_voltage", "i": "current"}
+"""Time-series key under which a measured signal family is recorded (gap_<ch>: the gap at the
+sensor point)."""
+
+
+def measured_timeseries(cal: Calibration, t: np.ndarray) -> dict[str, np.ndarray]:
+    """The measured signals as time-series blocks at times `t` (NaN where not measured)."""
+    assert isinstance(cal.data, TimeSeriesData)
+    out = {key: np.full((t.size, len(CHANNELS)), np.nan) for key in RECORDED_AS.values()}
+    out["pose"] = np.full((t.size, len(POSE)), np.nan)
+    out["pose_names"] = np.array(POSE)
+    for name, y in cal.data.signals.items():
+        col = np.interp(t, cal.data.t, y, left=np.nan, right=np.nan)
+        if name in POSE:
+            out["pose"][:, POSE.index(name)] = col
+        else:
+            fam, _, ch = name.partition("_")
+            out[RECORDED_AS[fam]][:, CHANNELS.index(ch)] = col
+    return out
+
+
+def calibrate(scenario: Scenario, data: TimeSeriesData | FrequencyData, keys: Sequence[str],
+              *, signals: Sequence[str] | None = None, nthread: int = 2,
+              step: float = DEFAULT_STEP, max_evaluations: int = 200,
+              on_eval: Callable[[int], None] | None = None) -> Calibration:
+    """Fit parameter `keys` of `scenario` to `data` (time series: the twin; frequency: the
+    linear model); `signals` picks the measured signals used (default: all in `data`)."""
+    fkeys = fit_keys(scenario, keys)
+    names = [k.key for k in fkeys]
+    if isinstance(data, TimeSeriesData):
+        measured = _pick(data.signals, signals, data.source)
+        model = twin_model(scenario, names, data.t, nthread)
+        axis = data.t
+    else:
+        measured_c = _pick(data.s, signals, data.source)
+        measured = {k: as_real(v) for k, v in measured_c.items()}
+        model = frequency_model(scenario, names, data.frequency_hz,
+                                       [k.removeprefix("S_") for k in measured])
+        axis = data.frequency_hz
+    result = identify(model, measured, fkeys, step=step, max_evaluations=max_evaluations,
+                      on_eval=on_eval)
+    calibrated = scenario_with(scenario, names, [result.estimates[k].value for k in names])
+    return Calibration(result, calibrated, data, measured, axis)
+
+
+def _pick(available: Mapping[str, np.ndarray], wanted: Sequence[str] | None, source: str
+          ) -> dict[str, np.ndarray]:
+    """The measured signals to fit: `wanted` names or families ('gap_*'), default all."""
+    if not wanted:
+        return dict(available)
+    out: dict[str, np.ndarray] = {}
+    for w in wanted:
+        hits = [s for s in available if s == w or (w.endswith("*") and s.startswith(w[:-1]))]
+        if not hits:
+            raise ParameterError(f"--signals {w}: not in {source} (it has "
+                                 f"{', '.join(available)})")
+        out.update({s: available[s] for s in hits})
+    return out
+
+
+__all__ = ["RECORDED_AS", "SIGNAL_FAMILIES", "TIME_SIGNALS", "Calibration", "FrequencyData",
+           "TimeSeriesData", "calibrate", "calibrated_run", "fit_keys", "frequency_model",
+           "measured_timeseries", "scenario_with", "sensitivity", "signal_unit", "time_signals",
+           "twin_model"]
