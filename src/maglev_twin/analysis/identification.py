@@ -16,11 +16,14 @@ Method
     Jacobian in z of relative step `step` (default 1e-3); the p+1 evaluations of one Jacobian
     are handed to the model as one batch (the twin runs them on two threads).
   * Covariance: the sandwich (J'J)^-1 (J' Omega J) (J'J)^-1 with Omega the Bartlett-weighted
-    (Newey-West) autocovariance of each signal's residuals, bandwidth twice the lag at which the
-    residual's autocorrelation first falls below 0.05. For white residuals this is the usual
-    s^2 (J'J)^-1; for residuals correlated in time (lag-filtered noise, loop response to
-    noise) it widens the intervals by the right amount. 95 % intervals: value +- t(0.975, N-p)
-    stderr.
+    (Newey-West) autocovariance of the scores J_t r_t, summed over the signals at each sample
+    (a channel's gap, voltage and current share its sensor noise), bandwidth twice the lag at
+    which an autocorrelation (of a signal's residual or of a score) first falls below 0.05.
+    For white residuals this is the usual s^2 (J'J)^-1; for residuals correlated in time or
+    across signals (lag-filtered noise, the loop's response to noise) it widens the intervals.
+    95 % intervals: value +- t(0.975, N-p) stderr. These are linearised intervals: where
+    noise meets a nonlinearity (a saturated lift-off clips the noisy current) the noise-free
+    twin is not the mean response, and the interval can be optimistic (README).
   * Identifiability, from the Jacobian with unit-norm columns: a key whose column is zero has
     no effect on the data; a singular value below RCOND times the largest (structural: the
     data see only a combination), or a correlation |r| > MAX_CORRELATION, makes a group, and a
@@ -34,6 +37,7 @@ Method
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -361,7 +365,7 @@ def _fit(prob: _Problem, z0: np.ndarray, bounds: tuple[np.ndarray, np.ndarray],
     for _stage in range(2):
         budget = max(max_evaluations - prob.evaluate.count, 2 * (len(f) + 1))
         res = least_squares(prob.fun, z, jac=lambda x: prob.jac_all(x, high)[0],
-                            bounds=(low, high), method="trf", x_scale=1.0,
+                            bounds=(low, high), method="trf", x_scale="jac",
                             max_nfev=max(budget // (len(f) + 1), 2), xtol=1e-6, ftol=1e-6)
         z = res.x
         pred = prob.evaluate([prob.values(z)])[0]
@@ -403,16 +407,26 @@ def _rms(x: np.ndarray) -> float:
 
 def _covariance(jac: np.ndarray, r: np.ndarray, measured: Mapping[str, np.ndarray]
                 ) -> np.ndarray:
-    """Sandwich covariance (in z) with a Newey-West estimate per signal (module docstring)."""
+    """Sandwich covariance (in z) with a Newey-West estimate of J' Omega J.
+
+    Signals sampled on one axis (every time series at the data's times, every channel at the
+    same frequencies) are summed sample by sample before the lags are taken, so residuals
+    correlated across signals (a channel's gap, voltage and current all carry its sensor
+    noise) count once, not as independent evidence; otherwise each signal on its own.
+    """
     bread = np.linalg.pinv(jac.T @ jac)
-    meat = np.zeros_like(bread)
-    start = 0
-    for y in measured.values():
-        n = np.asarray(y).size
-        rows = slice(start, start + n)
-        start += n
-        lag = min(2 * decorrelation_lag(r[rows]), n // 4)
-        meat += hac_meat(jac[rows], r[rows], lag)
+    sizes = [np.asarray(y).size for y in measured.values()]
+    bounds = np.cumsum([0, *sizes])
+    parts = [slice(int(a), int(b)) for a, b in itertools.pairwise(bounds)]
+    lags = [min(2 * decorrelation_lag(r[rows]), n // 4) for rows, n in zip(parts, sizes,
+                                                                            strict=True)]
+    if len(set(sizes)) == 1:
+        g = sum(jac[rows] * r[rows, None] for rows in parts)
+        lag = max(2 * decorrelation_lag(g[:, k]) for k in range(g.shape[1]))
+        meat = hac_meat(g, np.ones(sizes[0]), min(max(lag, *lags), sizes[0] // 4))
+    else:
+        meat = sum(hac_meat(jac[rows], r[rows], lag) for rows, lag in zip(parts, lags,
+                                                                          strict=True))
     return bread @ meat @ bread
 
 
