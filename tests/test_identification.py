@@ -170,6 +170,14 @@ def test_bad_fit_key_and_npz(tmp_path):
     np.savez(tmp_path / "x.npz", gap_read=np.zeros((3, 6)))
     with pytest.raises(ParameterError, match="needs 't'"):
         read_measurement(tmp_path / "x.npz")
+    # the sensitivity measurement's .npz
+    f = np.array([10.0, 100.0, 1000.0])
+    np.savez(tmp_path / "s.npz", frequency_hz=f, channels=np.array(["z1", "y2"]),
+             s_measured=np.ones((2, 3)) * (1 + 0.5j), s_analytic=np.ones((2, 3)),
+             coherence=np.ones((2, 3)))
+    data = read_measurement(tmp_path / "s.npz")
+    assert isinstance(data, FrequencyData) and list(data.s) == ["S_z1", "S_y2"]
+    assert data.s["S_y2"][2] == 1 + 0.5j
 
 
 def test_cli_identify_on_a_simulate_timeseries(tmp_path, capsys):

@@ -365,7 +365,7 @@ def _fit(prob: _Problem, z0: np.ndarray, bounds: tuple[np.ndarray, np.ndarray],
     for _stage in range(2):
         budget = max(max_evaluations - prob.evaluate.count, 2 * (len(f) + 1))
         res = least_squares(prob.fun, z, jac=lambda x: prob.jac_all(x, high)[0],
-                            bounds=(low, high), method="trf", x_scale="jac",
+                            bounds=(low, high), method="trf", x_scale=1.0,
                             max_nfev=max(budget // (len(f) + 1), 2), xtol=1e-6, ftol=1e-6)
         z = res.x
         pred = prob.evaluate([prob.values(z)])[0]
@@ -395,9 +395,14 @@ def _estimates(keys: Sequence[FitKey], values: np.ndarray, sd: np.ndarray, half:
             if len(group) == 1 else "fitted for its group (the others held): the value "
             "carries the group's combination" if group[0] == k else
             "strongly correlated with its group: see not_identifiable")
+        if group is None and not key.low + 1e-9 * key.unit_scale < v < key.high - 1e-9 * \
+                key.unit_scale:
+            note = (f"at its {'lower' if v <= key.low + 1e-9 * key.unit_scale else 'upper'} "
+                    f"bound: the fit stopped there (a start nearer the value, or a wider "
+                    f"range, may find a better minimum)")
         out[key.key] = Estimate(v, float(sd[k]) if ok else None,
                                 (v - float(half[k]), v + float(half[k])) if ok else None,
-                                ok and group is None, note)
+                                ok and group is None and not note, note)
     return out
 
 
