@@ -13,12 +13,10 @@ import numpy as np
 import pytest
 
 from maglev_twin.cli.main import main
-from maglev_twin.io.measurements import read_measurement
+from maglev_twin.io.measurements import FrequencyData, TimeSeriesData, read_measurement
 from maglev_twin.io.scenario import scenario_from_dict
 from maglev_twin.model.parameters import CHANNELS, ParameterError
 from maglev_twin.sim.calibration import (
-    FrequencyData,
-    TimeSeriesData,
     calibrate,
     fit_keys,
     sensitivity,

@@ -12,8 +12,9 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from ..sim.calibration import Calibration, TimeSeriesData, signal_unit
+from ..sim.calibration import Calibration
 from .figures import save_png
+from .measurements import TimeSeriesData, signal_unit
 
 _DISPLAY = {"m": (1e6, "µm"), "V": (1e3, "mV"), "A": (1e3, "mA"), "rad": (1e6, "µrad"),
             "1": (1.0, "")}

@@ -3,7 +3,7 @@
 Time series (SI units; t in s from the scenario's start, uniform or not):
 
 * CSV with a header row: ``t`` then any of the signals of
-  :data:`~maglev_twin.sim.calibration.TIME_SIGNALS`: ``gap_<ch>`` (m), ``vs_<ch>`` (V),
+  :data:`TIME_SIGNALS`: ``gap_<ch>`` (m), ``vs_<ch>`` (V),
   ``i_<ch>`` (A) for ch in z1..z4, y1, y2, and the pose ``x``, ``y``, ``z`` (m), ``alpha``,
   ``beta``, ``omega`` (rad, from the nominal pose).
 * .npz: a ``timeseries.npz`` written by ``maglev-twin simulate`` (keys ``t``, ``gap_read``,
@@ -24,13 +24,52 @@ from __future__ import annotations
 import csv
 import difflib
 import zipfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from ..model.geometry import POSE
 from ..model.parameters import CHANNELS, ParameterError
-from ..sim.calibration import SIGNAL_FAMILIES, TIME_SIGNALS, FrequencyData, TimeSeriesData
+
+SIGNAL_FAMILIES: dict[str, tuple[str, str, str]] = {
+    "gap": ("gap_read", "m", "air gap to the upper core at the sensor point, as the sensor "
+                             "head sees it (before its gain and lag; the twin's gap_read)"),
+    "vs": ("sensor_voltage", "V", "sensor output voltage U_s"),
+    "i": ("current", "A", "control current of the pair (added to the upper coil)"),
+}
+"""Per-channel signal families: name prefix -> (timeseries.npz key, unit, meaning)."""
+POSE_UNITS = {"x": "m", "y": "m", "z": "m", "alpha": "rad", "beta": "rad", "omega": "rad"}
+TIME_SIGNALS: tuple[str, ...] = tuple(
+    f"{fam}_{ch}" for fam in SIGNAL_FAMILIES for ch in CHANNELS) + POSE
+"""Every time-series signal a DATA file may hold (besides the time t, s)."""
+
+
+def signal_unit(name: str) -> str:
+    """SI unit of a signal name (time series: gap_z1 -> m; frequency: S_z1 -> 1)."""
+    if name in POSE_UNITS:
+        return POSE_UNITS[name]
+    return SIGNAL_FAMILIES[name.split("_")[0]][1] if name.split("_")[0] in SIGNAL_FAMILIES \
+        else "1"
+
+
+@dataclass(frozen=True)
+class TimeSeriesData:
+    """Measured time series: times t (s, from the scenario's start) and signals (SI)."""
+
+    t: np.ndarray
+    signals: dict[str, np.ndarray]
+    source: str
+
+
+@dataclass(frozen=True)
+class FrequencyData:
+    """Measured sensitivity S_<ch>(j 2 pi f) per channel, at frequencies f (Hz)."""
+
+    frequency_hz: np.ndarray
+    s: dict[str, np.ndarray]
+    source: str
+
 
 MIN_SAMPLES = 3
 """Fewest samples (rows) a measurement may have."""
@@ -192,4 +231,5 @@ def _frequency(path: Path, f: np.ndarray, s: dict[str, np.ndarray]) -> Frequency
     return FrequencyData(f, out, str(path))
 
 
-__all__ = ["read_measurement"]
+__all__ = ["SIGNAL_FAMILIES", "TIME_SIGNALS", "FrequencyData", "TimeSeriesData",
+           "read_measurement", "signal_unit"]

@@ -28,49 +28,12 @@ from typing import Any
 import numpy as np
 
 from ..analysis.identification import DEFAULT_STEP, FitKey, Identification, Model, identify
+from ..io.measurements import SIGNAL_FAMILIES, FrequencyData, TimeSeriesData
 from ..io.scenario import LAG_RESOLUTION, Scenario, scenario_from_dict, set_dotted
 from ..model.geometry import POSE
 from ..model.parameters import CHANNELS, ParameterError, Parameters, Spec
 from .batch import run_batch
 from .twin import RunResult
-
-SIGNAL_FAMILIES: dict[str, tuple[str, str, str]] = {
-    "gap": ("gap_read", "m", "air gap to the upper core at the sensor point, as the sensor "
-                             "head sees it (before its gain and lag; the twin's gap_read)"),
-    "vs": ("sensor_voltage", "V", "sensor output voltage U_s"),
-    "i": ("current", "A", "control current of the pair (added to the upper coil)"),
-}
-"""Per-channel signal families: name prefix -> (timeseries.npz key, unit, meaning)."""
-POSE_UNITS = {"x": "m", "y": "m", "z": "m", "alpha": "rad", "beta": "rad", "omega": "rad"}
-TIME_SIGNALS: tuple[str, ...] = tuple(
-    f"{fam}_{ch}" for fam in SIGNAL_FAMILIES for ch in CHANNELS) + POSE
-"""Every time-series signal a DATA file may hold (besides the time t, s)."""
-
-
-def signal_unit(name: str) -> str:
-    """SI unit of a signal name (time series: gap_z1 -> m; frequency: S_z1 -> 1)."""
-    if name in POSE_UNITS:
-        return POSE_UNITS[name]
-    return SIGNAL_FAMILIES[name.split("_")[0]][1] if name.split("_")[0] in SIGNAL_FAMILIES \
-        else "1"
-
-
-@dataclass(frozen=True)
-class TimeSeriesData:
-    """Measured time series: times t (s, from the scenario's start) and signals (SI)."""
-
-    t: np.ndarray
-    signals: dict[str, np.ndarray]
-    source: str
-
-
-@dataclass(frozen=True)
-class FrequencyData:
-    """Measured sensitivity S_<ch>(j 2 pi f) per channel, at frequencies f (Hz)."""
-
-    frequency_hz: np.ndarray
-    s: dict[str, np.ndarray]
-    source: str
 
 
 def _spec_of(p: Parameters, key: str) -> tuple[Spec, float]:
@@ -309,7 +272,6 @@ def _pick(available: Mapping[str, np.ndarray], wanted: Sequence[str] | None, sou
     return out
 
 
-__all__ = ["RECORDED_AS", "SIGNAL_FAMILIES", "TIME_SIGNALS", "Calibration", "FrequencyData",
-           "TimeSeriesData", "calibrate", "calibrated_run", "fit_keys", "frequency_model",
-           "measured_timeseries", "scenario_with", "sensitivity", "signal_unit", "time_signals",
-           "twin_model"]
+__all__ = ["RECORDED_AS", "Calibration", "FrequencyData", "TimeSeriesData", "calibrate",
+           "calibrated_run", "fit_keys", "frequency_model", "measured_timeseries",
+           "scenario_with", "sensitivity", "time_signals", "twin_model"]
