@@ -242,10 +242,11 @@ class _Evaluator:
             self.count += len(unique)
             if self.on_eval is not None:
                 self.on_eval(len(unique))
+        out = [self.cache[v.tobytes()] for v in values]
         if len(self.cache) > 64:  # bounded memory: keep the newest entries
             for k in list(self.cache)[:-32]:
                 del self.cache[k]
-        return [self.cache[v.tobytes()] for v in values]
+        return out
 
 
 @dataclass
