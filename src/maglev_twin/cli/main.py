@@ -36,6 +36,7 @@ COMMANDS: tuple[str, ...] = (
     "frequency",
     "tune",
     "schema",
+    "identify",
 )
 
 
