@@ -200,6 +200,13 @@ def test_cli_identify_on_a_simulate_timeseries(tmp_path, capsys):
     calibrated = scenario_from_dict(__import__("tomllib").loads(
         (out / "calibrated.toml").read_text()))
     assert calibrated.params.table.mass == pytest.approx(e["value"])
-    assert (out / "comparison.png").stat().st_size > 10_000 and rrd.stat().st_size > 10_000
+    assert (out / "comparison.png").stat().st_size > 10_000
+    import rerun.chunk as rc  # the recording read back: measured beside calibrated, same panels
+
+    paths = {chunk.entity_path for chunk in rc.RrdReader(rrd).store().stream()}
+    measured = {p for p in paths if p.endswith("/measured")}
+    assert {"/signals/gap_sensor/measured", "/signals/sensor_voltage/measured"} <= measured, \
+        sorted(measured)
+    assert all(p.removesuffix("/measured") in paths for p in measured)
     assert json.loads((out / "identification.json").read_text())["estimates"] == \
         report["estimates"]

@@ -440,6 +440,8 @@ def write_identification_recording(result: RunLike, measured: Mapping[str, np.nd
     """The calibrated run's recording (every logged sample) plus the measured signals
     `measured` (time-series keys of the run, at the run's times, NaN where not measured)
     under `<signal>/measured`, same panels."""
+    import rerun as rr
+
     ts = result.timeseries
     t = np.asarray(ts["t"], dtype=np.float64)
     rows = np.arange(t.size)
