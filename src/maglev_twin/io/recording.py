@@ -393,6 +393,34 @@ LINEAR_SUFFIX = "/linear"
 covers its children, so both curves share a panel."""
 
 
+def _overlay_recording(result: RunLike, other: Mapping[str, np.ndarray], path: str | Path,
+                       rate_hz: float, exaggeration: float, title: str, heading: str,
+                       suffix: str, tag: str) -> Path:
+    """The run's recording at `rate_hz` plus the signals of `other` (the run's keys and
+    times) as child entities `<signal><suffix>` on the same panels; `heading` (Markdown) is
+    appended to the description."""
+    import rerun as rr
+
+    t = np.asarray(result.timeseries["t"], dtype=np.float64)
+    if len(other["t"]) != len(t) or not np.allclose(other["t"], t):
+        raise ValueError(f"the{tag} signals must be sampled at the run's times")
+    rows = sample_indices(t, rate_hz)
+    path = Path(path)
+    with staged_file(path) as tmp:
+        rec = _open(tmp, result, exaggeration, f"{scenario_name(result)}: {title}")
+        times = time_column(t[rows])
+        text = _describe(result, exaggeration, rate_hz, len(t), len(rows)) + heading
+        rec.log("description", rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN),
+                static=True)
+        _log_scene(rec, result, exaggeration, rows, times)
+        _log_signals(rec, result, rows, times)
+        _log_signals(rec, result, rows, times, ts=other, suffix=suffix, tag=tag)
+        _log_events(rec, list(result.summary.get("events", [])))
+        rec.flush()
+        rec.disconnect()
+    return path
+
+
 def write_comparison_recording(result: RunLike, linear: Mapping[str, np.ndarray],
                                path: str | Path, rate_hz: float | None = None, *,
                                exaggeration: float = GAP_EXAGGERATION,
@@ -400,32 +428,13 @@ def write_comparison_recording(result: RunLike, linear: Mapping[str, np.ndarray]
     """The run's recording (as write_recording, same `rate_hz`) plus the linear model's
     prediction `linear` (time series with the run's keys and times) under `<signal>/linear`,
     same panels."""
-    import rerun as rr
-
-    ts = result.timeseries
-    t = np.asarray(ts["t"], dtype=np.float64)
-    if len(linear["t"]) != len(t) or not np.allclose(linear["t"], t):
-        raise ValueError("linear prediction must be sampled at the run's times")
-    rate_hz = RECORDING_RATE_HZ if rate_hz is None else rate_hz
-    rows = sample_indices(t, rate_hz)
-    path = Path(path)
-    with staged_file(path) as tmp:
-        rec = _open(tmp, result, exaggeration, f"{scenario_name(result)}: twin vs linear")
-        times = time_column(t[rows])
-        text = _describe(result, exaggeration, rate_hz, len(t), len(rows))
-        text += (f"\n## Twin against the linear model\nEach signal panel also shows the linear "
-                 f"model's prediction from the same initial state and loads, as the child entity "
-                 f"`<signal>{LINEAR_SUFFIX}` (names end in `linear`); the linear model has no "
-                 f"travel DOF, so its x is not drawn (NaN).\n{note}\n")
-        rec.log("description", rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN),
-                static=True)
-        _log_scene(rec, result, exaggeration, rows, times)
-        _log_signals(rec, result, rows, times)
-        _log_signals(rec, result, rows, times, ts=linear, suffix=LINEAR_SUFFIX, tag=" linear")
-        _log_events(rec, list(result.summary.get("events", [])))
-        rec.flush()
-        rec.disconnect()
-    return path
+    return _overlay_recording(
+        result, linear, path, RECORDING_RATE_HZ if rate_hz is None else rate_hz, exaggeration,
+        "twin vs linear",
+        f"\n## Twin against the linear model\nEach signal panel also shows the linear model's "
+        f"prediction from the same initial state and loads, as the child entity "
+        f"`<signal>{LINEAR_SUFFIX}` (names end in `linear`); the linear model has no travel "
+        f"DOF, so its x is not drawn (NaN).\n{note}\n", LINEAR_SUFFIX, " linear")
 
 
 # ---- identification recording (maglev-twin identify --rrd): the calibrated twin and the
@@ -440,27 +449,8 @@ def write_identification_recording(result: RunLike, measured: Mapping[str, np.nd
     """The calibrated run's recording (every logged sample) plus the measured signals
     `measured` (time-series keys of the run, at the run's times, NaN where not measured)
     under `<signal>/measured`, same panels."""
-    import rerun as rr
-
-    ts = result.timeseries
-    t = np.asarray(ts["t"], dtype=np.float64)
-    rows = np.arange(t.size)
-    path = Path(path)
-    with staged_file(path) as tmp:
-        rec = _open(tmp, result, GAP_EXAGGERATION, f"{scenario_name(result)}: calibrated twin "
-                                                    f"vs measured")
-        times = time_column(t)
-        text = _describe(result, GAP_EXAGGERATION, math.inf, len(t), len(rows))
-        text += (f"\n## Calibrated twin against the measurement\nEach measured signal is the "
-                 f"child entity `<signal>{MEASURED_SUFFIX}` of the twin's signal (names end in "
-                 f"`measured`), on the same panel.\n{note}\n")
-        rec.log("description", rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN),
-                static=True)
-        _log_scene(rec, result, GAP_EXAGGERATION, rows, times)
-        _log_signals(rec, result, rows, times)
-        _log_signals(rec, result, rows, times, ts=measured, suffix=MEASURED_SUFFIX,
-                     tag=" measured")
-        _log_events(rec, list(result.summary.get("events", [])))
-        rec.flush()
-        rec.disconnect()
-    return path
+    return _overlay_recording(
+        result, measured, path, math.inf, GAP_EXAGGERATION, "calibrated twin vs measured",
+        f"\n## Calibrated twin against the measurement\nEach measured signal is the child "
+        f"entity `<signal>{MEASURED_SUFFIX}` of the twin's signal (names end in `measured`), "
+        f"on the same panel.\n{note}\n", MEASURED_SUFFIX, " measured")

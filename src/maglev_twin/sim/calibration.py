@@ -218,11 +218,13 @@ sensor point)."""
 
 
 def measured_timeseries(cal: Calibration, t: np.ndarray) -> dict[str, np.ndarray]:
-    """The measured signals as time-series blocks at times `t` (NaN where not measured)."""
+    """The measured signals as time-series blocks at times `t` (s; NaN where not measured),
+    with `t` itself."""
     assert isinstance(cal.data, TimeSeriesData)
     out = {key: np.full((t.size, len(CHANNELS)), np.nan) for key in RECORDED_AS.values()}
     out["pose"] = np.full((t.size, len(POSE)), np.nan)
     out["pose_names"] = np.array(POSE)
+    out["t"] = np.asarray(t, dtype=float)
     for name, y in cal.data.signals.items():
         col = np.interp(t, cal.data.t, y, left=np.nan, right=np.nan)
         if name in POSE:
