@@ -9,12 +9,14 @@ from maglev_twin.analysis.stability import (
     Direction,
     GainPlane,
     characteristic_coefficients,
+    default_grid,
+    gain_blocks,
     modal_loops,
     routh_stable,
     stability_bounds,
     stability_map,
 )
-from maglev_twin.model.parameters import Parameters
+from maglev_twin.model.parameters import Gains, Parameters, parameters_from_dict
 
 
 def test_routh_on_known_polynomials():
@@ -78,12 +80,62 @@ def test_known_bounds_and_limiting_modes():
     assert 0 < bounds["kd_min"].value < 1e-3
 
 
-def test_delta_falls_back_to_eigenvalues_and_couples_lateral_and_roll():
+def _unequal(p: Parameters) -> Parameters:
+    """p with channel z3 held at its own PID (30, 10 /s, 0.01 s): the plane moves three
+    vertical channels, so heave, roll and pitch no longer split."""
+    held = Gains(kp=30.0, ki=10.0, kd=0.01, td=3e-6)
+    return dataclasses.replace(p, control=dataclasses.replace(p.control, channels={"z3": held}))
+
+
+BLOCK_CASES = [(0.0, False, Direction.VERTICAL), (0.005, False, Direction.VERTICAL),
+               (0.01, False, Direction.VERTICAL), (0.02, False, Direction.VERTICAL),
+               (0.01, False, Direction.HORIZONTAL), (0.01, True, Direction.VERTICAL),
+               (0.01, True, Direction.HORIZONTAL)]
+ABSCISSA_TOL = 1e-3
+"""1/s: a cell may differ from the full eigenvalue map only if its largest real part is
+within this of zero (none does in these cases)."""
+
+
+@pytest.mark.parametrize(("delta", "unequal", "direction"), BLOCK_CASES)
+def test_block_map_classifies_every_cell_as_full_eigenvalues_do(delta, unequal, direction):
+    """The block route (Routh-Hurwitz on the modal blocks, eigenvalues at the boundary)
+    against eigenvalues of the full closed loop at each of 40 x 40 cells of Table 1's range,
+    for three delta values and more, both directions, and a channel held at unequal gains."""
+    p = parameters_from_dict({"geometry": {"delta": delta}})
+    p = _unequal(p) if unequal else p
+    kp, kd = default_grid(40)
+    blocks, method = stability_map(p, direction, kp, kd, method="blocks")
+    full, _ = stability_map(p, direction, kp, kd, method="eig")
+    assert method == "blocks" and 0 < full.sum() < full.size
+    differ = np.argwhere(blocks != full)
+    plane = GainPlane(p, direction)
+    near = [abs(plane.abscissa(kp[j], kd[i])) < ABSCISSA_TOL for i, j in differ]
+    assert all(near), f"{len(differ)} cells differ, {sum(near)} of them near the boundary"
+    assert len(differ) == 0  # counted: none differ here, not even at the tolerance
+
+
+def test_blocks_follow_the_physics_of_delta():
+    """delta = 0: heave, roll, pitch each a 6-state loop affine in the gains; delta != 0 couples
+    roll with lateral (one 12-state block, the lateral gains fixed in it); a channel held at
+    its own gains couples every vertical shape (the gains then enter in three directions)."""
+    def shapes(p):
+        return sorted((b.a0.shape[0], bool(b.rank_one))
+                      for b in gain_blocks(GainPlane(p, Direction.VERTICAL))[0])
+
+    assert shapes(Parameters()) == [(6, True)] * 3
+    delta = parameters_from_dict({"geometry": {"delta": 0.01}})
+    assert shapes(delta) == [(6, True), (6, True), (12, True)]
+    assert shapes(_unequal(delta)) == [(24, False)]
+
+
+def test_delta_couples_lateral_and_roll_in_the_horizontal_map():
     p = Parameters()
     q = dataclasses.replace(p, geometry=dataclasses.replace(p.geometry, delta=0.02))
     kp, kd = np.geomspace(0.2, 300, 8), np.linspace(0.001, 0.08, 6)
     mask, method = stability_map(q, Direction.HORIZONTAL, kp, kd)
-    assert method == "eig" and mask.any()
+    assert method == "blocks" and mask.any()
+    flat, _ = stability_map(p, Direction.HORIZONTAL, kp, kd)
+    assert not np.array_equal(mask, flat)
 
 
 def test_pd_control_has_a_stable_region(capsys) -> None:

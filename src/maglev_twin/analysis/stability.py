@@ -13,6 +13,16 @@ Two independent routes:
   tested by Routh-Hurwitz, vectorised over a whole grid.
 * General: eigenvalues of the full 34 x 34 closed-loop matrix (any delta, any gains), less the
   structural zeros (see linear_model.structural_zero_count).
+* Blocks (any delta, any gains, mode planes; the maps' default where the structured route does
+  not apply): the closed loop is rotated into modal coordinates (modes.modal_transform) and
+  split into its strongly connected blocks, which the eigenvalues of A do not couple (A is block
+  triangular in them). A block the gains do not reach has fixed eigenvalues, found once. A block
+  the gains reach through one input direction (a rank-one K_p, K_d term: heave, pitch, or roll
+  with lateral for delta != 0) has a characteristic polynomial affine in (K_p, K_d), fitted
+  from nine exact evaluations and tested by Routh-Hurwitz at every cell; every cell next to a
+  verdict change is then settled by the block's eigenvalues, until no unchecked cell borders a
+  change. Other blocks (unequal gains: several input directions) take eigenvalues at every
+  cell, on the block only.
 
 Bounds are found by root-finding on the largest real part crossing zero, not read off a grid.
 """
@@ -26,12 +36,13 @@ from enum import StrEnum
 
 import numpy as np
 from scipy.optimize import brentq, minimize_scalar
+from scipy.sparse.csgraph import connected_components
 
 from ..controllers.controller import Controller
 from ..controllers.modal import MODES, modal
 from ..model.parameters import Gains, ParameterError, Parameters
 from .linear_model import build_linear_model, structural_zero_count
-from .modes import mode_table, spectral_abscissa
+from .modes import modal_transform, mode_table, spectral_abscissa
 
 
 class Direction(StrEnum):
@@ -95,32 +106,39 @@ def routh_stable(coeffs: np.ndarray) -> np.ndarray:
     """Routh-Hurwitz: True where every root of the polynomial has negative real part.
 
     `coeffs` (..., n+1), highest power first, leading coefficient > 0. A zero in the first
-    column counts as not stable (a root on or across the imaginary axis).
+    column counts as not stable (a root on or across the imaginary axis). Each row of the
+    table is computed only for the polynomials still stable after the rows before it.
     """
     c = np.asarray(coeffs, float)
-    n = c.shape[-1] - 1
+    shape, n = c.shape[:-1], c.shape[-1] - 1
+    c = c.reshape(-1, n + 1)
     width = n // 2 + 1
-    prev = np.zeros((*c.shape[:-1], width))
+    prev = np.zeros((len(c), width))
     cur = np.zeros_like(prev)
-    prev[..., : len(range(0, n + 1, 2))] = c[..., 0::2]
-    cur[..., : len(range(1, n + 1, 2))] = c[..., 1::2]
-    stable = (prev[..., 0] > 0) & (cur[..., 0] > 0)
+    prev[:, : len(range(0, n + 1, 2))] = c[:, 0::2]
+    cur[:, : len(range(1, n + 1, 2))] = c[:, 1::2]
+    alive = np.flatnonzero((prev[:, 0] > 0) & (cur[:, 0] > 0))
+    prev, cur = prev[alive], cur[alive]
     for _ in range(n - 1):
-        with np.errstate(divide="ignore", invalid="ignore"):
-            nxt = np.zeros_like(prev)
-            pivot = cur[..., :1]
-            nxt[..., :-1] = (pivot * prev[..., 1:] - prev[..., :1] * cur[..., 1:]) / pivot
-        stable &= nxt[..., 0] > 0
-        prev, cur = cur, np.nan_to_num(nxt)
-    return stable
+        nxt = np.zeros_like(prev)
+        nxt[:, :-1] = prev[:, 1:] - prev[:, :1] / cur[:, :1] * cur[:, 1:]
+        keep = nxt[:, 0] > 0
+        alive, prev, cur = alive[keep], cur[keep], nxt[keep]
+    stable = np.zeros(len(c), bool)
+    stable[alive] = True
+    return stable.reshape(shape)
+
+
+def equal_gains(p: Parameters) -> bool:
+    """True when the four vertical channels share their gains, and the two lateral ones."""
+    g = p.control.arrays()
+    return all(np.all(v[:4] == v[0]) and np.all(v[4:] == v[4]) for v in g.values())
 
 
 def structured(p: Parameters) -> bool:
     """True when the modal decoupling is exact: delta = 0, equal gains within each direction."""
-    if p.geometry.delta != 0.0:
-        return False
-    g = p.control.arrays()
-    return all(np.all(v[:4] == v[0]) and np.all(v[4:] == v[4]) for v in g.values())
+    return p.geometry.delta == 0.0 and equal_gains(p)
+
 
 def _direction_gains(p: Parameters, direction: Direction, ki: float | None,
                      td: float | None) -> Parameters:
@@ -156,7 +174,8 @@ class GainPlane:
         self.mode = mode
         if mode is not None and (controller is None or controller.modal is None):
             raise ParameterError("stability: a mode plane needs a modal controller")
-        self.n_structural = structural_zero_count(build_linear_model(p, controller=controller))
+        self.model = build_linear_model(p, controller=controller)
+        self.n_structural = structural_zero_count(self.model)
         self.polynomial = mode is None and controller is None and structured(p)
         if self.polynomial:  # exact: the loop splits into the modal SISO loops
             g = getattr(p.control, direction.gains_key)
@@ -234,14 +253,22 @@ def stability_map(p: Parameters, direction: Direction, kp: np.ndarray, kd: np.nd
                   mode: str | None = None) -> tuple[np.ndarray, str]:
     """Stable mask (len(kd), len(kp)) over the grid; the other direction keeps p's gains.
 
-    method: "routh" (structured only), "eig" (full eigenvalues, two threads) or "auto".
-    With a modal `controller` and `mode`, the plane is that mode's PID (eigenvalues).
+    method: "routh" (structured only), "eig" (full eigenvalues at every cell, two threads),
+    "blocks" (see the module docstring) or "auto" (routh where structured, else blocks).
+    With a modal `controller` and `mode`, the plane is that mode's PID.
     Returns the mask and the method used.
     """
     kp, kd = np.asarray(kp, float), np.asarray(kd, float)
+    if method not in ("auto", "routh", "eig", "blocks"):
+        raise ParameterError(f"stability: method: expected auto, routh, eig or blocks, "
+                             f"got {method!r}")
     if mode is not None:
+        if method == "routh":
+            raise ParameterError("stability: the Routh route needs delta = 0 and equal gains")
         plane = GainPlane(p, direction, controller, mode)
-        return _eig_mask(plane, kp, kd), "eig"
+        if method == "eig":
+            return _eig_mask(plane, kp, kd), "eig"
+        return block_mask(plane, kp, kd)
     q = _direction_gains(p, direction, ki, td)
     if method == "routh" and not structured(q):
         raise ParameterError("stability: the Routh route needs delta = 0 and equal gains")
@@ -257,7 +284,9 @@ def stability_map(p: Parameters, direction: Direction, kp: np.ndarray, kd: np.nd
             if not routh_stable(characteristic_coefficients(loop, q, og.kp, og.kd, og.ki, og.td)):
                 mask[:] = False
         return mask, "routh"
-    return _eig_mask(GainPlane(q, direction), kp, kd), "eig"
+    if method == "eig":
+        return _eig_mask(GainPlane(q, direction), kp, kd), "eig"
+    return block_mask(GainPlane(q, direction), kp, kd)
 
 
 def _eig_mask(plane: GainPlane, kp: np.ndarray, kd: np.ndarray) -> np.ndarray:
@@ -268,6 +297,132 @@ def _eig_mask(plane: GainPlane, kp: np.ndarray, kd: np.ndarray) -> np.ndarray:
     with ThreadPoolExecutor(max_workers=2) as pool:
         rows = list(pool.map(row, kd))
     return np.array(rows)
+
+
+@dataclass(frozen=True)
+class GainBlock:
+    """One diagonal block of the closed loop in modal coordinates: A_b = a0 + K_p a_kp +
+    K_d a_kd (1/s), and whether the gains enter it through a single direction (rank one)."""
+
+    a0: np.ndarray
+    a_kp: np.ndarray
+    a_kd: np.ndarray
+    rank_one: bool
+
+    def abscissae(self, kp: np.ndarray, kd: np.ndarray) -> np.ndarray:
+        """Largest real part (1/s) of the block's eigenvalues at each (kp[j], kd[j])."""
+        out = np.empty(len(kp))
+        for start in range(0, len(kp), _CHUNK):  # bounded memory: _CHUNK matrices at a time
+            sl = slice(start, start + _CHUNK)
+            a = (self.a0 + kp[sl, None, None] * self.a_kp + kd[sl, None, None] * self.a_kd)
+            out[sl] = np.linalg.eigvals(a).real.max(axis=1)
+        return out
+
+    def coefficients(self, kp_nodes: np.ndarray, kd_nodes: np.ndarray) -> np.ndarray | None:
+        """(c0, c_kp, c_kd): the characteristic polynomial (highest power first) is
+        c0 + K_p c_kp + K_d c_kd. Fitted by least squares to the exact polynomial at the nine
+        nodes (np.poly of the eigenvalues); None if the fit misses a node by more than 1e-9 of
+        its coefficient's size (not affine to working precision)."""
+        kpg, kdg = (g.ravel() for g in np.meshgrid(kp_nodes, kd_nodes))
+        a = self.a0 + kpg[:, None, None] * self.a_kp + kdg[:, None, None] * self.a_kd
+        exact = np.array([np.poly(lam).real for lam in np.linalg.eigvals(a)])
+        scale = np.abs(exact).max(axis=0)
+        design = np.column_stack([np.ones_like(kpg), kpg / kp_nodes.max(),
+                                  kdg / kd_nodes.max()])
+        fit, *_ = np.linalg.lstsq(design, exact / scale, rcond=None)
+        if np.abs(design @ fit - exact / scale).max() > 1e-9:
+            return None
+        fit *= scale
+        return np.stack([fit[0], fit[1] / kp_nodes.max(), fit[2] / kd_nodes.max()])
+
+
+_CHUNK = 2048
+"""Matrices per batched eigenvalue call (bounded memory)."""
+_TINY = 1e-12
+"""Entries below this fraction of the largest entry of |A0| + |A_p| + |A_d| in modal
+coordinates are rounding of the rotation, not coupling (true couplings are 1e-8 and more)."""
+
+
+def gain_blocks(plane: GainPlane) -> tuple[list[GainBlock], np.ndarray]:
+    """The blocks the gains reach, and the eigenvalues (1/s) of those they do not.
+
+    Strongly connected components of the modal-coordinate pattern of A0, A_p and A_d: A is
+    block triangular in them, so its eigenvalues are those of the diagonal blocks.
+    """
+    t, _, _ = modal_transform(plane.model)
+    mats = [t @ m @ t.T for m in (plane.a0, plane.a_kp, plane.a_kd)]
+    size = sum(np.abs(m) for m in mats)
+    n, label = connected_components(size > _TINY * size.max(), directed=True,
+                                    connection="strong")
+    gains = np.abs(mats[1]) + np.abs(mats[2])
+    blocks, fixed = [], []
+    for k in range(n):
+        idx = np.flatnonzero(label == k)
+        sub = [m[np.ix_(idx, idx)] for m in mats]
+        if not (gains[np.ix_(idx, idx)] > _TINY * size.max()).any():
+            fixed.append(np.linalg.eigvals(sub[0]))
+            continue
+        ranks = [np.linalg.matrix_rank(np.hstack(sub[1:])),
+                 np.linalg.matrix_rank(np.vstack(sub[1:]))]
+        blocks.append(GainBlock(*sub, rank_one=min(ranks) == 1))
+    blocks.sort(key=lambda b: b.a0.shape[0])  # small first: each narrows the next one's cells
+    return blocks, np.concatenate(fixed) if fixed else np.zeros(0, complex)
+
+
+def block_mask(plane: GainPlane, kp: np.ndarray, kd: np.ndarray) -> tuple[np.ndarray, str]:
+    """Stable mask (len(kd), len(kp)) by the block route (module docstring); the verdict of
+    each cell is that of the full eigenvalue map, structural zeros excluded."""
+    blocks, fixed = gain_blocks(plane)
+    n_s = plane.n_structural
+    order = np.argsort(np.abs(fixed))
+    scale = max(1.0, float(np.abs(fixed).max(initial=0.0))) ** 0.5
+    if n_s > len(fixed) or (n_s and np.abs(fixed[order[n_s - 1]]) >= 1e-6 * scale):
+        return _eig_mask(plane, kp, kd), "eig"  # a structural zero moves with the gains
+    fixed = fixed[order[n_s:]]
+    mask = np.full((len(kd), len(kp)), not (fixed.real >= 0).any())
+    if not mask.any():
+        return mask, "blocks"
+    kpg, kdg = np.meshgrid(kp, kd)
+    nodes_kp = np.array([0.0, 0.5, 1.0]) * max(kp.max(), 1e-12)
+    nodes_kd = np.array([0.0, 0.5, 1.0]) * max(kd.max(), 1e-12)
+    for blk in blocks:  # each block is decided only where the blocks before left it stable
+        live = mask.copy()
+        coeffs = blk.coefficients(nodes_kp, nodes_kd) if blk.rank_one else None
+        if coeffs is None:
+            mask[live] = blk.abscissae(kpg[live], kdg[live]) < 0
+            continue
+        c = coeffs[0] + kpg[live][:, None] * coeffs[1] + kdg[live][:, None] * coeffs[2]
+        mask[live] = routh_stable(c)
+        _settle_edges(mask, live, blk, kpg, kdg)
+    return mask, "blocks"
+
+
+def _neighbours(cells: np.ndarray) -> np.ndarray:
+    """Cells with a 4-neighbour in `cells` (bool grid)."""
+    out = np.zeros_like(cells)
+    out[1:] |= cells[:-1]
+    out[:-1] |= cells[1:]
+    out[:, 1:] |= cells[:, :-1]
+    out[:, :-1] |= cells[:, 1:]
+    return out
+
+
+def _settle_edges(stable: np.ndarray, live: np.ndarray, blk: GainBlock, kpg: np.ndarray,
+                  kdg: np.ndarray) -> None:
+    """Re-decide by the block's eigenvalues, in place, every live cell of `stable` next to a
+    verdict change or to a cell outside `live` (where the block was not tested, so a change
+    of its verdict there is unseen); repeated until each live cell bordering a change has been
+    decided so."""
+    checked = ~live
+    edge = live & _neighbours(~live)
+    while True:
+        edge |= live & (_neighbours(stable) & _neighbours(~stable))
+        edge &= ~checked
+        if not edge.any():
+            return
+        stable[edge] = blk.abscissae(kpg[edge], kdg[edge]) < 0
+        checked |= edge
+        edge[:] = False
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ from scipy.interpolate import RectBivariateSpline
 from scipy.ndimage import gaussian_filter
 
 from ..analysis.reproduction import PAPER_LIFTOFF
-from ..analysis.stability import Bound, structured
+from ..analysis.stability import Bound, equal_gains
 from ..model.parameters import Parameters
 from .figures import save_png
 
@@ -41,7 +41,9 @@ KD_RANGE = (1e-5, 0.3)
 """K_d span of `region_grid` (s): below the smallest K_d,min and above the largest K_d,max of
 Table 1 at K_i = 0.1-10 1/s."""
 METHOD_NAMES = {"routh": "Routh-Hurwitz on the modal polynomials",
-                "eig": "eigenvalues of the closed-loop state matrix"}
+                "eig": "eigenvalues of the closed-loop state matrix",
+                "blocks": "Routh-Hurwitz on the closed loop's modal blocks, eigenvalues at "
+                          "the boundary"}
 """Plain names of the stability_map methods."""
 BOUNDARY_BLUR_CELLS = 2.0
 """Gaussian blur of the stable mask (grid cells) before its 0.5 contour is drawn: the
@@ -62,11 +64,13 @@ _ZONE_A_COLOR = "#a1d99b"
 _ZONE_LABEL_QUANTILES = (0.35, 0.55, 0.75)
 
 
-def region_grid(p: Parameters) -> tuple[np.ndarray, np.ndarray]:
-    """A log-spaced (K_p V/V, K_d s) grid over KP_RANGE and KD_RANGE, as fine as the map
-    method for p affords: REGION_GRID_POINTS a side where stability_map uses Routh-Hurwitz
-    (structured p), EIG_GRID_POINTS where it needs eigenvalues."""
-    n = REGION_GRID_POINTS if structured(p) else EIG_GRID_POINTS
+def region_grid(p: Parameters, n: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """A log-spaced (K_p V/V, K_d s) grid over KP_RANGE and KD_RANGE, n points a side, or by
+    default as fine as the map method for p affords: REGION_GRID_POINTS where each direction's
+    gains are equal (Routh-Hurwitz on the modal loops or blocks), EIG_GRID_POINTS where
+    unequal gains leave a block that needs eigenvalues at every cell."""
+    if n is None:
+        n = REGION_GRID_POINTS if equal_gains(p) else EIG_GRID_POINTS
     return np.geomspace(*KP_RANGE, n), np.geomspace(*KD_RANGE, n)
 
 
