@@ -24,12 +24,35 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import expm
 
 from ..controllers.controller import Block, Controller
 from ..model.parameters import CHANNELS, ParameterError, Parameters
 
 N_CH = len(CHANNELS)
+TAYLOR_ORDER = 18
+"""Terms of the Taylor series of :func:`expm` after scaling to a 1-norm of at most 1/4: the
+truncation error is below 0.25^19 / 19! ~ 1e-23, far under double precision."""
+
+
+def expm(a: np.ndarray) -> np.ndarray:
+    """Matrix exponential of a small square matrix: scaling and squaring of a Taylor series,
+    with matrix products only.
+
+    scipy.linalg.expm would do, but its LAPACK solve costs 5-30 ms on a 9 x 9 matrix on this
+    2-core machine under load (OpenBLAS threads contending; 0.1 ms with one BLAS thread), and a
+    batch realises every run's chain: this takes about 0.1 ms. It agrees with scipy to 1e-13
+    relative (a test checks).
+    """
+    norm = float(np.abs(a).sum(axis=0).max())
+    squarings = max(0, int(np.ceil(np.log2(norm / 0.25)))) if norm > 0.25 else 0
+    x = a / 2.0**squarings
+    eye = np.eye(a.shape[0])
+    out = eye
+    for k in range(TAYLOR_ORDER, 0, -1):  # Horner: I + x (I + x/2 (I + x/3 (...)))
+        out = eye + (x @ out) / k
+    for _ in range(squarings):
+        out = out @ out
+    return out
 
 
 def zoh_mean(a: np.ndarray, b: np.ndarray, dt: float
@@ -287,5 +310,5 @@ def realise(p: Parameters, ctl: Controller, dt: float,
         systems=tuple(systems))
 
 
-__all__ = ["ChannelSystem", "Realisation", "channel_system", "realise", "sample_steps_of",
+__all__ = ["ChannelSystem", "Realisation", "channel_system", "expm", "realise", "sample_steps_of",
            "zoh_mean"]

@@ -493,7 +493,6 @@ class _Monitor:
     def __init__(self, bound: np.ndarray, power_on: np.ndarray | None = None) -> None:
         self.bound = bound
         self.power_on = power_on  # per logged row; strikes while the power is off do not count
-        self.lifted = False
         self.strikes = 0
         self.prev_contact = True
         self.first_bad_row = 1 << 62
@@ -512,16 +511,22 @@ class _Monitor:
         deep = np.flatnonzero((np.abs(block) > self.bound).any(axis=1))
         if deep.size:
             return float(t[start + deep[0]]), "a magnet point passed its pad (contact failed)"
-        for k in range(start, stop):
-            c = bool(contact[k])
-            if not c:
-                self.lifted = True
-            elif self.lifted and not self.prev_contact and (
-                    self.power_on is None or self.power_on[k]):
-                self.strikes += 1
-                if self.strikes >= MAX_STRIKES:
-                    return float(t[k]), f"{self.strikes} pad strikes after lift-off"
-            self.prev_contact = c
+        if stop <= start:
+            return None
+        # a strike is a contact onset while powered (an onset follows a free row, so the
+        # table has lifted off); counted over the block at once
+        c = contact[start:stop].astype(bool)
+        before = np.concatenate([[self.prev_contact], c[:-1]])
+        onset = c & ~before
+        if self.power_on is not None:
+            onset &= self.power_on[start:stop]
+        count = self.strikes + np.cumsum(onset)
+        self.prev_contact = bool(c[-1])
+        if count[-1] >= MAX_STRIKES:
+            k = int(np.argmax(count >= MAX_STRIKES))
+            self.strikes = int(count[k])
+            return float(t[start + k]), f"{self.strikes} pad strikes after lift-off"
+        self.strikes = int(count[-1])
         return None
 
 
