@@ -15,6 +15,21 @@ from ..io.scenario import load_scenario
 from ..model.parameters import ParameterError, Parameters
 from .common import add_parameter_options, parameters_from_args, positive_float
 
+GRID_RANGE = (10, 1000)
+"""Allowed --grid (points per gain): 1000 x 1000 cells keep the map near 100 MB."""
+
+
+def grid_points(text: str) -> int:
+    """argparse type of --grid: an integer in GRID_RANGE, error naming the option."""
+    lo, hi = GRID_RANGE
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--grid: not an integer: {text!r}") from None
+    if not lo <= value <= hi:
+        raise argparse.ArgumentTypeError(f"--grid: must be in [{lo}, {hi}] points, got {text}")
+    return value
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     cmd = sub.add_parser("stability", help="stable (Kp, Kd) region and its bounding ranges")
@@ -33,6 +48,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     cmd.add_argument("--json", action="store_true", help="print one JSON object")
     cmd.add_argument("--plot", type=Path, default=None,
                      help="write the region figure to this PNG")
+    cmd.add_argument("--grid", type=grid_points, default=None,
+                     help="points per gain of the (K_p, K_d) map: the grid the bounds are "
+                          "bracketed on and the --plot figure's (default 120 for the bounds; "
+                          "320 for the figure, 140 with unequal gains)")
     add_parameter_options(cmd)
     cmd.set_defaults(run=run)
 
@@ -81,7 +100,8 @@ def run(args: argparse.Namespace) -> int:
     td = gains.td if args.td is None else args.td
     start = time.perf_counter()
     bounds = stability_bounds(p, direction, ki=ki, td=td, controller=controller,
-                              mode=args.mode)
+                              mode=args.mode, **({} if args.grid is None else
+                                                 {"grid": args.grid}))
     elapsed = time.perf_counter() - start
     result = {
         "direction": direction.value, "mode": args.mode, "ki": ki, "td": td,
@@ -89,12 +109,13 @@ def run(args: argparse.Namespace) -> int:
         **{name: b.value for name, b in bounds.items()},
         "limiting_mode": {name: b.limiting_mode for name, b in bounds.items()},
         "at": {name: {"kp": b.at_kp, "kd": b.at_kd} for name, b in bounds.items()},
+        "grid": args.grid,
         "seconds": round(elapsed, 3),
     }
     if args.plot is not None:
         from ..io.region_plot import plot_region, region_grid
 
-        kp, kd = region_grid(p)
+        kp, kd = region_grid(p, args.grid)
         mask, method = stability_map(p, direction, kp, kd, ki=ki, td=td,
                                      controller=controller, mode=args.mode)
         plot_region(mask, kp, kd, args.plot, bounds=bounds, method=method,
