@@ -1,6 +1,35 @@
-"""maglev_twin: MuJoCo digital twin of a 5-DOF magnetically levitated table (Li et al., 2007)."""
+"""maglev_twin: MuJoCo digital twin of a 5-DOF magnetically levitated table (Li et al., 2007).
+
+Entry points: ``Parameters`` (the parameter set), ``load_scenario`` (a scenario TOML),
+``run_scenario`` (one twin run), ``run_batch`` and ``run_summaries`` (many runs on threads).
+The run functions are imported on first use (PEP 562), so ``import maglev_twin`` does not load
+MuJoCo or numba.
+"""
+
+from importlib import import_module
+from typing import Any
 
 from .model.parameters import CHANNELS, ParameterError, Parameters, load_parameters
 
-__all__ = ["CHANNELS", "ParameterError", "Parameters", "load_parameters"]
+_LAZY = {
+    "load_scenario": ".io.scenario",
+    "run_scenario": ".sim.twin",
+    "run_batch": ".sim.batch",
+    "run_summaries": ".sim.batch",
+}
+"""Top-level name -> the module it is imported from on first access."""
+
+__all__ = ["CHANNELS", "ParameterError", "Parameters", "load_parameters", *_LAZY]
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        value = getattr(import_module(_LAZY[name], __name__), name)
+        globals()[name] = value  # later lookups skip this hook
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_LAZY])
