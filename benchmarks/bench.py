@@ -6,11 +6,13 @@ Every twin/bare pair steps the same model in the same state class: levitated, no
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import platform
 import tempfile
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import control
@@ -18,11 +20,12 @@ import mujoco
 import numpy as np
 
 from maglev_twin.analysis.linear_model import build_linear_model
-from maglev_twin.analysis.stability import Direction, default_grid, stability_map
+from maglev_twin.analysis.stability import Direction, GainPlane, default_grid, stability_map
 from maglev_twin.controllers import MODES, modal
 from maglev_twin.io.recording import write_recording
+from maglev_twin.io.region_plot import METHOD_NAMES
 from maglev_twin.io.scenario import load_scenario
-from maglev_twin.model.parameters import Parameters, parameters_from_dict
+from maglev_twin.model.parameters import Gains, Parameters, parameters_from_dict
 from maglev_twin.sim import kernel
 from maglev_twin.sim.batch import run_summaries
 from maglev_twin.sim.twin import Twin, run_scenario, write_run
@@ -97,31 +100,53 @@ def _mimo(tw: Twin, steps: int) -> float:
 
 
 def bench_batch(n: int = 16, duration: float = 0.05) -> list[tuple[str, float, str, float]]:
-    """16 lift-offs on 2 threads, end to end per twin-step, against one bare levitated step."""
+    """16 lift-offs on 2 threads, end to end per twin-step, against one bare levitated step and
+    against bare MuJoCo run the same way (16 levitated runs of as many steps on 2 threads)."""
     grid = [load_scenario(LIFTOFF, [f"parameters.control.vertical.kp={kp}"], duration=duration)
             for kp in np.linspace(15.0, 40.0, n)]
     steps = sum(sc.simulation.steps for sc in grid)
     run_summaries(grid[:2])
-    batched = best_of(lambda: timed(lambda: run_summaries(grid, nthread=2)), 3)
-    tw = Twin(load_scenario(LIFTOFF, ["initial.on_pads=false"]))
-    weight = tw.forces(np.zeros(6), np.zeros(6))
+    bare_twins = [Twin(load_scenario(LIFTOFF, ["initial.on_pads=false"])) for _ in range(n)]
+    weight = bare_twins[0].forces(np.zeros(6), np.zeros(6))
 
-    def bare() -> float:
+    def bare_run(tw: Twin, nstep: int) -> None:
         tw.reset()
         tw.data.ctrl[:6] = weight
-        return timed(lambda: mujoco.mj_step(tw.model, tw.data, nstep=20_000)) / 20_000
+        mujoco.mj_step(tw.model, tw.data, nstep=nstep)
 
-    return [(f"{n} lift-offs of {duration:g} s on 2 threads (run_summaries), per twin-step, "
-             "end to end", batched / steps, "bare single mj_step, levitated", best_of(bare))]
+    def bare() -> float:
+        return timed(lambda: bare_run(bare_twins[0], 20_000)) / 20_000
+
+    def bare_batch() -> float:
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            return timed(lambda: list(pool.map(lambda tw: bare_run(tw, steps // n),
+                                               bare_twins))) / steps
+
+    t_batch, t_bare, t_bare_batch = [], [], []
+    for _ in range(3):  # interleaved, so all three see the same machine
+        t_batch.append(timed(lambda: run_summaries(grid, nthread=2)) / steps)
+        t_bare.append(best_of(bare, 3))
+        t_bare_batch.append(bare_batch())
+    name = (f"{n} lift-offs of {duration:g} s on 2 threads (run_summaries), per twin-step, "
+            "end to end")
+    return [(name, min(t_batch), "bare single mj_step, levitated", min(t_bare)),
+            (name, min(t_batch), f"bare mj_step, {n} levitated runs of as many steps on 2 "
+             "threads, per step", min(t_bare_batch))]
 
 
 def bench_map(n: int = 200, sub: int = 20) -> list[tuple[str, float, str, float]]:
-    """n x n (Kp, Kd) maps against a plain python-control loop (timed on a sub x sub grid and
-    scaled per point)."""
+    """n x n (Kp, Kd) maps against numpy.linalg.eigvals of the closed-loop matrix at every
+    point (batched, the whole grid) and a plain python-control loop (timed on a sub x sub
+    subgrid and scaled per point), each timed in the same run."""
     rows = []
     kp, kd = default_grid(n)
-    for label, p in (("delta = 0", Parameters()),
-                     ("delta = 0.01 m", parameters_from_dict({"geometry": {"delta": 0.01}}))):
+    kpg, kdg = (g.ravel() for g in np.meshgrid(kp, kd))
+    delta = parameters_from_dict({"geometry": {"delta": 0.01}})
+    unequal = dataclasses.replace(delta, control=dataclasses.replace(
+        delta.control, channels={"z3": Gains(kp=30.0, ki=10.0, kd=0.01, td=3e-6)}))
+    for label, p in (("delta = 0", Parameters()), ("delta = 0.01 m", delta),
+                     ("delta = 0.01 m, z3 held at (30, 0.01 s)", unequal)):
+        plane = GainPlane(p, Direction.VERTICAL)
         mapped, method = None, ""
 
         def run_map(p=p) -> float:
@@ -130,7 +155,17 @@ def bench_map(n: int = 200, sub: int = 20) -> list[tuple[str, float, str, float]
             mapped, method = stability_map(p, Direction.VERTICAL, kp, kd)
             return time.perf_counter() - start
 
-        t_map = best_of(run_map, 2)
+        def eig_every_point(plane=plane) -> float:
+            start = time.perf_counter()
+            stable = np.empty(kpg.size, bool)
+            for s in range(0, kpg.size, 2048):
+                a = (plane.a0 + kpg[s:s + 2048, None, None] * plane.a_kp
+                     + kdg[s:s + 2048, None, None] * plane.a_kd)
+                lam = np.linalg.eigvals(a)  # less the structural zeros, as the maps do
+                keep = np.argsort(np.abs(lam), axis=1)[:, plane.n_structural:]
+                stable[s:s + 2048] = np.take_along_axis(lam, keep, 1).real.max(axis=1) < 0
+            return time.perf_counter() - start
+
         ks, ds = kp[:: n // sub], kd[:: n // sub]
 
         def plain(p=p, ks=ks, ds=ds) -> float:
@@ -142,9 +177,16 @@ def bench_map(n: int = 200, sub: int = 20) -> list[tuple[str, float, str, float]
                     np.delete(poles, np.argsort(np.abs(poles))[:1]).real.max()
             return (time.perf_counter() - start) * (n * n) / (len(ks) * len(ds))
 
-        rows.append((f"(Kp, Kd) map {n}x{n}, {label} ({method})", t_map,
-                     f"plain control.ss(...).poles() loop, same grid ({sub}x{sub} timed)",
-                     plain()))
+        t_map, t_eig, t_plain = [], [], []
+        for _ in range(2):  # interleaved
+            t_map.append(run_map())
+            t_eig.append(eig_every_point())
+            t_plain.append(plain())
+        name = f"(Kp, Kd) map {n}x{n}, {label} ({METHOD_NAMES[method]})"
+        rows.append((name, min(t_map), "numpy.linalg.eigvals of the closed-loop matrix at "
+                     "every point (batched)", min(t_eig)))
+        rows.append((name, min(t_map), f"plain control.ss(...).poles() loop, same grid "
+                     f"({sub}x{sub} timed, scaled)", min(t_plain)))
     return rows
 
 
