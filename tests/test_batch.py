@@ -53,3 +53,21 @@ def test_model_cache_shares_models_across_gains_only() -> None:
     assert cache.get(a.params, dt) is cache.get(b.params, dt)
     assert cache.get(c.params, dt) is not cache.get(a.params, dt)
     assert cache.get(a.params, dt / 2) is not cache.get(a.params, dt)
+
+
+def test_top_level_exports_are_the_entry_points_and_load_lazily() -> None:
+    """maglev_twin.run_scenario, run_batch, run_summaries, load_scenario, Parameters are the
+    modules' own functions; `import maglev_twin` alone does not load MuJoCo."""
+    import subprocess
+    import sys
+
+    import maglev_twin
+    from maglev_twin.model.parameters import Parameters
+
+    assert maglev_twin.run_scenario is run_scenario and maglev_twin.run_batch is run_batch
+    assert maglev_twin.run_summaries is run_summaries
+    assert maglev_twin.load_scenario is load_scenario and maglev_twin.Parameters is Parameters
+    code = "import sys, maglev_twin; print(sorted({'mujoco', 'numba'} & set(sys.modules)))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, timeout=60).stdout
+    assert out.strip() == "[]"

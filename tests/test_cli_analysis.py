@@ -67,3 +67,14 @@ def test_reproduce_writes_report_json_and_figures(tmp_path):
     for name in data["figures"]:
         assert (out / name).stat().st_size > 10_000
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+def test_stability_grid_sets_the_map_resolution(capsys):
+    """--grid 30: the bounds are bracketed on a 30 x 30 map and still root-found (kp_max of
+    set B's plane as on the default 120 x 120 grid); a grid below 10 is refused."""
+    assert main(["stability", "--direction", "vertical", "--grid", "30", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["grid"] == 30
+    assert out["kp_max"] == pytest.approx(108.13, rel=1e-3)
+    assert main(["stability", "--direction", "vertical", "--grid", "5"]) == 2
+    assert "--grid: must be in [10, 1000] points, got 5" in capsys.readouterr().err

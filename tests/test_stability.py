@@ -119,13 +119,13 @@ def test_blocks_follow_the_physics_of_delta():
     roll with lateral (one 12-state block, the lateral gains fixed in it); a channel held at
     its own gains couples every vertical shape (the gains then enter in three directions)."""
     def shapes(p):
-        return sorted((b.a0.shape[0], bool(b.rank_one))
+        return sorted((b.a0.shape[0], b.rank)
                       for b in gain_blocks(GainPlane(p, Direction.VERTICAL))[0])
 
-    assert shapes(Parameters()) == [(6, True)] * 3
+    assert shapes(Parameters()) == [(6, 1)] * 3
     delta = parameters_from_dict({"geometry": {"delta": 0.01}})
-    assert shapes(delta) == [(6, True), (6, True), (12, True)]
-    assert shapes(_unequal(delta)) == [(24, False)]
+    assert shapes(delta) == [(6, 1), (6, 1), (12, 1)]
+    assert shapes(_unequal(delta)) == [(24, 3)]
 
 
 def test_delta_couples_lateral_and_roll_in_the_horizontal_map():

@@ -302,12 +302,12 @@ def _eig_mask(plane: GainPlane, kp: np.ndarray, kd: np.ndarray) -> np.ndarray:
 @dataclass(frozen=True)
 class GainBlock:
     """One diagonal block of the closed loop in modal coordinates: A_b = a0 + K_p a_kp +
-    K_d a_kd (1/s), and whether the gains enter it through a single direction (rank one)."""
+    K_d a_kd (1/s), and `rank`, the number of input directions the gains enter it by."""
 
     a0: np.ndarray
     a_kp: np.ndarray
     a_kd: np.ndarray
-    rank_one: bool
+    rank: int
 
     def abscissae(self, kp: np.ndarray, kd: np.ndarray) -> np.ndarray:
         """Largest real part (1/s) of the block's eigenvalues at each (kp[j], kd[j])."""
@@ -318,26 +318,51 @@ class GainBlock:
             out[sl] = np.linalg.eigvals(a).real.max(axis=1)
         return out
 
-    def coefficients(self, kp_nodes: np.ndarray, kd_nodes: np.ndarray) -> np.ndarray | None:
-        """(c0, c_kp, c_kd): the characteristic polynomial (highest power first) is
-        c0 + K_p c_kp + K_d c_kd. Fitted by least squares to the exact polynomial at the nine
-        nodes (np.poly of the eigenvalues); None if the fit misses a node by more than 1e-9 of
-        its coefficient's size (not affine to working precision)."""
-        kpg, kdg = (g.ravel() for g in np.meshgrid(kp_nodes, kd_nodes))
-        a = self.a0 + kpg[:, None, None] * self.a_kp + kdg[:, None, None] * self.a_kd
+    def coefficients(self, kp_max: float, kd_max: float) -> np.ndarray | None:
+        """C (r+1, r+1, m+1): the characteristic polynomial of the block (highest power of s
+        first) is sum over a + b <= r of C[a, b] (K_p/kp_max)^a (K_d/kd_max)^b.
+
+        With the gains entering by r directions, A_b = a0 + B (K_p C_p + K_d C_d) with B of r
+        columns, so det(sI - A_b) = det(sI - a0) det(I - (K_p C_p + K_d C_d)(sI - a0)^-1 B)
+        has total degree r in the gains. Fitted by least squares to the exact polynomial
+        (np.poly of the eigenvalues) at (r+2)^2 Chebyshev-Lobatto nodes over [0, kp_max] x
+        [0, kd_max]; None if the fit misses a node by more than FIT_TOL of its coefficient's
+        size (then the block is not such a polynomial to working precision).
+        """
+        r = self.rank
+        nodes = (1.0 - np.cos(np.pi * np.arange(r + 2) / (r + 1))) / 2.0
+        x, y = (g.ravel() for g in np.meshgrid(nodes, nodes))
+        a = (self.a0 + (kp_max * x)[:, None, None] * self.a_kp
+             + (kd_max * y)[:, None, None] * self.a_kd)
         exact = np.array([np.poly(lam).real for lam in np.linalg.eigvals(a)])
         scale = np.abs(exact).max(axis=0)
-        design = np.column_stack([np.ones_like(kpg), kpg / kp_nodes.max(),
-                                  kdg / kd_nodes.max()])
+        powers = [(i, j) for i in range(r + 1) for j in range(r + 1 - i)]
+        design = np.column_stack([x**i * y**j for i, j in powers])
         fit, *_ = np.linalg.lstsq(design, exact / scale, rcond=None)
-        if np.abs(design @ fit - exact / scale).max() > 1e-9:
+        if np.abs(design @ fit - exact / scale).max() > FIT_TOL:
             return None
-        fit *= scale
-        return np.stack([fit[0], fit[1] / kp_nodes.max(), fit[2] / kd_nodes.max()])
+        out = np.zeros((r + 1, r + 1, exact.shape[1]))
+        for (i, j), row in zip(powers, fit * scale, strict=True):
+            out[i, j] = row
+        return out
+
+
+def _evaluate(coeffs: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """(len(x), m+1): sum of coeffs[a, b] x^a y^b at each point (see GainBlock.coefficients)."""
+    out = np.zeros((len(x), coeffs.shape[2]))
+    for i in range(coeffs.shape[0]):
+        for j in range(coeffs.shape[1] - i):
+            out += np.outer(x**i * y**j, coeffs[i, j])
+    return out
 
 
 _CHUNK = 2048
 """Matrices per batched eigenvalue call (bounded memory)."""
+MAX_POLY_RANK = 4
+"""Blocks the gains enter by more directions take eigenvalues at every cell."""
+FIT_TOL = 1e-8
+"""Largest miss of the polynomial fit at a node, relative to its coefficient's largest value
+at the nodes (the nodes' own polynomials, from eigenvalues, carry about 1e-10)."""
 _TINY = 1e-12
 """Entries below this fraction of the largest entry of |A0| + |A_p| + |A_d| in modal
 coordinates are rounding of the rotation, not coupling (true couplings are 1e-8 and more)."""
@@ -362,9 +387,9 @@ def gain_blocks(plane: GainPlane) -> tuple[list[GainBlock], np.ndarray]:
         if not (gains[np.ix_(idx, idx)] > _TINY * size.max()).any():
             fixed.append(np.linalg.eigvals(sub[0]))
             continue
-        ranks = [np.linalg.matrix_rank(np.hstack(sub[1:])),
-                 np.linalg.matrix_rank(np.vstack(sub[1:]))]
-        blocks.append(GainBlock(*sub, rank_one=min(ranks) == 1))
+        rank = min(np.linalg.matrix_rank(np.hstack(sub[1:])),
+                   np.linalg.matrix_rank(np.vstack(sub[1:])))
+        blocks.append(GainBlock(*sub, rank=int(rank)))
     blocks.sort(key=lambda b: b.a0.shape[0])  # small first: each narrows the next one's cells
     return blocks, np.concatenate(fixed) if fixed else np.zeros(0, complex)
 
@@ -383,16 +408,14 @@ def block_mask(plane: GainPlane, kp: np.ndarray, kd: np.ndarray) -> tuple[np.nda
     if not mask.any():
         return mask, "blocks"
     kpg, kdg = np.meshgrid(kp, kd)
-    nodes_kp = np.array([0.0, 0.5, 1.0]) * max(kp.max(), 1e-12)
-    nodes_kd = np.array([0.0, 0.5, 1.0]) * max(kd.max(), 1e-12)
+    kp_max, kd_max = max(kp.max(), 1e-12), max(kd.max(), 1e-12)
     for blk in blocks:  # each block is decided only where the blocks before left it stable
         live = mask.copy()
-        coeffs = blk.coefficients(nodes_kp, nodes_kd) if blk.rank_one else None
+        coeffs = blk.coefficients(kp_max, kd_max) if blk.rank <= MAX_POLY_RANK else None
         if coeffs is None:
             mask[live] = blk.abscissae(kpg[live], kdg[live]) < 0
             continue
-        c = coeffs[0] + kpg[live][:, None] * coeffs[1] + kdg[live][:, None] * coeffs[2]
-        mask[live] = routh_stable(c)
+        mask[live] = routh_stable(_evaluate(coeffs, kpg[live] / kp_max, kdg[live] / kd_max))
         _settle_edges(mask, live, blk, kpg, kdg)
     return mask, "blocks"
 
