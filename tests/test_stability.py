@@ -88,8 +88,8 @@ def _unequal(p: Parameters) -> Parameters:
 
 
 BLOCK_CASES = [(0.0, False, Direction.VERTICAL), (0.005, False, Direction.VERTICAL),
-               (0.01, False, Direction.VERTICAL), (0.02, False, Direction.VERTICAL),
-               (0.01, False, Direction.HORIZONTAL), (0.01, True, Direction.VERTICAL),
+               (0.01, False, Direction.VERTICAL), (0.01, False, Direction.HORIZONTAL),
+               (0.0, True, Direction.VERTICAL), (0.01, True, Direction.VERTICAL),
                (0.01, True, Direction.HORIZONTAL)]
 ABSCISSA_TOL = 1e-3
 """1/s: a cell may differ from the full eigenvalue map only if its largest real part is

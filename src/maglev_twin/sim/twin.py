@@ -46,8 +46,10 @@ that the contact exists from t = 0."""
 ROW_BYTES = 8 * (kn.N_LOG + 70) + 8
 """Memory (bytes) one logged sample costs: the kernel's log row and the time-series arrays
 derived from it (pose, position, gaps, fault rows)."""
-_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS,
-             mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADCTRL)
+_WARNINGS = np.array([int(w) for w in (
+    mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS,
+    mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADCTRL)])
+"""Indices of the MuJoCo warnings that end a run (counts in mjData.warning)."""
 
 
 @dataclass
@@ -503,7 +505,7 @@ class _Monitor:
         divergence; u are the magnet displacement columns of the log."""
         block = u[start:stop]
         bad = ~np.isfinite(log[start:stop]).all(axis=1)
-        warned = any(d.warning[w].number > 0 for w in _WARNINGS)
+        warned = bool(d.warning.number[_WARNINGS].any())
         if bad.any() or not np.isfinite(d.qpos).all() or warned:
             k = start + int(np.argmax(bad)) if bad.any() else stop
             self.first_bad_row = max(k, 1)  # row 0 is the initial state, always finite
