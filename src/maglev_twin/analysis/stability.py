@@ -1,6 +1,6 @@
 """Stable regions in the (K_p, K_d) plane, their bounding ranges, and a Routh-Hurwitz check.
 
-Two independent routes:
+Three routes:
 
 * Structured (delta = 0, equal gains within each direction): the loop splits exactly into
   SISO modal loops (heave, roll, pitch; lateral, yaw). Each has, per magnet, an effective mass
@@ -17,12 +17,14 @@ Two independent routes:
   not apply): the closed loop is rotated into modal coordinates (modes.modal_transform) and
   split into its strongly connected blocks, which the eigenvalues of A do not couple (A is block
   triangular in them). A block the gains do not reach has fixed eigenvalues, found once. A block
-  the gains reach through one input direction (a rank-one K_p, K_d term: heave, pitch, or roll
-  with lateral for delta != 0) has a characteristic polynomial affine in (K_p, K_d), fitted
-  from nine exact evaluations and tested by Routh-Hurwitz at every cell; every cell next to a
+  the gains reach through r input directions (r = 1 for heave, pitch, or roll with lateral for
+  delta != 0; r = 3 with one vertical channel held at its own gains) has a characteristic
+  polynomial of total degree r in (K_p, K_d), fitted from exact evaluations at a few nodes
+  (GainBlock.coefficients) and tested by Routh-Hurwitz at every cell; every cell next to a
   verdict change is then settled by the block's eigenvalues, until no unchecked cell borders a
-  change. Other blocks (unequal gains: several input directions) take eigenvalues at every
-  cell, on the block only.
+  change. A block whose fit fails its check takes eigenvalues at every cell, on the block only.
+  So every cell gets a verdict of its own (an island of any size is seen), and the verdicts
+  that rounding could flip, next to the boundary, are eigenvalue verdicts.
 
 Bounds are found by root-finding on the largest real part crossing zero, not read off a grid.
 """
@@ -363,9 +365,11 @@ MAX_POLY_RANK = 4
 FIT_TOL = 1e-8
 """Largest miss of the polynomial fit at a node, relative to its coefficient's largest value
 at the nodes (the nodes' own polynomials, from eigenvalues, carry about 1e-10)."""
-_TINY = 1e-12
+_TINY = 1e-15
 """Entries below this fraction of the largest entry of |A0| + |A_p| + |A_d| in modal
-coordinates are rounding of the rotation, not coupling (true couplings are 1e-8 and more)."""
+coordinates are rounding of the rotation, not coupling: rounding is at most 2e-18 of it, the
+smallest true coupling of Table 1 is 1.9e-10 of it (1.5e-12 at delta = 1 um). A coupling
+dropped below this would move the eigenvalues by its square, not at all if only one way."""
 
 
 def gain_blocks(plane: GainPlane) -> tuple[list[GainBlock], np.ndarray]:

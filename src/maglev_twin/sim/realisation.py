@@ -24,6 +24,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg
 
 from ..controllers.controller import Block, Controller
 from ..model.parameters import CHANNELS, ParameterError, Parameters
@@ -32,18 +33,24 @@ N_CH = len(CHANNELS)
 TAYLOR_ORDER = 18
 """Terms of the Taylor series of :func:`expm` after scaling to a 1-norm of at most 1/4: the
 truncation error is below 0.25^19 / 19! ~ 1e-23, far under double precision."""
+TAYLOR_NORM_LIMIT = 1e4
+"""Largest 1-norm :func:`expm` takes by Taylor series (at most 16 squarings); above it,
+scipy's Pade approximant, whose squarings follow the norms of powers of the matrix (an
+ill-scaled realisation of a high-order law has entries near 1e27 yet a modest spectrum)."""
 
 
 def expm(a: np.ndarray) -> np.ndarray:
     """Matrix exponential of a small square matrix: scaling and squaring of a Taylor series,
-    with matrix products only.
+    with matrix products only, for 1-norms up to TAYLOR_NORM_LIMIT; scipy.linalg.expm above.
 
-    scipy.linalg.expm would do, but its LAPACK solve costs 5-30 ms on a 9 x 9 matrix on this
-    2-core machine under load (OpenBLAS threads contending; 0.1 ms with one BLAS thread), and a
-    batch realises every run's chain: this takes about 0.1 ms. It agrees with scipy to 1e-13
-    relative (a test checks).
+    scipy.linalg.expm alone would do, but its LAPACK solve costs 5-30 ms on a 9 x 9 matrix on
+    this 2-core machine under load (OpenBLAS threads contending; 0.1 ms with one BLAS thread),
+    and a batch realises every run's chain: the Taylor route takes about 0.1 ms and agrees with
+    scipy to 1e-13 relative on the PID chain (1-norm 645 at dt = 2 us; a test checks).
     """
     norm = float(np.abs(a).sum(axis=0).max())
+    if norm > TAYLOR_NORM_LIMIT:
+        return scipy.linalg.expm(a)
     squarings = max(0, int(np.ceil(np.log2(norm / 0.25)))) if norm > 0.25 else 0
     x = a / 2.0**squarings
     eye = np.eye(a.shape[0])
