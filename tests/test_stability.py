@@ -148,3 +148,20 @@ def test_pd_control_has_a_stable_region(capsys) -> None:
     out = json.loads(capsys.readouterr().out)
     assert out["kp_min"] == pytest.approx(0.5575, rel=1e-3)  # pitch, as at K_i = 10 less a hair
     assert out["kp_max"] == pytest.approx(108.13, rel=1e-3)
+
+
+def test_block_map_of_a_mode_plane_equals_full_eigenvalues():
+    """The roll-mode plane of scenarios/modal.toml at delta = 0.01 m: the modal controller's
+    roll law moves, the other laws stay; 20 x 20 cells against full eigenvalues."""
+    from pathlib import Path
+
+    from maglev_twin.io.scenario import load_scenario
+
+    sc = load_scenario(Path(__file__).resolve().parents[1] / "scenarios" / "modal.toml",
+                       ["parameters.geometry.delta=0.01"])
+    kp, kd = default_grid(20)
+    args = (sc.params, Direction.VERTICAL, kp, kd)
+    blocks, method = stability_map(*args, controller=sc.controller, mode="roll")
+    full, _ = stability_map(*args, controller=sc.controller, mode="roll", method="eig")
+    assert method == "blocks" and 0 < full.sum() < full.size
+    assert np.array_equal(blocks, full)

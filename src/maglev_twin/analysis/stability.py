@@ -108,24 +108,29 @@ def routh_stable(coeffs: np.ndarray) -> np.ndarray:
     """Routh-Hurwitz: True where every root of the polynomial has negative real part.
 
     `coeffs` (..., n+1), highest power first, leading coefficient > 0. A zero in the first
-    column counts as not stable (a root on or across the imaginary axis). Each row of the
+    column counts as not stable (a root on or across the imaginary axis). Polynomials with a
+    coefficient <= 0 are not stable (a necessary condition, tested first); each row of the
     table is computed only for the polynomials still stable after the rows before it.
     """
     c = np.asarray(coeffs, float)
     shape, n = c.shape[:-1], c.shape[-1] - 1
     c = c.reshape(-1, n + 1)
+    alive = np.flatnonzero((c > 0).all(axis=1))
     width = n // 2 + 1
-    prev = np.zeros((len(c), width))
+    prev = np.zeros((len(alive), width))
     cur = np.zeros_like(prev)
-    prev[:, : len(range(0, n + 1, 2))] = c[:, 0::2]
-    cur[:, : len(range(1, n + 1, 2))] = c[:, 1::2]
-    alive = np.flatnonzero((prev[:, 0] > 0) & (cur[:, 0] > 0))
-    prev, cur = prev[alive], cur[alive]
+    prev[:, : len(range(0, n + 1, 2))] = c[alive, 0::2]
+    cur[:, : len(range(1, n + 1, 2))] = c[alive, 1::2]
     for _ in range(n - 1):
-        nxt = np.zeros_like(prev)
-        nxt[:, :-1] = prev[:, 1:] - prev[:, :1] / cur[:, :1] * cur[:, 1:]
+        nxt = np.empty_like(prev)
+        np.multiply(cur[:, 1:], prev[:, :1] / cur[:, :1], out=nxt[:, :-1])
+        np.subtract(prev[:, 1:], nxt[:, :-1], out=nxt[:, :-1])
+        nxt[:, -1] = 0.0
         keep = nxt[:, 0] > 0
-        alive, prev, cur = alive[keep], cur[keep], nxt[keep]
+        if keep.all():
+            prev, cur = cur, nxt
+        else:
+            alive, prev, cur = alive[keep], cur[keep], nxt[keep]
     stable = np.zeros(len(c), bool)
     stable[alive] = True
     return stable.reshape(shape)
@@ -351,11 +356,9 @@ class GainBlock:
 
 def _evaluate(coeffs: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """(len(x), m+1): sum of coeffs[a, b] x^a y^b at each point (see GainBlock.coefficients)."""
-    out = np.zeros((len(x), coeffs.shape[2]))
-    for i in range(coeffs.shape[0]):
-        for j in range(coeffs.shape[1] - i):
-            out += np.outer(x**i * y**j, coeffs[i, j])
-    return out
+    powers = [(i, j) for i in range(coeffs.shape[0]) for j in range(coeffs.shape[1] - i)]
+    monomials = np.column_stack([x**i * y**j for i, j in powers])
+    return monomials @ np.stack([coeffs[i, j] for i, j in powers])
 
 
 _CHUNK = 2048
