@@ -165,3 +165,17 @@ def test_block_map_of_a_mode_plane_equals_full_eigenvalues():
     full, _ = stability_map(*args, controller=sc.controller, mode="roll", method="eig")
     assert method == "blocks" and 0 < full.sum() < full.size
     assert np.array_equal(blocks, full)
+
+
+def test_edge_settling_redecides_single_cell_islands():
+    """A one-cell verdict island (a wrong stable cell among unstable ones, and the reverse) is
+    next to a verdict change on every side, so the eigenvalues decide it: the 1 x 1 block
+    a = K_p - 1 is stable exactly for K_p < 1."""
+    from maglev_twin.analysis.stability import GainBlock, _settle_edges
+
+    blk = GainBlock(np.array([[-1.0]]), np.array([[1.0]]), np.zeros((1, 1)), rank=1)
+    kpg, kdg = np.meshgrid(np.linspace(0.0, 2.0, 9), np.linspace(0.0, 1.0, 5))
+    verdict = kpg < 1
+    verdict[2, 7], verdict[2, 1] = True, False
+    _settle_edges(verdict, np.ones_like(verdict), blk, kpg, kdg)
+    assert np.array_equal(verdict, kpg < 1)

@@ -446,7 +446,7 @@ def _settle_edges(stable: np.ndarray, live: np.ndarray, blk: GainBlock, kpg: np.
     checked = ~live
     edge = live & _neighbours(~live)
     while True:
-        edge |= live & (_neighbours(stable) & _neighbours(~stable))
+        edge |= live & np.where(stable, _neighbours(~stable), _neighbours(stable))
         edge &= ~checked
         if not edge.any():
             return
