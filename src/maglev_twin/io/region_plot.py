@@ -33,8 +33,9 @@ REGION_GRID_POINTS = 320
 """Grid points per gain of `region_grid` for a Routh-Hurwitz map (about 2 px per cell on the
 figure's axes; 0.1-0.3 s a map)."""
 EIG_GRID_POINTS = 140
-"""Grid points per gain of `region_grid` for an eigenvalue map (about 150 µs a point on two
-threads, so about 3 s a map)."""
+"""Grid points per gain of `region_grid` with unequal gains in a direction (the block route
+fits a polynomial of degree 3 there, or falls back to eigenvalues at every cell, about
+150 µs a point: about 3 s a map at worst)."""
 KP_RANGE = (0.05, 1000.0)
 """K_p span of `region_grid` (V/V)."""
 KD_RANGE = (1e-5, 0.3)
