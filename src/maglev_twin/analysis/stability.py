@@ -1,6 +1,6 @@
 """Stable regions in the (K_p, K_d) plane, their bounding ranges, and a Routh-Hurwitz check.
 
-Two independent routes:
+Three routes:
 
 * Structured (delta = 0, equal gains within each direction): the loop splits exactly into
   SISO modal loops (heave, roll, pitch; lateral, yaw). Each has, per magnet, an effective mass
@@ -17,6 +17,18 @@ Two independent routes:
   at the sample time (:mod:`.linear_model`), stable when every |z| < 1; the "largest real
   part" is that of the continuous equivalents, log(max |z|)/T. The polynomial route is
   continuous-time only and is not used.
+* Blocks (any delta, any gains, mode planes; the maps' default where the structured route does
+  not apply): the closed loop is rotated into modal coordinates (modes.modal_transform) and
+  split into its strongly connected blocks, which the eigenvalues of A do not couple (A is block
+  triangular in them). A block the gains do not reach has fixed eigenvalues, found once. A block
+  the gains reach through r input directions (r = 1 for heave, pitch, or roll with lateral for
+  delta != 0; r = 3 with one vertical channel held at its own gains) has a characteristic
+  polynomial of total degree r in (K_p, K_d), fitted from exact evaluations at a few nodes
+  (GainBlock.coefficients) and tested by Routh-Hurwitz at every cell; every cell next to a
+  verdict change is then settled by the block's eigenvalues, until no unchecked cell borders a
+  change. A block whose fit fails its check takes eigenvalues at every cell, on the block only.
+  So every cell gets a verdict of its own (an island of any size is seen), and the verdicts
+  that rounding could flip, next to the boundary, are eigenvalue verdicts.
 
 Bounds are found by root-finding on the largest real part crossing zero, not read off a grid.
 """
@@ -30,12 +42,13 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import brentq, minimize_scalar
+from scipy.sparse.csgraph import connected_components
 
 from ..controllers.controller import Controller, pid_from_parameters
 from ..controllers.modal import MODES, modal
 from ..model.parameters import Direction, Gains, ParameterError, Parameters
-from .linear_model import build_linear_model, structural_zero_count
-from .modes import mode_table, spectral_abscissa
+from .linear_model import LinearModel, build_linear_model, structural_zero_count
+from .modes import modal_transform, mode_table, spectral_abscissa
 
 BOUND_NAMES = ("kp_min", "kp_max", "kd_min", "kd_max")
 
@@ -88,34 +101,47 @@ def routh_stable(coeffs: np.ndarray) -> np.ndarray:
     """Routh-Hurwitz: True where every root of the polynomial has negative real part.
 
     `coeffs` (..., n+1), highest power first, leading coefficient > 0. A zero in the first
-    column counts as not stable (a root on or across the imaginary axis).
+    column counts as not stable (a root on or across the imaginary axis). Polynomials with a
+    coefficient <= 0 are not stable (a necessary condition, tested first); each row of the
+    table is computed only for the polynomials still stable after the rows before it.
     """
     c = np.asarray(coeffs, float)
-    n = c.shape[-1] - 1
+    shape, n = c.shape[:-1], c.shape[-1] - 1
+    c = c.reshape(-1, n + 1)
+    alive = np.flatnonzero((c > 0).all(axis=1))
     width = n // 2 + 1
-    prev = np.zeros((*c.shape[:-1], width))
+    prev = np.zeros((len(alive), width))
     cur = np.zeros_like(prev)
-    prev[..., : len(range(0, n + 1, 2))] = c[..., 0::2]
-    cur[..., : len(range(1, n + 1, 2))] = c[..., 1::2]
-    stable = (prev[..., 0] > 0) & (cur[..., 0] > 0)
+    prev[:, : len(range(0, n + 1, 2))] = c[alive, 0::2]
+    cur[:, : len(range(1, n + 1, 2))] = c[alive, 1::2]
     for _ in range(n - 1):
-        with np.errstate(divide="ignore", invalid="ignore"):
-            nxt = np.zeros_like(prev)
-            pivot = cur[..., :1]
-            nxt[..., :-1] = (pivot * prev[..., 1:] - prev[..., :1] * cur[..., 1:]) / pivot
-        stable &= nxt[..., 0] > 0
-        prev, cur = cur, np.nan_to_num(nxt)
-    return stable
+        nxt = np.empty_like(prev)
+        np.multiply(cur[:, 1:], prev[:, :1] / cur[:, :1], out=nxt[:, :-1])
+        np.subtract(prev[:, 1:], nxt[:, :-1], out=nxt[:, :-1])
+        nxt[:, -1] = 0.0
+        keep = nxt[:, 0] > 0
+        if keep.all():
+            prev, cur = cur, nxt
+        else:
+            alive, prev, cur = alive[keep], cur[keep], nxt[keep]
+    stable = np.zeros(len(c), bool)
+    stable[alive] = True
+    return stable.reshape(shape)
+
+
+def equal_gains(p: Parameters) -> bool:
+    """True when the four vertical channels share their gains, and the two lateral ones."""
+    g = p.control.arrays()
+    return all(np.all(v[:4] == v[0]) and np.all(v[4:] == v[4]) for v in g.values())
 
 
 def structured(p: Parameters) -> bool:
     """True when the modal decoupling is exact: delta = 0, equal gains within each direction
     (controller gains and sensor gains)."""
     e = p.electronics
-    if p.geometry.delta != 0.0 or np.any(e.sensor_gains != e.sensor_gain):
-        return False
-    g = p.control.arrays()
-    return all(np.all(v[:4] == v[0]) and np.all(v[4:] == v[4]) for v in g.values())
+    return (p.geometry.delta == 0.0 and bool(np.all(e.sensor_gains == e.sensor_gain))
+            and equal_gains(p))
+
 
 def _direction_gains(p: Parameters, direction: Direction, ki: float | None,
                      td: float | None) -> Parameters:
@@ -187,11 +213,17 @@ class GainPlane:
 
     # The closed-loop matrices are assembled on first use: the polynomial route needs none.
     @functools.cached_property
-    def n_structural(self) -> int:
-        """Exact zero eigenvalues of the loop by construction (not instabilities)."""
+    def model(self) -> LinearModel:
+        """The closed loop at the plane's own gains (a direction plane: the PID of the
+        parameters at the controller's rate)."""
         base = self.controller if self.mode is not None else pid_at(self.params,
                                                                      self.controller)
-        return structural_zero_count(build_linear_model(self.params, controller=base))
+        return build_linear_model(self.params, controller=base)
+
+    @functools.cached_property
+    def n_structural(self) -> int:
+        """Exact zero eigenvalues of the loop by construction (not instabilities)."""
+        return structural_zero_count(self.model)
 
     @functools.cached_property
     def a0(self) -> np.ndarray:
@@ -262,16 +294,26 @@ def stability_map(p: Parameters, direction: Direction, kp: np.ndarray, kd: np.nd
                   mode: str | None = None) -> tuple[np.ndarray, str]:
     """Stable mask (len(kd), len(kp)) over the grid; the other direction keeps p's gains.
 
-    method: "routh" (structured only), "eig" (full eigenvalues, two threads) or "auto".
-    With a modal `controller` and `mode`, the plane is that mode's PID (eigenvalues). With a
-    digital PID `controller` (no mode), the discrete-time loop's eigenvalues (method
-    "eig-discrete"; "routh" is refused: it is continuous-time only).
+    method: "routh" (structured only), "eig" (full eigenvalues at every cell, two threads),
+    "blocks" (see the module docstring) or "auto" (routh where structured, else blocks).
+    With a modal `controller` and `mode`, the plane is that mode's PID. With a digital PID
+    `controller` (no mode), the discrete-time loop's eigenvalues at every cell (method
+    "eig-discrete"; "routh" and "blocks" are continuous-time only).
     Returns the mask and the method used.
     """
     kp, kd = np.asarray(kp, float), np.asarray(kd, float)
+    if method not in ("auto", "routh", "eig", "blocks"):
+        raise ParameterError(f"stability: method: expected auto, routh, eig or blocks, "
+                             f"got {method!r}")
     if mode is not None:
+        if method == "routh":
+            raise ParameterError("stability: the Routh route needs delta = 0 and equal gains")
         plane = GainPlane(p, direction, controller, mode)
-        return _eig_mask(plane, kp, kd), "eig-discrete" if plane.dt else "eig"
+        if plane.dt:
+            return _eig_mask(plane, kp, kd), "eig-discrete"
+        if method == "eig":
+            return _eig_mask(plane, kp, kd), "eig"
+        return block_mask(plane, kp, kd)
     q = _direction_gains(p, direction, ki, td)
     if controller is not None and controller.digital:
         if method == "routh":
@@ -292,7 +334,9 @@ def stability_map(p: Parameters, direction: Direction, kp: np.ndarray, kd: np.nd
             if not routh_stable(characteristic_coefficients(loop, q, og.kp, og.kd, og.ki, og.td)):
                 mask[:] = False
         return mask, "routh"
-    return _eig_mask(GainPlane(q, direction), kp, kd), "eig"
+    if method == "eig":
+        return _eig_mask(GainPlane(q, direction), kp, kd), "eig"
+    return block_mask(GainPlane(q, direction), kp, kd)
 
 
 def _eig_mask(plane: GainPlane, kp: np.ndarray, kd: np.ndarray) -> np.ndarray:
@@ -307,6 +351,155 @@ def _eig_mask(plane: GainPlane, kp: np.ndarray, kd: np.ndarray) -> np.ndarray:
     with ThreadPoolExecutor(max_workers=2) as pool:
         rows = list(pool.map(row, kd))
     return np.array(rows)
+
+
+@dataclass(frozen=True)
+class GainBlock:
+    """One diagonal block of the closed loop in modal coordinates: A_b = a0 + K_p a_kp +
+    K_d a_kd (1/s), and `rank`, the number of input directions the gains enter it by."""
+
+    a0: np.ndarray
+    a_kp: np.ndarray
+    a_kd: np.ndarray
+    rank: int
+
+    def abscissae(self, kp: np.ndarray, kd: np.ndarray) -> np.ndarray:
+        """Largest real part (1/s) of the block's eigenvalues at each (kp[j], kd[j])."""
+        out = np.empty(len(kp))
+        for start in range(0, len(kp), _CHUNK):  # bounded memory: _CHUNK matrices at a time
+            sl = slice(start, start + _CHUNK)
+            a = (self.a0 + kp[sl, None, None] * self.a_kp + kd[sl, None, None] * self.a_kd)
+            out[sl] = np.linalg.eigvals(a).real.max(axis=1)
+        return out
+
+    def coefficients(self, kp_max: float, kd_max: float) -> np.ndarray | None:
+        """C (r+1, r+1, m+1): the characteristic polynomial of the block (highest power of s
+        first) is sum over a + b <= r of C[a, b] (K_p/kp_max)^a (K_d/kd_max)^b.
+
+        With the gains entering by r directions, A_b = a0 + B (K_p C_p + K_d C_d) with B of r
+        columns, so det(sI - A_b) = det(sI - a0) det(I - (K_p C_p + K_d C_d)(sI - a0)^-1 B)
+        has total degree r in the gains. Fitted by least squares to the exact polynomial
+        (np.poly of the eigenvalues) at (r+2)^2 Chebyshev-Lobatto nodes over [0, kp_max] x
+        [0, kd_max]; None if the fit misses a node by more than FIT_TOL of its coefficient's
+        size (then the block is not such a polynomial to working precision).
+        """
+        r = self.rank
+        nodes = (1.0 - np.cos(np.pi * np.arange(r + 2) / (r + 1))) / 2.0
+        x, y = (g.ravel() for g in np.meshgrid(nodes, nodes))
+        a = (self.a0 + (kp_max * x)[:, None, None] * self.a_kp
+             + (kd_max * y)[:, None, None] * self.a_kd)
+        exact = np.array([np.poly(lam).real for lam in np.linalg.eigvals(a)])
+        scale = np.abs(exact).max(axis=0)
+        powers = [(i, j) for i in range(r + 1) for j in range(r + 1 - i)]
+        design = np.column_stack([x**i * y**j for i, j in powers])
+        fit, *_ = np.linalg.lstsq(design, exact / scale, rcond=None)
+        if np.abs(design @ fit - exact / scale).max() > FIT_TOL:
+            return None
+        out = np.zeros((r + 1, r + 1, exact.shape[1]))
+        for (i, j), row in zip(powers, fit * scale, strict=True):
+            out[i, j] = row
+        return out
+
+
+def _evaluate(coeffs: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """(len(x), m+1): sum of coeffs[a, b] x^a y^b at each point (see GainBlock.coefficients)."""
+    powers = [(i, j) for i in range(coeffs.shape[0]) for j in range(coeffs.shape[1] - i)]
+    monomials = np.column_stack([x**i * y**j for i, j in powers])
+    return monomials @ np.stack([coeffs[i, j] for i, j in powers])
+
+
+_CHUNK = 2048
+"""Matrices per batched eigenvalue call (bounded memory)."""
+MAX_POLY_RANK = 4
+"""Blocks the gains enter by more directions take eigenvalues at every cell."""
+FIT_TOL = 1e-8
+"""Largest miss of the polynomial fit at a node, relative to its coefficient's largest value
+at the nodes (the nodes' own polynomials, from eigenvalues, carry about 1e-10)."""
+_TINY = 1e-15
+"""Entries below this fraction of the largest entry of |A0| + |A_p| + |A_d| in modal
+coordinates are rounding of the rotation, not coupling: rounding is at most 2e-18 of it, the
+smallest true coupling of Table 1 is 1.9e-10 of it (1.5e-12 at delta = 1 um). A coupling
+dropped below this would move the eigenvalues by its square, not at all if only one way."""
+
+
+def gain_blocks(plane: GainPlane) -> tuple[list[GainBlock], np.ndarray]:
+    """The blocks the gains reach, and the eigenvalues (1/s) of those they do not.
+
+    Strongly connected components of the modal-coordinate pattern of A0, A_p and A_d: A is
+    block triangular in them, so its eigenvalues are those of the diagonal blocks.
+    """
+    t, _, _ = modal_transform(plane.model)
+    mats = [t @ m @ t.T for m in (plane.a0, plane.a_kp, plane.a_kd)]
+    size = sum(np.abs(m) for m in mats)
+    n, label = connected_components(size > _TINY * size.max(), directed=True,
+                                    connection="strong")
+    gains = np.abs(mats[1]) + np.abs(mats[2])
+    blocks, fixed = [], []
+    for k in range(n):
+        idx = np.flatnonzero(label == k)
+        sub = [m[np.ix_(idx, idx)] for m in mats]
+        if not (gains[np.ix_(idx, idx)] > _TINY * size.max()).any():
+            fixed.append(np.linalg.eigvals(sub[0]))
+            continue
+        rank = min(np.linalg.matrix_rank(np.hstack(sub[1:])),
+                   np.linalg.matrix_rank(np.vstack(sub[1:])))
+        blocks.append(GainBlock(*sub, rank=int(rank)))
+    blocks.sort(key=lambda b: b.a0.shape[0])  # small first: each narrows the next one's cells
+    return blocks, np.concatenate(fixed) if fixed else np.zeros(0, complex)
+
+
+def block_mask(plane: GainPlane, kp: np.ndarray, kd: np.ndarray) -> tuple[np.ndarray, str]:
+    """Stable mask (len(kd), len(kp)) by the block route (module docstring); the verdict of
+    each cell is that of the full eigenvalue map, structural zeros excluded."""
+    blocks, fixed = gain_blocks(plane)
+    n_s = plane.n_structural
+    order = np.argsort(np.abs(fixed))
+    scale = max(1.0, float(np.abs(fixed).max(initial=0.0))) ** 0.5
+    if n_s > len(fixed) or (n_s and np.abs(fixed[order[n_s - 1]]) >= 1e-6 * scale):
+        return _eig_mask(plane, kp, kd), "eig"  # a structural zero moves with the gains
+    fixed = fixed[order[n_s:]]
+    mask = np.full((len(kd), len(kp)), not (fixed.real >= 0).any())
+    if not mask.any():
+        return mask, "blocks"
+    kpg, kdg = np.meshgrid(kp, kd)
+    kp_max, kd_max = max(kp.max(), 1e-12), max(kd.max(), 1e-12)
+    for blk in blocks:  # each block is decided only where the blocks before left it stable
+        live = mask.copy()
+        coeffs = blk.coefficients(kp_max, kd_max) if blk.rank <= MAX_POLY_RANK else None
+        if coeffs is None:
+            mask[live] = blk.abscissae(kpg[live], kdg[live]) < 0
+            continue
+        mask[live] = routh_stable(_evaluate(coeffs, kpg[live] / kp_max, kdg[live] / kd_max))
+        _settle_edges(mask, live, blk, kpg, kdg)
+    return mask, "blocks"
+
+
+def _neighbours(cells: np.ndarray) -> np.ndarray:
+    """Cells with a 4-neighbour in `cells` (bool grid)."""
+    out = np.zeros_like(cells)
+    out[1:] |= cells[:-1]
+    out[:-1] |= cells[1:]
+    out[:, 1:] |= cells[:, :-1]
+    out[:, :-1] |= cells[:, 1:]
+    return out
+
+
+def _settle_edges(stable: np.ndarray, live: np.ndarray, blk: GainBlock, kpg: np.ndarray,
+                  kdg: np.ndarray) -> None:
+    """Re-decide by the block's eigenvalues, in place, every live cell of `stable` next to a
+    verdict change or to a cell outside `live` (where the block was not tested, so a change
+    of its verdict there is unseen); repeated until each live cell bordering a change has been
+    decided so."""
+    checked = ~live
+    edge = live & _neighbours(~live)
+    while True:
+        edge |= live & np.where(stable, _neighbours(~stable), _neighbours(stable))
+        edge &= ~checked
+        if not edge.any():
+            return
+        stable[edge] = blk.abscissae(kpg[edge], kdg[edge]) < 0
+        checked |= edge
+        edge[:] = False
 
 
 @dataclass(frozen=True)

@@ -67,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
                                                     not args.quiet, unit="map") as bar:
             for d in Direction:
                 top = 0.06 if d is Direction.VERTICAL else 0.12
-                kp, kd = region_grid(p, controller.digital)
+                kp, kd = region_grid(p, digital=controller.digital)
                 like = controller if controller.digital else None
                 mask, method = stability_map(p, d, kp, kd, method="eig" if p.geometry.delta
                                              else "auto", controller=like)

@@ -25,7 +25,7 @@ from scipy.interpolate import RectBivariateSpline
 from scipy.ndimage import gaussian_filter
 
 from ..analysis.reproduction import PAPER_LIFTOFF
-from ..analysis.stability import Bound, structured
+from ..analysis.stability import Bound, equal_gains
 from ..model.parameters import Parameters
 from .figures import save_png
 
@@ -33,8 +33,9 @@ REGION_GRID_POINTS = 320
 """Grid points per gain of `region_grid` for a Routh-Hurwitz map (about 2 px per cell on the
 figure's axes; 0.1-0.3 s a map)."""
 EIG_GRID_POINTS = 140
-"""Grid points per gain of `region_grid` for an eigenvalue map (about 150 µs a point on two
-threads, so about 3 s a map)."""
+"""Grid points per gain of `region_grid` with unequal gains in a direction (the block route
+fits a polynomial of degree 3 there, or falls back to eigenvalues at every cell, about
+150 µs a point: about 3 s a map at worst)."""
 KP_RANGE = (0.05, 1000.0)
 """K_p span of `region_grid` (V/V)."""
 KD_RANGE = (1e-5, 0.3)
@@ -42,7 +43,9 @@ KD_RANGE = (1e-5, 0.3)
 Table 1 at K_i = 0.1-10 1/s."""
 METHOD_NAMES = {"routh": "Routh-Hurwitz on the modal polynomials",
                 "eig": "eigenvalues of the closed-loop state matrix",
-                "eig-discrete": "eigenvalues of the discrete-time closed loop, |z| < 1"}
+                "eig-discrete": "eigenvalues of the discrete-time closed loop, |z| < 1",
+                "blocks": "Routh-Hurwitz on the closed loop's modal blocks, eigenvalues at "
+                          "the boundary"}
 """Plain names of the stability_map methods."""
 BOUNDARY_BLUR_CELLS = 2.0
 """Gaussian blur of the stable mask (grid cells) before its 0.5 contour is drawn: the
@@ -63,11 +66,15 @@ _ZONE_A_COLOR = "#a1d99b"
 _ZONE_LABEL_QUANTILES = (0.35, 0.55, 0.75)
 
 
-def region_grid(p: Parameters, digital: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """A log-spaced (K_p V/V, K_d s) grid over KP_RANGE and KD_RANGE, as fine as the map
-    method for p affords: REGION_GRID_POINTS a side where stability_map uses Routh-Hurwitz
-    (structured p, analog controller), EIG_GRID_POINTS where it needs eigenvalues."""
-    n = REGION_GRID_POINTS if structured(p) and not digital else EIG_GRID_POINTS
+def region_grid(p: Parameters, n: int | None = None, digital: bool = False
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """A log-spaced (K_p V/V, K_d s) grid over KP_RANGE and KD_RANGE, n points a side, or by
+    default as fine as the map method for p affords: REGION_GRID_POINTS where each direction's
+    gains are equal (Routh-Hurwitz on the modal loops or blocks), EIG_GRID_POINTS where
+    unequal gains leave a block that needs eigenvalues at every cell, or the controller is
+    digital (eigenvalues of the sampled loop at every cell)."""
+    if n is None:
+        n = REGION_GRID_POINTS if equal_gains(p) and not digital else EIG_GRID_POINTS
     return np.geomspace(*KP_RANGE, n), np.geomspace(*KD_RANGE, n)
 
 
