@@ -1,5 +1,6 @@
 """Every kind of bad input to `simulate`: one line naming file and key, exit 2, no output."""
 
+import os
 from pathlib import Path
 
 import pytest
@@ -69,3 +70,22 @@ def test_bad_command_line(tmp_path, capsys, args, needle):
     out = tmp_path / "out"
     check_one_line(capsys, main([*args, "--out", str(out)]), needle)
     assert not out.exists()
+
+
+@pytest.mark.parametrize("special", ["fifo", "/dev/zero", "/dev/null"])
+def test_inputs_that_are_not_regular_files_are_refused(tmp_path, special, capsys):
+    """A FIFO would block the read and /dev/zero never ends; /dev/null is not an empty
+    scenario. Each is one line naming the file, exit 2, for scenarios and measurements."""
+    path = tmp_path / "s.toml"
+    if special == "fifo":
+        os.mkfifo(path)
+    else:
+        path = Path(special)
+    assert main(["modes", str(path)]) == 2
+    assert capsys.readouterr().err.strip() == (f"maglev-twin: error: {path}: not a regular "
+                                               f"file (a device, FIFO or socket)")
+    from maglev_twin.io.measurements import read_measurement
+    from maglev_twin.model.parameters import ParameterError
+
+    with pytest.raises(ParameterError, match="not a regular file"):
+        read_measurement(path)

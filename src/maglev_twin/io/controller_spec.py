@@ -40,7 +40,14 @@ import numpy as np
 
 from ..controllers.controller import KINDS, Controller, from_lti, pid_from_parameters
 from ..controllers.modal import MODES, modal
-from ..model.parameters import CHANNELS, Gains, ParameterError, Parameters, check_value
+from ..model.parameters import (
+    CHANNELS,
+    Gains,
+    ParameterError,
+    Parameters,
+    check_input_file,
+    check_value,
+)
 
 if TYPE_CHECKING:
     import control
@@ -158,6 +165,7 @@ def _state_space(table: Mapping[str, Any], base_dir: Path) -> control.StateSpace
         if any(k in table for k in ("A", "B", "C", "D")):
             raise ParameterError("controller.file: give either file or A, B, C, D inline")
         path = base_dir / str(table["file"])
+        check_input_file(path)
         try:
             with np.load(path) as data:
                 raw = {k: data[k] for k in data.files}

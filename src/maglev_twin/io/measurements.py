@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from ..model.geometry import POSE
-from ..model.parameters import CHANNELS, ParameterError
+from ..model.parameters import CHANNELS, ParameterError, check_input_file
 
 SIGNAL_FAMILIES: dict[str, tuple[str, str, str]] = {
     "gap": ("gap_read", "m", "air gap to the upper core at the sensor point, as the sensor "
@@ -78,10 +78,7 @@ MIN_SAMPLES = 3
 def read_measurement(path: str | Path) -> TimeSeriesData | FrequencyData:
     """The measurement in `path` (.csv or .npz; module docstring for the formats)."""
     path = Path(path)
-    if not path.exists():
-        raise ParameterError(f"{path}: no such file")
-    if path.is_dir():
-        raise ParameterError(f"{path}: is a directory, expected a .csv or .npz file")
+    check_input_file(path)
     suffix = path.suffix.lower()
     if suffix == ".npz":
         return _read_npz(path)

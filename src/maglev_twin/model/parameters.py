@@ -10,6 +10,8 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
+import os
+import stat
 import tomllib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, fields, replace
@@ -548,9 +550,31 @@ def load_parameters(path: str | Path) -> Parameters:
     return parameters_from_dict(read_toml(path))
 
 
+MAX_INPUT_BYTES = 1 << 31
+"""Largest input file read (2 GiB): a scenario, parameter set, controller or measurement."""
+
+
+def check_input_file(path: Path, limit: int = MAX_INPUT_BYTES) -> None:
+    """Refuse (ParameterError naming the file) anything but an existing regular file of at most
+    `limit` bytes: a FIFO would block the read, a device (/dev/zero) never ends, and /dev/null
+    would read as an empty file."""
+    try:
+        st = os.stat(path)
+    except OSError as exc:
+        raise ParameterError(f"{path}: cannot read ({exc.strerror})") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise ParameterError(f"{path}: is a directory, expected a file")
+    if not stat.S_ISREG(st.st_mode):
+        raise ParameterError(f"{path}: not a regular file (a device, FIFO or socket)")
+    if st.st_size > limit:
+        raise ParameterError(f"{path}: {st.st_size / 2**20:.0f} MiB, larger than the "
+                             f"{limit / 2**20:.0f} MiB an input file may be")
+
+
 def read_toml(path: str | Path) -> dict[str, Any]:
-    """Read a TOML file; any failure is a ParameterError naming the file."""
+    """Read a TOML file (at most 64 MiB); any failure is a ParameterError naming the file."""
     path = Path(path)
+    check_input_file(path, 1 << 26)
     try:
         raw = path.read_bytes()
     except IsADirectoryError:
