@@ -210,3 +210,22 @@ def test_cli_identify_on_a_simulate_timeseries(tmp_path, capsys):
     assert all(p.removesuffix("/measured") in paths for p in measured)
     assert json.loads((out / "identification.json").read_text())["estimates"] == \
         report["estimates"]
+
+
+def test_round_off_signals_do_not_carry_the_weights():
+    """A noise-free vertical lift-off holds rotations and lateral voltages of round-off size
+    (1e-23); their sigma is floored by their family and by RESOLUTION, so a fit is carried by
+    the signals that hold the physics (the mass of such a record was fitted as its start)."""
+    from maglev_twin.analysis.identification import RESOLUTION, signal_sigmas
+
+    t = np.linspace(0.0, 1.0, 200)
+    ramp = 1.0 + t  # straight: its first differences have no scatter (noise_level 0)
+    measured = {"gap_z1": 1e-4 * ramp, "vs_z1": ramp, "vs_y1": 1e-23 * ramp,
+                "alpha": 4e-23 * ramp, "z": 1e-4 * ramp}
+    pred = {k: v * (1 + 1e-3) for k, v in measured.items()}
+    s = signal_sigmas(pred, measured)
+    rms = float(np.sqrt(np.mean(ramp**2)))
+    assert s["alpha"] == RESOLUTION["rotation"]  # the whole family is round-off
+    assert s["vs_y1"] == pytest.approx(1e-4 * rms)  # its family's floor
+    assert s["vs_z1"] == pytest.approx(1e-3 * rms)  # its misfit
+    assert s["gap_z1"] == pytest.approx(1e-7 * rms)

@@ -155,6 +155,41 @@ def noise_level(y: np.ndarray) -> float:
     return max(mad, floor)
 
 
+FAMILY_FLOOR = 1e-4
+"""A signal's sigma is at least this times the largest RMS in its family (gap_*, vs_*, i_*,
+translations, rotations): a channel that only carries round-off (a lateral voltage of 1e-23 V
+in a vertical lift-off) must not get an enormous weight."""
+
+_ROTATIONS = ("alpha", "beta", "omega")
+
+RESOLUTION = {"gap": 1e-12, "translation": 1e-12, "rotation": 1e-12, "vs": 1e-8, "i": 1e-9}
+"""Absolute floor of sigma per family (m, m, rad, V, A; others 1e-12 of their unit): far below
+any sensor's resolution, above the round-off a noise-free twin record holds (a vertical
+lift-off's rotations are 1e-23 rad of round-off, which must not carry the fit)."""
+
+
+def family(signal: str) -> str:
+    """The physical family of a signal name: its prefix before '_' (gap, vs, i, s), or
+    'rotation' / 'translation' for the pose components."""
+    if "_" in signal:
+        return signal.split("_", 1)[0]
+    return "rotation" if signal in _ROTATIONS else "translation"
+
+
+def signal_sigmas(pred: Mapping[str, np.ndarray], measured: Mapping[str, np.ndarray]
+                  ) -> dict[str, float]:
+    """Each signal's noise level for the weights: its RMS misfit `pred` - `measured`, at least
+    its data's white-noise scatter (noise_level), FAMILY_FLOOR of its family's largest RMS and
+    its family's RESOLUTION."""
+    level: dict[str, float] = {}
+    for name, y in measured.items():
+        rms = _rms(np.abs(np.asarray(y)))
+        level[family(name)] = max(level.get(family(name), 0.0), rms)
+    return {name: max(_rms(pred[name] - y), noise_level(y), FAMILY_FLOOR * level[family(name)],
+                      RESOLUTION.get(family(name), 1e-12))
+            for name, y in measured.items()}
+
+
 def decorrelation_lag(r: np.ndarray, level: float = 0.05) -> int:
     """First lag (samples) at which the autocorrelation of `r` falls below `level`."""
     r = r - r.mean()
@@ -307,7 +342,7 @@ def identify(model: Model, measured: Mapping[str, np.ndarray], keys: Sequence[Fi
     z0 = np.array([k.start for k in keys]) / scales
     bounds = (np.array([k.low for k in keys]) / scales, np.array([k.high for k in keys]) / scales)
     initial = evaluate([prob.values(z0)])[0]
-    prob.sigma = {s: max(_rms(initial[s] - y), noise_level(y)) for s, y in measured.items()}
+    prob.sigma = signal_sigmas(initial, measured)
     jac0, sig0 = prob.jac_all(z0, bounds[1])
     groups, dirs = _groups(jac0, None)
     held = sorted({k for g in groups for k in g[1:]} | {g[0] for g in groups if len(g) == 1})
@@ -370,7 +405,7 @@ def _fit(prob: _Problem, z0: np.ndarray, bounds: tuple[np.ndarray, np.ndarray],
                             max_nfev=max(budget // (len(f) + 1), 2), xtol=1e-6, ftol=1e-6)
         z = res.x
         pred = prob.evaluate([prob.values(z)])[0]
-        sigma = {s: max(_rms(pred[s] - y), noise_level(y)) for s, y in prob.measured.items()}
+        sigma = signal_sigmas(pred, prob.measured)
         ratio = [sigma[s] / prob.sigma[s] for s in sigma]
         prob.sigma = sigma
         if max(ratio) < REWEIGHT and min(ratio) > 1 / REWEIGHT:
