@@ -89,3 +89,20 @@ def test_inputs_that_are_not_regular_files_are_refused(tmp_path, special, capsys
 
     with pytest.raises(ParameterError, match="not a regular file"):
         read_measurement(path)
+
+
+@pytest.mark.parametrize("args", [
+    ["tune", "scenarios/liftoff_B.toml", "--out", ""],
+    ["tune", "scenarios/liftoff_B.toml", "--seed", "-1"],
+    ["tune", "scenarios/liftoff_B.toml", "--seed", "99999999999999999999"],
+    ["sensitivity", "scenarios/liftoff_B.toml", "--method", "noise", "--seed", "-1"],
+    ["sensitivity", "scenarios/liftoff_B.toml", "--out", ""],
+    ["sensitivity", "scenarios/liftoff_B.toml", "--rrd", ""],
+    ["frequency", "scenarios/liftoff_B.toml", "--out", ""],
+    ["identify", "x.npz", "--scenario", "scenarios/liftoff.toml", "--fit", "table.mass",
+     "--out", ""],
+])
+def test_new_commands_refuse_empty_paths_and_bad_seeds(args, capsys):
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and ("--out" in err or "--rrd" in err or "--seed" in err)

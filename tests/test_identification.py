@@ -147,6 +147,7 @@ BAD_CSV = [
     ("time,gap_z1\n0,1\n", "the first column must be 't'"),
     ("t,gap_z1\n0,1\n", "1 samples, at least 3 needed"),
     ("frequency_hz,z1_re\n1,1\n2,1\n3,1\n", "column 'z1_re' needs 'z1_im'"),
+    ("t,gap_z1\n0,1e-4\n1e-5,1e300\n2e-5,1e-4\n", "column 'gap_z1': 1e+300 at row 3 is beyond"),
 ]
 
 

@@ -33,6 +33,17 @@ def output_path(text: str) -> Path:
     return Path(text)
 
 
+def seed(text: str) -> int:
+    """argparse type of a random seed: a whole number from 0 to 2**32 - 1 (numpy's range)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if not 0 <= value < 2**32:
+        raise argparse.ArgumentTypeError(f"must lie between 0 and 2**32 - 1, got {text}")
+    return value
+
+
 def add_parameter_options(cmd: argparse.ArgumentParser) -> None:
     cmd.add_argument("--params", default=None, help="parameter TOML file (default: Table 1)")
 

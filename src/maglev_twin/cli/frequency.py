@@ -8,6 +8,8 @@ import json
 import math
 from pathlib import Path
 
+from .common import output_path
+
 JSON_NAME = "frequency.json"
 
 
@@ -16,7 +18,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                            "Nyquist), sensitivity, compliance, pair stiffness",
                          description=__doc__)
     cmd.add_argument("scenario", type=Path, help="scenario TOML (its parameters and controller)")
-    cmd.add_argument("--out", type=Path, default=None, metavar="DIR",
+    cmd.add_argument("--out", type=output_path, default=None, metavar="DIR",
                      help=f"folder for the PNGs and {JSON_NAME} (default: "
                           f"runs/<scenario stem>_frequency)")
     cmd.add_argument("--json", action="store_true",

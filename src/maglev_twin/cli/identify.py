@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from ..model.parameters import ParameterError
+from .common import output_path
 
 if TYPE_CHECKING:
     from ..sim.calibration import Calibration
@@ -42,9 +43,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                          "default: all in DATA)")
     sp.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                     help="override a scenario key before fitting")
-    sp.add_argument("--out", type=Path, default=None,
+    sp.add_argument("--out", type=output_path, default=None,
                     help="output folder (default: runs/identify_<DATA stem>)")
-    sp.add_argument("--rrd", type=Path, default=None, metavar="FILE",
+    sp.add_argument("--rrd", type=output_path, default=None, metavar="FILE",
                     help="also write a Rerun recording: calibrated twin and measurement "
                          "(time series only)")
     sp.add_argument("--max-evaluations", type=int, default=200, metavar="N",

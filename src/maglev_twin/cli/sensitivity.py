@@ -18,7 +18,7 @@ from ..io.files import (
     check_outputs,
 )
 from ..model.parameters import CHANNELS, ParameterError
-from .common import positive_float
+from .common import output_path, positive_float, seed
 
 SUMMARY, ARRAYS = "summary.json", "sensitivity.npz"
 DEFINITION = ("E added to one channel's sensor voltage v_s; that channel's controller reads "
@@ -56,11 +56,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                           "(default 3)")
     cmd.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                      help="override a scenario key, e.g. controller.sample_time=1e-5")
-    cmd.add_argument("--seed", type=int, default=0, help="noise: random seed (default 0)")
-    cmd.add_argument("--out", type=Path, default=None, metavar="DIR",
+    cmd.add_argument("--seed", type=seed, default=0, help="noise: random seed (default 0)")
+    cmd.add_argument("--out", type=output_path, default=None, metavar="DIR",
                      help=f"write {SUMMARY}, {ARRAYS} and bode_<channel>.png into DIR "
                           f"(default runs/<scenario stem>_sensitivity)")
-    cmd.add_argument("--rrd", type=Path, default=None, metavar="FILE",
+    cmd.add_argument("--rrd", type=output_path, default=None, metavar="FILE",
                      help="also write a Rerun recording of the run at the highest measured "
                           "peak (its channel and frequency)")
     cmd.add_argument("--json", action="store_true", help="print one JSON object")

@@ -7,7 +7,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from .common import positive_float
+from .common import output_path, positive_float, seed
 
 MAX_LIFTOFF_TRIES = 4
 """Candidates (best first) whose lift-off is tried before the command gives up."""
@@ -23,10 +23,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                           "loops only, or the mode loops only (modal)")
     cmd.add_argument("--per-channel", action="store_true",
                      help="one PID per channel instead of one per direction (PID only)")
-    cmd.add_argument("--out", type=Path, default=None, metavar="FILE",
+    cmd.add_argument("--out", type=output_path, default=None, metavar="FILE",
                      help="tuned scenario TOML (default runs/<scenario stem>_tuned.toml); the "
                           "report goes next to it as <FILE stem>.report.json")
-    cmd.add_argument("--seed", type=int, default=0, help="seed of the search (default 0)")
+    cmd.add_argument("--seed", type=seed, default=0, help="seed of the search (default 0)")
     cmd.add_argument("--maxiter", type=int, default=40,
                      help="most generations of differential evolution (default 40)")
     cmd.add_argument("--popsize", type=int, default=8,

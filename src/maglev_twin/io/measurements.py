@@ -193,6 +193,11 @@ def _axis(path: Path, name: str, x: np.ndarray, positive: bool) -> np.ndarray:
     return x
 
 
+MAX_SIGNAL = 1e6
+"""Largest |value| of a measured signal (m, rad, V, A): a gap of 1000 km or a current of 1 MA
+is no measurement of this table, and squares of 1e300 overflow the fit."""
+
+
 def _check(path: Path, name: str, y: np.ndarray, n: int) -> np.ndarray:
     if y.shape != (n,):
         raise ParameterError(f"{path}: '{name}' has shape {y.shape}, expected ({n},)")
@@ -200,6 +205,10 @@ def _check(path: Path, name: str, y: np.ndarray, n: int) -> np.ndarray:
     if bad.any():
         raise ParameterError(f"{path}: column '{name}': not finite at row "
                              f"{int(np.argmax(bad)) + 2}")
+    big = np.abs(y) > MAX_SIGNAL
+    if big.any():
+        raise ParameterError(f"{path}: column '{name}': {y[np.argmax(big)]:g} at row "
+                             f"{int(np.argmax(big)) + 2} is beyond +-{MAX_SIGNAL:g} (SI units)")
     return y
 
 
