@@ -191,3 +191,17 @@ def test_twin_run_follows_the_sampled_loop_response() -> None:
     lin = cmp.linear_response(sc, ts["t"], pose)
     assert cmp.nrmse(ts["u_magnet"], lin["u_magnet"]) < 1e-4
     assert cmp.nrmse(ts["controller_output"], lin["controller_output"]) < 1e-3
+
+
+def test_digital_bounds_do_not_depend_on_a_coarse_grid() -> None:
+    """A 10 x 10 bracketing grid falls between the lines of the 20 kHz scenario's narrow
+    region; the bounds refine it and agree with a 60 x 60 grid's."""
+    from maglev_twin.analysis.stability import Direction, stability_bounds
+
+    sc = load_scenario(SCENARIOS / "digital_20khz.toml")
+    g = sc.params.control.vertical
+    coarse, fine = (stability_bounds(sc.params, Direction.VERTICAL, ki=g.ki, td=g.td,
+                                     controller=sc.controller, grid=n, names=("kp_max",))
+                    for n in (10, 60))
+    assert coarse["kp_max"].value == pytest.approx(fine["kp_max"].value, rel=1e-6)
+    assert fine["kp_max"].value == pytest.approx(14.825, rel=1e-4)  # README

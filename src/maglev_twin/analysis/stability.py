@@ -518,6 +518,11 @@ def default_grid(n: int = 200) -> tuple[np.ndarray, np.ndarray]:
     return np.geomspace(0.05, 1000.0, n), np.linspace(0.0, 0.15, n)
 
 
+MAX_BRACKET_GRID = 320
+"""Finest bracketing grid (a side) stability_bounds refines to before it finds no stable
+gains."""
+
+
 def stability_bounds(p: Parameters, direction: Direction, ki: float | None = None,
                      td: float | None = None, rtol: float = 1e-5,
                      names: tuple[str, ...] = BOUND_NAMES, grid: int = 120,
@@ -534,8 +539,13 @@ def stability_bounds(p: Parameters, direction: Direction, ki: float | None = Non
     y range followed by a bounded Brent search.
     """
     q = p if mode is not None else _direction_gains(p, direction, ki, td)
-    kp_grid, kd_grid = default_grid(grid)
-    mask, _ = stability_map(q, direction, kp_grid, kd_grid, controller=controller, mode=mode)
+    while True:  # a coarse grid can fall between the lines of a narrow region: refine it
+        kp_grid, kd_grid = default_grid(grid)
+        mask, _ = stability_map(q, direction, kp_grid, kd_grid, controller=controller,
+                                mode=mode)
+        if mask.any() or grid >= MAX_BRACKET_GRID:
+            break
+        grid = min(2 * grid, MAX_BRACKET_GRID)
     if not mask.any():
         raise ParameterError(f"stability: no stable gains found for the "
                              f"{mode or direction} {'mode' if mode else 'direction'}")
