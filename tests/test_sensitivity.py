@@ -134,3 +134,17 @@ def test_cli_json_keys(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> No
     assert (out / "bode_z1.png").stat().st_size > 10_000
     assert json.loads((out / "summary.json").read_text())["channels"]["z1"]["ms_measured"] == (
         report["channels"]["z1"]["ms_measured"])
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["scenarios/liftoff_B.toml", "--channels", "z1", "--f-high", "1e9"], "225000 Hz"),
+    (["scenarios/digital_20khz.toml", "--channels", "z1", "--f-high", "15000"], "9000 Hz"),
+    (["scenarios/liftoff_B.toml", "--per-decade", "100000"], "--per-decade: at most 200"),
+])
+def test_frequencies_beyond_the_loops_nyquist_are_refused(args, needle, capsys):
+    """Nothing above 0.9 of the loop's Nyquist frequency (the physics step's for an analog
+    loop, the sample rate's for a digital one) can be measured: refused, not clipped."""
+    root = Path(__file__).resolve().parents[1]
+    assert main(["sensitivity", str(root / args[0]), *args[1:]]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and needle in err

@@ -90,7 +90,10 @@ def run(args: argparse.Namespace) -> int:
     from ..sim.injection import DEFAULT_AMPLITUDE
 
     channels = _channels(args.channels)
-    for opt, value in (("--per-decade", args.per_decade), ("--refine", args.refine)):
+    for opt, value, most in (("--per-decade", args.per_decade, 200),
+                             ("--refine", args.refine, 50)):
+        if value is not None and value > most:
+            raise ParameterError(f"{opt}: at most {most} (each point is a twin run), got {value}")
         if value is not None and value < (1 if opt == "--per-decade" else 0):
             raise ParameterError(f"{opt}: must be >= {1 if opt == '--per-decade' else 0}, "
                                  f"got {value}")
@@ -107,7 +110,11 @@ def run(args: argparse.Namespace) -> int:
     amplitude = DEFAULT_AMPLITUDE if args.amplitude is None else args.amplitude
     pl = ss.plan(scenario)
     f_low = ss.F_LOW if args.f_low is None else args.f_low
-    f_high = min(ss.F_HIGH if args.f_high is None else args.f_high, 0.9 * pl.nyquist_hz())
+    usable = 0.9 * pl.nyquist_hz()
+    if args.f_high is not None and args.f_high > usable:
+        raise ParameterError(f"--f-high: {args.f_high:g} Hz is above the highest measurable "
+                             f"frequency, {usable:g} Hz (0.9 of the loop's Nyquist frequency)")
+    f_high = min(ss.F_HIGH if args.f_high is None else args.f_high, usable)
     if not f_low < f_high:
         raise ParameterError(f"--f-low/--f-high: need low < high (the highest usable is "
                              f"{f_high:g} Hz), got {f_low:g} Hz")

@@ -102,8 +102,9 @@ class Plan:
         return unit * max(1, int(1.0 / (frequency_hz * self.dt * unit * SAMPLES_PER_PERIOD)))
 
     def nyquist_hz(self) -> float:
-        """Highest frequency the loop can be measured at (digital: half the sample rate)."""
-        return 0.5 / (self.sample_steps * self.dt) if self.sample_steps else math.inf
+        """Half the rate the loop is sampled at (Hz): the controller's (digital) or the physics
+        step's (analog); nothing above it can be measured."""
+        return 0.5 / ((self.sample_steps or 1) * self.dt)
 
 
 def plan(scenario: Scenario) -> Plan:
