@@ -134,7 +134,13 @@ def twin_model(scenario: Scenario, keys: Sequence[str], t: np.ndarray, nthread: 
     sim = {"duration": float(t[-1]) + every * dt, "log_interval": every}
 
     def build(values: Sequence[float]) -> Scenario:
-        return scenario_with(scenario, keys, values, sim, drop_noise=True)
+        try:
+            return scenario_with(scenario, keys, values, sim, drop_noise=True)
+        except ParameterError as exc:  # a trial point inside the keys' ranges, not a machine
+            trial = ", ".join(f"{k} = {v:.6g}" for k, v in zip(keys, values, strict=True))
+            raise ParameterError(f"--fit: the search reached parameters that make no machine "
+                                 f"({trial}: {exc}); start nearer the data or fit fewer "
+                                 f"keys") from None
 
     def model(vectors: Sequence[np.ndarray]) -> list[dict[str, np.ndarray]]:
         runs = run_batch([build(v) for v in vectors], nthread=nthread)
