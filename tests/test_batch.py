@@ -71,3 +71,15 @@ def test_top_level_exports_are_the_entry_points_and_load_lazily() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, timeout=60).stdout
     assert out.strip() == "[]"
+
+
+def test_run_scenario_takes_a_scenario_file(tmp_path) -> None:
+    """run_scenario("path.toml") loads the file (as the CLI does) and runs it."""
+    import maglev_twin
+
+    path = tmp_path / "short.toml"
+    path.write_text("[simulation]\nduration = 0.002\n[initial]\non_pads = false\n")
+    result = maglev_twin.run_scenario(path)
+    assert result.summary["steps"] == 1000 and result.summary["verdict"] == "levitated"
+    again = maglev_twin.run_scenario(str(path))
+    np.testing.assert_array_equal(again.timeseries["pose"], result.timeseries["pose"])

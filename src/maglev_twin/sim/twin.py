@@ -27,7 +27,7 @@ import numpy as np
 
 from ..controllers.controller import Controller
 from ..io.files import atomic_write_json, staged_dir
-from ..io.scenario import Scenario
+from ..io.scenario import Scenario, load_scenario
 from ..model.forces import ForceLaw, PairForces
 from ..model.geometry import POSE, build_geometry
 from ..model.motor import MotorController
@@ -554,8 +554,11 @@ class _Monitor:
         return None
 
 
-def run_scenario(scenario: Scenario) -> RunResult:
-    """Build a twin for `scenario`, run it, return the result."""
+def run_scenario(scenario: Scenario | str | Path) -> RunResult:
+    """Build a twin for `scenario` (a Scenario, or a scenario TOML's path), run it, return the
+    result."""
+    if isinstance(scenario, str | Path):
+        scenario = load_scenario(scenario)
     return Twin(scenario).run()
 
 
