@@ -165,7 +165,11 @@ def _state_space(table: Mapping[str, Any], base_dir: Path) -> control.StateSpace
         if any(k in table for k in ("A", "B", "C", "D")):
             raise ParameterError("controller.file: give either file or A, B, C, D inline")
         path = base_dir / str(table["file"])
-        check_input_file(path)
+        try:
+            check_input_file(path)
+        except ParameterError as exc:  # "<path>: <reason>", said as this key's
+            reason = str(exc).removeprefix(f"{path}: ")
+            raise ParameterError(f"controller.file: cannot read {path} ({reason})") from None
         try:
             with np.load(path) as data:
                 raw = {k: data[k] for k in data.files}
