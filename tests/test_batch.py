@@ -3,6 +3,7 @@
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from maglev_twin.io.scenario import load_scenario
 from maglev_twin.sim.batch import ModelCache, run_batch, run_summaries
@@ -83,3 +84,11 @@ def test_run_scenario_takes_a_scenario_file(tmp_path) -> None:
     assert result.summary["steps"] == 1000 and result.summary["verdict"] == "levitated"
     again = maglev_twin.run_scenario(str(path))
     np.testing.assert_array_equal(again.timeseries["pose"], result.timeseries["pose"])
+
+
+@pytest.mark.parametrize("nthread", [0, -1, 1.5, True])
+def test_run_batch_refuses_a_thread_count_that_is_not_a_whole_number_from_one(nthread) -> None:
+    from maglev_twin.sim.batch import run_batch
+
+    with pytest.raises(ValueError, match="nthread: a whole number >= 1"):
+        run_batch([], nthread=nthread)

@@ -69,8 +69,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _channels(text: str) -> list[int]:
-    names = [c.strip() for c in text.split(",") if c.strip()]
-    bad = [c for c in names if c not in CHANNELS]
+    names = [c.strip() for c in text.split(",")]
+    bad = [c for c in names if c not in CHANNELS]  # an empty name too ('z1,')
     if bad or not names or len(set(names)) != len(names):
         raise ParameterError(f"--channels: expected distinct names from {', '.join(CHANNELS)}, "
                              f"got {text!r}")

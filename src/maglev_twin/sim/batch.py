@@ -60,9 +60,16 @@ class ModelCache:
         return model
 
 
+def _threads(nthread: int | None) -> int:
+    """The thread count asked for (None: every core)."""
+    return (os.cpu_count() or 1) if nthread is None else nthread
+
+
 def _map(scenarios: Sequence[Scenario], nthread: int, finish: Callable[[RunResult], Any],
          done: Callable[[], object] | None = None,
          injections: Sequence[Injection | None] | None = None) -> list[Any]:
+    if isinstance(nthread, bool) or not isinstance(nthread, int) or nthread < 1:
+        raise ValueError(f"nthread: a whole number >= 1 (or None: all cores), got {nthread!r}")
     compile_callback()  # once, before the threads start
     cache = ModelCache()
     inj = [None] * len(scenarios) if injections is None else list(injections)
@@ -89,7 +96,7 @@ def run_batch(scenarios: Sequence[Scenario], nthread: int | None = 2,
     Results come back in the order of `scenarios`; each equals ``run_scenario(sc)``.
     `done` is called (from the run's thread) as each run ends, e.g. a progress bar's update.
     """
-    return _map(scenarios, nthread or os.cpu_count() or 1, lambda r: r, done)
+    return _map(scenarios, _threads(nthread), lambda r: r, done)
 
 
 def map_runs(scenarios: Sequence[Scenario], finish: Callable[[RunResult], Any],
@@ -97,13 +104,13 @@ def map_runs(scenarios: Sequence[Scenario], finish: Callable[[RunResult], Any],
              nthread: int | None = 2, done: Callable[[], object] | None = None) -> list[Any]:
     """finish(result) of each scenario's run (in order), with an optional test-voltage
     injection per run; each run's arrays are dropped once `finish` returns."""
-    return _map(scenarios, nthread or os.cpu_count() or 1, finish, done, injections)
+    return _map(scenarios, _threads(nthread), finish, done, injections)
 
 
 def run_summaries(scenarios: Sequence[Scenario], nthread: int | None = 2,
                   done: Callable[[], object] | None = None) -> list[dict[str, Any]]:
     """As run_batch, but keep only each run's summary dict (lean for large grids)."""
-    return _map(scenarios, nthread or os.cpu_count() or 1, lambda r: r.summary, done)
+    return _map(scenarios, _threads(nthread), lambda r: r.summary, done)
 
 
 __all__ = ["ModelCache", "map_runs", "run_batch", "run_summaries"]
