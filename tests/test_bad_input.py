@@ -106,3 +106,12 @@ def test_new_commands_refuse_empty_paths_and_bad_seeds(args, capsys):
     assert main(args) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and ("--out" in err or "--rrd" in err or "--seed" in err)
+
+
+@pytest.mark.parametrize("channels", ["z1,", ",z1", "z1,z1", "z9"])
+def test_sensitivity_channels_are_distinct_known_names(channels, capsys):
+    root = Path(__file__).resolve().parents[1]
+    assert main(["sensitivity", str(root / "scenarios" / "liftoff_B.toml"), "--channels",
+                 channels]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("maglev-twin: error: --channels:")
