@@ -115,3 +115,14 @@ def test_sensitivity_channels_are_distinct_known_names(channels, capsys):
                  channels]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith("maglev-twin: error: --channels:")
+
+
+def test_a_numeric_option_is_named_once_with_its_true_bound(capsys):
+    """--ki allows 0 (PD control), so its refusal says '>= 0'; argparse names the option
+    once."""
+    assert main(["stability", "--direction", "vertical", "--ki", "-1"]) == 2
+    assert capsys.readouterr().err.strip() == ("maglev-twin: error: argument --ki: must be a "
+                                               "finite number >= 0, got -1")
+    assert main(["stability", "--direction", "vertical", "--td", "0"]) == 2
+    assert capsys.readouterr().err.strip() == ("maglev-twin: error: argument --td: must be a "
+                                               "finite number > 0, got 0")

@@ -10,16 +10,18 @@ from pathlib import Path
 from ..model.parameters import Parameters, check_value, load_parameters, parameters_from_dict
 
 
-def positive_float(name: str, allow_zero: bool = False) -> Callable[[str], float]:
-    """argparse type: a finite float > 0 (>= 0 with allow_zero), error naming the option."""
+def positive_float(allow_zero: bool = False) -> Callable[[str], float]:
+    """argparse type: a finite float > 0 (>= 0 with allow_zero); argparse names the option in
+    front of the error."""
 
     def parse(text: str) -> float:
         try:
             value = float(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{name}: not a number: {text!r}") from None
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
         if not math.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
-            raise argparse.ArgumentTypeError(f"{name}: must be a finite number > 0, got {text}")
+            bound = ">= 0" if allow_zero else "> 0"
+            raise argparse.ArgumentTypeError(f"must be a finite number {bound}, got {text}")
         return value
 
     return parse

@@ -40,13 +40,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help="comma-separated channels to measure (default: all six)")
     cmd.add_argument("--method", choices=("sine", "noise"), default="sine",
                      help="stepped sine (default) or broadband noise with an H1 estimate")
-    cmd.add_argument("--amplitude", type=positive_float("--amplitude"), default=None,
+    cmd.add_argument("--amplitude", type=positive_float(), default=None,
                      metavar="V", help="injected amplitude (V; rms for noise); default 1e-4 "
                                        "V, which keeps gain set B's currents near 15 %% of "
                                        "their limit")
-    cmd.add_argument("--f-low", type=positive_float("--f-low"), default=None, metavar="HZ",
+    cmd.add_argument("--f-low", type=positive_float(), default=None, metavar="HZ",
                      help="lowest frequency (default 10 Hz)")
-    cmd.add_argument("--f-high", type=positive_float("--f-high"), default=None, metavar="HZ",
+    cmd.add_argument("--f-high", type=positive_float(), default=None, metavar="HZ",
                      help="highest frequency (default 20 kHz; a digital loop: below half its "
                           "sample rate)")
     cmd.add_argument("--per-decade", type=int, default=None, metavar="N",

@@ -35,9 +35,9 @@ def grid_points(text: str) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     cmd = sub.add_parser("stability", help="stable (Kp, Kd) region and its bounding ranges")
     cmd.add_argument("--direction", choices=[d.value for d in Direction], required=True)
-    cmd.add_argument("--ki", type=positive_float("--ki", allow_zero=True), default=None,
+    cmd.add_argument("--ki", type=positive_float(allow_zero=True), default=None,
                      help="integral gain K_i (1/s); default: the parameter set's")
-    cmd.add_argument("--td", type=positive_float("--td"), default=None,
+    cmd.add_argument("--td", type=positive_float(), default=None,
                      help="derivative filter time constant T_d (s)")
     cmd.add_argument("--delta", type=float, default=None,
                      help="CoM height above the magnet plane (m)")

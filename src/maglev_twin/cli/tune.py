@@ -31,7 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help="most generations of differential evolution (default 40)")
     cmd.add_argument("--popsize", type=int, default=8,
                      help="population per tuned variable (default 8)")
-    cmd.add_argument("--tol", type=positive_float("--tol"), default=1e-3,
+    cmd.add_argument("--tol", type=positive_float(), default=1e-3,
                      help="stop when the population's spread of scores is below tol times "
                           "their mean (default 1e-3)")
     cmd.add_argument("--polish", type=int, default=300,
