@@ -77,7 +77,7 @@ FAULT_CHANNEL = np.dtype([("s_mode", "i8"), ("s_value", "f8"), ("s_bias", "f8"),
 _ADDRESSES = ("site", "ctrl", "qpos", "qprev", "qvel", "xipos", "xfrc", "channels", "rows",
               "ux", "nx", "nw", "no", "w_index", "out_channel", "z",
               "z_new",
-              "cad", "cbd", "ccd", "cdd", "dx", "dn", "d_channel", "xd", "xd_new", "int_at",
+              "cad", "cbd", "ccd", "cdd", "dx", "dn", "d_channel", "xd", "xd_new", "de", "int_at",
               "int_weight", "int_prev", "fault_state", "fault_channel", "ev_step", "ev_value",
               "held", "log", "contact", "noise", "amp_gain", "vs_at", "cur_at", "p_step", "p_addr",
               "p_value", "inj_noise")
@@ -115,7 +115,7 @@ LOG_FIELDS = (("qpos", L_QPOS, 7), ("u_magnet", L_UM, 6), ("u_sensor", L_US, 6),
 Mj = namedtuple("Mj", "site ctrl qpos qprev qvel xipos xfrc")
 Analog = namedtuple("Analog", "rows ux nx nw no w_index out_channel z z_new amp_gain vs_at "
                     "cur_at")
-Digital = namedtuple("Digital", "cad cbd ccd cdd dx dn d_channel xd xd_new")
+Digital = namedtuple("Digital", "cad cbd ccd cdd dx dn d_channel xd xd_new de")
 Windup = namedtuple("Windup", "int_at int_weight int_prev")
 Schedule = namedtuple("Schedule", "fault_state fault_channel ev_step ev_value noise held "
                       "inj_noise")
@@ -243,20 +243,28 @@ def inject(c, ch, sched):
 
 
 @_stage
+def _dot(row, x, n):
+    """row[:n] . x[:n] (contiguous: vectorised under the fastmath licence)."""
+    acc = 0.0
+    for j in range(n):
+        acc += row[j] * x[j]
+    return acc
+
+
+@_stage
 def sample_controller(c, ch, dg):
-    """A digital controller's sample: e = -(v_s + injected voltage), y = C x + D e,
-    x <- A x + B e, the output clipped to +-output_limit and held (or delayed by one
-    sample)."""
+    """A digital controller's sample: its input e = -(v_s + injected voltage) read once per
+    block, y = C x + D e, x <- A x + B e, the output clipped to +-output_limit and held (or
+    delayed by one sample)."""
+    e = dg.de
     for b in range(dg.dx.shape[0]):
         n, m = dg.dx[b], dg.dn[b]
+        for j in range(m):
+            kj = dg.d_channel[b, j]
+            e[j] = -(ch[kj].vs + ch[kj].inj)
         for i in range(m):
             k = dg.d_channel[b, i]
-            y = 0.0
-            for j in range(n):
-                y += dg.ccd[b, i, j] * dg.xd[b, j]
-            for j in range(m):
-                kj = dg.d_channel[b, j]
-                y -= dg.cdd[b, i, j] * (ch[kj].vs + ch[kj].inj)
+            y = _dot(dg.ccd[b, i], dg.xd[b], n) + _dot(dg.cdd[b, i], e, m)
             lim = c.output_limit
             ch[k].over = 1 if y > lim else 0
             ch[k].under = 1 if y < -lim else 0
@@ -264,13 +272,7 @@ def sample_controller(c, ch, dg):
             ch[k].u_out = ch[k].held if c.delay else y
             ch[k].held = y
         for i in range(n):
-            acc = 0.0
-            for j in range(n):
-                acc += dg.cad[b, i, j] * dg.xd[b, j]
-            for j in range(m):
-                kj = dg.d_channel[b, j]
-                acc -= dg.cbd[b, i, j] * (ch[kj].vs + ch[kj].inj)
-            dg.xd_new[b, i] = acc
+            dg.xd_new[b, i] = _dot(dg.cad[b, i], dg.xd[b], n) + _dot(dg.cbd[b, i], e, m)
         for i in range(n):
             dg.xd[b, i] = dg.xd_new[b, i]
 
@@ -282,15 +284,6 @@ def _input(ch, idx):
     if idx < N_CH:
         return ch[idx].seen
     return ch[idx - N_CH].u_out if idx < 2 * N_CH else ch[idx - 2 * N_CH].inj
-
-
-@_stage
-def _dot(row, x, n):
-    """row[:n] . x[:n] (contiguous: vectorised under the fastmath licence)."""
-    acc = 0.0
-    for j in range(n):
-        acc += row[j] * x[j]
-    return acc
 
 
 @_stage
@@ -493,7 +486,7 @@ def views(addr):
     dg = Digital(_f64(c.a_cad, (nd, dx, dx)), _f64(c.a_cbd, (nd, dx, dn)),
                  _f64(c.a_ccd, (nd, dn, dx)), _f64(c.a_cdd, (nd, dn, dn)),
                  _i64(c.a_dx, (nd,)), _i64(c.a_dn, (nd,)), _i64(c.a_d_channel, (nd, dn)),
-                 _f64(c.a_xd, (nd, dx)), _f64(c.a_xd_new, (nd, dx)))
+                 _f64(c.a_xd, (nd, dx)), _f64(c.a_xd_new, (nd, dx)), _f64(c.a_de, (dn,)))
     ni = max(c.ni, 1)
     aw = Windup(_i64(c.a_int_at, (ni, 2)), _f64(c.a_int_weight, (ni, N_CH)),
                 _f64(c.a_int_prev, (ni,)))

@@ -9,9 +9,10 @@ converges to the continuous one with no delay error. With a digital controller t
 blocks are each channel's sensor and amplifier lags, and the controller runs as a discrete
 system every `sample_steps` physics steps, reading the sensor voltages.
 
-Blocks are padded to common sizes so that the kernel reads ``ad[variant, block, i, j]`` rather
-than offsets. Variants: one set of analog matrices per amplifier-gain configuration the run
-needs (0 = nominal; ``amplifier_gain`` faults switch between them).
+Blocks are padded to common sizes so that the kernel reads rows ``[variant, block, i]`` of
+:meth:`Realisation.step_rows` rather than offsets. Variants: one set of analog matrices per
+amplifier-gain configuration the run needs (0 = nominal; ``amplifier_gain`` faults switch
+between them).
 
 State of an analog block, for a controller block over channels K (analog controller):
 [v_s (K), controller states, i (K)]; inputs w = [u_seen (K)], and with `inject` also the

@@ -353,6 +353,7 @@ class StepArrays:
         self.step_rows = real.step_rows()
         self.xd = np.zeros(real.cad.shape[:2])
         self.xd_new = np.zeros_like(self.xd)
+        self.de = np.zeros(real.cdd.shape[2])
         self._settle(twin, real)
         self.int_prev = np.zeros(max(len(real.int_at), 1))
         nf = len(sched.steps)
@@ -390,6 +391,7 @@ class StepArrays:
             "out_channel": real.out_channel, "z": self.z, "z_new": self.z_new,
             "cad": real.cad, "cbd": real.cbd, "ccd": real.ccd, "cdd": real.cdd, "dx": real.dx,
             "dn": real.dn, "d_channel": real.d_channel, "xd": self.xd, "xd_new": self.xd_new,
+            "de": self.de,
             "int_at": real.int_at if len(real.int_at) else np.zeros((1, 2), np.int64),
             "int_weight": real.int_weight if len(real.int_at) else np.zeros((1, 6)),
             "int_prev": self.int_prev, "fault_state": self.fault_state,
