@@ -179,3 +179,20 @@ def test_edge_settling_redecides_single_cell_islands():
     verdict[2, 7], verdict[2, 1] = True, False
     _settle_edges(verdict, np.ones_like(verdict), blk, kpg, kdg)
     assert np.array_equal(verdict, kpg < 1)
+
+
+def test_each_explanation_moves_the_bound_onto_the_paper_value():
+    """reproduce's explanation of vertical K_p,max (twin 108.1 against the paper's 141.5): each
+    change it reports, applied as printed (3 digits), gives the paper's bound; T_d cannot."""
+    from maglev_twin.analysis.reproduction import CANDIDATES, explain
+
+    p = Parameters()
+    found = explain(p, Direction.VERTICAL, "kp_max", 141.5)
+    assert [text.split(" x ")[0] for text in found] == ["all masses and inertias",
+                                                        "loop gain k_i A_s A_a"]
+    for text, (_, change, _) in zip(found, [CANDIDATES["inertia"], CANDIDATES["loop_gain"]],
+                                    strict=True):
+        x = float(text.rsplit(" ", 1)[1])
+        bound = stability_bounds(change(p, Direction.VERTICAL, x), Direction.VERTICAL,
+                                 names=("kp_max",), label=False)["kp_max"].value
+        assert bound == pytest.approx(141.5, rel=3e-3)

@@ -19,7 +19,16 @@ from scipy.optimize import brentq
 from ..model.parameters import ParameterError, Parameters
 from .linear_model import build_linear_model
 from .modes import mode_table
-from .stability import BOUND_NAMES, Bound, Direction, modal_loops, stability_bounds
+from .stability import (
+    BOUND_NAMES,
+    GRID_KD,
+    GRID_KP,
+    Bound,
+    Direction,
+    GainPlane,
+    line_minimum,
+    modal_loops,
+)
 
 PAPER_RANGES: dict[Direction, dict[str, float]] = {
     Direction.VERTICAL: {"kp_min": 0.3, "kp_max": 141.5, "kd_min": 0.0, "kd_max": 0.052},
@@ -67,44 +76,63 @@ CANDIDATES: dict[str, tuple[str, Callable[[Parameters, Direction, float], Parame
 }
 
 
-SEARCH_RTOL = 1e-4
-"""Relative tolerance of a bound while root-finding the parameter change (the change is
-printed to 3 digits)."""
-SCAN_RTOL = 1e-2
-"""Relative tolerance of the bounds of the coarse scan that brackets the change; a scan point
-within SCAN_MARGIN of the target is recomputed at SEARCH_RTOL before its sign is trusted."""
-SCAN_MARGIN = 0.05
-"""Relative distance from the target within which a coarse scan bound is recomputed (five
-times SCAN_RTOL)."""
+CHANGE_RTOL = 1e-4
+"""Relative tolerance of a change found by the search (printed to 3 digits)."""
+SIDE_STEP = 1e-3
+"""Relative step off the paper's value at which a found change is checked to put the stable
+region inside the bound and not beyond it."""
+LINE_POINTS = 60
+"""Scan points of the free gain over its whole span (default_grid's) on a gain line."""
+LINE_XATOL = 1e-6
+"""Tolerance of the free gain's minimiser on a gain line (s for K_d, log K_p for K_p,
+relative beyond 1): 1e-9 instead moves no change found by more than 3e-8 relative
+(measured on Table 1)."""
+SCAN_POINTS = 9
+"""Log-spaced values of each candidate change scanned for a sign change."""
 
 
-def _bound(p: Parameters, direction: Direction, name: str, rtol: float = SEARCH_RTOL) -> float:
+def _line_abscissa(p: Parameters, direction: Direction, name: str, value: float) -> float:
+    """Least largest real part (1/s) on the gain line where bound `name`'s gain is `value`,
+    the other gain free over default_grid's span: negative where the line crosses the stable
+    region, so it changes sign where a change of p puts the boundary on `value`."""
+    along_kp = name.startswith("kp")
+    lo, hi = GRID_KD if along_kp else tuple(np.log(GRID_KP))
     try:
-        return stability_bounds(p, direction, names=(name,), grid=60, rtol=rtol,
-                                label=False)[name].value
+        return line_minimum(GainPlane(p, direction), along_kp, value, lo, hi, LINE_XATOL,
+                            points=LINE_POINTS)[0]
     except (ParameterError, ValueError):
         return float("nan")
 
 
-def _scan_bound(p: Parameters, direction: Direction, name: str, target: float) -> float:
-    """The bound, coarse unless it lies near `target` (only its side of `target` matters)."""
-    value = _bound(p, direction, name, SCAN_RTOL)
-    if np.isfinite(value) and abs(value - target) <= SCAN_MARGIN * abs(target):
-        value = _bound(p, direction, name)
-    return value
-
-
 def explain(p: Parameters, direction: Direction, name: str, target: float) -> list[str]:
-    """Single-parameter changes that put the twin's bound `name` on `target`."""
+    """Single-parameter changes that put the twin's bound `name` on `target`.
+
+    The boundary passes through the paper's value exactly where the least largest real part
+    on that value's gain line (`_line_abscissa`) is zero, so each candidate change is scanned
+    for a sign change of that one-line minimum and root-found on it: one line search per
+    trial instead of a whole bound. A root is kept only if the region lies on the bound's side
+    of it (the line SIDE_STEP inside `target` crosses the stable region, the line SIDE_STEP
+    outside does not): the region's other edge can cross the same line. The check is local,
+    as are the bounds themselves; no stable islands beyond a bound were found on any plane
+    tested (tests/test_stability.py).
+    """
+    upper = name.endswith("max")
+    inside, outside = (1 - SIDE_STEP, 1 + SIDE_STEP) if upper else (1 + SIDE_STEP,
+                                                                    1 - SIDE_STEP)
     found = []
     for text, change, (lo, hi) in CANDIDATES.values():
-        xs = np.geomspace(lo, hi, 9)
-        vals = np.array([_scan_bound(change(p, direction, x), direction, name, target)
-                         for x in xs]) - target
+        def line(x: float, value: float = target,
+                 change: Callable[..., Parameters] = change) -> float:
+            return _line_abscissa(change(p, direction, x), direction, name, value)
+
+        xs = np.geomspace(lo, hi, SCAN_POINTS)
+        vals = np.array([line(x) for x in xs])
         for k in range(len(xs) - 1):
-            if np.isfinite(vals[k]) and np.isfinite(vals[k + 1]) and vals[k] * vals[k + 1] < 0:
-                x = brentq(lambda v, c=change: _bound(c(p, direction, v), direction, name)
-                           - target, xs[k], xs[k + 1], rtol=1e-3)
+            if not (np.isfinite(vals[k]) and np.isfinite(vals[k + 1])
+                    and vals[k] * vals[k + 1] < 0):
+                continue
+            x = brentq(line, xs[k], xs[k + 1], rtol=CHANGE_RTOL)
+            if line(x, target * inside) < 0 < line(x, target * outside):
                 found.append(text.format(x=x))
                 break
     return found

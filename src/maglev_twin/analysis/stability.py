@@ -84,8 +84,8 @@ def characteristic_coefficients(loop: ModalLoop, p: Parameters, kp: np.ndarray,
     K_i = 0, where the PID has no integrator and P(s)/s is the loop's polynomial)."""
     e = p.electronics
     ts, ta = e.sensor_time_constant, e.amplifier_time_constant
-    lags = np.polymul(np.polymul([td, 1.0], [ta, 1.0]), [ts, 1.0])
-    plant = np.polymul([loop.mass, 0.0, -loop.ks, 0.0], lags)  # (m s^2 - k_s) s * lags
+    lags = np.convolve(np.convolve([td, 1.0], [ta, 1.0]), [ts, 1.0])  # polynomial products
+    plant = np.convolve([loop.mass, 0.0, -loop.ks, 0.0], lags)  # (m s^2 - k_s) s * lags
     kp, kd = np.broadcast_arrays(np.asarray(kp, float), np.asarray(kd, float))
     coeffs = np.broadcast_to(plant, (*kp.shape, 7)).copy()
     c = loop.sensor_ratio * loop.ki * e.sensor_gain * e.amplifier_gain
@@ -196,14 +196,11 @@ class GainPlane:
             g = getattr(p.control, direction.gains_key)
             loops = modal_loops(p, direction)
 
-            def coeffs(kp: float, kd: float) -> np.ndarray:
-                return np.stack([characteristic_coefficients(loop, p, kp, kd, g.ki, g.td)
-                                 for loop in loops])
-
-            # P(s) is affine in (K_p, K_d): three evaluations give every point
-            self._c0 = coeffs(0.0, 0.0)
-            self._c_kp = coeffs(1.0, 0.0) - self._c0
-            self._c_kd = coeffs(0.0, 1.0) - self._c0
+            # P(s) is affine in (K_p, K_d): (0, 0), (1, 0) and (0, 1) give every point
+            c = np.stack([characteristic_coefficients(loop, p, np.array([0.0, 1.0, 0.0]),
+                                                      np.array([0.0, 0.0, 1.0]), g.ki, g.td)
+                          for loop in loops], axis=1)
+            self._c0, self._c_kp, self._c_kd = c[0], c[1] - c[0], c[2] - c[0]
             other = Direction.HORIZONTAL if direction is Direction.VERTICAL else \
                 Direction.VERTICAL
             og = getattr(p.control, other.gains_key)
@@ -513,9 +510,35 @@ class Bound:
     limiting_mode: str
 
 
+GRID_KP = (0.05, 1000.0)
+"""K_p span (V/V) of default_grid, log-spaced."""
+GRID_KD = (0.0, 0.15)
+"""K_d span (s) of default_grid, linear."""
+
+
 def default_grid(n: int = 200) -> tuple[np.ndarray, np.ndarray]:
     """A (K_p, K_d) grid wide enough for Table 1: K_p log-spaced 0.05-1000, K_d 0-0.15 s."""
-    return np.geomspace(0.05, 1000.0, n), np.linspace(0.0, 0.15, n)
+    return np.geomspace(*GRID_KP, n), np.linspace(*GRID_KD, n)
+
+
+def line_point(along_kp: bool, x: float, y: float) -> tuple[float, float]:
+    """(K_p, K_d) of a point on a gain line: the line's gain x and the other gain y, which is
+    K_d (s) on a line of fixed K_p and log K_p on a line of fixed K_d."""
+    return (x, y) if along_kp else (float(np.exp(y)), x)
+
+
+def line_minimum(plane: GainPlane, along_kp: bool, x: float, lo: float, hi: float,
+                 xatol: float, points: int = 25) -> tuple[float, float]:
+    """(least largest real part (1/s), the y reaching it) on the line where one gain is x and
+    the other, y (see line_point), spans [lo, hi]: a batched scan of `points` values, then a
+    bounded Brent search between the best one's neighbours to `xatol` (relative beyond 1)."""
+    ys = np.linspace(lo, hi, points)
+    vals = plane.abscissae(*zip(*(line_point(along_kp, x, y) for y in ys), strict=True))
+    k = int(np.argmin(vals))
+    a, b = ys[max(k - 1, 0)], ys[min(k + 1, len(ys) - 1)]
+    res = minimize_scalar(lambda y: plane.abscissa(*line_point(along_kp, x, y)), bounds=(a, b),
+                          method="bounded", options={"xatol": xatol * max(1.0, abs(b))})
+    return (float(res.fun), float(res.x)) if res.fun < vals[k] else (vals[k], float(ys[k]))
 
 
 MAX_BRACKET_GRID = 320
@@ -574,17 +597,9 @@ def stability_bounds(p: Parameters, direction: Direction, ki: float | None = Non
         lo = y_line[max(others.min() - 2, 0)]
         hi = y_line[min(others.max() + 2, len(y_line) - 1)]
 
-        def point(x: float, y: float, kp_axis: bool = along_kp) -> tuple[float, float]:
-            return (x, y) if kp_axis else (float(np.exp(y)), x)
-
-        def best(x: float, lo: float = lo, hi: float = hi) -> tuple[float, float]:
-            ys = np.linspace(lo, hi, 25)
-            vals = plane.abscissae(*zip(*(point(x, y) for y in ys), strict=True))
-            k = int(np.argmin(vals))
-            a, b = ys[max(k - 1, 0)], ys[min(k + 1, len(ys) - 1)]
-            res = minimize_scalar(lambda y: plane.abscissa(*point(x, y)), bounds=(a, b),
-                                  method="bounded", options={"xatol": xatol * max(1.0, abs(b))})
-            return (float(res.fun), float(res.x)) if res.fun < vals[k] else (vals[k], float(ys[k]))
+        def best(x: float, lo: float = lo, hi: float = hi, along_kp: bool = along_kp
+                 ) -> tuple[float, float]:
+            return line_minimum(plane, along_kp, x, lo, hi, xatol)
 
         outside_x = max(outside_x, 1e-12)
         for _ in range(60):  # the coarse grid can misjudge a cell: walk out until unstable
@@ -600,9 +615,9 @@ def stability_bounds(p: Parameters, direction: Direction, ki: float | None = Non
             value = brentq(lambda x: best(x)[0], inside_x, outside_x,
                            xtol=1e-15, rtol=rtol / 10)
             y_at = best(value * (1 - rtol / 10) if upper else value * (1 + rtol / 10))[1]
-        kp_at, kd_at = point(value, y_at)
+        kp_at, kd_at = line_point(along_kp, value, y_at)
         step = 1.0 + 1e-3 if upper else 1.0 - 1e-3
-        probe = point(value * step, y_at)
+        probe = line_point(along_kp, value * step, y_at)
         if not label:
             mode = ""
         elif value > 0:

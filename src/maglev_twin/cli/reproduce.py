@@ -6,6 +6,7 @@ import argparse
 import json
 import time
 from collections.abc import Callable, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -129,7 +130,10 @@ def run(args: argparse.Namespace) -> int:
         region_figure_name(d, ki) for d in Direction for ki in FIGURE_KI)))
     start = time.perf_counter()
     # progress in parts: 4 bound sets, 8 range rows, 4 lift-offs, 4 figures
-    with progress(20, "reproduce", not args.quiet, unit="part") as bar:
+    with progress(20, "reproduce", not args.quiet, unit="part") as bar, \
+            ThreadPoolExecutor(1) as pool:
+        # the twins step without the GIL: they run while the analysis below holds it
+        lift_offs = pool.submit(liftoff_twin_verdicts, p, done=bar.update)
         bounds = {}
         for d in Direction:
             for ki in FIGURE_KI:
@@ -143,7 +147,7 @@ def run(args: argparse.Namespace) -> int:
             "weight_current": weight_current_row(p),
             "liftoff": liftoff_linear_rows(p),
         }
-        twin = liftoff_twin_verdicts(p, done=bar.update)
+        twin = lift_offs.result()
         for row in data["liftoff"]:
             row["twin"] = twin[row["gain_set"]]
             row["twin_verdict"] = twin[row["gain_set"]]["verdict"]

@@ -158,6 +158,7 @@ def region_figure(mask: np.ndarray, kp: np.ndarray, kd: np.ndarray, *,
               ncols=2, frameon=False)
     fig.set_layout_engine("tight")
     _keep_labels_apart(fig, ax)
+    fig.set_layout_engine("none")  # laid out by that draw: saving need not measure it again
     return fig
 
 
