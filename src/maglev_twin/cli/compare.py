@@ -7,6 +7,7 @@ import contextlib
 import json
 import math
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -56,6 +57,10 @@ def _finite(obj: Any) -> Any:
     return obj
 
 
+CONCURRENT_PARTS = 3
+"""Parts of the comparison run at once (each steps two twins at a time)."""
+
+
 def run(args: argparse.Namespace) -> int:
     from ..io.progress import progress
     from ..io.scenario import load_scenario
@@ -81,18 +86,24 @@ def run(args: argparse.Namespace) -> int:
     total = 1 + len(cmp.SMALL_OFFSETS) + 1 + 1 + (
         len(cmp.PAPER_LIFTOFF) + 2 * grid[0] * grid[1] if pid else 0) + (
         2 if args.out is not None and pid else 0)
-    with progress(total, "compare", not args.quiet, unit="run") as bar:
+    with progress(total, "compare", not args.quiet, unit="run") as bar, \
+            ThreadPoolExecutor(CONCURRENT_PARTS) as pool:
+        # the parts' twins step without the GIL, so one part's Python (setup, linear models,
+        # summaries) runs while another's twins step; each part steps two twins at a time
+        small_part = pool.submit(cmp.small_signal, scenario, done=bar.update)
+        large_part = pool.submit(cmp.large_signal, scenario, duration=liftoff,
+                                 done=bar.update) if pid else None
+        sweep_parts = {str(d): pool.submit(cmp.verdict_sweep, scenario, d,
+                                           *cmp.sweep_grid(d, *grid), done=bar.update)
+                       for d in (Direction if pid else ())}
+        own_part = pool.submit(run_scenario, scenario)
         eig = cmp.eigen_comparison(scenario)
         bar.update()
-        small = cmp.small_signal(scenario, done=bar.update)
-        large = cmp.large_signal(scenario, duration=liftoff, done=bar.update) if pid else {}
-        sweeps = {}
-        for d in Direction if pid else ():
-            kp, kd = cmp.sweep_grid(d, *grid)
-            sweeps[str(d)] = cmp.verdict_sweep(scenario, d, kp, kd, done=bar.update)
-        own = run_scenario(scenario)
-        own_entry, linear = cmp.run_against_linear(own)
+        own_entry, linear = cmp.run_against_linear(own := own_part.result())
         bar.update()
+        small = small_part.result()
+        large = large_part.result() if large_part is not None else {}
+        sweeps = {d: part.result() for d, part in sweep_parts.items()}
         report = _report(scenario, eig, small, large, sweeps, own_entry, pid)
         _write(args, scenario, report, sweeps, own, linear, own_entry, bar.update)
     if args.json:
