@@ -13,6 +13,7 @@ import pytest
 
 from maglev_twin.cli import main
 from maglev_twin.cli.main import build_parser
+from maglev_twin.sim.twin import ROW_BYTES
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"
@@ -107,35 +108,51 @@ def test_read_only_file_system_fails_before_the_work(mount_tmpfs, capfd):
         assert line.endswith(f"cannot write in {ro}: read-only file system")
 
 
-def test_full_disk_while_writing_is_one_line_and_leaves_nothing(mount_tmpfs, capfd):
+def test_full_disk_is_refused_before_the_work_and_leaves_nothing(mount_tmpfs, capfd):
+    """Every output asks for its free space first: FILE_MIN_FREE_BYTES a file (a run's folder
+    its time series' bytes besides), a recording 1 MiB at the least (rerun hangs on a disk
+    full while it opens). A write that fails later anyway is tested in test_files.py."""
     small = mount_tmpfs("small", size="64k")
-    line = one_error_line(capfd, main(["simulate", LIFTOFF, "--duration", "0.004",
-                                       "--out", str(small / "runs" / "o")]))
-    assert line == (f"maglev-twin: error: {small}/runs/o: cannot write: No space left on "
-                    "device")
+    for args, option in (
+            (["simulate", LIFTOFF, "--duration", "0.004", "--out", str(small / "runs" / "o")],
+             "--out"),
+            (["frequency", LIFTOFF, "--out", str(small / "f")], "--out"),
+            (["compare", LIFTOFF, "--out", str(small / "c")], "--out"),
+            (["tune", LIFTOFF, "--out", str(small / "t.toml")], "--out"),
+            (["stability", "--direction", "vertical", "--plot", str(small / "r.png")],
+             "--plot"),
+            (["simulate", LIFTOFF, "--duration", "0.001", "--out", str(small / "o"), "--rrd",
+              str(small / "o" / "r.rrd")], "--out")):
+        start = time.perf_counter()
+        line = one_error_line(capfd, main(args))
+        assert line.startswith(f"maglev-twin: error: {option}: No space left on device in "
+                               f"{small}: 0.0625 MiB free, ") and line.endswith(" MiB needed")
+        assert time.perf_counter() - start < 2.0  # before the work
     assert tree(small) == []
-    # a recording needs 1 MiB free before it starts (rerun hangs on a disk full while it opens)
-    line = one_error_line(capfd, main(["simulate", LIFTOFF, "--duration", "0.001", "--out",
-                                       str(small / "o"), "--rrd", str(small / "o" / "r.rrd")]))
-    assert f"--rrd: No space left on device in {small}: " in line and "1 MiB needed" in line
-    assert tree(small) == []
+    # a run's folder: 1 MiB for the summary, and the time series' own bytes: 2000 steps of
+    # 2 µs logged every 5th, 400 samples
+    line = one_error_line(capfd, main(["simulate", LIFTOFF, "--duration", "0.004", "--out",
+                                       str(small / "o")]))
+    needed = float(line.split(", ")[1].split()[0])
+    assert needed == pytest.approx((2 ** 20 + 400 * ROW_BYTES) / 2 ** 20, abs=0.005)
 
 
-def test_recording_too_big_for_the_disk_is_refused_before_writing(mount_tmpfs, capfd):
-    """rerun can hang on a disk that fills while it writes: ask for the estimated size (the
-    time series' bytes, again for timeseries.npz on the same disk) before starting."""
+def test_recording_too_big_for_the_disk_is_refused_before_writing(mount_tmpfs, tmp_path,
+                                                                   capfd):
+    """rerun can hang on a disk that fills while it writes: ask for the recording's estimated
+    size (its time series' bytes) before starting, beyond the 1 MiB floor."""
     disk = mount_tmpfs("disk", size="1600k")
     line = one_error_line(capfd, main(["simulate", LIFTOFF, "--duration", "0.03", "--out",
-                                       str(disk / "o"), "--rrd", str(disk / "o" / "r.rrd")]))
-    assert line.startswith(f"maglev-twin: error: {disk}/o/r.rrd: No space left on device in "
+                                       str(tmp_path / "o"), "--rrd", str(disk / "r.rrd")]))
+    assert line.startswith(f"maglev-twin: error: {disk}/r.rrd: No space left on device in "
                            f"{disk}: 1.56 MiB free, ")
     needed = float(line.split(", ")[1].split()[0])
-    assert 3.5 < needed < 3.6  # twice the 1.77 MiB of arrays (timeseries.npz is as big)
-    assert tree(disk) == []
-    assert main(["simulate", LIFTOFF, "--duration", "0.01", "--out", str(disk / "o"), "--rrd",
-                 str(disk / "o" / "r.rrd")]) == 0  # a shorter run fits
-    assert tree(disk) == ["o", "o/r.rrd", "o/summary.json", "o/timeseries.npz"]
-    assert (disk / "o" / "r.rrd").stat().st_size < (disk / "o" / "timeseries.npz").stat().st_size
+    assert 1.7 < needed < 1.8  # the 1.77 MiB of arrays
+    assert tree(disk) == [] and not (tmp_path / "o").exists()
+    assert main(["simulate", LIFTOFF, "--duration", "0.01", "--out", str(tmp_path / "o"),
+                 "--rrd", str(disk / "r.rrd")]) == 0  # a shorter run fits
+    assert tree(disk) == ["r.rrd"]
+    assert (disk / "r.rrd").stat().st_size < (tmp_path / "o" / "timeseries.npz").stat().st_size
 
 
 def test_out_on_a_mount_point(mount_tmpfs, capfd):

@@ -14,12 +14,14 @@ import pytest
 from maglev_twin.io import files
 from maglev_twin.io.files import (
     HOST_TAG,
+    RECORDING_MIN_FREE_BYTES,
     OutputError,
     OutputFile,
     OutputFolder,
     WriteError,
     atomic_write_bytes,
     check_outputs,
+    recording_free_bytes,
     staged_dir,
     staged_file,
 )
@@ -260,3 +262,31 @@ def test_live_or_foreign_staging_is_kept(tmp_path):
     finally:
         proc.kill()
         proc.wait()
+
+
+def test_a_recording_asks_for_its_arrays_again_for_each_output_on_its_disk(tmp_path,
+                                                                          mount_tmpfs):
+    """recording_free_bytes: the time series' bytes, once more per other output written from
+    them on the same file system, and 1 MiB at the least."""
+    other = mount_tmpfs("other")
+    rrd = tmp_path / "r.rrd"
+    assert recording_free_bytes(5 << 20, rrd) == 5 << 20
+    assert recording_free_bytes(5 << 20, rrd, (tmp_path / "run",)) == 10 << 20
+    assert recording_free_bytes(5 << 20, rrd, (other / "run",)) == 5 << 20
+    assert recording_free_bytes(1000, rrd, (tmp_path / "run",)) == RECORDING_MIN_FREE_BYTES
+
+
+def test_a_folder_written_again_loses_the_outputs_this_run_did_not_write(tmp_path):
+    """staged_dir(path, outputs): an earlier run's output this run does not write goes (an
+    earlier channel's figure); a file that is not one of the command's outputs stays."""
+    out = tmp_path / "o"
+    outputs = ("summary.json", "bode_z1.png", "bode_z2.png")
+    with staged_dir(out, outputs) as tmp:
+        for name in outputs:
+            (tmp / name).write_text("first")
+    (out / "notes.txt").write_text("mine")
+    with staged_dir(out, outputs) as tmp:
+        (tmp / "summary.json").write_text("second")
+        (tmp / "bode_z2.png").write_text("second")
+    assert sorted(p.name for p in out.iterdir()) == ["bode_z2.png", "notes.txt", "summary.json"]
+    assert (out / "bode_z2.png").read_text() == "second"

@@ -155,7 +155,8 @@ def _write(args: argparse.Namespace, scenario: Any, report: dict[str, Any],
 
     with contextlib.ExitStack() as stack:
         if args.out is not None:
-            tmp = stack.enter_context(staged_dir(args.out))
+            tmp = stack.enter_context(staged_dir(args.out, ("compare.json", *(
+                verdict_map_name(d) for d in Direction))))  # no maps: earlier ones go
             atomic_write_json(tmp / "compare.json", report)
             for d in Direction:
                 if str(d) in sweeps:  # the PID's sweep only

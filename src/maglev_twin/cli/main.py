@@ -95,6 +95,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     # rerun's Rust logger would print its own lines about a failed write before the one-line
     # error (the failure itself is raised from flush); a user's RUST_LOG still wins
     os.environ.setdefault("RUST_LOG", "off")
+    # no command renders, so `import mujoco` need not look for an OpenGL library (0.2 s);
+    # a user's MUJOCO_GL still wins
+    os.environ.setdefault("MUJOCO_GL", "disable")
     with warnings.catch_warnings(record=True) as caught:
         status = _run(argv)
     if status == 0:

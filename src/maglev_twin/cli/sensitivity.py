@@ -148,7 +148,8 @@ def run(args: argparse.Namespace) -> int:
             write_recording(run, stack.enter_context(staged), rate_hz=float("inf"))
             report["recording"] = {"path": str(args.rrd), "channel": worst,
                                    "frequency_hz": entry["peak_hz_measured"]}
-        tmp = stack.enter_context(staged_dir(out))
+        tmp = stack.enter_context(staged_dir(out, (SUMMARY, ARRAYS, *(
+            bode_name(c) for c in CHANNELS))))  # an earlier channel's figure goes
         atomic_write_json(tmp / SUMMARY, report)
         with open(tmp / ARRAYS, "wb") as handle:
             np.savez(handle, frequency_hz=m.frequency_hz, channels=np.array(names),

@@ -7,6 +7,7 @@ import contextlib
 from pathlib import Path
 
 from ..io.files import (
+    FILE_MIN_FREE_BYTES,
     RECORDING_MIN_FREE_BYTES,
     OutputFile,
     OutputFolder,
@@ -47,14 +48,15 @@ def run(args: argparse.Namespace) -> int:
     """Run the scenario; print the verdict line; exit status 0 whatever the verdict."""
     from ..io.scenario import load_scenario
     from ..sim.summary import describe
-    from ..sim.twin import run_scenario, write_run
+    from ..sim.twin import memory_estimate, run_scenario, write_run
 
     if args.rrd_rate is not None and not args.rrd_rate > 0:  # inf keeps every sample
         raise ParameterError(f"--rrd-rate: must be > 0 samples/s (inf: every sample), got "
                              f"{args.rrd_rate}")
     scenario = load_scenario(args.scenario, args.sets, args.duration)
     out = args.out or Path("runs") / args.scenario.stem
-    outputs: list[OutputFile | OutputFolder] = [OutputFolder("--out", out, RUN_FILES)]
+    outputs: list[OutputFile | OutputFolder] = [OutputFolder(  # the time series and a summary
+        "--out", out, RUN_FILES, memory_estimate(scenario) + FILE_MIN_FREE_BYTES)]
     if args.rrd is not None:
         outputs.append(OutputFile("--rrd", args.rrd, RECORDING_MIN_FREE_BYTES))
     check_outputs(*outputs)

@@ -40,6 +40,9 @@ RECORDING_MIN_FREE_BYTES = 1 << 20
 0.41 can hang instead of failing when the disk fills while it writes (seen in
 ``RecordingStream.save`` writing the blueprint, its first kB, and once later), so a command
 also asks for the recording's estimated size (see recording_free_bytes)."""
+FILE_MIN_FREE_BYTES = 1 << 20
+"""Free space (bytes) asked for, before the work, per file a command writes into a folder
+(its figures, tables and reports are at most a few hundred kB each)."""
 
 STAGING_MARKER = ".maglev-twin-staging"
 """File inside a staging folder holding "<host tag> <pid>": proof that the folder is ours."""
@@ -69,16 +72,24 @@ class OutputFile:
 
     option: str
     path: Path
-    min_free_bytes: int = 0
+    min_free_bytes: int = FILE_MIN_FREE_BYTES
 
 
 @dataclass(frozen=True)
 class OutputFolder:
-    """A folder a command will write, with the names of the files it puts there."""
+    """A folder a command will write, with the names of the files it puts there and the free
+    space (bytes) it needs before it starts (None: FILE_MIN_FREE_BYTES per file)."""
 
     option: str
     path: Path
     files: tuple[str, ...]
+    min_free_bytes: int | None = None
+
+    @property
+    def free_bytes_needed(self) -> int:
+        """min_free_bytes, or FILE_MIN_FREE_BYTES for each file named."""
+        return len(self.files) * FILE_MIN_FREE_BYTES if self.min_free_bytes is None \
+            else self.min_free_bytes
 
 
 # ---- checks before the work
@@ -180,6 +191,7 @@ def _check_folder(out: OutputFolder) -> None:
             raise OutputError(f"{out.option}: {out.path / name} is a folder, and this command "
                               "writes a file of that name")
         _check_not_special(out.option, out.path / name)
+    _check_free(out.option, out.path, out.free_bytes_needed)
 
 
 def check_outputs(*outputs: OutputFile | OutputFolder) -> None:
@@ -348,10 +360,14 @@ def staged_file(path: str | Path, min_free_bytes: int = 0) -> Iterator[Path]:
         raise error from exc
 
 
-def _commit_folder(tmp: Path, path: Path) -> None:
+def _commit_folder(tmp: Path, path: Path, outputs: tuple[str, ...]) -> None:
     """Move the staged folder's content to `path`: one rename if `path` does not exist, else
-    file by file (the staging folder then sits inside `path`, or beside it)."""
+    file by file (the staging folder then sits inside `path`, or beside it), removing each of
+    `outputs` that `path` holds and the staged folder does not."""
     os.unlink(tmp / STAGING_MARKER)
+    for name in outputs:
+        if not (tmp / name).exists() and (path / name).is_file():
+            os.unlink(path / name)
     if not os.path.lexists(path):
         try:
             os.rename(tmp, path)
@@ -365,11 +381,12 @@ def _commit_folder(tmp: Path, path: Path) -> None:
 
 
 @contextlib.contextmanager
-def staged_dir(path: str | Path) -> Iterator[Path]:
+def staged_dir(path: str | Path, outputs: tuple[str, ...] = ()) -> Iterator[Path]:
     """Yield a staging folder on the target's file system (inside `path` if it exists, else
     beside it); on success its files move into `path`; on failure it and any folder made for
-    it are removed, and OS errors are raised as OutputError. Files already in `path` that are
-    not rewritten stay."""
+    it are removed, and OS errors are raised as OutputError. `outputs`: every file name the
+    command can write there; one of them left by an earlier run and not written this time is
+    removed on success (an earlier channel's figure). Other files in `path` stay."""
     path = Path(path)
     home = path if path.is_dir() else path.parent
     created: list[Path] = []
@@ -383,7 +400,7 @@ def staged_dir(path: str | Path) -> Iterator[Path]:
         os.mkdir(tmp)
         (tmp / STAGING_MARKER).write_text(f"{HOST_TAG} {os.getpid()}\n")
         yield tmp
-        _commit_folder(tmp, path)
+        _commit_folder(tmp, path, outputs)
     except BaseException as exc:
         error = _failure(exc, path, home, tmp)
         if tmp is not None:
