@@ -1,7 +1,10 @@
 """Shared fixtures."""
 
 import os
+import select
 import subprocess
+import sys
+import termios
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -36,3 +39,24 @@ def mount_tmpfs(tmp_path: Path) -> Iterator[Callable[..., Path]]:
     yield mount
     for point in reversed(mounted):
         subprocess.run(["umount", str(point)], check=True)
+
+
+@pytest.fixture
+def on_terminal(monkeypatch: pytest.MonkeyPatch) -> Callable[..., tuple[object, str]]:
+    """Run fn(*args) with sys.stderr on a real pseudo-terminal (100 columns): returns fn's
+    result and the text drawn there (io/progress draws only on a terminal)."""
+    def run(fn: Callable[..., object], *args: object) -> tuple[object, str]:
+        master, slave = os.openpty()
+        termios.tcsetwinsize(slave, (24, 100))
+        chunks = []
+        with os.fdopen(slave, "w") as terminal:
+            with monkeypatch.context() as patch:
+                patch.setattr(sys, "stderr", terminal)
+                result = fn(*args)
+                terminal.flush()
+            while select.select([master], [], [], 0.2)[0]:  # a read returns one write at a time
+                chunks.append(os.read(master, 65536))
+        os.close(master)
+        return result, b"".join(chunks).decode()
+
+    return run

@@ -142,10 +142,11 @@ def test_digital_gain_plane_is_the_sampled_loop() -> None:
         direct = build_linear_model(plane.at(kp, kd), controller=plane.controller_at(kp, kd))
         assert np.allclose(plane.matrix(kp, kd), direct.a, rtol=0, atol=1e-9)
     kp, kd = np.array([2.0, 5.0, 20.0]), np.array([0.002, 0.01])
+    rows_done = []  # the slow eigenvalue route reports each K_d row (stability's progress)
     digital, method = stability_map(sc.params, Direction.VERTICAL, kp, kd,
-                                    controller=sc.controller)
+                                    controller=sc.controller, done=lambda: rows_done.append(1))
     analog, _ = stability_map(sc.params, Direction.VERTICAL, kp, kd)
-    assert method == "eig-discrete"
+    assert method == "eig-discrete" and len(rows_done) == len(kd)
     assert digital[0, :2].all() and (analog >= digital).all()
     assert analog[1].all() and not digital[1].any()  # K_d = 0.01 s: lost at 20 kHz
 

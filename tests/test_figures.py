@@ -4,10 +4,7 @@ they are written."""
 from __future__ import annotations
 
 import json
-import os
-import select
-import sys
-import termios
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -227,8 +224,8 @@ def test_verdict_markers_distinct(vertical_map: tuple) -> None:
 
 
 def test_liftoff_figure_command_default_out_and_shipped_scenarios(
-        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
-) -> None:
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str],
+        on_terminal: Callable[..., tuple[object, str]]) -> None:
     from maglev_twin.cli.liftoff_figure import SHIPPED_SCENARIOS
 
     assert all((SHIPPED_SCENARIOS / f"liftoff_{n}.toml").is_file() for n in GAINS)
@@ -239,19 +236,10 @@ def test_liftoff_figure_command_default_out_and_shipped_scenarios(
             f"[simulation]\nduration = 0.002\n[initial]\non_pads = true\n"
             f"[parameters.control.vertical]\nkp = {kp}\nkd = {kd}\n")
     monkeypatch.chdir(tmp_path)
-    master, slave = os.openpty()  # progress on stderr: drawn on a terminal (on a pipe, as
-    termios.tcsetwinsize(slave, (24, 100))  # under capsys, io/progress draws nothing)
-    with os.fdopen(slave, "w") as terminal:
-        monkeypatch.setattr(sys, "stderr", terminal)
-        assert main(["liftoff-figure", "--scenarios", str(folder), "--channel", "z2"]) == 0
-        chunks = []
-        while select.select([master], [], [], 0.2)[0]:  # a pty read returns one write at a time
-            chunks.append(os.read(master, 65536))
-    os.close(master)
-    monkeypatch.undo()
-    drawn = b"".join(chunks).decode()
+    status, drawn = on_terminal(main, ["liftoff-figure", "--scenarios", str(folder),
+                                       "--channel", "z2"])
+    assert status == 0
     assert "lift-offs" in drawn and "4/4" in drawn
-    monkeypatch.chdir(tmp_path)
     out = Path("runs") / "liftoff_figure" / "liftoff_z2.png"
     assert capsys.readouterr().out.strip() == str(out)
     image = imread(out)

@@ -8,12 +8,10 @@ import json
 import os
 import pickle
 import re
-import select
 import signal
 import socket
 import subprocess
 import sys
-import termios
 import threading
 import time
 from pathlib import Path
@@ -592,21 +590,14 @@ def test_sweep_figure_is_a_verdict_map_or_a_scatter(reference, tmp_path, cluster
     assert not any(isinstance(c, QuadMesh) for c in ax.collections)
 
 
-def test_progress_draws_on_a_terminal_only(monkeypatch):
-    master, slave = os.openpty()
-    termios.tcsetwinsize(slave, (24, 100))
-    with os.fdopen(slave, "w") as terminal:
-        monkeypatch.setattr(sys, "stderr", terminal)
+def test_progress_draws_on_a_terminal_only(monkeypatch, on_terminal):
+    def bars() -> None:
         with progress(10, "sweep", True, initial=4, unit="point") as bar:
             bar.update(6)
         with progress(10, "quiet", False) as bar:
             bar.update(10)
-        terminal.flush()
-        chunks = []
-        while select.select([master], [], [], 0.2)[0]:  # a pty read returns one write at a time
-            chunks.append(os.read(master, 65536))
-        drawn = b"".join(chunks).decode()
-    os.close(master)
+
+    _, drawn = on_terminal(bars)
     assert "sweep" in drawn and "10/10" in drawn and "4/10" in drawn and "quiet" not in drawn
     read_end, write_end = os.pipe()
     with os.fdopen(write_end, "w") as pipe:

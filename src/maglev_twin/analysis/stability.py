@@ -36,7 +36,7 @@ Bounds are found by root-finding on the largest real part crossing zero, not rea
 from __future__ import annotations
 
 import functools
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -288,7 +288,8 @@ class GainPlane:
 def stability_map(p: Parameters, direction: Direction, kp: np.ndarray, kd: np.ndarray,
                   ki: float | None = None, td: float | None = None,
                   method: str = "auto", controller: Controller | None = None,
-                  mode: str | None = None) -> tuple[np.ndarray, str]:
+                  mode: str | None = None, done: Callable[[], object] | None = None
+                  ) -> tuple[np.ndarray, str]:
     """Stable mask (len(kd), len(kp)) over the grid; the other direction keeps p's gains.
 
     method: "routh" (structured only), "eig" (full eigenvalues at every cell, two threads),
@@ -296,7 +297,8 @@ def stability_map(p: Parameters, direction: Direction, kp: np.ndarray, kd: np.nd
     With a modal `controller` and `mode`, the plane is that mode's PID. With a digital PID
     `controller` (no mode), the discrete-time loop's eigenvalues at every cell (method
     "eig-discrete"; "routh" and "blocks" are continuous-time only).
-    Returns the mask and the method used.
+    Returns the mask and the method used. `done` is called as each K_d row of an eigenvalue
+    map is finished (the slow route: seconds), not by the others.
     """
     kp, kd = np.asarray(kp, float), np.asarray(kd, float)
     if method not in ("auto", "routh", "eig", "blocks"):
@@ -307,16 +309,16 @@ def stability_map(p: Parameters, direction: Direction, kp: np.ndarray, kd: np.nd
             raise ParameterError("stability: the Routh route needs delta = 0 and equal gains")
         plane = GainPlane(p, direction, controller, mode)
         if plane.dt:
-            return _eig_mask(plane, kp, kd), "eig-discrete"
+            return _eig_mask(plane, kp, kd, done), "eig-discrete"
         if method == "eig":
-            return _eig_mask(plane, kp, kd), "eig"
+            return _eig_mask(plane, kp, kd, done), "eig"
         return block_mask(plane, kp, kd)
     q = _direction_gains(p, direction, ki, td)
     if controller is not None and controller.digital:
         if method == "routh":
             raise ParameterError("stability: the Routh route is continuous-time only; a "
                                  "digital controller's map uses the discrete-loop eigenvalues")
-        return _eig_mask(GainPlane(q, direction, controller), kp, kd), "eig-discrete"
+        return _eig_mask(GainPlane(q, direction, controller), kp, kd, done), "eig-discrete"
     if method == "routh" and not structured(q):
         raise ParameterError("stability: the Routh route needs delta = 0 and equal gains")
     if method == "routh" or (method == "auto" and structured(q)):
@@ -332,14 +334,19 @@ def stability_map(p: Parameters, direction: Direction, kp: np.ndarray, kd: np.nd
                 mask[:] = False
         return mask, "routh"
     if method == "eig":
-        return _eig_mask(GainPlane(q, direction), kp, kd), "eig"
+        return _eig_mask(GainPlane(q, direction), kp, kd, done), "eig"
     return block_mask(GainPlane(q, direction), kp, kd)
 
 
-def _eig_mask(plane: GainPlane, kp: np.ndarray, kd: np.ndarray) -> np.ndarray:
-    """Stable mask over the grid by eigenvalues of the affine closed loop, two threads."""
+def _eig_mask(plane: GainPlane, kp: np.ndarray, kd: np.ndarray,
+              done: Callable[[], object] | None = None) -> np.ndarray:
+    """Stable mask over the grid by eigenvalues of the affine closed loop, two threads;
+    `done` is called as each K_d row is finished."""
     def row(kd_value: float) -> np.ndarray:
-        return np.array([plane.abscissa(k, kd_value) < 0 for k in kp])
+        out = np.array([plane.abscissa(k, kd_value) < 0 for k in kp])
+        if done is not None:
+            done()
+        return out
 
     if not plane.polynomial:  # assemble the lazily built matrices once, before the threads
         plane.matrix(0.0, 0.0)

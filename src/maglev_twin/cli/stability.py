@@ -47,6 +47,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     cmd.add_argument("--mode", choices=list(MODES), default=None,
                      help="modal controller: map this mode's (K_p, K_d) plane")
     cmd.add_argument("--json", action="store_true", help="print one JSON object")
+    cmd.add_argument("--quiet", action="store_true",
+                     help="no progress bar on stderr (an eigenvalue map for --plot)")
     cmd.add_argument("--plot", type=output_path, default=None,
                      help="write the region figure to this PNG")
     cmd.add_argument("--grid", type=grid_points, default=None,
@@ -121,11 +123,15 @@ def run(args: argparse.Namespace) -> int:
         "seconds": round(elapsed, 3),
     }
     if args.plot is not None:
+        from ..io.progress import progress
         from ..io.region_plot import plot_region, region_grid
 
         kp, kd = region_grid(p, args.grid, controller is not None and controller.digital)
-        mask, method = stability_map(p, direction, kp, kd, ki=ki, td=td,
-                                     controller=controller, mode=args.mode)
+        with progress(len(kd), "stability map", not args.quiet, unit="row") as bar:
+            mask, method = stability_map(p, direction, kp, kd, ki=ki, td=td,
+                                         controller=controller, mode=args.mode,
+                                         done=bar.update)
+            bar.update(len(kd) - bar.n)  # the Routh and block routes finish at once
         plot_region(mask, kp, kd, args.plot, bounds=bounds, method=method,
                     title=f"{args.mode or direction.value}: stable region, K_i = {ki:g} 1/s, "
                           f"T_d = {td:g} s, delta = {p.geometry.delta:g} m, "
