@@ -108,7 +108,10 @@ def test_bad_values_name_the_key(data, message):
     ({"geometry": {"b": 0.5}}, "geometry.b: magnet at y = 0.5 m lies outside the table "
                                "(half-width 0.08315 m"),
     ({"geometry": {"b": 0.07}, "table": {"mass": 30.0}}, "geometry.b/table.mass: magnet at y"),
-    ({"geometry": {"delta": 0.2}}, "geometry.delta: magnet plane at z = -0.2 m lies outside"),
+    ({"geometry": {"delta": 0.2}}, "geometry.delta: magnet plane (delta = 0.2 m: the CoM's "
+                                   "height above it) at z = -0.2 m lies outside the table"),
+    ({"geometry": {"delta": -1.0}}, "geometry.delta: magnet plane (delta = -1 m: the CoM's "
+                                    "height above it) at z = 1 m lies outside the table"),
     ({"geometry": {"motor_height": -0.1}}, "geometry.motor_height: motor force line at z = "
                                            "-0.1 m lies outside the table (half-height"),
     ({"magnet": {"vertical_gap": 1e-4}}, "magnet.vertical_gap: landing clearance 0.0001 m "

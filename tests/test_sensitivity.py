@@ -119,7 +119,7 @@ def test_lock_in_and_peak_by_hand() -> None:
 def test_cli_json_keys(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "sens"
     assert main(["sensitivity", str(SCENARIOS / "liftoff_B.toml"), "--channels", "z1",
-                 "--f-low", "2900", "--f-high", "3050", "--per-decade", "40", "--refine", "0",
+                 "--f-low", "2800", "--f-high", "3150", "--per-decade", "100", "--refine", "0",
                  "--out", str(out), "--json", "--quiet"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert set(report["channels"]) == {"z1"} and report["zone"] == "B"
@@ -134,6 +134,16 @@ def test_cli_json_keys(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> No
     assert (out / "bode_z1.png").stat().st_size > 10_000
     assert json.loads((out / "summary.json").read_text())["channels"]["z1"]["ms_measured"] == (
         report["channels"]["z1"]["ms_measured"])
+    assert report["channels"]["z1"]["peak_in_band"] and report["peaks_in_band"]
+    # a band below set B's 2967 Hz peak: its largest |S| is on the edge, a lower bound only
+    assert main(["sensitivity", str(SCENARIOS / "liftoff_B.toml"), "--channels", "z1",
+                 "--f-low", "2000", "--f-high", "2500", "--per-decade", "30", "--refine", "0",
+                 "--out", str(out), "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert "the peak lies outside 2000-2500 Hz" in text and "or worse measured" in text
+    summary = json.loads((out / "summary.json").read_text())
+    assert not summary["channels"]["z1"]["peak_in_band"] and not summary["peaks_in_band"]
+    assert summary["channels"]["z1"]["ms_measured"] < summary["channels"]["z1"]["ms_analytic"]
 
 
 @pytest.mark.parametrize("args, needle", [

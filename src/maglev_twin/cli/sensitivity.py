@@ -197,6 +197,7 @@ def _report(m: Any, scenario: Any, names: list[str], wall: float) -> dict[str, A
         "f_range_hz": [float(m.frequency_hz.min()), float(m.frequency_hz.max())],
         "twin_steps": m.steps, "wall_time_s": wall,
         "zone": worst_zone([e["zone_measured"] for e in channels.values()]),
+        "peaks_in_band": all(e["peak_in_band"] for e in channels.values()),
         "zone_analytic": worst_zone([e["zone_analytic"] for e in channels.values()]),
         "zone_limits": {zone: limit for limit, zone in ISO_ZONE_LIMITS},
         "saturated": any(e["saturated_points"] for e in channels.values()),
@@ -222,11 +223,16 @@ def _print(r: dict[str, Any], out: Path, rrd: Path | None) -> None:
             dev = f", |S| {100 * pt['abs_s_deviation_rel']:+.1f} % off the analytic"
             print(f"     current at its limit at {pt['frequency_hz']:.4g} Hz "
                   f"({pt['clamped_channel_steps']} clipped channel-steps){dev}")
+        if not e["peak_in_band"]:
+            print(f"     the peak lies outside {r['f_range_hz'][0]:g}-{r['f_range_hz'][1]:g} "
+                  f"Hz (largest |S| at the band's edge, or the analytic peak beyond it): the "
+                  f"measured M_s and zone are lower bounds")
         if "continuous_approximation" in e:
             ca = e["continuous_approximation"]
             print(f"     (the continuous loop of the same law: M_s {ca['ms']:.3f} at "
                   f"{ca['peak_hz']:.4g} Hz, zone {ca['zone']})")
-    print(f"worst zone {r['zone']} measured (ISO 14839-3:2006: Ms < 3 A, < 4 B, < 5 C, else D)"
+    print(f"worst zone {r['zone']}{'' if r['peaks_in_band'] else ' or worse'} measured "
+          f"(ISO 14839-3:2006: Ms < 3 A, < 4 B, < 5 C, else D)"
           + ("" if not r["saturated"] else "; some points saturated (see above)"))
     written = [str(out)] + ([str(rrd)] if rrd is not None else [])
     print("wrote " + ", ".join(written))

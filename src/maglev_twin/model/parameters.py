@@ -493,7 +493,8 @@ def _validate(p: Parameters, given: set[str], prefix: str) -> None:
     inside = (("geometry.a1", "sensor at x", g.a1, 0, "half-length"),
               ("geometry.a", "magnet at x", g.a, 0, "half-length"),
               ("geometry.b", "magnet at y", g.b, 1, "half-width"),
-              ("geometry.delta", "magnet plane at z", -g.delta, 2, "half-height"),
+              ("geometry.delta", f"magnet plane (delta = {g.delta:g} m: the CoM's height "
+               f"above it) at z", -g.delta, 2, "half-height"),
               ("geometry.motor_height", "motor force line at z", g.motor_height, 2,
                "half-height"))
     for key, what, value, axis, extent in inside:

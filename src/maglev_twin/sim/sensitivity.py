@@ -361,8 +361,12 @@ def channel_report(m: Measurement, i: int) -> dict[str, Any]:
     saturated = m.clamped[i] > 0
     worst = int(np.argmax(m.limit_fraction[i]))
     dev = np.abs(s) / np.abs(m.s_analytic[i]) - 1.0
+    top = int(np.argmax(np.abs(s)))
     entry: dict[str, Any] = {
         "ms_measured": ms, "peak_hz_measured": f_peak, "zone_measured": iso_zone(ms),
+        # a maximum on the band's edge, or an analytic peak outside it, is not the peak: the
+        # measured M_s and zone are then lower bounds
+        "peak_in_band": bool(0 < top < f.size - 1 and f[0] <= pk.frequency_hz <= f[-1]),
         "ms_analytic": pk.ms, "peak_hz_analytic": pk.frequency_hz, "zone_analytic": pk.zone,
         "ms_error_rel": ms / pk.ms - 1.0, "peak_hz_error_rel": f_peak / pk.frequency_hz - 1.0,
         "analytic_model": m.plan.analytic_kind,
