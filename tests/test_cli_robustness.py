@@ -180,8 +180,10 @@ def test_closed_pipe_exits_quietly(tmp_path, monkeypatch, capsys, args):
 
 def test_reader_gone_before_output_has_no_traceback(tmp_path):
     """`maglev-twin modes ... | head -3` with the reader gone first, so that the write surely
-    fails, in a real process (a failed flush at interpreter exit printed a traceback too)."""
-    proc = subprocess.Popen([sys.executable, "-m", "maglev_twin", "modes", LIFTOFF],
+    fails, in a real process (a failed flush at interpreter exit printed a traceback too).
+    `schema` stands for `modes` here: the same print path, without importing python-control
+    (`modes` itself is test_closed_pipe_exits_quietly's, in process)."""
+    proc = subprocess.Popen([sys.executable, "-m", "maglev_twin", "schema", "scenario"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path,
                             env={**os.environ, "PYTHONPATH": str(ROOT / "src")})
     proc.stdout.close()

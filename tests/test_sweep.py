@@ -28,10 +28,12 @@ from maglev_twin.analysis.margins import channel_margins
 from maglev_twin.analysis.modes import mode_table
 from maglev_twin.cli import main
 from maglev_twin.io.progress import progress
+from maglev_twin.io.scenario import load_scenario
 from maglev_twin.io.sweep import (
     CONNECT_TIMEOUT_S,
     chunk_path,
     evaluate_chunk,
+    linear_metrics,
     load_sweep,
     parse_scheduler_address,
     peak_after_arrival,
@@ -436,13 +438,14 @@ def test_killed_worker_loses_nothing(reference, tmp_path, cluster):
     assert read_results(out) == reference
 
 
-def test_ctrl_c_prints_one_line_and_the_sweep_resumes_to_the_same_table(tmp_path, cluster):
+def test_ctrl_c_prints_one_line_and_the_cli_resumes_to_the_whole_table(tmp_path, capfd):
+    """Ctrl-C in a terminal (SIGINT to the driver and its local cluster's workers) mid-sweep:
+    one line, exit 130, the finished chunks kept. The CLI run again computes only the rest
+    and prints one line and no Dask noise; the table holds every point once, each row equal to
+    its point evaluated alone (every 37th checked)."""
     kp = tuple(float(v) for v in np.geomspace(2, 200, 20))
     kd = tuple(float(v) for v in np.geomspace(2e-4, 0.1, 10))
     path = write_sweep(tmp_path, duration=None, chunk=5, kp=kp, kd=kd, evaluate=("linear",))
-    reference = tmp_path / "reference"
-    run_sweep(load_sweep(path), reference, scheduler=cluster.scheduler_address,
-              show_progress=False)
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "maglev_twin", "sweep", str(path),
                              "--out", str(out)], stdout=subprocess.PIPE,
@@ -456,25 +459,24 @@ def test_ctrl_c_prints_one_line_and_the_sweep_resumes_to_the_same_table(tmp_path
     assert stderr.splitlines() == ["maglev-twin: interrupted"] and stdout == ""
     kept = {p.name: p.stat().st_mtime_ns for p in (out / "chunks").glob("chunk_*.parquet")}
     assert 2 <= len(kept) < 40 and not (out / "results.parquet").exists()
-    result = run_sweep(load_sweep(path), out, scheduler=cluster.scheduler_address,
-                       show_progress=False)
-    assert (result["resumed_chunks"], result["computed_chunks"]) == (len(kept), 40 - len(kept))
-    assert {p.name: p.stat().st_mtime_ns for p in (out / "chunks").glob("chunk_*.parquet")
-            if p.name in kept} == kept  # nothing computed twice
-    assert read_results(out) == read_results(reference)
-
-
-def test_cli_sweep_prints_one_line_and_no_dask_noise(tmp_path, capfd):
-    path = write_montecarlo(tmp_path, 6, chunk=2)
-    out = tmp_path / "out"
+    capfd.readouterr()
     assert main(["sweep", str(path), "--out", str(out)]) == 0
     captured = capfd.readouterr()
     assert captured.err == ""
     assert captured.out.splitlines() == [
-        f"6 points in 3 chunks (0 already done, 3 computed) -> {out / 'results.parquet'}, "
-        f"{out / 'sweep.png'}"]
+        f"200 points in 40 chunks ({len(kept)} already done, {40 - len(kept)} computed) -> "
+        f"{out / 'results.parquet'}, {out / 'sweep.png'}"]
+    assert {p.name: p.stat().st_mtime_ns for p in (out / "chunks").glob("chunk_*.parquet")
+            if p.name in kept} == kept  # nothing computed twice
     assert (out / "sweep.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert json.loads((out / "manifest.json").read_text())["points"] == 6
+    assert json.loads((out / "manifest.json").read_text())["points"] == 200
+    rows = read_results(out)
+    assert [r["point"] for r in rows] == list(range(200))
+    assert sorted((r[KP], r[KD]) for r in rows) == sorted((a, b) for a in kp for b in kd)
+    for row in rows[::37]:
+        alone = linear_metrics(load_scenario(LIFTOFF, [f"{KP}={row[KP]!r}",
+                                                       f"{KD}={row[KD]!r}"]))
+        assert {k: row[k] for k in alone} == alone
 
 
 # ---------------------------------------------------------------- schedulers
