@@ -195,12 +195,16 @@ def test_twin_run_follows_the_sampled_loop_response() -> None:
 
 
 def test_digital_bounds_do_not_depend_on_a_coarse_grid() -> None:
-    """A 10 x 10 bracketing grid falls between the lines of the 20 kHz scenario's narrow
-    region; the bounds refine it and agree with a 60 x 60 grid's."""
-    from maglev_twin.analysis.stability import Direction, stability_bounds
+    """The 20 kHz scenario's region is narrow (K_d < 4 ms of the 0.15 s span): the log-spaced
+    K_d lines of a 10 x 10 bracketing grid still meet it (a linear spacing found no stable
+    cell), and its bounds agree with a 60 x 60 grid's."""
+    from maglev_twin.analysis.stability import Direction, default_grid, stability_bounds
 
     sc = load_scenario(SCENARIOS / "digital_20khz.toml")
     g = sc.params.control.vertical
+    mask, _ = stability_map(sc.params, Direction.VERTICAL, *default_grid(10),
+                            controller=sc.controller)
+    assert mask.sum() == 4
     coarse, fine = (stability_bounds(sc.params, Direction.VERTICAL, ki=g.ki, td=g.td,
                                      controller=sc.controller, grid=n, names=("kp_max",))
                     for n in (10, 60))

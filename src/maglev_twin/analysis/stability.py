@@ -520,12 +520,18 @@ class Bound:
 GRID_KP = (0.05, 1000.0)
 """K_p span (V/V) of default_grid, log-spaced."""
 GRID_KD = (0.0, 0.15)
-"""K_d span (s) of default_grid, linear."""
+"""K_d span (s) of default_grid: 0, then log-spaced from GRID_KD_LOW."""
+GRID_KD_LOW = 1e-5
+"""Least nonzero K_d (s) of default_grid, below every K_d,min met (2e-4 s for Table 1); a
+log spacing puts as many lines in a narrow region (a 20 kHz loop's K_d < 4 ms) as in a wide
+one, where a linear spacing left a coarse grid no stable cell there."""
 
 
 def default_grid(n: int = 200) -> tuple[np.ndarray, np.ndarray]:
-    """A (K_p, K_d) grid wide enough for Table 1: K_p log-spaced 0.05-1000, K_d 0-0.15 s."""
-    return np.geomspace(*GRID_KP, n), np.linspace(*GRID_KD, n)
+    """A (K_p, K_d) grid wide enough for Table 1: K_p log-spaced 0.05-1000, K_d 0 and
+    log-spaced 1e-5-0.15 s."""
+    return np.geomspace(*GRID_KP, n), np.concatenate([[GRID_KD[0]], np.geomspace(
+        GRID_KD_LOW, GRID_KD[1], n - 1)])
 
 
 def line_point(along_kp: bool, x: float, y: float) -> tuple[float, float]:
