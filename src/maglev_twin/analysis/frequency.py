@@ -1,4 +1,4 @@
-"""Frequency-domain views of the closed loop, for any (analog) controller.
+"""Frequency-domain views of the closed loop, for any controller, analog or digital.
 
 - **Loops.** L(jω) of each channel loop (broken at its amplifier input, the others closed:
   :func:`~maglev_twin.analysis.margins.channel_loop`) and, for a modal controller, of each
@@ -24,6 +24,33 @@ pole of the systems whose responses are drawn: a lightly damped peak is at most 
 so points are added at a spacing of PEAK_SPACING ζω_n across ±PEAK_HALF_WIDTH ζω_n of its
 damped frequency; the log grid alone resolves the broad peaks of well-damped poles. Peaks
 reported in numbers are then refined by a bounded search between the grid neighbours.
+
+**Digital controllers** (sample time T, optional one-sample delay; the sampled loop of
+:mod:`.linear_model`). The loops are L(z) of the same cuts, on z = e^{jωT}; the grid stops at
+the Nyquist frequency π/T (1/(2T) Hz), and its refinement seeds are the sampled loop's poles
+mapped by s = ln(z)/T (:func:`~.linear_model.continuous_equivalent`). The two views that
+involve the continuous machine are defined by the *fundamental harmonic* of the sampled-data
+system, the response a shaker and a lock-in analyser (or an H1 estimate) would measure:
+
+- A force F e^{jωt} on the continuous plant gives, in steady state, samples x(kT) = X e^{jωkT}
+  exactly (the loop is T-periodic). Over one sample the plant integrates the sinusoid exactly,
+  x_p[k+1] = Φ x_p[k] + Γ_u u[k] + Γ_F(ω) e^{jωkT} with Φ = e^{AT} and Γ_F(ω) =
+  (jωI - A)^-1 (e^{jωT} I - Φ) B_F (not the ZOH Γ: the force is not held), so X =
+  (e^{jωT} I - A_loop)^-1 [Γ_F; 0] and the command U = u_x X. The held staircase u(t) has the
+  fundamental H0(ω) U with the hold's H0(ω) = (1 - e^{-jωT})/(jωT) = e^{-jωT/2} sinc(ωT/2), so
+  the displacement's component at ω is exactly (:func:`sampled_compliance`)
+
+      Y(ω) = C_y (jωI - A)^-1 (B_F + B_u H0(ω) U).
+
+  The aliases at ω + 2πm/T (m ≠ 0) that the hold also puts into the displacement are other
+  frequencies and not part of the compliance at ω. As T -> 0 this tends to the continuous
+  compliance (tested at 1 MHz). The transfer from a ZOH'd force to the sampled displacement
+  (the discrete model's own wrench input) was not chosen: a shaker's force is not held, and
+  the samples miss what happens between them; the two agree well below Nyquist.
+- A pair's stiffness: the collocated sensor sees the pure sinusoid, so its samples are exact
+  and unaliased; the chain is A_s/(1 + jωT_s), the controller's discrete G(e^{jωT}), the
+  delay e^{-jωT} (if any), the hold's H0(ω), A_a/(1 + jωT_a): K = k_i A_a A_s G(e^{jωT})
+  e^{-jωT} H0(ω)/((1 + jωT_s)(1 + jωT_a)) - k_s, the force's fundamental per displacement.
 """
 
 from __future__ import annotations
@@ -34,13 +61,15 @@ from typing import Any
 
 import control
 import numpy as np
+import scipy.linalg
 from scipy.optimize import minimize_scalar
 
 from ..controllers.controller import Controller
 from ..controllers.modal import MODES
 from ..model.parameters import CHANNELS, Parameters
-from .linear_model import LinearModel, build_linear_model
+from .linear_model import LinearModel, build_linear_model, continuous_equivalent
 from .margins import (
+    RESPONSE_CHUNK,
     Margins,
     broken_at,
     channel_cut,
@@ -99,6 +128,20 @@ def frequency_grid(poles: Sequence[np.ndarray], f_min: float = F_MIN_HZ,
     return np.unique(np.concatenate(parts))
 
 
+def grid_top_hz(dt: float) -> float:
+    """Highest frequency (Hz) of the default grid: F_MAX_HZ, or for a sampled loop (dt > 0,
+    s) the Nyquist frequency 1/(2 dt) if that is lower."""
+    return F_MAX_HZ if not dt else min(F_MAX_HZ, 0.5 / dt)
+
+
+def hold_gain(omega: np.ndarray, dt: float) -> np.ndarray:
+    """Fundamental gain of a zero-order hold of period dt (s) at ω (rad/s): the component at ω
+    of the staircase holding the samples of e^{jωt}, (1 - e^{-jωdt})/(jωdt) = e^{-jωdt/2}
+    sinc(ωdt/2) (1 at dt = 0)."""
+    x = np.asarray(omega, float) * dt
+    return np.exp(-0.5j * x) * np.sinc(x / (2 * np.pi))
+
+
 def siso_response(sys: control.StateSpace, omega: np.ndarray) -> np.ndarray:
     """Response (complex, len(ω)) of a SISO StateSpace at jω."""
     return frequency_response(sys, omega)
@@ -121,22 +164,28 @@ def refine_peak(fn: Callable[[np.ndarray], np.ndarray], omega: np.ndarray,
 
 
 def compliance_system(model: LinearModel, dof: str) -> control.StateSpace:
-    """The closed loop from the wrench on `dof` (a COMPLIANCE_DOFS name) to its displacement."""
+    """The closed loop from the wrench on `dof` (a COMPLIANCE_DOFS name) to its displacement
+    (for a sampled loop: from the wrench held over each sample to the sampled displacement,
+    not the compliance of the views, see :func:`sampled_compliance`)."""
     _, out, inp = next(x for x in COMPLIANCE_DOFS if x[0] == dof)
     j = model.inputs.index(inp)
     i = model.outputs.index(out)
-    return control.ss(model.a, model.b[:, [j]], model.c[[i]], model.d[[i]][:, [j]])
+    return control.ss(model.a, model.b[:, [j]], model.c[[i]], model.d[[i]][:, [j]], model.dt)
 
 
 def pair_stiffness(p: Parameters, controller: Controller, omega: np.ndarray) -> np.ndarray:
     """K(jω) (N/m, complex, shape (6, len(ω))) of each pair, CHANNELS order (module docstring):
-    k(ω) = K.real, c(ω) = K.imag / ω."""
+    k(ω) = K.real, c(ω) = K.imag / ω. A digital controller's G is its discrete law at
+    e^{jωT}, times the delay's e^{-jωT} and the hold's fundamental gain (:func:`hold_gain`)."""
     k = controller.as_statespace()
+    dt = float(controller.sample_time) if controller.digital else 0.0
     g = responses(np.asarray(k.A, float).reshape(k.nstates, k.nstates),
                   np.asarray(k.B, float).reshape(k.nstates, 6),
                   np.asarray(k.C, float).reshape(6, k.nstates), np.asarray(k.D, float),
-                  omega)
+                  omega, dt)
     gd = np.array([g[n, n] for n in range(len(CHANNELS))])
+    if dt:
+        gd = gd * (hold_gain(omega, dt) * np.exp(-1j * omega * dt * controller.delay))
     e = p.electronics
     consts = p.channel_arrays()
     chain = (e.sensor_gain * e.amplifier_gain
@@ -170,6 +219,17 @@ class FrequencyViews:
     compliance_peaks: dict[str, Peak]
     stiffness: dict[str, np.ndarray]
     stable: bool
+    loop: str = "continuous-time loop"
+    """Which loop (:func:`~.linear_model.loop_description`)."""
+    dt: float = 0.0
+    """0, or the sample time T (s) of a digital loop (the grid then ends at π/T)."""
+    delay: bool = False
+    """A digital loop's one-sample computation delay."""
+
+    @property
+    def nyquist_hz(self) -> float | None:
+        """1/(2T) (Hz) of a digital loop, None for a continuous one."""
+        return 0.5 / self.dt if self.dt else None
 
     @property
     def sensitivity(self) -> dict[str, np.ndarray]:
@@ -198,7 +258,9 @@ class FrequencyViews:
                       for name, h in self.compliance.items()}
         stiffness = {ch: {"k_n_per_m": num(kw.real), "c_ns_per_m": num(kw.imag / self.omega)}
                      for ch, kw in self.stiffness.items()}
-        return {"scenario": self.scenario, "stable": self.stable, "frequency_hz": num(f),
+        return {"scenario": self.scenario, "stable": self.stable, "loop": self.loop,
+                "sample_time_s": self.dt or None, "nyquist_hz": self.nyquist_hz,
+                "frequency_hz": num(f),
                 "loops": loops, "compliance": compliance, "stiffness": stiffness}
 
 
@@ -217,22 +279,75 @@ def named_loops(model: LinearModel) -> dict[str, control.StateSpace]:
 
 
 def loop_poles(model: LinearModel, loops: dict[str, control.StateSpace]) -> list[np.ndarray]:
-    """Poles of the closed loop, of each broken loop and of the controller (the grid's seeds)."""
+    """Poles (1/s) of the closed loop, of each broken loop and of the controller (the grid's
+    seeds); a sampled loop's z mapped by ln(z)/T (the z ~ 0 dropped)."""
     ctl = model.controller.as_statespace()
-    return [np.linalg.eigvals(model.a), *(np.linalg.eigvals(s.A) for s in loops.values()),
-            np.linalg.eigvals(np.asarray(ctl.A, float).reshape(ctl.nstates, ctl.nstates))
-            if ctl.nstates else np.zeros(0)]
+    poles = [np.linalg.eigvals(model.a), *(np.linalg.eigvals(s.A) for s in loops.values()),
+             np.linalg.eigvals(np.asarray(ctl.A, float).reshape(ctl.nstates, ctl.nstates))
+             if ctl.nstates else np.zeros(0)]
+    if model.discrete:
+        poles = [continuous_equivalent(z, model.dt)[0] for z in poles]
+    return poles
+
+
+def view_grid(model: LinearModel, loops: dict[str, control.StateSpace]) -> np.ndarray:
+    """The default grid (rad/s) of `model`'s views: :func:`frequency_grid` of its loop_poles,
+    up to grid_top_hz (a sampled loop's Nyquist frequency)."""
+    return frequency_grid(loop_poles(model, loops), f_max=grid_top_hz(model.dt))
+
+
+def sampled_compliance(model: LinearModel, omega: np.ndarray) -> np.ndarray:
+    """Compliance (COMPLIANCE_DOFS order, shape (5, len(ω)); m/N or rad/(N m)) of each DOF of
+    a sampled loop at ω (rad/s): the fundamental harmonic of the continuous displacement per
+    sinusoidal force on the continuous plant (module docstring), by direct solves,
+    RESPONSE_CHUNK frequencies at a time."""
+    plant, t = model.plant, model.dt
+    if plant is None:
+        raise ValueError("sampled_compliance: needs a sampled loop (model.dt > 0)")
+    n_pl, n = plant.a.shape[0], model.a.shape[0]
+    b_f = plant.b[:, plant.columns([inp for _, _, inp in COMPLIANCE_DOFS])]
+    b_u = plant.b[:, plant.columns([f"uamp_{ch}" for ch in CHANNELS])]
+    c_y = plant.c[plant.rows([out for _, out, _ in COMPLIANCE_DOFS])]
+    u_x = model.c[[model.outputs.index(f"uout_{ch}") for ch in CHANNELS]]
+    phi_bf = scipy.linalg.expm(plant.a * t) @ b_f
+    n_f = b_f.shape[1]
+    out = np.empty((n_f, omega.size), complex)
+    for start in range(0, omega.size, RESPONSE_CHUNK):
+        w = omega[start:start + RESPONSE_CHUNK]
+        z = np.exp(1j * w * t)[:, None, None]
+        # one solve with (jωI - A) for the force's and the commands' continuous paths and
+        # for Γ_F(ω) = (jωI - A)^-1 (z I - Φ) B_F
+        shape = (w.size, n_pl)
+        rhs = np.concatenate([np.broadcast_to(b_f, (*shape, n_f)), z * b_f - phi_bf,
+                              np.broadcast_to(b_u, (*shape, b_u.shape[1]))], axis=2)
+        res = np.linalg.solve(1j * w[:, None, None] * np.eye(n_pl) - plant.a, rhs)
+        gamma = np.zeros((w.size, n, n_f), complex)
+        gamma[:, :n_pl] = res[:, :, n_f:2 * n_f]
+        x = np.linalg.solve(z * np.eye(n) - model.a, gamma)  # the samples' amplitude X
+        u = np.einsum("ij,wjk->wik", u_x, x) * hold_gain(w, t)[:, None, None]
+        path = res[:, :, :n_f] + np.einsum("wij,wjk->wik", res[:, :, 2 * n_f:], u)
+        out[:, start:start + w.size] = np.einsum("ij,wjk->wik", c_y, path).diagonal(
+            axis1=1, axis2=2).T
+    return out
 
 
 def compliances(model: LinearModel, omega: np.ndarray
                 ) -> tuple[dict[str, np.ndarray], dict[str, Peak]]:
-    """Compliance of each DOF on `omega` (rad/s), and its peak refined off the grid."""
+    """Compliance of each DOF on `omega` (rad/s), and its peak refined off the grid: that of
+    compliance_system for a continuous loop, sampled_compliance for a sampled one."""
+    fns: list[Callable[[np.ndarray], np.ndarray]]
+    if model.discrete:
+        fns = [lambda w, r=row: sampled_compliance(model, w)[r]
+               for row in range(len(COMPLIANCE_DOFS))]
+        h = sampled_compliance(model, omega)
+    else:
+        fns = [lambda w, s=compliance_system(model, dof): siso_response(s, w)
+               for dof, _, _ in COMPLIANCE_DOFS]
+        h = np.array([fn(omega) for fn in fns])
     comp, peaks = {}, {}
-    for dof, _, _ in COMPLIANCE_DOFS:
-        sys = compliance_system(model, dof)
-        h = siso_response(sys, omega)
-        comp[dof] = h
-        value, w = refine_peak(lambda w, s=sys: np.abs(siso_response(s, w)), omega, np.abs(h))
+    for row, (dof, _, _) in enumerate(COMPLIANCE_DOFS):
+        comp[dof] = h[row]
+        value, w = refine_peak(lambda w, f=fns[row]: np.abs(f(w)), omega, np.abs(h[row]))
         peaks[dof] = Peak(value, w / (2 * np.pi))
     return comp, peaks
 
@@ -243,19 +358,19 @@ def frequency_views(p: Parameters, controller: Controller, name: str = "",
     adaptive grid of this loop's poles)."""
     model = build_linear_model(p, controller=controller)
     loops = named_loops(model)
-    poles = loop_poles(model, loops)
     if omega is None:
-        omega = frequency_grid(poles)
+        omega = view_grid(model, loops)
     stable = closed_loop_stable(model)
     lw = {k: siso_response(s, omega) for k, s in loops.items()}
     margins = {k: loop_margins(s, k, closed_loop_stable=stable) for k, s in loops.items()}
     comp, peaks = compliances(model, omega)
     kw = pair_stiffness(p, controller, omega)
     stiffness = {ch: kw[n] for n, ch in enumerate(CHANNELS)}
-    return FrequencyViews(name, omega, lw, margins, comp, peaks, stiffness, stable)
+    return FrequencyViews(name, omega, lw, margins, comp, peaks, stiffness, stable,
+                          model.describe(), model.dt, controller.delay)
 
 
 __all__ = ["COMPLIANCE_DOFS", "COMPLIANCE_UNITS", "FrequencyViews", "Peak", "compliance_system",
-           "compliances",
-           "frequency_grid", "frequency_views", "named_cuts", "named_loops", "pair_stiffness",
-           "refine_peak", "siso_response"]
+           "compliances", "frequency_grid", "frequency_views", "grid_top_hz", "hold_gain",
+           "named_cuts", "named_loops", "pair_stiffness", "refine_peak", "sampled_compliance",
+           "siso_response", "view_grid"]

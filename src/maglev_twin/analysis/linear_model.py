@@ -62,6 +62,9 @@ class LinearModel(Plant):
     b_out: np.ndarray | None = None
     """(n, 6): where a voltage added at each controller output, before the computation delay,
     enters (None: at the amplifier input, b_amp)."""
+    plant: Plant | None = None
+    """The continuous-time plant a digital loop samples (None for the continuous loop, whose
+    plant is part of a): the intersample views (compliance) need it."""
     name: ClassVar[str] = "maglev_table"
 
     @property
@@ -230,7 +233,8 @@ def _close_loop_discrete(plant: Plant, ctl: Controller) -> LinearModel:
         b_out[h_] = np.eye(N_CH)
     return LinearModel(a, b, c, d, (*plant.states, *names, *delay_names), inputs, outputs,
                        dofs, (*plant_kinds, *kinds, *(["delay"] * nd)),
-                       (*plant_keys, *keys, *(CHANNELS if nd else ())), ctl, b_amp, t, b_out)
+                       (*plant_keys, *keys, *(CHANNELS if nd else ())), ctl, b_amp, t, b_out,
+                       plant)
 
 
 def close_loop(plant: Plant, ctl: Controller) -> LinearModel:

@@ -42,11 +42,13 @@ from .frequency import (
     COMPLIANCE_DOFS,
     compliances,
     frequency_grid,
-    loop_poles,
+    grid_top_hz,
+    hold_gain,
     named_cuts,
     named_loops,
+    view_grid,
 )
-from .linear_model import LinearModel, close_loop, structural_zero_count
+from .linear_model import LinearModel, close_loop, continuous_equivalent, structural_zero_count
 from .margins import closed_loop_stable, iso_zone, loop_margins
 from .modes import mode_table
 
@@ -131,7 +133,7 @@ class GainSpace:
 
     def controller(self, p: Parameters, gains: Mapping[str, Gains]) -> Controller:
         """The controller with `gains` (by group) in the base controller's structure."""
-        options = {"anti_windup": self.base.anti_windup}
+        options = self.base.rate_options()  # a digital law stays digital, alike
         if self.kind == "modal":
             laws: dict[str, Gains | control.LTI] = {}
             for k, m in enumerate(MODES):
@@ -145,10 +147,7 @@ class GainSpace:
 
 def gain_space(p: Parameters, controller: Controller, per_channel: bool = False) -> GainSpace:
     """The tunable gains of a scenario's controller (ParameterError for a kind without PID
-    gains, or a digital one)."""
-    if controller.digital:
-        raise ParameterError("tune: a digital controller needs the discrete-time analysis "
-                             "(not available for this command yet)")
+    gains)."""
     if controller.kind == "pid":
         gains = dict(controller.gains)
         if per_channel:
@@ -167,56 +166,126 @@ def gain_space(p: Parameters, controller: Controller, per_channel: bool = False)
                          f"(kinds pid and modal)")
 
 
+PRODUCT_BLOCK = 64
+"""Columns per BLAS call in _blocked_product."""
+
+
+def _blocked_product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a @ b for a wide b, as a stack of products of PRODUCT_BLOCK columns each: OpenBLAS runs
+    those single-threaded, and on this shared 2-core machine its threaded product of the whole
+    (e.g. 40 x 22 by 22 x 6500, complex) was 3-10 times slower (einsum's loop 5 times)."""
+    n, k = b.shape
+    pad = (-k) % PRODUCT_BLOCK
+    blocks = np.pad(b, ((0, 0), (0, pad))).reshape(n, -1, PRODUCT_BLOCK).transpose(1, 0, 2)
+    return np.matmul(a, blocks).transpose(1, 0, 2).reshape(a.shape[0], -1)[:, :k]
+
+
 @dataclass(frozen=True)
 class FastLoop:
     """Scores candidate controllers quickly: one eigendecomposition of the closed loop, every
-    transfer as a sum over its modes, maxima on the adaptive grid of the loop's own poles."""
+    transfer as a sum over its modes, maxima on the adaptive grid of the loop's own poles.
+
+    A digital controller's loop is the sampled one (:mod:`.linear_model`): S on z = e^{jωT}
+    up to the Nyquist frequency, stability |z| < 1, and the compliance of the frequency views
+    (:func:`~.frequency.sampled_compliance`, the fundamental harmonic) as a sum over the modes
+    of the sampled loop and of the continuous plant (whose eigendecomposition is made once)."""
 
     p: Parameters
     plant: Plant = field(init=False, repr=False)
     per_decade: int = 100
+    _plant_modes: tuple[np.ndarray, ...] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "plant", build_plant(self.p))
+        plant = build_plant(self.p)
+        object.__setattr__(self, "plant", plant)
+        lam, w = np.linalg.eig(plant.a)
+        winv = np.linalg.inv(w)
+        b_f = plant.b[:, plant.columns([inp for _, _, inp in COMPLIANCE_DOFS])]
+        b_u = plant.b[:, plant.columns([f"uamp_{ch}" for ch in CHANNELS])]
+        c_y = plant.c[plant.rows([out for _, out, _ in COMPLIANCE_DOFS])]
+        # eigenvalues, W, c_y W, W^-1 B_F, W^-1 B_u
+        object.__setattr__(self, "_plant_modes", (lam, w, c_y @ w, winv @ b_f, winv @ b_u))
 
     def model(self, controller: Controller) -> LinearModel:
         return close_loop(self.plant, controller)
+
+    def _sampled_compliance(self, model: LinearModel, lam: np.ndarray, v: np.ndarray,
+                            vinv: np.ndarray) -> Callable[[np.ndarray, list[int]], np.ndarray]:
+        """|compliance| of a sampled loop as a function of (ω (rad/s), rows): the rows' DOFs
+        (COMPLIANCE_DOFS indices) at ω, shape (rows, len(ω)); sampled_compliance's formula
+        with each resolvent a modal sum, the loop's (eigenvalues lam, vectors v, inverse
+        vinv) and the plant's, all rows and frequencies at once (_blocked_product)."""
+        mu, w, cyw, qbf, qbu = self._plant_modes
+        t, n_pl = model.dt, w.shape[0]
+        mix = vinv[:, :n_pl] @ w  # loop modes from plant modes
+        uxv = model.c[[model.outputs.index(f"uout_{ch}") for ch in CHANNELS]] @ v
+        growth = np.exp(mu * t)
+
+        def magnitude(omega: np.ndarray, rows: list[int]) -> np.ndarray:
+            z = np.exp(1j * omega * t)
+            res = 1.0 / (1j * omega[None, :] - mu[:, None])  # plant resolvent, by mode
+            force = qbf[:, rows, None]  # (plant modes, rows, 1)
+            gamma = ((z[None, :] - growth[:, None]) * res)[:, None, :] * force  # Γ_F(ω)
+            shape = (len(rows), omega.size)
+            samples = (_blocked_product(mix, gamma.reshape(n_pl, -1)).reshape(-1, *shape)
+                       / (z[None, None, :] - lam[:, None, None]))
+            u = _blocked_product(uxv, samples.reshape(lam.size, -1))  # the commands
+            drive = force + hold_gain(omega, t)[None, None, :] * _blocked_product(
+                qbu, u).reshape(n_pl, *shape)
+            return np.abs((cyw[rows].T[:, :, None] * res[:, None, :] * drive).sum(axis=0))
+
+        return magnitude
 
     def peaks(self, controller: Controller, n_structural: int | None = None
               ) -> tuple[bool, dict[str, float], dict[str, float]]:
         """(stable, M_s by loop name, compliance peak by DOF) of `controller`; n_structural:
         its count of structural zero eigenvalues, if known (else counted)."""
         model = self.model(controller)
+        dt = model.dt
         lam, v = np.linalg.eig(model.a)
         n_struct = structural_zero_count(model) if n_structural is None else n_structural
         keep = np.ones(lam.size, bool)
-        if n_struct:
-            keep[np.argsort(np.abs(lam))[:n_struct]] = False
-        if lam[keep].real.max() >= 0:
+        if n_struct:  # at s = 0, or z = 1 for a sampled loop
+            keep[np.argsort(np.abs(lam - (1.0 if dt else 0.0)))[:n_struct]] = False
+        if (np.abs(lam[keep]).max() >= 1.0) if dt else (lam[keep].real.max() >= 0):
             return False, {}, {}
         vinv = np.linalg.inv(v)
         loops = named_cuts(model)
-        # S = 1 + command (sI - A)^-1 inject (margins.broken_at)
+        # S = 1 + command (pI - A)^-1 inject (margins.broken_at), p = jω or e^{jωT}
         rows = [command for _, command in loops.values()]
         cols = [inject for inject, _ in loops.values()]
-        for _, out, inp in COMPLIANCE_DOFS:
-            rows.append(model.output_row(out))
-            cols.append(model.b[:, model.inputs.index(inp)])
+        if not dt:
+            for _, out, inp in COMPLIANCE_DOFS:
+                rows.append(model.output_row(out))
+                cols.append(model.b[:, model.inputs.index(inp)])
         left = np.array(rows) @ v[:, keep]
         right = (vinv[keep] @ np.array(cols).T).T
-        omega = frequency_grid([lam[keep]], per_decade=self.per_decade)
+        poles = continuous_equivalent(lam[keep], dt)[0] if dt else lam[keep]
+        omega = frequency_grid([poles], f_max=grid_top_hz(dt), per_decade=self.per_decade)
         residues = left * right
-        offset = np.r_[np.ones(len(loops)), np.zeros(len(COMPLIANCE_DOFS))]
+        offset = np.r_[np.ones(len(loops)), np.zeros(len(rows) - len(loops))]
+        sampled = (self._sampled_compliance(model, lam[keep], v[:, keep], vinv[keep])
+                   if dt else None)
+        dofs = list(range(len(COMPLIANCE_DOFS)))
+
+        def point(w: np.ndarray) -> np.ndarray:
+            return np.exp(1j * w * dt) if dt else 1j * w
 
         def magnitude(w: np.ndarray) -> np.ndarray:
-            """|transfer| of each row at the frequencies w (rows, len(w)), or at w[row] (rows,
-            points) when w is 2-D. einsum, not a BLAS product: threaded BLAS on these small
-            shapes is slower on a loaded machine than the product itself."""
+            """|transfer| of each row (the loops' S, then the compliances) at the frequencies
+            w (rows, len(w)), or at w[row] (rows, points) when w is 2-D. einsum, not a BLAS
+            product: threaded BLAS on these small shapes is slower on a loaded machine than
+            the product itself."""
             if w.ndim == 1:
-                res = 1.0 / (1j * w[None, :] - lam[keep, None])
-                return np.abs(np.einsum("ij,jk->ik", residues, res) + offset[:, None])
-            res = 1.0 / (1j * w[:, None, :] - lam[keep][None, :, None])
-            return np.abs(np.einsum("ij,ijk->ik", residues, res) + offset[:, None])
+                res = 1.0 / (point(w)[None, :] - lam[keep, None])
+                h = np.abs(np.einsum("ij,jk->ik", residues, res) + offset[:, None])
+                return h if sampled is None else np.vstack([h, sampled(w, dofs)])
+            res = 1.0 / (point(w[:len(rows)])[:, None, :] - lam[keep][None, :, None])
+            h = np.abs(np.einsum("ij,ijk->ik", residues, res) + offset[:, None])
+            if sampled is None:
+                return h
+            comp = [sampled(w[len(rows) + d], [d])[0] for d in dofs]
+            return np.vstack([h, comp])
 
         h = magnitude(omega)
         # zoom twice on each row's maximum (REFINE_POINTS between the grid neighbours): the
@@ -228,10 +297,10 @@ class FastLoop:
             w = np.geomspace(lo, hi, REFINE_POINTS, axis=1)
             hw = magnitude(w)
             j = hw.argmax(axis=1)
-            rows = np.arange(w.shape[0])
-            peaks = np.maximum(peaks, hw[rows, j])
-            lo = w[rows, np.maximum(j - 1, 0)]
-            hi = w[rows, np.minimum(j + 1, REFINE_POINTS - 1)]
+            at = np.arange(w.shape[0])
+            peaks = np.maximum(peaks, hw[at, j])
+            lo = w[at, np.maximum(j - 1, 0)]
+            hi = w[at, np.minimum(j + 1, REFINE_POINTS - 1)]
         ms = dict(zip(loops, peaks[:len(loops)], strict=True))
         comp = {d[0]: float(x) for d, x in zip(COMPLIANCE_DOFS, peaks[len(loops):],
                                                strict=True)}
@@ -285,7 +354,7 @@ def assess(p: Parameters, controller: Controller) -> Assessment:
     margins = {k: loop_margins(s, k, closed_loop_stable=stable) for k, s in loops.items()}
     ms = {k: m.ms for k, m in margins.items()}
     zones = {k: m.zone for k, m in margins.items()}
-    _, peaks = compliances(model, frequency_grid(loop_poles(model, loops)))
+    _, peaks = compliances(model, view_grid(model, loops))
     modes = mode_table(model, p)
     damping: dict[str, dict[str, float]] = {}
     for m in modes:

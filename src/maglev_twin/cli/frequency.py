@@ -1,5 +1,6 @@
 """`maglev-twin frequency SCENARIO`: Bode/Nyquist of each loop, |S| with the ISO zones, the
-compliance of each rigid-body DOF and each pair's dynamic stiffness, as PNGs and JSON."""
+compliance of each rigid-body DOF and each pair's dynamic stiffness, as PNGs and JSON; for a
+digital controller those of the sampled loop, up to the Nyquist frequency."""
 
 from __future__ import annotations
 
@@ -35,14 +36,10 @@ def run(args: argparse.Namespace) -> int:
     from ..io.frequency_plot import FIGURES, write_figures
     from ..io.progress import progress
     from ..io.scenario import load_scenario
-    from ..model.parameters import CHANNELS, ParameterError
+    from ..model.parameters import CHANNELS
 
     scenario = load_scenario(args.scenario)
     out = args.out or Path("runs") / f"{args.scenario.stem}_frequency"
-    if scenario.controller.digital:
-        raise ParameterError(f"{args.scenario}: controller.sample_time: frequency views are "
-                             f"built for analog controllers only (a digital controller's "
-                             f"margins and sensitivity: `margins`, `sensitivity`)")
     names = (*FIGURES, JSON_NAME)
     check_outputs(OutputFolder("--out", out, names))
     with progress(len(names) + 1, "frequency", not args.quiet, unit="step") as bar:
@@ -53,7 +50,8 @@ def run(args: argparse.Namespace) -> int:
             write_figures(views, tmp, done=lambda: bar.update(1))
             atomic_write_json(tmp / JSON_NAME, data)
             bar.update(1)
-    summary = {"scenario": scenario.name, "stable": views.stable,
+    summary = {"scenario": scenario.name, "stable": views.stable, "loop": views.loop,
+               "sample_time_s": data["sample_time_s"], "nyquist_hz": views.nyquist_hz,
                "grid_points": int(views.omega.size), "out": str(out),
                "loops": {k: m.as_dict() for k, m in views.margins.items()},
                "compliance_peaks": {k: {"value": p.value, "frequency_hz": p.frequency_hz,
@@ -63,8 +61,9 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(summary))
         return 0
     f_lo, f_hi = views.omega[0] / math.tau, views.omega[-1] / math.tau
-    print(f"{scenario.name}: {views.omega.size} frequencies ({f_lo:g} Hz to {f_hi:g} Hz, "
-          f"refined at the lightly damped poles)")
+    top = " (the Nyquist frequency)" if views.nyquist_hz and f_hi >= views.nyquist_hz else ""
+    print(f"{scenario.name}: {views.loop}; {views.omega.size} frequencies ({f_lo:g} Hz to "
+          f"{f_hi:g} Hz{top}, refined at the lightly damped poles)")
     print(f"{'loop':8s} {'Ms':>7s} {'at (Hz)':>9s} zone")
     for k, m in views.margins.items():
         kind = "channel" if k in CHANNELS else "mode" if k in MODES else ""

@@ -7,7 +7,9 @@
 - ``compliance.png``: the closed-loop compliance of each rigid-body DOF, peak marked;
 - ``stiffness.png``: each pair's dynamic stiffness k(ω) and damping c(ω).
 
-Identical curves (z1..z4 of a symmetric table) are drawn once with a joint label.
+Identical curves (z1..z4 of a symmetric table) are drawn once with a joint label. For a
+digital controller every title says which sampled loop it is, and the frequency axis ends at
+the Nyquist frequency 1/(2T), stated in the titles.
 """
 
 from __future__ import annotations
@@ -54,6 +56,13 @@ _PLAIN = FuncFormatter(lambda v, _pos: f"{v:g}")
 """Tick labels as plain numbers (mathtext powers of ten cost most of a log figure's time)."""
 
 
+def _loop_note(views: FrequencyViews) -> str:
+    """'' for a continuous loop; for a sampled one which loop, and the grid's Nyquist end."""
+    if not views.dt:
+        return ""
+    return f" [{views.loop}; up to the Nyquist frequency {views.nyquist_hz:g} Hz]"
+
+
 def _hz_axis(ax: Axes, views: FrequencyViews) -> None:
     ax.set_xscale("log")
     f = views.omega / (2 * np.pi)
@@ -88,7 +97,8 @@ def _loop_row(views: FrequencyViews, label: str, lw: np.ndarray,
                   f"PM {m.pm_deg:.1f}°, GM up {gm}, down {m.gm_low:.3g}", fontsize=9,
                   loc="left")
     theta = np.linspace(0, 2 * np.pi, 400)
-    nyq.plot(lw.real, lw.imag, color=_COLORS[0], label="L(jω), ω > 0")
+    nyq.plot(lw.real, lw.imag, color=_COLORS[0],
+             label="L(e^{jωT}), 0 < ω ≤ π/T" if views.dt else "L(jω), ω > 0")
     nyq.plot(lw.real, -lw.imag, color=_COLORS[0], ls=":", lw=0.8, label="ω < 0")
     for limit, zone in ISO_ZONE_LIMITS:
         nyq.plot(-1 + np.cos(theta) / limit, np.sin(theta) / limit, lw=0.8,
@@ -120,7 +130,7 @@ def loops_figure(views: FrequencyViews) -> Figure:
     for n, ((label, lw), row) in enumerate(zip(rows, axes, strict=True)):
         _loop_row(views, label, lw, tuple(row), legend=n == 0)
     fig.suptitle(f"{views.scenario}: loop at a time, L = -(controller output)/(injected "
-                 f"signal), the other loops closed", y=1 - 0.12 / height)
+                 f"signal), the other loops closed{_loop_note(views)}", y=1 - 0.12 / height)
     return fig
 
 
@@ -153,7 +163,8 @@ def sensitivity_figure(views: FrequencyViews) -> Figure:
     ax.set_ylabel("|S| (dB)")
     ax.legend(loc="upper left", bbox_to_anchor=(0.08, 1.0), fontsize=9)
     ax.set_title(f"{views.scenario}: sensitivity S = 1/(1 + L) of each loop; ISO 14839-3 "
-                 f"limits M_s = 3, 4, 5 (9.5, 12.0, 14.0 dB)")
+                 f"limits M_s = 3, 4, 5 (9.5, 12.0, 14.0 dB){_loop_note(views)}",
+                 fontsize=10 if views.dt else None)
     return fig
 
 
@@ -179,10 +190,14 @@ def compliance_figure(views: FrequencyViews) -> Figure:
         ax.set_ylabel(f"|compliance| ({COMPLIANCE_UNITS[dof]})")
         ax.set_xlabel("frequency (Hz)")
     axes[-1].axis("off")
-    axes[-1].text(0.0, 0.5, "displacement of each DOF per force (torque) on that DOF,\n"
-                  "closed loop; with integral action it falls to 0 at DC", fontsize=9,
-                  va="center")
-    fig.suptitle(f"{views.scenario}: closed-loop compliance of each rigid-body DOF")
+    text = ("displacement of each DOF per force\n(torque) on that DOF, closed loop;\n"
+            "with integral action it falls to 0 at DC")
+    if views.dt:
+        text += ("\n\nsampled loop: the component at ω of\nthe continuous displacement for a\n"
+                 "sinusoidal force (fundamental harmonic)")
+    axes[-1].text(0.0, 0.5, text, fontsize=9, va="center")
+    fig.suptitle(f"{views.scenario}: closed-loop compliance of each rigid-body DOF"
+                 f"{_loop_note(views)}", fontsize=11 if views.dt else None)
     return fig
 
 
@@ -208,8 +223,13 @@ def stiffness_figure(views: FrequencyViews) -> Figure:
     for ax in (k_ax, c_ax):
         _hz_axis(ax, views)
         ax.legend(fontsize=9)
+    law = ("G(e^{jωT}) e^{-jωT} H0(ω)" if views.delay
+           else "G(e^{jωT}) H0(ω)" if views.dt else "G(jω)")
+    hold = (f"\nH0(ω) = e^{{-jωT/2}} sinc(ωT/2): the hold's fundamental{_loop_note(views)}"
+            if views.dt else "")
     k_ax.set_title(f"{views.scenario}: dynamic stiffness of each pair, k + jωc = k_i A_a A_s "
-                   f"G(jω)/((1 + jωT_s)(1 + jωT_a)) − k_s (sensor collocated)", fontsize=10)
+                   f"{law}/((1 + jωT_s)(1 + jωT_a)) − k_s (sensor collocated){hold}",
+                   fontsize=10 if not views.dt else 9)
     return fig
 
 
