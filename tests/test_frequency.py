@@ -99,7 +99,7 @@ def test_grid_resolves_a_lightly_damped_peak() -> None:
 
 def test_frequency_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """Set B: the JSON's |S| peaks at loop_margins' M_s (0.1 %), its L is channel_loop's,
-    the PNGs are written; a digital controller gets the one-line refusal, nothing written."""
+    the PNGs are written (a digital controller's views: test_digital_views.py)."""
     out = tmp_path / "f"
     assert main(["frequency", str(SCENARIOS / "liftoff_B.toml"), "--out", str(out),
                  "--json"]) == 0
@@ -119,8 +119,3 @@ def test_frequency_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> No
     assert data["compliance"]["heave"]["peak"] == summary["compliance_peaks"]["heave"]["value"]
     for name in ("loops.png", "sensitivity.png", "compliance.png", "stiffness.png"):
         assert (out / name).stat().st_size > 10_000
-    digital = tmp_path / "d.toml"
-    digital.write_text("[controller]\nsample_time = 5e-5\n")
-    assert main(["frequency", str(digital), "--out", str(tmp_path / "g")]) == 2
-    assert "digital" in capsys.readouterr().err
-    assert not (tmp_path / "g").exists()

@@ -75,11 +75,14 @@ def test_tune_cli_set_b(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> N
 
 def test_tune_refusals(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """One-line errors, nothing written: no PID gains, --per-channel on a modal controller,
-    a digital controller."""
+    a digital controller whose own sampled loop is unstable (set B at 20 kHz: no compliance
+    bound)."""
     digital = tmp_path / "d.toml"
     digital.write_text("[controller]\nsample_time = 5e-5\n")
     for args in ([str(SCENARIOS / "pid_notch.toml")],
                  [str(SCENARIOS / "modal.toml"), "--per-channel"], [str(digital)]):
         assert main(["tune", *args, "--out", str(tmp_path / "t.toml")]) == 2
-        assert len(capsys.readouterr().err.strip().splitlines()) == 1
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1
+    assert "unstable" in err[0]
     assert not (tmp_path / "t.toml").exists()

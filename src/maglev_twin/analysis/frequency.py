@@ -296,18 +296,22 @@ def view_grid(model: LinearModel, loops: dict[str, control.StateSpace]) -> np.nd
     return frequency_grid(loop_poles(model, loops), f_max=grid_top_hz(model.dt))
 
 
-def sampled_compliance(model: LinearModel, omega: np.ndarray) -> np.ndarray:
-    """Compliance (COMPLIANCE_DOFS order, shape (5, len(ω)); m/N or rad/(N m)) of each DOF of
-    a sampled loop at ω (rad/s): the fundamental harmonic of the continuous displacement per
-    sinusoidal force on the continuous plant (module docstring), by direct solves,
-    RESPONSE_CHUNK frequencies at a time."""
+def sampled_compliance(model: LinearModel, omega: np.ndarray,
+                       dofs: Sequence[int] | None = None) -> np.ndarray:
+    """Compliance (m/N or rad/(N m)) of each DOF of a sampled loop at ω (rad/s), shape
+    (len(dofs), len(ω)); dofs: COMPLIANCE_DOFS indices (default all, in that order): the
+    fundamental harmonic of the continuous displacement per sinusoidal force on the
+    continuous plant (module docstring), by direct solves, RESPONSE_CHUNK frequencies at a
+    time."""
     plant, t = model.plant, model.dt
     if plant is None:
         raise ValueError("sampled_compliance: needs a sampled loop (model.dt > 0)")
+    picked = [COMPLIANCE_DOFS[k] for k in (range(len(COMPLIANCE_DOFS)) if dofs is None
+                                           else dofs)]
     n_pl, n = plant.a.shape[0], model.a.shape[0]
-    b_f = plant.b[:, plant.columns([inp for _, _, inp in COMPLIANCE_DOFS])]
+    b_f = plant.b[:, plant.columns([inp for _, _, inp in picked])]
     b_u = plant.b[:, plant.columns([f"uamp_{ch}" for ch in CHANNELS])]
-    c_y = plant.c[plant.rows([out for _, out, _ in COMPLIANCE_DOFS])]
+    c_y = plant.c[plant.rows([out for _, out, _ in picked])]
     u_x = model.c[[model.outputs.index(f"uout_{ch}") for ch in CHANNELS]]
     phi_bf = scipy.linalg.expm(plant.a * t) @ b_f
     n_f = b_f.shape[1]
@@ -337,12 +341,12 @@ def compliances(model: LinearModel, omega: np.ndarray
     compliance_system for a continuous loop, sampled_compliance for a sampled one."""
     fns: list[Callable[[np.ndarray], np.ndarray]]
     if model.discrete:
-        fns = [lambda w, r=row: sampled_compliance(model, w)[r]
+        fns = [lambda w, r=row: sampled_compliance(model, w, [r])[0]
                for row in range(len(COMPLIANCE_DOFS))]
         h = sampled_compliance(model, omega)
     else:
-        fns = [lambda w, s=compliance_system(model, dof): siso_response(s, w)
-               for dof, _, _ in COMPLIANCE_DOFS]
+        systems = [compliance_system(model, dof) for dof, _, _ in COMPLIANCE_DOFS]
+        fns = [lambda w, s=s: siso_response(s, w) for s in systems]
         h = np.array([fn(omega) for fn in fns])
     comp, peaks = {}, {}
     for row, (dof, _, _) in enumerate(COMPLIANCE_DOFS):
