@@ -24,7 +24,6 @@ from maglev_twin.analysis.frequency import (
 from maglev_twin.analysis.linear_model import build_linear_model, zoh
 from maglev_twin.analysis.margins import channel_loop, closed_loop_stable, loop_margins
 from maglev_twin.analysis.tuning import FastLoop, objective_value, tune
-from maglev_twin.cli.tune import _liftoff
 from maglev_twin.controllers.controller import pid_from_gains, pid_from_parameters
 from maglev_twin.io.frequency_plot import loops_figure, stiffness_figure
 from maglev_twin.io.scenario import load_scenario, scenario_from_dict
@@ -177,13 +176,15 @@ def test_digital_views_tend_to_the_analog_ones() -> None:
 
 
 def test_tune_digital_scenario() -> None:
-    """digital_20khz with the vertical K_d at 3 ms (sampled-loop M_s 3.55, zone C): a short
-    search (69 candidates) lowers the worst M_s within the start's compliance peaks
-    (re-assessed by direct solves, and by margins' loop_margins); the tuned scenario stays
-    digital and lifts off."""
-    sc = load_scenario(DIGITAL, ["parameters.control.vertical.kd=0.003"])
+    """digital_20khz as a PD with the vertical K_d at 3 ms (sampled-loop M_s 3.55, zone C): a
+    short search (56 candidates) lowers the worst M_s (to 3.38) within the start's
+    compliance peaks (re-assessed by direct solves, and by margins' loop_margins); the tuned
+    scenario stays digital. (Its lift-off: the CLI's, test_tuning.py.)"""
+    sc = load_scenario(DIGITAL, ["parameters.control.vertical.kd=0.003",
+                                 "parameters.control.vertical.ki=0",
+                                 "parameters.control.lateral.ki=0"])
     p = sc.params
-    result = tune(p, sc.controller, seed=0, popsize=1, maxiter=1, polish=25)
+    result = tune(p, sc.controller, seed=0, popsize=1, maxiter=1, polish=20)
     assert result.improved and result.controller.rate_options() == sc.controller.rate_options()
     fast = FastLoop(p)
     _, ms0, _ = fast.peaks(sc.controller)
@@ -200,7 +201,6 @@ def test_tune_digital_scenario() -> None:
     data = tuned_scenario_data(sc.data, "pid", result.gains, "test")
     tuned = scenario_from_dict(data, "tuned", base_dir=SCENARIOS)
     assert tuned.controller.rate_options() == sc.controller.rate_options()
-    for key in ("kp", "ki", "kd"):
+    for key in ("kp", "kd"):
         assert getattr(tuned.controller.gains["z1"], key) == pytest.approx(
             getattr(result.gains["vertical"], key), rel=1e-5)
-    assert _liftoff(data, "tuned", SCENARIOS)["verdict"] == "levitated"

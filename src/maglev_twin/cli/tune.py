@@ -1,5 +1,6 @@
 """`maglev-twin tune SCENARIO`: PID gains that minimise the worst peak sensitivity with every
-rigid-body compliance peak at most the scenario's own, checked by a twin lift-off."""
+rigid-body compliance peak at most the scenario's own, checked by a twin lift-off; a digital
+controller is tuned on its sampled loop and stays digital (sample time, delay, discretisation)."""
 
 from __future__ import annotations
 
@@ -17,7 +18,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     cmd = sub.add_parser("tune", help="tune the PID gains for the least peak sensitivity "
                                       "under the scenario's compliance peaks",
                          description=__doc__)
-    cmd.add_argument("scenario", type=Path, help="scenario TOML (pid or modal controller)")
+    cmd.add_argument("scenario", type=Path, help="scenario TOML (pid or modal controller, "
+                                                 "analog or digital)")
     cmd.add_argument("--objective", choices=("worst", "channels", "modes"), default="worst",
                      help="worst M_s over the channel and mode loops (default), the channel "
                           "loops only, or the mode loops only (modal)")
@@ -61,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
     import tomli_w
 
     from ..analysis import tuning
+    from ..analysis.linear_model import loop_description
     from ..io.files import OutputFile, check_outputs, staged_file
     from ..io.progress import progress
     from ..io.scenario import load_scenario, scenario_from_dict
@@ -103,6 +106,7 @@ def run(args: argparse.Namespace) -> int:
     report = {
         "scenario": scenario.name, "source": str(args.scenario), "tuned_scenario": str(out),
         "objective": args.objective, "objective_loops": loops, "kind": space.kind,
+        "loop": loop_description(scenario.controller),
         "groups": list(space.groups), "improved": bool(result.improved),
         "search": {"method": "scipy.optimize.differential_evolution (best1bin, latin "
                              "hypercube, scenario's gains in the first population), then "
@@ -139,8 +143,8 @@ def run(args: argparse.Namespace) -> int:
 def _print_report(r: dict[str, Any]) -> None:
     """The before/after table of a tuning report."""
     b, a = r["before"], r["after"]
-    print(f"{r['scenario']}: {r['kind']} gains per {', '.join(r['groups'])}; objective "
-          f"{r['objective']} M_s; {r['search']['evaluations']} candidates in "
+    print(f"{r['scenario']}: {r['kind']} gains per {', '.join(r['groups'])} ({r['loop']}); "
+          f"objective {r['objective']} M_s; {r['search']['evaluations']} candidates in "
           f"{r['search']['generations']} generations")
     for g in r["groups"]:
         x, y = r["gains"]["before"][g], r["gains"]["after"][g]
