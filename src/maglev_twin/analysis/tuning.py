@@ -20,8 +20,9 @@ polish; then Nelder-Mead (xatol 1e-4 in log10 gain, fatol 1e-5, at most POLISH_E
 each) polishes from the best candidate and from the scenario's own gains. Each candidate is
 scored on the fast path (one eigendecomposition of the closed loop, every transfer as a sum
 over its modes on the adaptive grid); the result is re-assessed on the accurate path
-(:func:`assess`: loop_margins and compliance by direct solves). The lift-off check (the twin)
-is the caller's, see ``maglev_twin.cli.tune``.
+(:func:`assess`: loop_margins and compliance by direct solves). A digital controller keeps
+its rate options and is scored on its sampled loop (:class:`FastLoop`), the loop `margins` and
+`frequency` analyse. The lift-off check (the twin) is the caller's, see ``maglev_twin.cli.tune``.
 """
 
 from __future__ import annotations
@@ -172,8 +173,8 @@ PRODUCT_BLOCK = 64
 
 def _blocked_product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a @ b for a wide b, as a stack of products of PRODUCT_BLOCK columns each: OpenBLAS runs
-    those single-threaded, and on this shared 2-core machine its threaded product of the whole
-    (e.g. 40 x 22 by 22 x 6500, complex) was 3-10 times slower (einsum's loop 5 times)."""
+    those single-threaded. On this shared 2-core machine a complex 40 x 22 by 22 x 6500
+    product took 6 ms so, 16 ms as one threaded product and 25 ms by einsum's loop."""
     n, k = b.shape
     pad = (-k) % PRODUCT_BLOCK
     blocks = np.pad(b, ((0, 0), (0, pad))).reshape(n, -1, PRODUCT_BLOCK).transpose(1, 0, 2)
