@@ -163,7 +163,8 @@ def sensitivity_figure(views: FrequencyViews) -> Figure:
     ax.set_ylabel("|S| (dB)")
     ax.legend(loc="upper left", bbox_to_anchor=(0.08, 1.0), fontsize=9)
     ax.set_title(f"{views.scenario}: sensitivity S = 1/(1 + L) of each loop; ISO 14839-3 "
-                 f"limits M_s = 3, 4, 5 (9.5, 12.0, 14.0 dB){_loop_note(views)}",
+                 f"limits M_s = 3, 4, 5 (9.5, 12.0, 14.0 dB)"
+                 + (f"\n{_loop_note(views).strip()}" if views.dt else ""),
                  fontsize=10 if views.dt else None)
     return fig
 
