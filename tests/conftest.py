@@ -1,6 +1,10 @@
 """Shared fixtures."""
 
 import os
+
+# the suite runs two workers on two cores and its matrices are small: BLAS threads would only
+# oversubscribe them (python-control's c2d twice as slow in the digital tuning tests)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import select
 import subprocess
 import sys
