@@ -62,10 +62,7 @@ CONCURRENT_PARTS = 3
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..io.progress import progress
     from ..io.scenario import load_scenario
-    from ..sim import compare as cmp
-    from ..sim.twin import run_scenario
 
     scenario = load_scenario(args.scenario)
     if scenario.fault_kinds:
@@ -79,6 +76,10 @@ def run(args: argparse.Namespace) -> int:
     if args.rrd is not None:
         outputs.append(OutputFile("--rrd", args.rrd, RECORDING_MIN_FREE_BYTES))
     check_outputs(*outputs)
+    from ..io.progress import progress  # after the checks: seconds of imports
+    from ..sim import compare as cmp
+    from ..sim.twin import run_scenario
+
     liftoff = 0.05 if args.quick else cmp.LIFTOFF_DURATION
     grid = (5, 4) if args.quick else (8, 7)
 

@@ -32,6 +32,12 @@ def zone_map_name(direction: Direction) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..io.scenario import load_scenario
+
+    scenario = load_scenario(args.scenario)
+    if args.maps is not None:  # before the heavy imports and the work
+        check_outputs(OutputFolder("--maps", args.maps, tuple(zone_map_name(d)
+                                                              for d in Direction)))
     from ..analysis.linear_model import loop_description
     from ..analysis.margins import (
         ISO_ZONE_LIMITS,
@@ -43,12 +49,6 @@ def run(args: argparse.Namespace) -> int:
     from ..analysis.stability import stability_map
     from ..io.progress import progress
     from ..io.region_plot import plot_region, region_grid
-    from ..io.scenario import load_scenario
-
-    scenario = load_scenario(args.scenario)
-    if args.maps is not None:
-        check_outputs(OutputFolder("--maps", args.maps, tuple(zone_map_name(d)
-                                                              for d in Direction)))
     p = scenario.params
     controller = scenario.controller
     note = scenario.linear_note()

@@ -114,7 +114,11 @@ def render_report(data: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..analysis.reproduction import (
+    p = parameters_from_args(args)
+    out = args.out
+    check_outputs(OutputFolder("--out", out, REPORT_FILES + tuple(
+        region_figure_name(d, ki) for d in Direction for ki in FIGURE_KI)))
+    from ..analysis.reproduction import (  # after the checks: seconds of imports
         PAPER_KI,
         liftoff_linear_rows,
         liftoff_twin_verdicts,
@@ -124,10 +128,6 @@ def run(args: argparse.Namespace) -> int:
     from ..analysis.stability import stability_bounds
     from ..io.progress import progress
 
-    p = parameters_from_args(args)
-    out = args.out
-    check_outputs(OutputFolder("--out", out, REPORT_FILES + tuple(
-        region_figure_name(d, ki) for d in Direction for ki in FIGURE_KI)))
     start = time.perf_counter()
     # progress in parts: 4 bound sets, 8 range rows, 4 lift-offs, 4 figures
     with progress(20, "reproduce", not args.quiet, unit="part") as bar, \

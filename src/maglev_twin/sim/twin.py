@@ -39,8 +39,10 @@ from .injection import Injection
 from .realisation import Realisation, realise
 from .summary import MAX_STRIKES, summarize
 
-CHECK_STEPS = 2000
-"""Physics steps between divergence checks."""
+CHECK_STEPS = 10_000
+"""Physics steps between divergence checks (20 ms at the default 2 us step): a diverging run
+stops within one such block. At 2000 the Python between blocks (checks, noise, the call)
+cost 2 % of a levitated twin step (measured: 1.157x against 1.135x bare mj_step)."""
 SEAT_DEPTH = 1e-7
 """Depth (m) a table starting on its pads is placed into them (about its static sink), so
 that the contact exists from t = 0."""
