@@ -16,6 +16,7 @@ import threading
 import time
 from pathlib import Path
 
+import dask
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -96,9 +97,12 @@ std = 0.002
 
 @pytest.fixture(scope="module")
 def cluster():
-    """A two-worker LocalCluster shared by the module's tests (reached by --scheduler)."""
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                      dashboard_address=":0") as shared:
+    """A two-worker LocalCluster shared by the module's tests (reached by --scheduler). Its
+    workers are forked from this process, so they start with maglev_twin already imported
+    (spawned, each imported it again: seconds per worker)."""
+    with dask.config.set({"distributed.worker.multiprocessing-method": "fork"}), \
+            LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                         dashboard_address=":0") as shared:
         yield shared
 
 
