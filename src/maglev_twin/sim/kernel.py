@@ -328,6 +328,7 @@ def clamp_currents(c, ch, an, dg, aw):
     then freeze every integrating state whose change over the step pushes a limited channel
     (its current state clipped, its digital output clipped, or its pair dead or unpowered)
     further into its limit."""
+    limited = False
     for k in range(N_CH):
         b, s = an.cur_at[k, 0], an.cur_at[k, 1]
         low, high = ch[k].low, ch[k].high
@@ -345,6 +346,9 @@ def clamp_currents(c, ch, an, dg, aw):
             an.z[b, s] = 0.0
             ch[k].over = 1
             ch[k].under = 1
+        limited = limited or ch[k].over != 0 or ch[k].under != 0
+    if not limited:  # no channel limited (the levitated case): no integrator can freeze
+        return
     for j in range(c.ni):
         b, s = aw.int_at[j, 0], aw.int_at[j, 1]
         now = dg.xd[b, s] if c.int_digital else an.z[b, s]
@@ -519,7 +523,8 @@ def step(addr):
     logging = c.n == c.next_log
     if logging:
         log_state(c, ch, mj, an, lg, touching)
-    keep_previous(ch, mj)
+    if c.n + 1 == (c.next_log + c.every if logging else c.next_log):
+        keep_previous(ch, mj)  # the next step logs the midpoint of its positions and these
     read_sensors(c, ch, sched)
     if c.inj_channel >= 0:
         inject(c, ch, sched)
