@@ -240,6 +240,26 @@ class SensorScale:
     y2: float = _scale_field("y2")
 
 
+def _offset_field(channel: str) -> Any:
+    return field(default=0.0, metadata=_spec(
+        "m", f"offset b of sensor {channel}: it reads u + b, u its displacement from nominal "
+        f"(a zero error of that head, in m of displacement; A_s s_k b in V)", -1e-3, 1e-3))
+
+
+@dataclass(frozen=True)
+class SensorOffset:
+    """Per-channel sensor offsets b_k (m of displacement): channel k reads u + b_k, i.e. its
+    output is A_s s_k (u + b_k) V. The same reading as a ``sensor_bias`` fault in force from
+    the start (they add)."""
+
+    z1: float = _offset_field("z1")
+    z2: float = _offset_field("z2")
+    z3: float = _offset_field("z3")
+    z4: float = _offset_field("z4")
+    y1: float = _offset_field("y1")
+    y2: float = _offset_field("y2")
+
+
 @dataclass(frozen=True)
 class Electronics:
     """Gap sensors and power amplifiers (paper §5), first-order lags."""
@@ -257,11 +277,17 @@ class Electronics:
         default=6.3e-5, metadata=_spec("s", "amplifier lag T_a", 1e-7, 1.0)
     )
     sensor_scale: SensorScale = field(default_factory=SensorScale)
+    sensor_offset: SensorOffset = field(default_factory=SensorOffset)
 
     @property
     def sensor_gains(self) -> np.ndarray:
         """Each channel's sensor gain A_s s_k (V/m), CHANNELS order."""
         return self.sensor_gain * np.array([getattr(self.sensor_scale, c) for c in CHANNELS])
+
+    @property
+    def sensor_offsets(self) -> np.ndarray:
+        """Each channel's sensor offset b_k (m of displacement), CHANNELS order."""
+        return np.array([getattr(self.sensor_offset, c) for c in CHANNELS], dtype=float)
 
 
 @dataclass(frozen=True)

@@ -324,7 +324,7 @@ def _end_step(e: Event, dt: float, steps: int, restores: Sequence[int]) -> int:
 
 
 def fault_state(active: Sequence[tuple[int, Event]], nominal: tuple[np.ndarray, np.ndarray],
-                amp_gain: float) -> dict[str, Any]:
+                amp_gain: float, offsets: np.ndarray | None = None) -> dict[str, Any]:
     """The machine's fault state while the events `active` ((index, event), in start order)
     are in force. Rules for overlapping faults:
 
@@ -335,13 +335,15 @@ def fault_state(active: Sequence[tuple[int, Event]], nominal: tuple[np.ndarray, 
     - sensor_dropout / sensor_stuck: the most recently started active one decides the reading;
       when it ends, the next most recent active one takes over again (a holding sensor reports
       the reading it held when its own event began);
-    - sensor_bias: active biases add; sensor_noise: active noises add.
+    - sensor_bias: active biases add, to the sensors' own `offsets` (m; the parameters'
+      electronics.sensor_offset, default none); sensor_noise: active noises add.
     """
     n = len(CHANNELS)
     low0, high0 = nominal
     state: dict[str, Any] = {
         "power_on": 1, "gain": np.full(n, amp_gain), "sensor_mode": np.zeros(n, np.int64),
-        "sensor_value": np.zeros(n), "sensor_bias": np.zeros(n),
+        "sensor_value": np.zeros(n),
+        "sensor_bias": np.zeros(n) if offsets is None else np.array(offsets, dtype=float),
         "hold_event": np.full(n, -1, np.int64), "dead": np.zeros(n, np.int64),
         "low": low0.astype(float).copy(), "high": high0.astype(float).copy(),
         "active": np.zeros(n, bool)}
@@ -388,7 +390,8 @@ def build_schedule(events: Sequence[Event], p: Parameters, dt: float, steps: int
     for s in edges:
         active = sorted(((n, e) for n, e, a, b in spans if a <= s < b),
                         key=lambda x: (x[1].time, x[0]))
-        st = fault_state(active, nominal, p.electronics.amplifier_gain)
+        st = fault_state(active, nominal, p.electronics.amplifier_gain,
+                         p.electronics.sensor_offsets)
         for j, g in enumerate(amp_variants):
             if np.array_equal(g, st["gain"]):
                 variant = j

@@ -444,9 +444,11 @@ class StepArrays:
                 "inj_offset": inj.offset}
 
     def _settle(self, twin: Twin, real: Realisation) -> None:
-        """Sensors settled to the initial gaps, controller states at rest, currents 0 A."""
+        """Sensors settled to their initial readings (the gaps, plus each sensor's own offset:
+        a machine property present before the start), controller states at rest, currents
+        0 A."""
         e = twin.params.electronics
-        vs = e.sensor_gains * twin.sensor_displacement()
+        vs = e.sensor_gains * (twin.sensor_displacement() + e.sensor_offsets)
         ch = self.channels
         for b, s in enumerate(real.systems):
             for j, k in enumerate(s.channels):
