@@ -1,10 +1,16 @@
 """Calibration (`maglev-twin identify`): twin data from perturbed parameters, fitted back.
 
 The "measured" data are twin runs of perturbed parameters with the sensor_noise fault (0.1 µm
-RMS, white per physics step, on every channel); the fit runs the twin without the noise. The
-perturbations are the issue's: mass +10 %, T_a +20 %, T_s -15 %, delta = 5 mm, the z1 sensor's
-gain -5 %. Each experiment calibrates what it excites: the lift-off the mass, the lags and the
-sensor gain (delta hardly touches it), the disturbance loads delta (roll-lateral coupling).
+RMS, white per physics step, on every channel); the fit runs the twin without the noise, and
+the twin with the stated noise at fresh seeds for the weights, the screening and the
+covariance. The perturbations are the issue's: mass +10 %, T_a +20 %, T_s -15 %, delta = 5 mm,
+the z1 sensor's gain -5 %. Each experiment calibrates what it excites: the lift-off the mass,
+the lags and the sensor gain (delta hardly touches it), the disturbance loads delta
+(roll-lateral coupling) and not the mass or the lags.
+
+Seeds: the suite runs one representative noise seed per experiment. The coverage of the
+intervals is measured offline over 24 seeds (scripts/ident_sweep.py; README "Calibration"),
+and in this file by a cheap synthetic model over 200 seeds.
 """
 
 import json
@@ -70,30 +76,91 @@ def check_recovered(cal, keys, width: dict[str, float]) -> None:
 
 
 def test_liftoff_recovers_mass_lags_and_sensor_gain():
+    """An 8 ms lift-off, seed 3 (over 24 seeds the intervals covered the truth 24, 22, 23 and
+    23 times; README). The amplifier lag is known to about +-4 % only: the output error of a
+    lift-off carries the current's response to the noise (README, weak points)."""
     keys = ["table.mass", "electronics.amplifier_time_constant",
             "electronics.sensor_time_constant", "electronics.sensor_scale.z1"]
     data = measured(scenario(TRUE, [NOISE], 0.008, on_pads=True))
     start = scenario({"geometry.delta": 5e-3}, [NOISE], 0.008, on_pads=True)
-    cal = calibrate(start, data, keys)
-    check_recovered(cal, keys, {"table.mass": 0.02, "electronics.amplifier_time_constant": 0.02,
+    cal = calibrate(start, data, keys, noise_runs=16)
+    check_recovered(cal, keys, {"table.mass": 0.02, "electronics.amplifier_time_constant": 0.06,
                                 "electronics.sensor_time_constant": 0.02,
                                 "electronics.sensor_scale.z1": 0.02})
+    ident = cal.identification
+    assert ident.covariance == "noise simulation" and ident.noise_runs == 32
     # the fit explains the data down to the noise: the gap residual is the 0.1 µm reading noise
-    assert cal.identification.residual_rms["gap_z1"] == pytest.approx(1e-7, rel=0.15)
+    assert ident.residual_rms["gap_z1"] == pytest.approx(1e-7, rel=0.15)
 
 
-def test_disturbance_recovers_delta():
-    """The roll and lateral impulses of disturbance.toml, 5 ms apart; the pose is measured
-    (without it delta's interval is about +-3.5 mm). Seeds 4, 5, 6 give delta within 1.4
-    standard errors; seed 3 gives 5.064 mm, 5.6 of its standard errors (11 µm) out: the
-    linearised interval is optimistic (README, Calibration)."""
-    loads = [{"time": 0.001, "kind": "torque", "value": [5.0, 5.0, 0.0], "duration": 1e-3},
-             {"time": 0.006, "kind": "force", "value": [0.0, 50.0, 0.0], "duration": 1e-3}]
+DISTURBANCE = [{"time": 0.001, "kind": "torque", "value": [5.0, 5.0, 0.0], "duration": 1e-3},
+               {"time": 0.006, "kind": "force", "value": [0.0, 50.0, 0.0], "duration": 1e-3}]
+"""The roll and lateral impulses of disturbance.toml, 5 ms apart."""
+
+
+def test_disturbance_gives_delta_and_refuses_mass_and_lags():
+    """The disturbance record (pose measured; without it delta is known to about +-3.5 mm),
+    seed 4. The twin with the stated noise predicts +-33 % for the mass and +-40 %, +-110 %
+    for the lags from it: they are held at their start values (here a lift-off's), reported,
+    and the suggestion says what would determine them; delta is fitted."""
     noise = {**NOISE, "seed": 4}
-    data = measured(scenario(TRUE, [*loads, noise], 0.012), pose=True)
+    data = measured(scenario(TRUE, [*DISTURBANCE, noise], 0.012), pose=True)
     known = {k: v for k, v in TRUE.items() if k != "geometry.delta"}  # from the lift-off
-    cal = calibrate(scenario(known, [*loads, noise], 0.012), data, ["geometry.delta"])
-    check_recovered(cal, ["geometry.delta"], {"geometry.delta": 0.5e-3})
+    lags = ["table.mass", "electronics.amplifier_time_constant",
+            "electronics.sensor_time_constant"]
+    cal = calibrate(scenario(known, [*DISTURBANCE, noise], 0.012), data,
+                    ["geometry.delta", *lags], noise_runs=16)
+    ident = cal.identification
+    assert ident.not_identifiable == [[k] for k in lags]
+    for key in lags:
+        held = cal.estimates[key]
+        assert held.value == known[key] and held.stderr is None and not held.identifiable
+    assert all("not determined by these data" in t and "lift-off" in t
+               for t in ident.suggestions), ident.suggestions
+    e = cal.estimates["geometry.delta"]
+    assert e.identifiable and e.ci95[0] <= TRUE["geometry.delta"] <= e.ci95[1], e
+    assert e.ci95[1] - e.value <= 0.5e-3
+
+
+def test_noise_simulated_covariance_covers_the_truth():
+    """identify's noise-simulation covariance on a model with a known answer: y = a u + b v
+    with strongly coloured noise (AR(1), pole 0.97, the way the loop colours the sensor noise)
+    whose mean is not zero (0.003 u: the noise-free model is not the mean response, as where
+    the noisy current meets its limit). Over 80 records the 95 % intervals cover a and b
+    about 95 % of the time (at least 70 of 80: 3 standard deviations of a binomial at 0.95),
+    the estimates are unbiased and the reported standard error is their spread."""
+    from scipy.signal import lfilter
+
+    from maglev_twin.analysis.identification import FitKey, identify
+
+    t = np.linspace(0.0, 1.0, 400)
+    u, v = np.sin(7 * t), np.exp(-3 * t)
+    truth = np.array([1.0, 0.5])
+    records, runs = 80, 32
+    w = np.random.default_rng(0).standard_normal((records * (2 * runs + 1), t.size))
+    bank = lfilter([0.005], [1.0, -0.97], w, axis=1) + 0.003 * u  # one noise per row
+
+    def model(vectors):
+        return [{"gap_a": x[0] * u + x[1] * v} for x in vectors]
+
+    keys = [FitKey("a", 0.8, 0.0, 10.0), FitKey("b", 0.6, 0.0, 10.0)]
+    est, se, inside = [], [], []
+    for rec in range(records):
+        data = {"gap_a": truth[0] * u + truth[1] * v + bank[rec]}
+
+        def noisy(x, realisations, first=records + 2 * runs * rec):  # this record's own
+            return [{"gap_a": x[0] * u + x[1] * v + bank[first + j]} for j in realisations]
+
+        r = identify(model, data, keys, noise_model=noisy, noise_runs=runs)
+        e = [r.estimates[k.key] for k in keys]
+        est.append([x.value for x in e])
+        se.append([x.stderr for x in e])
+        inside.append([x.ci95[0] <= tv <= x.ci95[1] for x, tv in zip(e, truth, strict=True)])
+    est, se = np.array(est), np.array(se)
+    assert np.all(np.sum(inside, axis=0) >= 70), np.sum(inside, axis=0)
+    spread = est.std(axis=0, ddof=1)
+    assert np.all(np.abs(est.mean(axis=0) - truth) < 3 * spread / np.sqrt(records))
+    assert np.all(np.abs(se.mean(axis=0) / spread - 1) < 0.25), se.mean(axis=0) / spread
 
 
 def test_sensor_and_amplifier_gain_are_reported_as_a_product_from_gaps_alone():
@@ -182,20 +249,22 @@ def test_bad_fit_key_and_npz(tmp_path):
 def test_cli_identify_on_a_simulate_timeseries(tmp_path, capsys):
     """One CLI run on a `simulate` folder: JSON fields, the files, the recording."""
     toml = tmp_path / "lift.toml"
-    toml.write_text("[simulation]\nduration = 0.006\n[initial]\non_pads = true\n")
+    toml.write_text("[simulation]\nduration = 0.006\n[initial]\non_pads = true\n"
+                    "[[events]]\ntime = 0.0\nkind = 'sensor_noise'\nchannel = 'all'\n"
+                    "value = 1e-7\n")
     truth = scenario({"table.mass": 12.0}, [NOISE], 0.006, on_pads=True)
     write_run(run_scenario(truth), tmp_path / "run")
     out, rrd = tmp_path / "id", tmp_path / "id.rrd"
     assert main(["identify", str(tmp_path / "run" / "timeseries.npz"), "--scenario", str(toml),
                  "--fit", "table.mass", "--signals", "gap_*", "vs_*", "--out", str(out),
-                 "--rrd", str(rrd), "--json", "--quiet"]) == 0
+                 "--rrd", str(rrd), "--json", "--quiet", "--noise-runs", "8"]) == 0
     report = json.loads(capsys.readouterr().out)
     e = report["estimates"]["table.mass"]
-    # a smoke test: the lift-off gives the mass to about 1e-4 (its interval, a few 1e-5 wide,
-    # need not hold 12.0: see README "Calibration")
+    # the lift-off gives the mass to about 1e-4 of its value
     assert e["value"] == pytest.approx(12.0, rel=1e-3) and 0 < e["stderr"] < 1e-2
     assert e["ci95"][0] < e["value"] < e["ci95"][1]
     assert report["not_identifiable"] == []
+    assert report["covariance"] == "noise simulation" and report["noise_runs"] == 16
     assert set(report["residual_rms"]) == {f"{f}_{c}" for f in ("gap", "vs") for c in CHANNELS}
     assert report["calibrated_scenario"] == str(out / "calibrated.toml")
     calibrated = scenario_from_dict(__import__("tomllib").loads(
@@ -230,3 +299,37 @@ def test_round_off_signals_do_not_carry_the_weights():
     assert s["vs_y1"] == pytest.approx(1e-4 * rms)  # its family's floor
     assert s["vs_z1"] == pytest.approx(1e-3 * rms)  # its misfit
     assert s["gap_z1"] == pytest.approx(1e-7 * rms)
+
+
+def test_sensor_offset_sinks_the_table_by_the_pd_ratio():
+    """electronics.sensor_offset: each sensor reads u + b (the reading of a sensor_bias fault
+    in force before the start: the electronics start settled to it). With b = 10 µm on the four
+    vertical sensors and PD action alone the table sinks by b K/(K - k_s), K = k_i A_a A_s K_p
+    per pair (hand computation; README's 10.171 µm)."""
+    from maglev_twin import Parameters
+
+    b = 1e-5
+    params = {"control.vertical.ki": 0.0, **{f"electronics.sensor_offset.z{k}": b
+                                             for k in range(1, 5)}}
+    ts = run_scenario(scenario(params, [], 0.01)).timeseries
+    p = Parameters()
+    k = p.current_stiffness * p.electronics.amplifier_gain * p.electronics.sensor_gain * 20.0
+    sink = b * k / (k - p.position_stiffness)
+    shift = ts["gap_magnet"][-1, :4] - p.magnet.vertical_gap  # each magnet gap grows
+    np.testing.assert_allclose(shift, sink, rtol=2e-3)  # as tests/test_faults.py's bias
+    assert sink == pytest.approx(10.171e-6, rel=1e-3)
+    # each sensor reads its displacement plus its offset
+    assert ts["u_read"][-1, 0] == pytest.approx(ts["u_sensor"][-1, 0] + b, abs=1e-10)
+
+
+def test_sensor_offsets_are_recovered():
+    """Offsets on z1 (+4 µm) and y1 (-3 µm) from a 4 ms levitated record with the issue's
+    other perturbations known, seed 5: each inside its 95 % interval, within 0.1 µm."""
+    offsets = {"electronics.sensor_offset.z1": 4e-6, "electronics.sensor_offset.y1": -3e-6}
+    noise = {**NOISE, "seed": 5}
+    data = measured(scenario({**TRUE, **offsets}, [noise], 0.004))
+    cal = calibrate(scenario(TRUE, [noise], 0.004), data, list(offsets), noise_runs=8)
+    for key, true in offsets.items():
+        e = cal.estimates[key]
+        assert e.identifiable and e.ci95[0] <= true <= e.ci95[1], (key, e)
+        assert e.ci95[1] - e.value < 1e-7, (key, e)

@@ -7,32 +7,58 @@ and the linear model to frequency responses (:mod:`maglev_twin.sim.calibration` 
 Method
   * Variables are scaled, z_k = value_k / scale_k (scale: |start value|, or a stated fallback
     when the start is 0), and bounded by each key's Spec range.
-  * Residuals are stacked per signal and divided by that signal's noise level sigma_j. Stage 1
-    takes sigma_j as the RMS misfit at the start (at least the scatter of the data's first
-    differences, MAD/(0.6745 sqrt 2): the RMS of white noise on a smooth signal), so each
-    signal counts about equally; stage 2 re-weights with the RMS residual of each signal at the
-    stage-1 optimum and refits from there.
-  * ``scipy.optimize.least_squares`` (trust-region reflective, bounded) with a forward-difference
-    Jacobian in z of relative step `step` (default 1e-3); the p+1 evaluations of one Jacobian
-    are handed to the model as one batch (the twin runs them on two threads).
+  * ``scipy.optimize.least_squares`` (trust-region reflective, bounded) of the stacked,
+    weighted residuals with a forward-difference Jacobian in z of relative step `step`
+    (default 1e-3); the p+1 evaluations of one Jacobian are handed to the model as one batch
+    (the twin runs them on two threads).
+
+  With a noise model (the model with the machine's noise at fresh seeds: the twin with the
+  scenario's ``sensor_noise``), weights, screening and covariance come from simulated noise:
+
+  * Why. The sensor noise acts inside the loop: the residual of the noise-free model is the
+    loop's response to the noise (ringing, correlated over ~2 ms, not stationary through a
+    lift-off, clipped by the current limit), not white measurement noise. Measured over 24
+    seeds (scripts/ident_coverage.py) on an 8 ms lift-off, a Newey-West sandwich from the
+    residual was 1.5-2.8 times too narrow (coverage 42-67 %): its lag (2x the first
+    crossing of an oscillating autocorrelation, ~60 samples) is far too short, and even at a
+    lag of a quarter of the record it stays 1.3-3 times too narrow, because the fitted
+    residual is orthogonal to J (J'r = 0) and the record holds only a few correlation times.
+    Also, the noise-free twin is not the mean response: the noise shifts the fitted lags by
+    +1.1 % (T_a) and -1.8 % (T_s), 0.6-1 times their spread.
+  * At the start: M realisations of the noise e_j = y_j - f (every signal the model gives).
+    Each signal's sigma is the RMS of its e; a weighting per signal family (multipliers
+    WEIGHT_GRID) is chosen for the least sum of log variances of the linearised estimate
+    dz_j = (J'WJ)^-1 J'W e_j. A key whose predicted 95 % half-interval exceeds POORLY of its
+    scale is not fitted: it is held at its start value and reported (with the unmeasured
+    signal family that would bring it within POORLY, if one would, else a record that
+    excites it more).
+  * At the estimate: M fresh realisations. The covariance is the sample covariance of
+    dz_j, times (1 + 1/M); the estimate is moved by minus their mean (the first-order bias of
+    fitting the noise-free model to noisy data), whose own scatter the 1/M counts. 95 %
+    intervals: +- t(0.975, M - 1) standard errors (the variance is estimated from M runs).
+    Each record draws its own realisations (seeded from a hash of the data).
+
+  Without one (frequency responses, or a scenario that states no noise), the residual is
+  taken as measurement noise outside the loop:
+
+  * Residuals are divided by each signal's noise level: its RMS misfit at the start (at least
+    the scatter of the data's first differences, MAD/(0.6745 sqrt 2)), then, in a second
+    pass, its RMS residual at the first optimum.
   * Covariance: the sandwich (J'J)^-1 (J' Omega J) (J'J)^-1 with Omega the Bartlett-weighted
-    (Newey-West) autocovariance of the scores J_t r_t, summed over the signals at each sample
-    (a channel's gap, voltage and current share its sensor noise), bandwidth twice the lag at
-    which an autocorrelation (of a signal's residual or of a score) first falls below 0.05.
-    For white residuals this is the usual s^2 (J'J)^-1; for residuals correlated in time or
-    across signals (lag-filtered noise, the loop's response to noise) it widens the intervals.
-    95 % intervals: value +- t(0.975, N-p) stderr. These are linearised intervals: where
-    noise meets a nonlinearity (a saturated lift-off clips the noisy current) the noise-free
-    twin is not the mean response, and the interval can be optimistic (README).
-  * Identifiability, from the Jacobian with unit-norm columns: a key whose column is zero has
-    no effect on the data; a singular value below RCOND times the largest (structural: the
-    data see only a combination), or a correlation |r| > MAX_CORRELATION, makes a group, and a
-    key whose 95 % interval is wider than POORLY times its scale is undetermined. The
-    group is the keys with the largest entries of that right singular vector. Before fitting,
-    each group is reduced to its first key (the others held at their start values), so a
-    combination is never fitted to noise; the held keys have no estimate. For each group the
-    unmeasured signals that change most along the group's null direction are named as the
-    measurement that would separate its keys.
+    (Newey-West) autocovariance of the scores J_t r_t, summed over the signals at each sample,
+    bandwidth twice the lag at which an autocorrelation first falls below 0.05; 95 %
+    intervals +- t(0.975, N-p) standard errors. For noise inside the loop these are too
+    narrow (above).
+
+  Identifiability, from the Jacobian with unit-norm columns: a key whose column is zero has
+  no effect on the data; a singular value below RCOND times the largest (structural: the data
+  see only a combination), or a correlation |r| > MAX_CORRELATION, makes a group, and a key
+  whose 95 % interval is wider than POORLY times its scale is undetermined. The group is the
+  keys with the largest entries of that right singular vector. Before fitting, each
+  structural group is reduced to its first key (the others held at their start values), so a
+  combination is never fitted to noise; the held keys have no estimate. For each group the
+  unmeasured signals that change most along the group's null direction are named as the
+  measurement that would separate its keys.
 """
 
 from __future__ import annotations
@@ -47,6 +73,8 @@ import numpy as np
 from scipy import stats
 from scipy.optimize import least_squares
 
+from ..model.parameters import ParameterError
+
 RCOND = 1e-6
 """Singular value (of the unit-column Jacobian) below this times the largest: a combination of
 keys the data cannot resolve."""
@@ -56,8 +84,15 @@ ZERO_SCALE = 1e-3
 """Scale of a variable whose start value is 0 (SI units: 1 mm, 1 ms, ...)."""
 DEFAULT_STEP = 1e-3
 """Forward-difference step in scaled variables (relative to each key's scale)."""
-POORLY = 1.0
-"""A key whose 95 % half-interval exceeds this times its scale is reported as undetermined."""
+POORLY = 0.1
+"""A key whose 95 % half-interval exceeds this times its scale (10 %) is reported as
+undetermined (with a noise model it is found before the fit and held, not fitted to noise)."""
+NOISE_RUNS = 32
+"""Noise realisations simulated at the start and again at the estimate (each)."""
+MIN_NOISE_RUNS = 4
+"""Fewest noise realisations (the interval's t quantile has M - 1 degrees of freedom)."""
+WEIGHT_GRID = (1.0, 0.3, 0.1, 0.0)
+"""Multipliers tried per signal family for the weighting (the largest is 1)."""
 REWEIGHT = 1.5
 """Stage 2 (re-weighting) runs when some signal's noise estimate moved by more than this
 factor."""
@@ -68,6 +103,9 @@ unmeasured signal is named as separating a group."""
 Model = Callable[[Sequence[np.ndarray]], list[dict[str, np.ndarray]]]
 """Parameter vectors (SI, fitted-key order) -> per vector, a prediction for every signal the
 model can give (measured or not), each shaped as the measured one."""
+NoiseModel = Callable[[np.ndarray, Sequence[int]], list[dict[str, np.ndarray]]]
+"""One parameter vector and realisation indices -> per index, the model's prediction with the
+machine's noise drawn afresh (a different noise sequence per index), shaped as Model's."""
 
 
 @dataclass(frozen=True)
@@ -121,6 +159,12 @@ class Identification:
     message: str
     prediction: dict[str, np.ndarray] = field(repr=False)
     start_prediction: dict[str, np.ndarray] = field(repr=False)
+    covariance: str = "newey-west"
+    """How the covariance was found: "noise simulation" or "newey-west" (from the residual)."""
+    weights: dict[str, float] = field(default_factory=dict)
+    """Multiplier of each signal family's weight (noise simulation only)."""
+    noise_runs: int = 0
+    """Model runs with simulated noise (included in `evaluations`)."""
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready (no NaN or inf: an undefined number is null)."""
@@ -136,6 +180,9 @@ class Identification:
             "condition": _finite(self.condition),
             "singular_values": [_finite(x) for x in self.singular_values],
             "evaluations": self.evaluations,
+            "covariance": self.covariance,
+            "family_weights": self.weights,
+            "noise_runs": self.noise_runs,
             "converged": self.converged,
             "message": self.message,
         }
@@ -294,6 +341,8 @@ class _Problem:
     measured: Mapping[str, np.ndarray]
     sigma: dict[str, float]
     step: float
+    factor: dict[str, float] = field(default_factory=dict)
+    """Per-signal multiplier of the weight 1/sigma (the chosen family weighting; default 1)."""
 
     @property
     def scales(self) -> np.ndarray:
@@ -305,8 +354,8 @@ class _Problem:
         return full
 
     def residual(self, pred: Mapping[str, np.ndarray]) -> np.ndarray:
-        return np.concatenate([((pred[s] - y) / self.sigma[s]).ravel()
-                               for s, y in self.measured.items()])
+        return np.concatenate([((pred[s] - y) * (self.factor.get(s, 1.0) / self.sigma[s])
+                                ).ravel() for s, y in self.measured.items()])
 
     def fun(self, z: np.ndarray) -> np.ndarray:
         return self.residual(self.evaluate([self.values(z)])[0])
@@ -330,12 +379,93 @@ class _Problem:
         return jac, signals
 
 
+class _NoiseRuns:
+    """The model run with the stated noise at fresh seeds: each realisation's deviation from
+    the noise-free prediction, per signal (every signal the model gives, measured or not)."""
+
+    def __init__(self, model: NoiseModel, runs: int, on_eval: Callable[[int], None] | None
+                 ) -> None:
+        self.model, self.runs, self.on_eval = model, runs, on_eval
+        self.count = 0
+
+    def deviations(self, values: np.ndarray, clean: Mapping[str, np.ndarray], first: int
+                   ) -> dict[str, np.ndarray]:
+        """(runs, signal size) deviations at parameter `values`, seeds first..first+runs-1."""
+        preds = self.model(values, range(first, first + self.runs))
+        self.count += len(preds)
+        if self.on_eval is not None:
+            self.on_eval(len(preds))
+        return {s: np.array([(p[s] - clean[s]).ravel() for p in preds]) for s in clean}
+
+
+def _noise_sigmas(dev: Mapping[str, np.ndarray], names: Sequence[str]) -> dict[str, float]:
+    """Each signal's simulated noise RMS (its deviation from the noise-free response), floored
+    by FAMILY_FLOOR of its family's largest and by RESOLUTION (a signal the noise leaves
+    untouched still gets a finite weight)."""
+    rms = {s: _rms(dev[s]) for s in names}
+    top: dict[str, float] = {}
+    for s, v in rms.items():
+        top[family(s)] = max(top.get(family(s), 0.0), v)
+    return {s: max(v, FAMILY_FLOOR * top[family(s)], RESOLUTION.get(family(s), 1e-12))
+            for s, v in rms.items()}
+
+
+@dataclass
+class _Moments:
+    """Per signal family, in the scaled variables of the free keys: A_f = sum J_s'J_s/sigma_s^2
+    and C_f = sum J_s' e_s/sigma_s^2 (one column per noise realisation e)."""
+
+    a: dict[str, np.ndarray]
+    c: dict[str, np.ndarray]
+
+    @classmethod
+    def of(cls, sig: Mapping[str, np.ndarray], dev: Mapping[str, np.ndarray],
+           sigma: Mapping[str, float], cols: Sequence[int]) -> _Moments:
+        a: dict[str, np.ndarray] = {}
+        c: dict[str, np.ndarray] = {}
+        for s, w in sigma.items():
+            j = sig[s][:, cols] / w
+            f = family(s)
+            a[f] = a.get(f, 0.0) + j.T @ j
+            c[f] = c.get(f, 0.0) + j.T @ (dev[s].T / w)
+        return cls(a, c)
+
+    def covariance(self, weights: Mapping[str, float]) -> tuple[np.ndarray, np.ndarray]:
+        """Sample covariance of the estimate (scaled variables) under family `weights`, and
+        the mean shift the noise causes (the first-order bias, B J'W mean(e))."""
+        bread = np.linalg.pinv(sum(w**2 * self.a[f] for f, w in weights.items()))
+        d = bread @ sum(w**2 * self.c[f] for f, w in weights.items())
+        return np.atleast_2d(np.cov(d)), d.mean(axis=1)
+
+
+def _best_weights(mom: _Moments, families: Sequence[str]) -> dict[str, float]:
+    """The family weighting (multipliers from WEIGHT_GRID, the largest 1) whose simulated
+    covariance has the least sum of log variances (the smallest intervals overall)."""
+    best, score = {f: 1.0 for f in families}, math.inf
+    for combo in itertools.product(WEIGHT_GRID, repeat=len(families)):
+        if max(combo) != 1.0:
+            continue
+        w = dict(zip(families, combo, strict=True))
+        var = np.diag(mom.covariance(w)[0])
+        value = float(np.sum(np.log(var))) if np.all(var > 0) else math.inf
+        if value < score:
+            best, score = w, value
+    return best
+
+
 def identify(model: Model, measured: Mapping[str, np.ndarray], keys: Sequence[FitKey], *,
+             noise_model: NoiseModel | None = None, noise_runs: int = NOISE_RUNS,
              step: float = DEFAULT_STEP, max_evaluations: int = 200,
              on_eval: Callable[[int], None] | None = None) -> Identification:
     """Fit `keys` so that `model` reproduces `measured` (signal -> array, any shape, ordered
-    in time or frequency when raveled). See the module docstring for the method."""
+    in time or frequency when raveled). With `noise_model` (the model with the machine's
+    noise, at given seeds) the weights, the screening and the covariance come from
+    `noise_runs` simulated noise realisations; without it, from the residual (Newey-West).
+    See the module docstring for the method."""
+    if noise_model is not None and noise_runs < MIN_NOISE_RUNS:
+        raise ParameterError(f"noise_runs: at least {MIN_NOISE_RUNS}, got {noise_runs}")
     evaluate = _Evaluator(model, on_eval)
+    noise = None if noise_model is None else _NoiseRuns(noise_model, noise_runs, on_eval)
     p = len(keys)
     prob = _Problem(evaluate, keys, list(range(p)), measured, {}, step)
     scales = prob.scales
@@ -343,18 +473,47 @@ def identify(model: Model, measured: Mapping[str, np.ndarray], keys: Sequence[Fi
     bounds = (np.array([k.low for k in keys]) / scales, np.array([k.high for k in keys]) / scales)
     initial = evaluate([prob.values(z0)])[0]
     prob.sigma = signal_sigmas(initial, measured)
+    dev0: dict[str, np.ndarray] = {}
+    if noise is not None:
+        dev0 = noise.deviations(prob.values(z0), initial, 0)
+        prob.sigma = _noise_sigmas(dev0, list(measured))
     jac0, sig0 = prob.jac_all(z0, bounds[1])
     groups, dirs = _groups(jac0, None)
     held = sorted({k for g in groups for k in g[1:]} | {g[0] for g in groups if len(g) == 1})
     prob.free = [k for k in range(p) if k not in held]
-    z_fit, message, converged = _fit(prob, z0, bounds, max_evaluations)
+    suggestions: dict[int, str] = {}
+    weights: dict[str, float] = {}
+    if noise is not None and prob.free:
+        weights, poor = _screen(prob, sig0, dev0, initial, noise_runs)
+        for k, text in poor.items():
+            groups.append([k])
+            dirs.append(np.eye(p)[k])
+            suggestions[k] = text
+        held = sorted(set(held) | set(poor))
+        prob.free = [k for k in range(p) if k not in held]
+        prob.factor = {s: weights[family(s)] for s in measured}
+    z_fit, message, converged = _fit(prob, z0, bounds, max_evaluations, noise is None)
     zf = prob.values(z_fit) / scales
     free, prob.free = prob.free, list(range(p))  # the final Jacobian over every key
     jac, sig = prob.jac_all(zf, bounds[1])
     pred = evaluate([prob.values(zf)])[0]
     r = prob.residual(pred)
     cov = np.full((p, p), np.nan)
-    cov[np.ix_(free, free)] = _covariance(jac[:, free], r, measured)
+    dof = 1
+    if noise is None:
+        cov[np.ix_(free, free)] = _covariance(jac[:, free], r, measured)
+        dof = max(r.size - len(free), 1)
+    elif free:
+        dev = noise.deviations(prob.values(zf), pred, noise_runs)
+        mom = _Moments.of(sig, dev, prob.sigma, free)
+        spread, shift = mom.covariance(weights)
+        # the noise-free twin is not the mean response (the loop's noise meets the current
+        # clamp and the force law): move the estimate by the mean shift the simulated noise
+        # causes, and count that estimate's own scatter (1/M of the spread)
+        cov[np.ix_(free, free)] = spread * (1.0 + 1.0 / noise_runs)
+        zf[free] = np.clip(zf[free] - shift, bounds[0][free], bounds[1][free])
+        pred = evaluate([prob.values(zf)])[0]
+        dof = noise_runs - 1
     sd = np.sqrt(np.diag(cov))
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(sd, sd)
@@ -364,46 +523,90 @@ def identify(model: Model, measured: Mapping[str, np.ndarray], keys: Sequence[Fi
         groups.append([free[k] for k in g])
         dirs.append(full)
     values = prob.values(zf)
-    tq = float(stats.t.ppf(0.975, max(r.size - len(free), 1)))
-    half = tq * sd * scales
-    for k in free:  # the data leave it undetermined: its interval is wider than its scale
+    half = float(stats.t.ppf(0.975, dof)) * sd * scales
+    for k in free:  # the data leave it undetermined: its interval is wider than POORLY
         if not any(k in g for g in groups) and not half[k] <= POORLY * keys[k].unit_scale:
             groups.append([k])
             dirs.append(np.eye(p)[k])
     groups, dirs = _merge(groups, dirs)
-    suggestions = [_suggest([keys[k].key for k in g], d, sig0 if g[0] in held else sig, pred,
-                            jac0 if g[0] in held else jac, set(measured))
-                   for g, d in zip(groups, dirs, strict=True)]
+    texts = [suggestions.get(g[0]) if len(g) == 1 and g[0] in suggestions else
+             _suggest([keys[k].key for k in g], d, sig0 if g[0] in held else sig, pred,
+                      jac0 if g[0] in held else jac, set(measured))
+             for g, d in zip(groups, dirs, strict=True)]
     estimates = _estimates(keys, values, sd * scales, half, held, groups)
     jn = jac / np.where(np.linalg.norm(jac, axis=0) > 0, np.linalg.norm(jac, axis=0), 1.0)
     sv = np.linalg.svd(jn, compute_uv=False) if jn.size else np.zeros(0)
     return Identification(
         keys=tuple(k.key for k in keys), estimates=estimates,
-        not_identifiable=[[keys[k].key for k in g] for g in groups], suggestions=suggestions,
+        not_identifiable=[[keys[k].key for k in g] for g in groups],
+        suggestions=[t for t in texts if t],
         residual_rms={s: _rms(pred[s] - y) for s, y in measured.items()},
         initial_rms={s: _rms(initial[s] - y) for s, y in measured.items()},
         noise_sigma=prob.sigma, correlation=corr,
         condition=float(sv[0] / sv[-1]) if sv.size and sv[-1] > 0 else math.inf,
-        singular_values=sv, evaluations=evaluate.count, converged=converged, message=message,
-        prediction=pred, start_prediction=initial)
+        singular_values=sv, evaluations=evaluate.count + (noise.count if noise else 0),
+        converged=converged, message=message, prediction=pred, start_prediction=initial,
+        covariance="noise simulation" if noise is not None else "newey-west",
+        weights=weights, noise_runs=noise.count if noise else 0)
+
+
+def _screen(prob: _Problem, sig0: Mapping[str, np.ndarray], dev0: Mapping[str, np.ndarray],
+            initial: Mapping[str, np.ndarray], runs: int
+            ) -> tuple[dict[str, float], dict[int, str]]:
+    """Before the fit, from the simulated noise at the start: the family weighting, and the
+    free keys whose predicted 95 % half-interval exceeds POORLY of their scale (held, with
+    what would determine them: an unmeasured signal family whose addition brings the
+    interval within POORLY, else a record that excites the key more)."""
+    free = prob.free
+    families = sorted({family(s) for s in prob.measured})
+    mom = _Moments.of(sig0, dev0, prob.sigma, free)
+    weights = _best_weights(mom, families)
+    tq = float(stats.t.ppf(0.975, runs - 1))
+    half = tq * np.sqrt(np.diag(mom.covariance(weights)[0]))
+    poor = [j for j, k in enumerate(free) if not half[j] <= POORLY]
+    if not poor:
+        return weights, {}
+    others = [s for s in sig0 if s not in prob.measured]
+    extra = _Moments.of(sig0, dev0, {**prob.sigma, **_noise_sigmas(dev0, others)}, free)
+    out: dict[int, str] = {}
+    for j in poor:
+        key = prob.keys[free[j]].key
+        helps = []
+        for f in sorted({family(s) for s in others} - set(families)):
+            with_f = {**weights, f: 1.0}
+            h = tq * math.sqrt(extra.covariance(with_f)[0][j, j])
+            if h <= POORLY:
+                helps.append(f"{f}_*" if f in ("gap", "vs", "i", "S") else f)
+        way = (f"measuring {' or '.join(helps)} would determine it" if helps else
+               "no other signal of this record would: it needs a record that excites it "
+               "more (for the mass and the lags a lift-off from the pads, or a larger load "
+               "or an injected test signal)")
+        out[free[j]] = (f"{key} is not determined by these data: the model with the stated "
+                        f"noise predicts a 95 % half-interval of "
+                        f"{100 * half[j]:.0f} % "
+                        f"of its scale; held at its start value, not fitted to the noise; {way}")
+    return weights, out
 
 
 def _fit(prob: _Problem, z0: np.ndarray, bounds: tuple[np.ndarray, np.ndarray],
-         max_evaluations: int) -> tuple[np.ndarray, str, bool]:
-    """Stage 1 from z0 with the starting weights, stage 2 re-weighted by the stage-1 residual
-    RMS per signal (only if some weight changed by more than REWEIGHT); the free variables."""
+         max_evaluations: int, reweight: bool) -> tuple[np.ndarray, str, bool]:
+    """Stage 1 from z0 with the starting weights; if `reweight`, stage 2 re-weighted by the
+    stage-1 residual RMS per signal (only if some weight changed by more than REWEIGHT). The
+    free variables."""
     f = prob.free
     if not f:
         return np.zeros(0), "no identifiable key to fit", True
     low, high = bounds[0][f], bounds[1][f]
     z = z0[f]
     res = None
-    for _stage in range(2):
+    for _stage in range(2 if reweight else 1):
         budget = max(max_evaluations - prob.evaluate.count, 2 * (len(f) + 1))
         res = least_squares(prob.fun, z, jac=lambda x: prob.jac_all(x, high)[0],
                             bounds=(low, high), method="trf", x_scale=1.0,
                             max_nfev=max(budget // (len(f) + 1), 2), xtol=1e-6, ftol=1e-6)
         z = res.x
+        if not reweight:
+            break
         pred = prob.evaluate([prob.values(z)])[0]
         sigma = signal_sigmas(pred, prob.measured)
         ratio = [sigma[s] / prob.sigma[s] for s in sigma]
@@ -502,5 +705,5 @@ def _kind(signal: str) -> str:
 
 
 __all__ = ["DEFAULT_STEP", "MAX_CORRELATION", "RCOND", "ZERO_SCALE", "Estimate", "FitKey",
-           "Identification", "Model", "decorrelation_lag", "hac_meat", "identify",
+           "Identification", "Model", "NoiseModel", "decorrelation_lag", "hac_meat", "identify",
            "noise_level"]

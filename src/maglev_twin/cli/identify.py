@@ -50,6 +50,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                          "(time series only)")
     sp.add_argument("--max-evaluations", type=int, default=200, metavar="N",
                     help="model evaluations allowed (default 200)")
+    sp.add_argument("--noise-runs", type=int, default=None, metavar="M",
+                    help="noisy twin runs for the weights and the covariance, at the start "
+                         "and again at the estimate, when the scenario states sensor_noise "
+                         "(default 32; at least 4)")
     sp.add_argument("--json", action="store_true", help="print one JSON object")
     sp.add_argument("--quiet", action="store_true", help="no progress bar")
     sp.set_defaults(run=run)
@@ -59,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
     """Read, check outputs, fit, write; print the estimates (or the JSON object)."""
     import tomli_w
 
+    from ..analysis.identification import MIN_NOISE_RUNS, NOISE_RUNS
     from ..io.files import (
         OutputFile,
         OutputFolder,
@@ -71,10 +76,13 @@ def run(args: argparse.Namespace) -> int:
     from ..io.measurements import read_measurement
     from ..io.progress import progress
     from ..io.scenario import load_scenario
-    from ..sim.calibration import TimeSeriesData, calibrate
+    from ..sim.calibration import TimeSeriesData, calibrate, has_noise
 
     if args.max_evaluations < 1:
         raise ParameterError(f"--max-evaluations: must be >= 1, got {args.max_evaluations}")
+    noise_runs = NOISE_RUNS if args.noise_runs is None else args.noise_runs
+    if noise_runs < MIN_NOISE_RUNS:
+        raise ParameterError(f"--noise-runs: must be >= {MIN_NOISE_RUNS}, got {noise_runs}")
     scenario = load_scenario(args.scenario, args.sets)
     data = read_measurement(args.data)
     if args.rrd is not None and not isinstance(data, TimeSeriesData):
@@ -85,9 +93,12 @@ def run(args: argparse.Namespace) -> int:
     if args.rrd is not None:
         outputs.append(OutputFile("--rrd", args.rrd))
     check_outputs(*outputs)
-    with progress(args.max_evaluations, "identify", not args.quiet, unit="run") as bar:
+    noisy = isinstance(data, TimeSeriesData) and has_noise(scenario)
+    total = args.max_evaluations + (2 * noise_runs if noisy else 0)
+    with progress(total, "identify", not args.quiet, unit="run") as bar:
         cal = calibrate(scenario, data, args.fit, signals=args.signals,
-                        max_evaluations=args.max_evaluations, on_eval=bar.update)
+                        max_evaluations=args.max_evaluations, noise_runs=noise_runs,
+                        on_eval=bar.update)
     ident = cal.identification
     report = {**ident.as_dict(), "calibrated_scenario": str(out / OUT_FILES[0]),
               "data": str(args.data), "scenario": str(args.scenario),
@@ -109,7 +120,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"not identifiable: {text}")
     worst = max(ident.residual_rms, key=lambda s: ident.residual_rms[s] / ident.noise_sigma[s])
     written = [str(out / f) for f in OUT_FILES] + ([str(args.rrd)] if args.rrd else [])
-    print(f"{ident.evaluations} model runs, condition {ident.condition:.3g}, largest residual "
+    print(f"{ident.evaluations} model runs ({ident.noise_runs} with simulated noise; covariance "
+          f"by {ident.covariance}), condition {ident.condition:.3g}, largest residual "
           f"{worst} RMS {ident.residual_rms[worst]:.3g} -> {', '.join(written)}")
     return 0
 

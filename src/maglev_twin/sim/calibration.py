@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import hashlib
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -27,7 +28,15 @@ from typing import Any
 
 import numpy as np
 
-from ..analysis.identification import DEFAULT_STEP, FitKey, Identification, Model, identify
+from ..analysis.identification import (
+    DEFAULT_STEP,
+    NOISE_RUNS,
+    FitKey,
+    Identification,
+    Model,
+    NoiseModel,
+    identify,
+)
 from ..io.measurements import SIGNAL_FAMILIES, FrequencyData, TimeSeriesData
 from ..io.scenario import LAG_RESOLUTION, Scenario, scenario_from_dict, set_dotted
 from ..model.geometry import POSE
@@ -82,11 +91,35 @@ def fit_keys(scenario: Scenario, keys: Sequence[str]) -> list[FitKey]:
     return out
 
 
+NOISE_SEED_BASE = 2**40
+"""Noise realisation j of a fit draws event n's sensor noise from seed NOISE_SEED_BASE +
+1000 j + n: far from any seed a scenario states, so never the data's own sequence."""
+REALISATIONS_PER_SALT = 4096
+"""Realisation indices reserved per data record (its salt, a hash of the data)."""
+
+
+def data_salt(measured: Mapping[str, np.ndarray]) -> int:
+    """A number (0 .. 2**20 - 1) from the measured data's bytes: each record draws its own
+    noise realisations (independent between records, the same for the same record)."""
+    digest = hashlib.sha256()
+    for name, y in sorted(measured.items()):
+        digest.update(name.encode())
+        digest.update(np.ascontiguousarray(y, dtype=float).tobytes())
+    return int.from_bytes(digest.digest()[:8], "little") % 2**20
+
+
+def has_noise(scenario: Scenario) -> bool:
+    """Whether the scenario states a sensor noise (a sensor_noise event with RMS > 0)."""
+    return any(e.get("kind") == "sensor_noise" and float(e.get("value", 0.0)) > 0.0
+               for e in scenario.data.get("events", []))
+
+
 def scenario_with(scenario: Scenario, keys: Sequence[str], values: Sequence[float],
-                  simulation: Mapping[str, Any] | None = None, drop_noise: bool = False
-                  ) -> Scenario:
+                  simulation: Mapping[str, Any] | None = None, drop_noise: bool = False,
+                  noise_realisation: int | None = None) -> Scenario:
     """`scenario` with parameter `keys` set to `values` (and [simulation] keys replaced),
-    validated again; `drop_noise` leaves its sensor_noise events out."""
+    validated again; `drop_noise` leaves its sensor_noise events out, `noise_realisation` j
+    reseeds them (NOISE_SEED_BASE)."""
     data = copy.deepcopy(dict(scenario.data))
     for key, value in zip(keys, values, strict=True):
         set_dotted(data, ["parameters", *key.split(".")], float(value))
@@ -94,6 +127,10 @@ def scenario_with(scenario: Scenario, keys: Sequence[str], values: Sequence[floa
         data.setdefault("simulation", {}).update(simulation)
     if drop_noise:
         data["events"] = [e for e in data.get("events", []) if e.get("kind") != "sensor_noise"]
+    elif noise_realisation is not None:
+        data["events"] = [{**e, "seed": NOISE_SEED_BASE + 1000 * noise_realisation + n}
+                          if e.get("kind") == "sensor_noise" else e
+                          for n, e in enumerate(data.get("events", []))]
     return scenario_from_dict(data, scenario.source, scenario.name, base_dir=base_dir(scenario))
 
 
@@ -128,25 +165,52 @@ def time_signals(ts: Mapping[str, np.ndarray], t: np.ndarray) -> dict[str, np.nd
 
 def twin_model(scenario: Scenario, keys: Sequence[str], t: np.ndarray, nthread: int = 2
                ) -> Model:
-    """The twin's response at times `t` as a Model."""
-    dt = scenario.simulation.timestep
-    every = log_interval_for(t, dt)
-    sim = {"duration": float(t[-1]) + every * dt, "log_interval": every}
-
-    def build(values: Sequence[float]) -> Scenario:
-        try:
-            return scenario_with(scenario, keys, values, sim, drop_noise=True)
-        except ParameterError as exc:  # a trial point inside the keys' ranges, not a machine
-            trial = ", ".join(f"{k} = {v:.6g}" for k, v in zip(keys, values, strict=True))
-            raise ParameterError(f"--fit: the search reached parameters that make no machine "
-                                 f"({trial}: {exc}); start nearer the data or fit fewer "
-                                 f"keys") from None
+    """The twin's response at times `t` as a Model (without the scenario's sensor noise)."""
+    build = _builder(scenario, keys, t)
 
     def model(vectors: Sequence[np.ndarray]) -> list[dict[str, np.ndarray]]:
         runs = run_batch([build(v) for v in vectors], nthread=nthread)
         return [time_signals(r.timeseries, t) for r in runs]
 
     return model
+
+
+def twin_noise_model(scenario: Scenario, keys: Sequence[str], t: np.ndarray,
+                     nthread: int = 2, salt: int = 0) -> NoiseModel | None:
+    """The twin with the scenario's sensor noise, reseeded per realisation (realisation j
+    of record `salt` is index salt REALISATIONS_PER_SALT + j), as a NoiseModel; None when
+    the scenario states no sensor noise."""
+    if not has_noise(scenario):
+        return None
+    build = _builder(scenario, keys, t)
+
+    def model(values: np.ndarray, realisations: Sequence[int]) -> list[dict[str, np.ndarray]]:
+        runs = run_batch([build(values, salt * REALISATIONS_PER_SALT + j)
+                          for j in realisations], nthread=nthread)
+        return [time_signals(r.timeseries, t) for r in runs]
+
+    return model
+
+
+def _builder(scenario: Scenario, keys: Sequence[str], t: np.ndarray
+             ) -> Callable[..., Scenario]:
+    """values (, noise realisation) -> the scenario to run over times `t`, logged at their
+    interval; without a realisation, noise-free."""
+    dt = scenario.simulation.timestep
+    every = log_interval_for(t, dt)
+    sim = {"duration": float(t[-1]) + every * dt, "log_interval": every}
+
+    def build(values: Sequence[float], realisation: int | None = None) -> Scenario:
+        try:
+            return scenario_with(scenario, keys, values, sim, drop_noise=realisation is None,
+                                 noise_realisation=realisation)
+        except ParameterError as exc:  # a trial point inside the keys' ranges, not a machine
+            trial = ", ".join(f"{k} = {v:.6g}" for k, v in zip(keys, values, strict=True))
+            raise ParameterError(f"--fit: the search reached parameters that make no machine "
+                                 f"({trial}: {exc}); start nearer the data or fit fewer "
+                                 f"keys") from None
+
+    return build
 
 
 def sensitivity(scenario: Scenario, frequency_hz: np.ndarray,
@@ -244,14 +308,19 @@ def measured_timeseries(cal: Calibration, t: np.ndarray) -> dict[str, np.ndarray
 def calibrate(scenario: Scenario, data: TimeSeriesData | FrequencyData, keys: Sequence[str],
               *, signals: Sequence[str] | None = None, nthread: int = 2,
               step: float = DEFAULT_STEP, max_evaluations: int = 200,
+              noise_runs: int = NOISE_RUNS,
               on_eval: Callable[[int], None] | None = None) -> Calibration:
     """Fit parameter `keys` of `scenario` to `data` (time series: the twin; frequency: the
-    linear model); `signals` picks the measured signals used (default: all in `data`)."""
+    linear model); `signals` picks the measured signals used (default: all in `data`). A
+    time series of a scenario that states sensor noise gets its weights, screening and
+    covariance from `noise_runs` noisy twin runs at the start and as many at the estimate."""
+    noise = None
     fkeys = fit_keys(scenario, keys)
     names = [k.key for k in fkeys]
     if isinstance(data, TimeSeriesData):
         measured = _pick(data.signals, signals, data.source)
         model = twin_model(scenario, names, data.t, nthread)
+        noise = twin_noise_model(scenario, names, data.t, nthread, data_salt(measured))
         axis = data.t
     else:
         measured_c = _pick(data.s, signals, data.source)
@@ -259,8 +328,8 @@ def calibrate(scenario: Scenario, data: TimeSeriesData | FrequencyData, keys: Se
         model = frequency_model(scenario, names, data.frequency_hz,
                                        [k.removeprefix("S_") for k in measured])
         axis = data.frequency_hz
-    result = identify(model, measured, fkeys, step=step, max_evaluations=max_evaluations,
-                      on_eval=on_eval)
+    result = identify(model, measured, fkeys, noise_model=noise, noise_runs=noise_runs,
+                      step=step, max_evaluations=max_evaluations, on_eval=on_eval)
     calibrated = scenario_with(scenario, names, [result.estimates[k].value for k in names])
     return Calibration(result, calibrated, data, measured, axis)
 
@@ -281,5 +350,6 @@ def _pick(available: Mapping[str, np.ndarray], wanted: Sequence[str] | None, sou
 
 
 __all__ = ["RECORDED_AS", "Calibration", "FrequencyData", "TimeSeriesData", "calibrate",
-           "calibrated_run", "fit_keys", "frequency_model", "measured_timeseries",
-           "scenario_with", "sensitivity", "time_signals", "twin_model"]
+           "calibrated_run", "fit_keys", "frequency_model", "has_noise", "measured_timeseries",
+           "scenario_with", "sensitivity", "time_signals", "twin_model",
+           "twin_noise_model"]
