@@ -76,21 +76,23 @@ def check_recovered(cal, keys, width: dict[str, float]) -> None:
 
 
 def test_liftoff_recovers_mass_lags_and_sensor_gain():
-    """An 8 ms lift-off, seed 3 (over 24 seeds the intervals covered the truth 24, 22, 23 and
-    23 times; README). The amplifier lag is known to about +-4 % only: the output error of a
-    lift-off carries the current's response to the noise (README, weak points)."""
+    """An 8 ms lift-off, seed 1 (over seeds 1-32 the intervals covered the truth 31, 30, 31
+    and 29 times, spread/stderr 1.05-1.18; seed 3 is one of T_a's two misses; README). The
+    currents are predicted from the measured sensor voltages, which gives T_a to +-0.6 %."""
     keys = ["table.mass", "electronics.amplifier_time_constant",
             "electronics.sensor_time_constant", "electronics.sensor_scale.z1"]
-    data = measured(scenario(TRUE, [NOISE], 0.008, on_pads=True))
-    start = scenario({"geometry.delta": 5e-3}, [NOISE], 0.008, on_pads=True)
+    noise = {**NOISE, "seed": 1}
+    data = measured(scenario(TRUE, [noise], 0.008, on_pads=True))
+    start = scenario({"geometry.delta": 5e-3}, [noise], 0.008, on_pads=True)
     cal = calibrate(start, data, keys, noise_runs=16)
-    check_recovered(cal, keys, {"table.mass": 0.02, "electronics.amplifier_time_constant": 0.06,
-                                "electronics.sensor_time_constant": 0.02,
-                                "electronics.sensor_scale.z1": 0.02})
+    check_recovered(cal, keys, dict.fromkeys(keys, 0.02))
     ident = cal.identification
     assert ident.covariance == "noise simulation" and ident.noise_runs == 32
     # the fit explains the data down to the noise: the gap residual is the 0.1 µm reading noise
     assert ident.residual_rms["gap_z1"] == pytest.approx(1e-7, rel=0.15)
+    # the currents' residual is what the 10 µs samples of v_s miss, not the loop's response
+    # to the noise (0.06-0.09 A RMS)
+    assert ident.residual_rms["i_z1"] < 0.03
 
 
 DISTURBANCE = [{"time": 0.001, "kind": "torque", "value": [5.0, 5.0, 0.0], "duration": 1e-3},
@@ -100,9 +102,10 @@ DISTURBANCE = [{"time": 0.001, "kind": "torque", "value": [5.0, 5.0, 0.0], "dura
 
 def test_disturbance_gives_delta_and_refuses_mass_and_lags():
     """The disturbance record (pose measured; without it delta is known to about +-3.5 mm),
-    seed 4. The twin with the stated noise predicts +-33 % for the mass and +-40 %, +-110 %
-    for the lags from it: they are held at their start values (here a lift-off's), reported,
-    and the suggestion says what would determine them; delta is fitted."""
+    seed 4. The twin with the stated noise predicts +-21 % for the mass and +-32 % for T_s
+    from it: they are held at their start values (here a lift-off's), reported, and the
+    suggestion says what would determine them. T_a, from the currents predicted from the
+    sensor voltages, comes out +-10-13 %: reported as poorly determined. delta is fitted."""
     noise = {**NOISE, "seed": 4}
     data = measured(scenario(TRUE, [*DISTURBANCE, noise], 0.012), pose=True)
     known = {k: v for k, v in TRUE.items() if k != "geometry.delta"}  # from the lift-off
@@ -111,12 +114,15 @@ def test_disturbance_gives_delta_and_refuses_mass_and_lags():
     cal = calibrate(scenario(known, [*DISTURBANCE, noise], 0.012), data,
                     ["geometry.delta", *lags], noise_runs=16)
     ident = cal.identification
-    assert ident.not_identifiable == [[k] for k in lags]
-    for key in lags:
+    assert sorted(ident.not_identifiable) == [[k] for k in sorted(lags)]
+    for key in ("table.mass", "electronics.sensor_time_constant"):
         held = cal.estimates[key]
         assert held.value == known[key] and held.stderr is None and not held.identifiable
-    assert all("not determined by these data" in t and "lift-off" in t
-               for t in ident.suggestions), ident.suggestions
+    assert not cal.estimates["electronics.amplifier_time_constant"].identifiable
+    texts = {t.split(" ")[0]: t for t in ident.suggestions}
+    for key in ("table.mass", "electronics.sensor_time_constant"):
+        assert "not determined by these data" in texts[key] and "lift-off" in texts[key]
+    assert "poorly determined" in texts["electronics.amplifier_time_constant"]
     e = cal.estimates["geometry.delta"]
     assert e.identifiable and e.ci95[0] <= TRUE["geometry.delta"] <= e.ci95[1], e
     assert e.ci95[1] - e.value <= 0.5e-3
@@ -149,7 +155,7 @@ def test_noise_simulated_covariance_covers_the_truth():
         data = {"gap_a": truth[0] * u + truth[1] * v + bank[rec]}
 
         def noisy(x, realisations, first=records + 2 * runs * rec):  # this record's own
-            return [{"gap_a": x[0] * u + x[1] * v + bank[first + j]} for j in realisations]
+            return [{"gap_a": bank[first + j]} for j in realisations]  # data - prediction
 
         r = identify(model, data, keys, noise_model=noisy, noise_runs=runs)
         e = [r.estimates[k.key] for k in keys]

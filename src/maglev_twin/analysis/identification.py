@@ -104,8 +104,12 @@ Model = Callable[[Sequence[np.ndarray]], list[dict[str, np.ndarray]]]
 """Parameter vectors (SI, fitted-key order) -> per vector, a prediction for every signal the
 model can give (measured or not), each shaped as the measured one."""
 NoiseModel = Callable[[np.ndarray, Sequence[int]], list[dict[str, np.ndarray]]]
-"""One parameter vector and realisation indices -> per index, the model's prediction with the
-machine's noise drawn afresh (a different noise sequence per index), shaped as Model's."""
+"""One parameter vector and realisation indices -> per index, with the machine's noise drawn
+afresh (a different noise sequence per index), the deviation of the data the machine would
+give from the model's prediction for those data, for every signal the model gives (shaped as
+Model's). For an output-error signal that is the noisy run minus the noise-free one; for a
+signal predicted from other measured signals (currents from the sensor voltages), the noisy
+run's signal minus its prediction from that run's own measured signals."""
 
 
 @dataclass(frozen=True)
@@ -380,22 +384,21 @@ class _Problem:
 
 
 class _NoiseRuns:
-    """The model run with the stated noise at fresh seeds: each realisation's deviation from
-    the noise-free prediction, per signal (every signal the model gives, measured or not)."""
+    """The model run with the stated noise at fresh seeds: each realisation's deviations
+    (NoiseModel), per signal (every signal the model gives, measured or not)."""
 
     def __init__(self, model: NoiseModel, runs: int, on_eval: Callable[[int], None] | None
                  ) -> None:
         self.model, self.runs, self.on_eval = model, runs, on_eval
         self.count = 0
 
-    def deviations(self, values: np.ndarray, clean: Mapping[str, np.ndarray], first: int
-                   ) -> dict[str, np.ndarray]:
-        """(runs, signal size) deviations at parameter `values`, seeds first..first+runs-1."""
-        preds = self.model(values, range(first, first + self.runs))
-        self.count += len(preds)
+    def deviations(self, values: np.ndarray, first: int) -> dict[str, np.ndarray]:
+        """(runs, signal size) deviations at parameter `values`, realisations first.. ."""
+        devs = self.model(values, range(first, first + self.runs))
+        self.count += len(devs)
         if self.on_eval is not None:
-            self.on_eval(len(preds))
-        return {s: np.array([(p[s] - clean[s]).ravel() for p in preds]) for s in clean}
+            self.on_eval(len(devs))
+        return {s: np.array([d[s].ravel() for d in devs]) for s in devs[0]}
 
 
 def _noise_sigmas(dev: Mapping[str, np.ndarray], names: Sequence[str]) -> dict[str, float]:
@@ -475,7 +478,7 @@ def identify(model: Model, measured: Mapping[str, np.ndarray], keys: Sequence[Fi
     prob.sigma = signal_sigmas(initial, measured)
     dev0: dict[str, np.ndarray] = {}
     if noise is not None:
-        dev0 = noise.deviations(prob.values(z0), initial, 0)
+        dev0 = noise.deviations(prob.values(z0), 0)
         prob.sigma = _noise_sigmas(dev0, list(measured))
     jac0, sig0 = prob.jac_all(z0, bounds[1])
     groups, dirs = _groups(jac0, None)
@@ -504,7 +507,7 @@ def identify(model: Model, measured: Mapping[str, np.ndarray], keys: Sequence[Fi
         cov[np.ix_(free, free)] = _covariance(jac[:, free], r, measured)
         dof = max(r.size - len(free), 1)
     elif free:
-        dev = noise.deviations(prob.values(zf), pred, noise_runs)
+        dev = noise.deviations(prob.values(zf), noise_runs)
         mom = _Moments.of(sig, dev, prob.sigma, free)
         spread, shift = mom.covariance(weights)
         # the noise-free twin is not the mean response (the loop's noise meets the current
@@ -528,6 +531,10 @@ def identify(model: Model, measured: Mapping[str, np.ndarray], keys: Sequence[Fi
         if not any(k in g for g in groups) and not half[k] <= POORLY * keys[k].unit_scale:
             groups.append([k])
             dirs.append(np.eye(p)[k])
+            suggestions[k] = (f"{keys[k].key} is poorly determined by these data: its 95 % "
+                              f"half-interval is {100 * half[k] / keys[k].unit_scale:.0f} % "
+                              f"of its scale (more than {100 * POORLY:.0f} %); a record that "
+                              f"excites it more would determine it")
     groups, dirs = _merge(groups, dirs)
     texts = [suggestions.get(g[0]) if len(g) == 1 and g[0] in suggestions else
              _suggest([keys[k].key for k in g], d, sig0 if g[0] in held else sig, pred,

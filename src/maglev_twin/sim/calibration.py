@@ -42,6 +42,7 @@ from ..io.scenario import LAG_RESOLUTION, Scenario, scenario_from_dict, set_dott
 from ..model.geometry import POSE
 from ..model.parameters import CHANNELS, ParameterError, Parameters, Spec
 from .batch import run_batch
+from .prediction import compared_samples, predict_currents, predictable, uniform_interval
 from .twin import RunResult
 
 
@@ -163,31 +164,92 @@ def time_signals(ts: Mapping[str, np.ndarray], t: np.ndarray) -> dict[str, np.nd
     return out
 
 
-def twin_model(scenario: Scenario, keys: Sequence[str], t: np.ndarray, nthread: int = 2
-               ) -> Model:
-    """The twin's response at times `t` as a Model (without the scenario's sensor noise)."""
+@dataclass(frozen=True)
+class PredictedCurrents:
+    """The measured currents predicted from the measured sensor voltages (sim.prediction):
+    the channels (indices) whose current is fitted, and the data that drive the prediction."""
+
+    channels: tuple[int, ...]
+    t: np.ndarray
+    vs: np.ndarray
+    current: np.ndarray
+    compared: np.ndarray
+
+    def of(self, sc: Scenario, vs: np.ndarray | None = None,
+           current: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """i_<ch> of the fitted channels predicted with the electronics of `sc`, driven by the
+        data's sensor voltages (or by `vs`, `current` of a simulated record: (n, 6) each)."""
+        pred = predict_currents(sc.params, sc.controller, self.t,
+                                self.vs if vs is None else vs,
+                                self.current if current is None else current, self.compared)
+        return {f"i_{CHANNELS[k]}": pred[:, k] for k in self.channels}
+
+
+def predicted_currents(scenario: Scenario, data: TimeSeriesData, fitted: Sequence[str]
+                       ) -> PredictedCurrents | None:
+    """The prediction of the fitted currents from the sensor voltages, when it applies: every
+    channel's vs_<ch> is in the data, some i_<ch> is fitted, the samples are uniform and the
+    controller is analog; else None (the currents are fitted as output error)."""
+    chans = tuple(k for k, ch in enumerate(CHANNELS) if f"i_{ch}" in fitted)
+    if not chans or not all(f"vs_{ch}" in data.signals for ch in CHANNELS) or \
+            uniform_interval(data.t) is None or not predictable(scenario.controller):
+        return None
+    vs = np.column_stack([data.signals[f"vs_{ch}"] for ch in CHANNELS])
+    current = np.column_stack([data.signals[f"i_{ch}"] if k in chans else np.zeros(data.t.size)
+                               for k, ch in enumerate(CHANNELS)])
+    compared = compared_samples(scenario.params, data.t, current)
+    compared[:, [k for k in range(len(CHANNELS)) if k not in chans]] = False
+    return PredictedCurrents(chans, data.t, vs, current, compared)
+
+
+def _blocks(sig: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The (n, 6) sensor voltages and currents of a run's signals (time_signals)."""
+    return (np.column_stack([sig[f"vs_{ch}"] for ch in CHANNELS]),
+            np.column_stack([sig[f"i_{ch}"] for ch in CHANNELS]))
+
+
+def twin_model(scenario: Scenario, keys: Sequence[str], t: np.ndarray, nthread: int = 2,
+               currents: PredictedCurrents | None = None) -> Model:
+    """The twin's response at times `t` as a Model (without the scenario's sensor noise);
+    with `currents`, those currents predicted from the data's sensor voltages instead."""
     build = _builder(scenario, keys, t)
 
     def model(vectors: Sequence[np.ndarray]) -> list[dict[str, np.ndarray]]:
-        runs = run_batch([build(v) for v in vectors], nthread=nthread)
-        return [time_signals(r.timeseries, t) for r in runs]
+        scs = [build(v) for v in vectors]
+        out = [time_signals(r.timeseries, t) for r in run_batch(scs, nthread=nthread)]
+        if currents is not None:
+            for sig, sc in zip(out, scs, strict=True):
+                sig.update(currents.of(sc))
+        return out
 
     return model
 
 
 def twin_noise_model(scenario: Scenario, keys: Sequence[str], t: np.ndarray,
-                     nthread: int = 2, salt: int = 0) -> NoiseModel | None:
+                     nthread: int = 2, salt: int = 0,
+                     currents: PredictedCurrents | None = None) -> NoiseModel | None:
     """The twin with the scenario's sensor noise, reseeded per realisation (realisation j
-    of record `salt` is index salt REALISATIONS_PER_SALT + j), as a NoiseModel; None when
-    the scenario states no sensor noise."""
+    of record `salt` is index salt REALISATIONS_PER_SALT + j), as a NoiseModel: each noisy
+    run minus the noise-free run, and for `currents` each noisy run's currents minus their
+    prediction from its own sensor voltages. None when the scenario states no sensor
+    noise."""
     if not has_noise(scenario):
         return None
     build = _builder(scenario, keys, t)
 
     def model(values: np.ndarray, realisations: Sequence[int]) -> list[dict[str, np.ndarray]]:
-        runs = run_batch([build(values, salt * REALISATIONS_PER_SALT + j)
-                          for j in realisations], nthread=nthread)
-        return [time_signals(r.timeseries, t) for r in runs]
+        scs = [build(values)] + [build(values, salt * REALISATIONS_PER_SALT + j)
+                                 for j in realisations]
+        clean, *noisy = [time_signals(r.timeseries, t) for r in run_batch(scs, nthread=nthread)]
+        out = []
+        for sig in noisy:
+            dev = {s: sig[s] - clean[s] for s in clean}
+            if currents is not None:
+                vs, current = _blocks(sig)
+                dev.update({s: current[:, CHANNELS.index(s[2:])] - y
+                            for s, y in currents.of(scs[0], vs, current).items()})
+            out.append(dev)
+        return out
 
     return model
 
@@ -319,8 +381,10 @@ def calibrate(scenario: Scenario, data: TimeSeriesData | FrequencyData, keys: Se
     names = [k.key for k in fkeys]
     if isinstance(data, TimeSeriesData):
         measured = _pick(data.signals, signals, data.source)
-        model = twin_model(scenario, names, data.t, nthread)
-        noise = twin_noise_model(scenario, names, data.t, nthread, data_salt(measured))
+        currents = predicted_currents(scenario, data, list(measured))
+        model = twin_model(scenario, names, data.t, nthread, currents)
+        noise = twin_noise_model(scenario, names, data.t, nthread, data_salt(measured),
+                                 currents)
         axis = data.t
     else:
         measured_c = _pick(data.s, signals, data.source)
@@ -349,7 +413,7 @@ def _pick(available: Mapping[str, np.ndarray], wanted: Sequence[str] | None, sou
     return out
 
 
-__all__ = ["RECORDED_AS", "Calibration", "FrequencyData", "TimeSeriesData", "calibrate",
-           "calibrated_run", "fit_keys", "frequency_model", "has_noise", "measured_timeseries",
-           "scenario_with", "sensitivity", "time_signals", "twin_model",
-           "twin_noise_model"]
+__all__ = ["RECORDED_AS", "Calibration", "FrequencyData", "PredictedCurrents", "TimeSeriesData",
+           "calibrate", "calibrated_run", "fit_keys", "frequency_model", "has_noise",
+           "measured_timeseries", "predicted_currents", "scenario_with", "sensitivity",
+           "time_signals", "twin_model", "twin_noise_model"]
