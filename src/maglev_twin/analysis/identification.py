@@ -109,7 +109,11 @@ afresh (a different noise sequence per index), the deviation of the data the mac
 give from the model's prediction for those data, for every signal the model gives (shaped as
 Model's). For an output-error signal that is the noisy run minus the noise-free one; for a
 signal predicted from other measured signals (currents from the sensor voltages), the noisy
-run's signal minus its prediction from that run's own measured signals."""
+run's signal minus its prediction from that run's own measured signals, and then also, under
+the name signal + JAC, that prediction's derivative (n, p) with respect to the parameter
+values (SI): such a prediction's Jacobian changes with the data."""
+JAC = ":jac"
+"""Suffix of a NoiseModel entry holding a realisation's own prediction derivative."""
 
 
 @dataclass(frozen=True)
@@ -393,12 +397,14 @@ class _NoiseRuns:
         self.count = 0
 
     def deviations(self, values: np.ndarray, first: int) -> dict[str, np.ndarray]:
-        """(runs, signal size) deviations at parameter `values`, realisations first.. ."""
+        """(runs, signal size) deviations at parameter `values`, realisations first.., and
+        (runs, signal size, p) derivatives under signal + JAC where the model gives them."""
         devs = self.model(values, range(first, first + self.runs))
         self.count += len(devs)
         if self.on_eval is not None:
             self.on_eval(len(devs))
-        return {s: np.array([d[s].ravel() for d in devs]) for s in devs[0]}
+        return {s: np.array([d[s] if s.endswith(JAC) else d[s].ravel() for d in devs])
+                for s in devs[0]}
 
 
 def _noise_sigmas(dev: Mapping[str, np.ndarray], names: Sequence[str]) -> dict[str, float]:
@@ -416,21 +422,27 @@ def _noise_sigmas(dev: Mapping[str, np.ndarray], names: Sequence[str]) -> dict[s
 @dataclass
 class _Moments:
     """Per signal family, in the scaled variables of the free keys: A_f = sum J_s'J_s/sigma_s^2
-    and C_f = sum J_s' e_s/sigma_s^2 (one column per noise realisation e)."""
+    and C_f = sum J_s' e_s/sigma_s^2 (one column per noise realisation e; J_s that
+    realisation's own where the noise model gives it, signal + JAC)."""
 
     a: dict[str, np.ndarray]
     c: dict[str, np.ndarray]
 
     @classmethod
     def of(cls, sig: Mapping[str, np.ndarray], dev: Mapping[str, np.ndarray],
-           sigma: Mapping[str, float], cols: Sequence[int]) -> _Moments:
+           sigma: Mapping[str, float], cols: Sequence[int], scales: np.ndarray) -> _Moments:
         a: dict[str, np.ndarray] = {}
         c: dict[str, np.ndarray] = {}
         for s, w in sigma.items():
             j = sig[s][:, cols] / w
             f = family(s)
             a[f] = a.get(f, 0.0) + j.T @ j
-            c[f] = c.get(f, 0.0) + j.T @ (dev[s].T / w)
+            if s + JAC in dev:  # each realisation's score with its own Jacobian
+                own = dev[s + JAC][:, :, cols] * (scales[cols] / w)
+                score = np.einsum("mnp,mn->pm", own, dev[s] / w)
+            else:
+                score = j.T @ (dev[s].T / w)
+            c[f] = c.get(f, 0.0) + score
         return cls(a, c)
 
     def covariance(self, weights: Mapping[str, float]) -> tuple[np.ndarray, np.ndarray]:
@@ -508,7 +520,7 @@ def identify(model: Model, measured: Mapping[str, np.ndarray], keys: Sequence[Fi
         dof = max(r.size - len(free), 1)
     elif free:
         dev = noise.deviations(prob.values(zf), noise_runs)
-        mom = _Moments.of(sig, dev, prob.sigma, free)
+        mom = _Moments.of(sig, dev, prob.sigma, free, scales)
         spread, shift = mom.covariance(weights)
         # the noise-free twin is not the mean response (the loop's noise meets the current
         # clamp and the force law): move the estimate by the mean shift the simulated noise
@@ -566,15 +578,16 @@ def _screen(prob: _Problem, sig0: Mapping[str, np.ndarray], dev0: Mapping[str, n
     interval within POORLY, else a record that excites the key more)."""
     free = prob.free
     families = sorted({family(s) for s in prob.measured})
-    mom = _Moments.of(sig0, dev0, prob.sigma, free)
+    mom = _Moments.of(sig0, dev0, prob.sigma, free, prob.scales)
     weights = _best_weights(mom, families)
     tq = float(stats.t.ppf(0.975, runs - 1))
     half = tq * np.sqrt(np.diag(mom.covariance(weights)[0]))
     poor = [j for j, k in enumerate(free) if not half[j] <= POORLY]
     if not poor:
         return weights, {}
-    others = [s for s in sig0 if s not in prob.measured]
-    extra = _Moments.of(sig0, dev0, {**prob.sigma, **_noise_sigmas(dev0, others)}, free)
+    others = [s for s in sig0 if s not in prob.measured and s in dev0]
+    extra = _Moments.of(sig0, dev0, {**prob.sigma, **_noise_sigmas(dev0, others)}, free,
+                        prob.scales)
     out: dict[int, str] = {}
     for j in poor:
         key = prob.keys[free[j]].key
@@ -711,6 +724,6 @@ def _kind(signal: str) -> str:
     return f"{head}_*" if sep else signal
 
 
-__all__ = ["DEFAULT_STEP", "MAX_CORRELATION", "RCOND", "ZERO_SCALE", "Estimate", "FitKey",
-           "Identification", "Model", "NoiseModel", "decorrelation_lag", "hac_meat", "identify",
-           "noise_level"]
+__all__ = ["DEFAULT_STEP", "JAC", "MAX_CORRELATION", "RCOND", "ZERO_SCALE", "Estimate",
+           "FitKey", "Identification", "Model", "NoiseModel", "decorrelation_lag", "hac_meat",
+           "identify", "noise_level"]

@@ -30,7 +30,9 @@ import numpy as np
 
 from ..analysis.identification import (
     DEFAULT_STEP,
+    JAC,
     NOISE_RUNS,
+    ZERO_SCALE,
     FitKey,
     Identification,
     Model,
@@ -225,33 +227,74 @@ def twin_model(scenario: Scenario, keys: Sequence[str], t: np.ndarray, nthread: 
     return model
 
 
+NOISE_CHUNK = 8
+"""Noisy runs held in memory at once (a 0.15 s record's run is about 20 MB)."""
+PREDICTION_STEP = 1e-3
+"""Relative step of the currents' prediction derivative per realisation."""
+
+
 def twin_noise_model(scenario: Scenario, keys: Sequence[str], t: np.ndarray,
                      nthread: int = 2, salt: int = 0,
                      currents: PredictedCurrents | None = None) -> NoiseModel | None:
     """The twin with the scenario's sensor noise, reseeded per realisation (realisation j
     of record `salt` is index salt REALISATIONS_PER_SALT + j), as a NoiseModel: each noisy
-    run minus the noise-free run, and for `currents` each noisy run's currents minus their
-    prediction from its own sensor voltages. None when the scenario states no sensor
+    run minus the noise-free run; for `currents`, each noisy run's currents minus their
+    prediction from its own sensor voltages, and that prediction's derivative (i_<ch> + JAC)
+    with respect to the keys that enter it. None when the scenario states no sensor
     noise."""
     if not has_noise(scenario):
         return None
     build = _builder(scenario, keys, t)
 
     def model(values: np.ndarray, realisations: Sequence[int]) -> list[dict[str, np.ndarray]]:
-        scs = [build(values)] + [build(values, salt * REALISATIONS_PER_SALT + j)
-                                 for j in realisations]
-        clean, *noisy = [time_signals(r.timeseries, t) for r in run_batch(scs, nthread=nthread)]
+        base = build(values)
+        clean = time_signals(run_batch([base], nthread=nthread)[0].timeseries, t)
+        steps = _prediction_steps(values, base) if currents is not None else {}
         out = []
-        for sig in noisy:
-            dev = {s: sig[s] - clean[s] for s in clean}
-            if currents is not None:
-                vs, current = _blocks(sig)
-                dev.update({s: current[:, CHANNELS.index(s[2:])] - y
-                            for s, y in currents.of(scs[0], vs, current).items()})
-            out.append(dev)
+        for start in range(0, len(realisations), NOISE_CHUNK):
+            scs = [build(values, salt * REALISATIONS_PER_SALT + j)
+                   for j in realisations[start:start + NOISE_CHUNK]]
+            for run in run_batch(scs, nthread=nthread):
+                sig = time_signals(run.timeseries, t)
+                dev = {s: sig[s] - clean[s] for s in clean}
+                if currents is not None:
+                    dev.update(_current_deviations(currents, base, steps, sig, len(keys)))
+                out.append(dev)
+        return out
+
+    def _prediction_steps(values: np.ndarray, base: Scenario) -> dict[int, tuple[float,
+                                                                               Scenario]]:
+        """key index -> (step, scenario) for the keys that change the currents' prediction
+        (found on the measured data)."""
+        assert currents is not None
+        ref = currents.of(base)
+        out = {}
+        for k in range(len(keys)):
+            h = PREDICTION_STEP * (abs(float(values[k])) or ZERO_SCALE)
+            trial = build(values + h * np.eye(len(keys))[k])
+            if any(np.any(y != ref[s]) for s, y in currents.of(trial).items()):
+                out[k] = (h, trial)
         return out
 
     return model
+
+
+def _current_deviations(currents: PredictedCurrents, base: Scenario,
+                        steps: Mapping[int, tuple[float, Scenario]],
+                        sig: Mapping[str, np.ndarray], nkeys: int) -> dict[str, np.ndarray]:
+    """A noisy run's currents minus their prediction from its own v_s, and that prediction's
+    derivative per key (n, nkeys; forward differences with `steps`, zero for the others)."""
+    vs, current = _blocks(sig)
+    pred = currents.of(base, vs, current)
+    out: dict[str, np.ndarray] = {}
+    jac = {s: np.zeros((y.size, nkeys)) for s, y in pred.items()}
+    for k, (h, trial) in steps.items():
+        for s, y in currents.of(trial, vs, current).items():
+            jac[s][:, k] = (y - pred[s]) / h
+    for s, y in pred.items():
+        out[s] = current[:, CHANNELS.index(s[2:])] - y
+        out[s + JAC] = jac[s]
+    return out
 
 
 def _builder(scenario: Scenario, keys: Sequence[str], t: np.ndarray
