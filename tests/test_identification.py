@@ -76,8 +76,8 @@ def check_recovered(cal, keys, width: dict[str, float]) -> None:
 
 
 def test_liftoff_recovers_mass_lags_and_sensor_gain():
-    """An 8 ms lift-off, seed 1 (over seeds 1-32 the intervals covered the truth 31, 30, 31
-    and 29 times, spread/stderr 1.05-1.18; seed 3 is one of T_a's two misses; README). The
+    """An 8 ms lift-off, seed 1 (over seeds 1-32 the intervals covered the truth 31, 32, 31
+    and 30 times, spread/stderr 0.92-1.18; seeds 11, 22 and 28 have misses; README). The
     currents are predicted from the measured sensor voltages, which gives T_a to +-0.6 %."""
     keys = ["table.mass", "electronics.amplifier_time_constant",
             "electronics.sensor_time_constant", "electronics.sensor_scale.z1"]
