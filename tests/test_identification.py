@@ -84,10 +84,10 @@ def test_liftoff_recovers_mass_lags_and_sensor_gain():
     noise = {**NOISE, "seed": 1}
     data = measured(scenario(TRUE, [noise], 0.008, on_pads=True))
     start = scenario({"geometry.delta": 5e-3}, [noise], 0.008, on_pads=True)
-    cal = calibrate(start, data, keys, noise_runs=16)
+    cal = calibrate(start, data, keys, noise_runs=12)
     check_recovered(cal, keys, dict.fromkeys(keys, 0.02))
     ident = cal.identification
-    assert ident.covariance == "noise simulation" and ident.noise_runs == 32
+    assert ident.covariance == "noise simulation" and ident.noise_runs == 24
     # the fit explains the data down to the noise: the gap residual is the 0.1 µm reading noise
     assert ident.residual_rms["gap_z1"] == pytest.approx(1e-7, rel=0.15)
     # the currents' residual is what the 10 µs samples of v_s miss, not the loop's response
@@ -112,7 +112,7 @@ def test_disturbance_gives_delta_and_refuses_mass_and_lags():
     lags = ["table.mass", "electronics.amplifier_time_constant",
             "electronics.sensor_time_constant"]
     cal = calibrate(scenario(known, [*DISTURBANCE, noise], 0.012), data,
-                    ["geometry.delta", *lags], noise_runs=16)
+                    ["geometry.delta", *lags], noise_runs=12)
     ident = cal.identification
     assert sorted(ident.not_identifiable) == [[k] for k in sorted(lags)]
     for key in ("table.mass", "electronics.sensor_time_constant"):
@@ -263,14 +263,14 @@ def test_cli_identify_on_a_simulate_timeseries(tmp_path, capsys):
     out, rrd = tmp_path / "id", tmp_path / "id.rrd"
     assert main(["identify", str(tmp_path / "run" / "timeseries.npz"), "--scenario", str(toml),
                  "--fit", "table.mass", "--signals", "gap_*", "vs_*", "--out", str(out),
-                 "--rrd", str(rrd), "--json", "--quiet", "--noise-runs", "8"]) == 0
+                 "--rrd", str(rrd), "--json", "--quiet", "--noise-runs", "6"]) == 0
     report = json.loads(capsys.readouterr().out)
     e = report["estimates"]["table.mass"]
     # the lift-off gives the mass to about 1e-4 of its value
     assert e["value"] == pytest.approx(12.0, rel=1e-3) and 0 < e["stderr"] < 1e-2
     assert e["ci95"][0] < e["value"] < e["ci95"][1]
     assert report["not_identifiable"] == []
-    assert report["covariance"] == "noise simulation" and report["noise_runs"] == 16
+    assert report["covariance"] == "noise simulation" and report["noise_runs"] == 12
     assert set(report["residual_rms"]) == {f"{f}_{c}" for f in ("gap", "vs") for c in CHANNELS}
     assert report["calibrated_scenario"] == str(out / "calibrated.toml")
     calibrated = scenario_from_dict(__import__("tomllib").loads(

@@ -86,7 +86,8 @@ DEFAULT_STEP = 1e-3
 """Forward-difference step in scaled variables (relative to each key's scale)."""
 POORLY = 0.1
 """A key whose 95 % half-interval exceeds this times its scale (10 %) is reported as
-undetermined (with a noise model it is found before the fit and held, not fitted to noise)."""
+undetermined (with a noise model it is found before the fit and held, not fitted to noise);
+a key that starts at 0 when it exceeds ZERO_SCALE (FitKey.poorly)."""
 NOISE_RUNS = 32
 """Noise realisations simulated at the start and again at the estimate (each)."""
 MIN_NOISE_RUNS = 4
@@ -130,6 +131,13 @@ class FitKey:
     def unit_scale(self) -> float:
         """The scale used: `scale`, else |start|, else ZERO_SCALE."""
         return self.scale or abs(self.start) or ZERO_SCALE
+
+    @property
+    def poorly(self) -> float:
+        """The largest 95 % half-interval (in units of unit_scale) of a determined key: POORLY
+        of its value; for a key that starts at 0 (no value to be relative to) the whole
+        fallback scale, ZERO_SCALE."""
+        return POORLY if (self.scale or self.start) else 1.0
 
 
 @dataclass(frozen=True)
@@ -540,12 +548,14 @@ def identify(model: Model, measured: Mapping[str, np.ndarray], keys: Sequence[Fi
     values = prob.values(zf)
     half = float(stats.t.ppf(0.975, dof)) * sd * scales
     for k in free:  # the data leave it undetermined: its interval is wider than POORLY
-        if not any(k in g for g in groups) and not half[k] <= POORLY * keys[k].unit_scale:
+        if not any(k in g for g in groups) and \
+                not half[k] <= keys[k].poorly * keys[k].unit_scale:
             groups.append([k])
             dirs.append(np.eye(p)[k])
             suggestions[k] = (f"{keys[k].key} is poorly determined by these data: its 95 % "
                               f"half-interval is {100 * half[k] / keys[k].unit_scale:.0f} % "
-                              f"of its scale (more than {100 * POORLY:.0f} %); a record that "
+                              f"of its scale (more than {100 * keys[k].poorly:.0f} %); a "
+                              f"record that "
                               f"excites it more would determine it")
     groups, dirs = _merge(groups, dirs)
     texts = [suggestions.get(g[0]) if len(g) == 1 and g[0] in suggestions else
@@ -582,7 +592,7 @@ def _screen(prob: _Problem, sig0: Mapping[str, np.ndarray], dev0: Mapping[str, n
     weights = _best_weights(mom, families)
     tq = float(stats.t.ppf(0.975, runs - 1))
     half = tq * np.sqrt(np.diag(mom.covariance(weights)[0]))
-    poor = [j for j, k in enumerate(free) if not half[j] <= POORLY]
+    poor = [j for j, k in enumerate(free) if not half[j] <= prob.keys[k].poorly]
     if not poor:
         return weights, {}
     others = [s for s in sig0 if s not in prob.measured and s in dev0]
@@ -595,7 +605,7 @@ def _screen(prob: _Problem, sig0: Mapping[str, np.ndarray], dev0: Mapping[str, n
         for f in sorted({family(s) for s in others} - set(families)):
             with_f = {**weights, f: 1.0}
             h = tq * math.sqrt(extra.covariance(with_f)[0][j, j])
-            if h <= POORLY:
+            if h <= prob.keys[free[j]].poorly:
                 helps.append(f"{f}_*" if f in ("gap", "vs", "i", "S") else f)
         way = (f"measuring {' or '.join(helps)} would determine it" if helps else
                "no other signal of this record would: it needs a record that excites it "
