@@ -485,6 +485,9 @@ def identify(model: Model, measured: Mapping[str, np.ndarray], keys: Sequence[Fi
     noise, at given seeds) the weights, the screening and the covariance come from
     `noise_runs` simulated noise realisations; without it, from the residual (Newey-West).
     See the module docstring for the method."""
+    # Longer than ~80 lines on purpose: the stages (start and screening, fit, covariance and
+    # bias, groups, report) run once each in this order and share the problem's state (free
+    # keys, weights, Jacobians, realisations); split, each would pass a dozen arrays along.
     if noise_model is not None and noise_runs < MIN_NOISE_RUNS:
         raise ParameterError(f"noise_runs: at least {MIN_NOISE_RUNS}, got {noise_runs}")
     evaluate = _Evaluator(model, on_eval)
