@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import hashlib
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -27,12 +28,23 @@ from typing import Any
 
 import numpy as np
 
-from ..analysis.identification import DEFAULT_STEP, FitKey, Identification, Model, identify
+from ..analysis.identification import (
+    DEFAULT_STEP,
+    JAC,
+    NOISE_RUNS,
+    ZERO_SCALE,
+    FitKey,
+    Identification,
+    Model,
+    NoiseModel,
+    identify,
+)
 from ..io.measurements import SIGNAL_FAMILIES, FrequencyData, TimeSeriesData
 from ..io.scenario import LAG_RESOLUTION, Scenario, scenario_from_dict, set_dotted
 from ..model.geometry import POSE
 from ..model.parameters import CHANNELS, ParameterError, Parameters, Spec
 from .batch import run_batch
+from .prediction import compared_samples, predict_currents, predictable, uniform_interval
 from .twin import RunResult
 
 
@@ -82,11 +94,35 @@ def fit_keys(scenario: Scenario, keys: Sequence[str]) -> list[FitKey]:
     return out
 
 
+NOISE_SEED_BASE = 2**40
+"""Noise realisation j of a fit draws event n's sensor noise from seed NOISE_SEED_BASE +
+1000 j + n: far from any seed a scenario states, so never the data's own sequence."""
+REALISATIONS_PER_SALT = 4096
+"""Realisation indices reserved per data record (its salt, a hash of the data)."""
+
+
+def data_salt(measured: Mapping[str, np.ndarray]) -> int:
+    """A number (0 .. 2**20 - 1) from the measured data's bytes: each record draws its own
+    noise realisations (independent between records, the same for the same record)."""
+    digest = hashlib.sha256()
+    for name, y in sorted(measured.items()):
+        digest.update(name.encode())
+        digest.update(np.ascontiguousarray(y, dtype=float).tobytes())
+    return int.from_bytes(digest.digest()[:8], "little") % 2**20
+
+
+def has_noise(scenario: Scenario) -> bool:
+    """Whether the scenario states a sensor noise (a sensor_noise event with RMS > 0)."""
+    return any(e.get("kind") == "sensor_noise" and float(e.get("value", 0.0)) > 0.0
+               for e in scenario.data.get("events", []))
+
+
 def scenario_with(scenario: Scenario, keys: Sequence[str], values: Sequence[float],
-                  simulation: Mapping[str, Any] | None = None, drop_noise: bool = False
-                  ) -> Scenario:
+                  simulation: Mapping[str, Any] | None = None, drop_noise: bool = False,
+                  noise_realisation: int | None = None) -> Scenario:
     """`scenario` with parameter `keys` set to `values` (and [simulation] keys replaced),
-    validated again; `drop_noise` leaves its sensor_noise events out."""
+    validated again; `drop_noise` leaves its sensor_noise events out, `noise_realisation` j
+    reseeds them (NOISE_SEED_BASE)."""
     data = copy.deepcopy(dict(scenario.data))
     for key, value in zip(keys, values, strict=True):
         set_dotted(data, ["parameters", *key.split(".")], float(value))
@@ -94,6 +130,10 @@ def scenario_with(scenario: Scenario, keys: Sequence[str], values: Sequence[floa
         data.setdefault("simulation", {}).update(simulation)
     if drop_noise:
         data["events"] = [e for e in data.get("events", []) if e.get("kind") != "sensor_noise"]
+    elif noise_realisation is not None:
+        data["events"] = [{**e, "seed": NOISE_SEED_BASE + 1000 * noise_realisation + n}
+                          if e.get("kind") == "sensor_noise" else e
+                          for n, e in enumerate(data.get("events", []))]
     return scenario_from_dict(data, scenario.source, scenario.name, base_dir=base_dir(scenario))
 
 
@@ -126,27 +166,156 @@ def time_signals(ts: Mapping[str, np.ndarray], t: np.ndarray) -> dict[str, np.nd
     return out
 
 
-def twin_model(scenario: Scenario, keys: Sequence[str], t: np.ndarray, nthread: int = 2
-               ) -> Model:
-    """The twin's response at times `t` as a Model."""
+@dataclass(frozen=True)
+class PredictedCurrents:
+    """The measured currents predicted from the measured sensor voltages (sim.prediction):
+    the channels (indices) whose current is fitted, and the data that drive the prediction."""
+
+    channels: tuple[int, ...]
+    t: np.ndarray
+    vs: np.ndarray
+    current: np.ndarray
+    compared: np.ndarray
+
+    def of(self, sc: Scenario, vs: np.ndarray | None = None,
+           current: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """i_<ch> of the fitted channels predicted with the electronics of `sc`, driven by the
+        data's sensor voltages (or by `vs`, `current` of a simulated record: (n, 6) each)."""
+        pred = predict_currents(sc.params, sc.controller, self.t,
+                                self.vs if vs is None else vs,
+                                self.current if current is None else current, self.compared)
+        return {f"i_{CHANNELS[k]}": pred[:, k] for k in self.channels}
+
+
+def predicted_currents(scenario: Scenario, data: TimeSeriesData, fitted: Sequence[str]
+                       ) -> PredictedCurrents | None:
+    """The prediction of the fitted currents from the sensor voltages, when it applies: every
+    channel's vs_<ch> is in the data, some i_<ch> is fitted, the samples are uniform and the
+    controller is analog; else None (the currents are fitted as output error)."""
+    chans = tuple(k for k, ch in enumerate(CHANNELS) if f"i_{ch}" in fitted)
+    if not chans or not all(f"vs_{ch}" in data.signals for ch in CHANNELS) or \
+            uniform_interval(data.t) is None or not predictable(scenario.controller):
+        return None
+    vs = np.column_stack([data.signals[f"vs_{ch}"] for ch in CHANNELS])
+    current = np.column_stack([data.signals[f"i_{ch}"] if k in chans else np.zeros(data.t.size)
+                               for k, ch in enumerate(CHANNELS)])
+    compared = compared_samples(scenario.params, data.t, current)
+    compared[:, [k for k in range(len(CHANNELS)) if k not in chans]] = False
+    return PredictedCurrents(chans, data.t, vs, current, compared)
+
+
+def _blocks(sig: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The (n, 6) sensor voltages and currents of a run's signals (time_signals)."""
+    return (np.column_stack([sig[f"vs_{ch}"] for ch in CHANNELS]),
+            np.column_stack([sig[f"i_{ch}"] for ch in CHANNELS]))
+
+
+def twin_model(scenario: Scenario, keys: Sequence[str], t: np.ndarray, nthread: int = 2,
+               currents: PredictedCurrents | None = None) -> Model:
+    """The twin's response at times `t` as a Model (without the scenario's sensor noise);
+    with `currents`, those currents predicted from the data's sensor voltages instead."""
+    build = _builder(scenario, keys, t)
+
+    def model(vectors: Sequence[np.ndarray]) -> list[dict[str, np.ndarray]]:
+        scs = [build(v) for v in vectors]
+        out = [time_signals(r.timeseries, t) for r in run_batch(scs, nthread=nthread)]
+        if currents is not None:
+            for sig, sc in zip(out, scs, strict=True):
+                sig.update(currents.of(sc))
+        return out
+
+    return model
+
+
+NOISE_CHUNK = 8
+"""Noisy runs held in memory at once (a 0.15 s record's run is about 20 MB)."""
+PREDICTION_STEP = 1e-3
+"""Relative step of the currents' prediction derivative per realisation."""
+
+
+def twin_noise_model(scenario: Scenario, keys: Sequence[str], t: np.ndarray,
+                     nthread: int = 2, salt: int = 0,
+                     currents: PredictedCurrents | None = None) -> NoiseModel | None:
+    """The twin with the scenario's sensor noise, reseeded per realisation (realisation j
+    of record `salt` is index salt REALISATIONS_PER_SALT + j), as a NoiseModel: each noisy
+    run minus the noise-free run; for `currents`, each noisy run's currents minus their
+    prediction from its own sensor voltages, and that prediction's derivative (i_<ch> + JAC)
+    with respect to the keys that enter it. None when the scenario states no sensor
+    noise."""
+    if not has_noise(scenario):
+        return None
+    build = _builder(scenario, keys, t)
+
+    def model(values: np.ndarray, realisations: Sequence[int]) -> list[dict[str, np.ndarray]]:
+        base = build(values)
+        clean = time_signals(run_batch([base], nthread=nthread)[0].timeseries, t)
+        steps = _prediction_steps(values, base) if currents is not None else {}
+        out = []
+        for start in range(0, len(realisations), NOISE_CHUNK):
+            scs = [build(values, salt * REALISATIONS_PER_SALT + j)
+                   for j in realisations[start:start + NOISE_CHUNK]]
+            for run in run_batch(scs, nthread=nthread):
+                sig = time_signals(run.timeseries, t)
+                dev = {s: sig[s] - clean[s] for s in clean}
+                if currents is not None:
+                    dev.update(_current_deviations(currents, base, steps, sig, len(keys)))
+                out.append(dev)
+        return out
+
+    def _prediction_steps(values: np.ndarray, base: Scenario) -> dict[int, tuple[float,
+                                                                               Scenario]]:
+        """key index -> (step, scenario) for the keys that change the currents' prediction
+        (found on the measured data)."""
+        assert currents is not None
+        ref = currents.of(base)
+        out = {}
+        for k in range(len(keys)):
+            h = PREDICTION_STEP * (abs(float(values[k])) or ZERO_SCALE)
+            trial = build(values + h * np.eye(len(keys))[k])
+            if any(np.any(y != ref[s]) for s, y in currents.of(trial).items()):
+                out[k] = (h, trial)
+        return out
+
+    return model
+
+
+def _current_deviations(currents: PredictedCurrents, base: Scenario,
+                        steps: Mapping[int, tuple[float, Scenario]],
+                        sig: Mapping[str, np.ndarray], nkeys: int) -> dict[str, np.ndarray]:
+    """A noisy run's currents minus their prediction from its own v_s, and that prediction's
+    derivative per key (n, nkeys; forward differences with `steps`, zero for the others)."""
+    vs, current = _blocks(sig)
+    pred = currents.of(base, vs, current)
+    out: dict[str, np.ndarray] = {}
+    jac = {s: np.zeros((y.size, nkeys)) for s, y in pred.items()}
+    for k, (h, trial) in steps.items():
+        for s, y in currents.of(trial, vs, current).items():
+            jac[s][:, k] = (y - pred[s]) / h
+    for s, y in pred.items():
+        out[s] = current[:, CHANNELS.index(s[2:])] - y
+        out[s + JAC] = jac[s]
+    return out
+
+
+def _builder(scenario: Scenario, keys: Sequence[str], t: np.ndarray
+             ) -> Callable[..., Scenario]:
+    """values (, noise realisation) -> the scenario to run over times `t`, logged at their
+    interval; without a realisation, noise-free."""
     dt = scenario.simulation.timestep
     every = log_interval_for(t, dt)
     sim = {"duration": float(t[-1]) + every * dt, "log_interval": every}
 
-    def build(values: Sequence[float]) -> Scenario:
+    def build(values: Sequence[float], realisation: int | None = None) -> Scenario:
         try:
-            return scenario_with(scenario, keys, values, sim, drop_noise=True)
+            return scenario_with(scenario, keys, values, sim, drop_noise=realisation is None,
+                                 noise_realisation=realisation)
         except ParameterError as exc:  # a trial point inside the keys' ranges, not a machine
             trial = ", ".join(f"{k} = {v:.6g}" for k, v in zip(keys, values, strict=True))
             raise ParameterError(f"--fit: the search reached parameters that make no machine "
                                  f"({trial}: {exc}); start nearer the data or fit fewer "
                                  f"keys") from None
 
-    def model(vectors: Sequence[np.ndarray]) -> list[dict[str, np.ndarray]]:
-        runs = run_batch([build(v) for v in vectors], nthread=nthread)
-        return [time_signals(r.timeseries, t) for r in runs]
-
-    return model
+    return build
 
 
 def sensitivity(scenario: Scenario, frequency_hz: np.ndarray,
@@ -244,14 +413,21 @@ def measured_timeseries(cal: Calibration, t: np.ndarray) -> dict[str, np.ndarray
 def calibrate(scenario: Scenario, data: TimeSeriesData | FrequencyData, keys: Sequence[str],
               *, signals: Sequence[str] | None = None, nthread: int = 2,
               step: float = DEFAULT_STEP, max_evaluations: int = 200,
+              noise_runs: int = NOISE_RUNS,
               on_eval: Callable[[int], None] | None = None) -> Calibration:
     """Fit parameter `keys` of `scenario` to `data` (time series: the twin; frequency: the
-    linear model); `signals` picks the measured signals used (default: all in `data`)."""
+    linear model); `signals` picks the measured signals used (default: all in `data`). A
+    time series of a scenario that states sensor noise gets its weights, screening and
+    covariance from `noise_runs` noisy twin runs at the start and as many at the estimate."""
+    noise = None
     fkeys = fit_keys(scenario, keys)
     names = [k.key for k in fkeys]
     if isinstance(data, TimeSeriesData):
         measured = _pick(data.signals, signals, data.source)
-        model = twin_model(scenario, names, data.t, nthread)
+        currents = predicted_currents(scenario, data, list(measured))
+        model = twin_model(scenario, names, data.t, nthread, currents)
+        noise = twin_noise_model(scenario, names, data.t, nthread, data_salt(measured),
+                                 currents)
         axis = data.t
     else:
         measured_c = _pick(data.s, signals, data.source)
@@ -259,8 +435,8 @@ def calibrate(scenario: Scenario, data: TimeSeriesData | FrequencyData, keys: Se
         model = frequency_model(scenario, names, data.frequency_hz,
                                        [k.removeprefix("S_") for k in measured])
         axis = data.frequency_hz
-    result = identify(model, measured, fkeys, step=step, max_evaluations=max_evaluations,
-                      on_eval=on_eval)
+    result = identify(model, measured, fkeys, noise_model=noise, noise_runs=noise_runs,
+                      step=step, max_evaluations=max_evaluations, on_eval=on_eval)
     calibrated = scenario_with(scenario, names, [result.estimates[k].value for k in names])
     return Calibration(result, calibrated, data, measured, axis)
 
@@ -280,6 +456,7 @@ def _pick(available: Mapping[str, np.ndarray], wanted: Sequence[str] | None, sou
     return out
 
 
-__all__ = ["RECORDED_AS", "Calibration", "FrequencyData", "TimeSeriesData", "calibrate",
-           "calibrated_run", "fit_keys", "frequency_model", "measured_timeseries",
-           "scenario_with", "sensitivity", "time_signals", "twin_model"]
+__all__ = ["RECORDED_AS", "Calibration", "FrequencyData", "PredictedCurrents", "TimeSeriesData",
+           "calibrate", "calibrated_run", "fit_keys", "frequency_model", "has_noise",
+           "measured_timeseries", "predicted_currents", "scenario_with", "sensitivity",
+           "time_signals", "twin_model", "twin_noise_model"]
