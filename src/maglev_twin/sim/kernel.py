@@ -532,7 +532,6 @@ def step(addr):
     if c.sample_steps > 0 and c.count % c.sample_steps == 0:
         sample_controller(c, ch, dg)
     advance_analog(c, ch, an)
-    sensor_voltages(ch, an)
     clamp_currents(c, ch, an, dg, aw)
     c.count += 1
     pair_forces(c, ch, mj.ctrl)
