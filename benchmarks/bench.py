@@ -235,7 +235,7 @@ def main() -> None:
     for name, t, base_name, base in rows:
         unit, scale = ("µs", 1e6) if base < 1e-3 else ("s", 1.0)
         print(f"| {name} | {t * scale:.3g} {unit} | {base_name} | {base * scale:.3g} {unit} "
-              f"| {t / base:.3g} |")
+              f"| {t / base:.4g} |")
     print(f"\ncompile of the control callback in this process: {compile_s:.2f} s")
     stages = profile_liftoff()
     total = sum(t for _, t in stages)

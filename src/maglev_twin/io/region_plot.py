@@ -181,8 +181,8 @@ def _wrap(text: str, width: int) -> str:
 def _keep_labels_apart(fig: Figure, ax: Axes) -> None:
     """Place each annotation at its own offset or, if that runs out of the axes or onto an
     earlier label or any labelled point, at the first of _LABEL_PLACES that does not."""
-    fig.draw_without_rendering()
     renderer = fig.canvas.get_renderer()
+    fig.get_layout_engine().execute(fig)  # the layout, from text extents: no full draw
     frame = ax.get_window_extent(renderer)
     labels = [c for c in ax.texts if isinstance(c, Annotation)]
     anchors = [ax.transData.transform(a.xy) for a in labels]
