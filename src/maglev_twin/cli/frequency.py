@@ -12,6 +12,8 @@ from pathlib import Path
 from .common import output_path
 
 JSON_NAME = "frequency.json"
+FIGURES = ("loops.png", "sensitivity.png", "compliance.png", "stiffness.png")
+"""The PNGs written, in io.frequency_plot.write_figures order."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -30,24 +32,25 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..analysis.frequency import frequency_views
-    from ..controllers.modal import MODES
     from ..io.files import OutputFolder, atomic_write_json, check_outputs, staged_dir
-    from ..io.frequency_plot import FIGURES, write_figures
-    from ..io.progress import progress
     from ..io.scenario import load_scenario
-    from ..model.parameters import CHANNELS
 
     scenario = load_scenario(args.scenario)
     out = args.out or Path("runs") / f"{args.scenario.stem}_frequency"
     names = (*FIGURES, JSON_NAME)
-    check_outputs(OutputFolder("--out", out, names))
+    check_outputs(OutputFolder("--out", out, names))  # before the seconds of imports
+    from ..analysis.frequency import frequency_views
+    from ..controllers.modal import MODES
+    from ..io.frequency_plot import write_figures
+    from ..io.progress import progress
+    from ..model.parameters import CHANNELS
+
     with progress(len(names) + 1, "frequency", not args.quiet, unit="step") as bar:
         views = frequency_views(scenario.params, scenario.controller, scenario.name)
         bar.update(1)
         data = views.as_dict()
         with staged_dir(out) as tmp:
-            write_figures(views, tmp, done=lambda: bar.update(1))
+            write_figures(views, tmp, FIGURES, done=lambda: bar.update(1))
             atomic_write_json(tmp / JSON_NAME, data)
             bar.update(1)
     summary = {"scenario": scenario.name, "stable": views.stable, "loop": views.loop,

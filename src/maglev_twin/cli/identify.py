@@ -72,11 +72,8 @@ def run(args: argparse.Namespace) -> int:
         check_outputs,
         staged_dir,
     )
-    from ..io.identification_plot import plot_identification
-    from ..io.measurements import read_measurement
-    from ..io.progress import progress
+    from ..io.measurements import TimeSeriesData, read_measurement
     from ..io.scenario import load_scenario
-    from ..sim.calibration import TimeSeriesData, calibrate, has_noise
 
     if args.max_evaluations < 1:
         raise ParameterError(f"--max-evaluations: must be >= 1, got {args.max_evaluations}")
@@ -93,6 +90,10 @@ def run(args: argparse.Namespace) -> int:
     if args.rrd is not None:
         outputs.append(OutputFile("--rrd", args.rrd))
     check_outputs(*outputs)
+    from ..io.identification_plot import plot_identification  # after the checks: seconds
+    from ..io.progress import progress
+    from ..sim.calibration import calibrate, has_noise
+
     noisy = isinstance(data, TimeSeriesData) and has_noise(scenario)
     total = args.max_evaluations + (2 * noise_runs if noisy else 0)
     with progress(total, "identify", not args.quiet, unit="run") as bar:

@@ -78,16 +78,8 @@ def _channels(text: str) -> list[int]:
 
 
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from ..analysis import sensitivity as sen
     from ..io.files import atomic_write_json, recording_free_bytes, staged_dir, staged_file
-    from ..io.progress import progress
-    from ..io.recording import write_recording
     from ..io.scenario import load_scenario
-    from ..io.sensitivity_plot import plot_sensitivity
-    from ..sim import sensitivity as ss
-    from ..sim.injection import DEFAULT_AMPLITUDE
 
     channels = _channels(args.channels)
     for opt, value, most in (("--per-decade", args.per_decade, 200),
@@ -107,6 +99,15 @@ def run(args: argparse.Namespace) -> int:
     if args.rrd is not None:
         outputs.append(OutputFile("--rrd", args.rrd, RECORDING_MIN_FREE_BYTES))
     check_outputs(*outputs)
+    import numpy as np  # after the checks: seconds of imports
+
+    from ..analysis import sensitivity as sen
+    from ..io.progress import progress
+    from ..io.recording import write_recording
+    from ..io.sensitivity_plot import plot_sensitivity
+    from ..sim import sensitivity as ss
+    from ..sim.injection import DEFAULT_AMPLITUDE
+
     amplitude = DEFAULT_AMPLITUDE if args.amplitude is None else args.amplitude
     pl = ss.plan(scenario)
     f_low = ss.F_LOW if args.f_low is None else args.f_low

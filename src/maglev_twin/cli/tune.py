@@ -60,14 +60,8 @@ def run(args: argparse.Namespace) -> int:
     import contextlib
     import json
 
-    import tomli_w
-
-    from ..analysis import tuning
-    from ..analysis.linear_model import loop_description
     from ..io.files import OutputFile, check_outputs, staged_file
-    from ..io.progress import progress
     from ..io.scenario import load_scenario, scenario_from_dict
-    from ..io.tuned_scenario import gains_dict, tuned_scenario_data
     from ..model.parameters import ParameterError
 
     for name, least in (("maxiter", 1), ("popsize", 1), ("polish", 0)):
@@ -78,6 +72,13 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or Path("runs") / f"{args.scenario.stem}_tuned.toml"
     report_path = out.with_name(f"{out.stem}.report.json")
     check_outputs(OutputFile("--out", out), OutputFile("--out (report)", report_path))
+    import tomli_w  # after the checks: seconds of imports
+
+    from ..analysis import tuning
+    from ..analysis.linear_model import loop_description
+    from ..io.progress import progress
+    from ..io.tuned_scenario import gains_dict, tuned_scenario_data
+
     p = scenario.params
     space = tuning.gain_space(p, scenario.controller, args.per_channel)
     with progress(args.maxiter, "tune", not args.quiet, unit="generation") as bar:

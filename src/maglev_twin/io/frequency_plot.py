@@ -14,7 +14,7 @@ the Nyquist frequency 1/(2T), stated in the titles.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -33,10 +33,6 @@ _COLORS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e
 _ZONE_COLORS = {"A": "#2ca02c", "B": "#bcbd22", "C": "#ff7f0e", "D": "#d62728"}
 NYQUIST_HALF_WIDTH = 3.0
 """Half-width of the Nyquist window about -1 (the part that decides the margins)."""
-
-
-FIGURES = ("loops.png", "sensitivity.png", "compliance.png", "stiffness.png")
-"""File names of the PNGs, in write_figures order."""
 
 
 def _grouped(curves: Mapping[str, np.ndarray]) -> list[tuple[str, np.ndarray]]:
@@ -234,16 +230,17 @@ def stiffness_figure(views: FrequencyViews) -> Figure:
     return fig
 
 
-def write_figures(views: FrequencyViews, folder: str | Path,
+def write_figures(views: FrequencyViews, folder: str | Path, names: Sequence[str],
                   done: Callable[[], None] = lambda: None) -> list[Path]:
-    """Write every PNG of `views` into `folder` (FIGURES order), calling done() after each."""
+    """Write the loops, sensitivity, compliance and stiffness PNGs of `views` into `folder`
+    under `names` (in that order), calling done() after each."""
     folder = Path(folder)
     paths = []
     for make, name in zip((loops_figure, sensitivity_figure, compliance_figure,
-                           stiffness_figure), FIGURES, strict=True):
+                           stiffness_figure), names, strict=True):
         paths.append(save_png(make(views), folder / name, DPI))
         done()
     return paths
 
 
-__all__ = ["FIGURES", "write_figures"]
+__all__ = ["write_figures"]
