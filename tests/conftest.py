@@ -64,3 +64,17 @@ def on_terminal(monkeypatch: pytest.MonkeyPatch) -> Callable[..., tuple[object, 
         return result, b"".join(chunks).decode()
 
     return run
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """In the controlling process, compile (or load) the step kernel's callback in a thread
+    while the workers start and collect: on a clean clone one process compiles it (about 12 s
+    of CPU) and the workers load numba's cache after it (they wait on the kernel's file lock)
+    instead of each compiling it at once."""
+    if hasattr(config, "workerinput"):  # an xdist worker: it loads what the controller made
+        return
+    import threading
+
+    from maglev_twin.sim.kernel import compile_callback
+
+    threading.Thread(target=compile_callback, name="kernel-compile", daemon=True).start()

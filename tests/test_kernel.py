@@ -99,3 +99,30 @@ def test_record_layouts_are_the_kernels() -> None:
     assert set(kn.FAULT_CHANNEL.names) <= set(kn.CHANNEL.names)
     assert max(c + w for _, c, w in kn.LOG_FIELDS) == kn.N_LOG
     assert mjcf.CONTACT_ALLOWANCE > 0
+
+
+def test_processes_take_turns_to_compile_the_kernel():
+    """The kernel's file lock: while one process holds its compile turn, another waits for it
+    (so that on a fresh install one compiles and the others load the cache)."""
+    import os
+    import time
+
+    from maglev_twin.sim.kernel import _compile_turn
+
+    ready_r, ready_w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child holds the turn for 0.5 s
+        try:
+            with _compile_turn():
+                os.write(ready_w, b"1")
+                time.sleep(0.5)
+        finally:
+            os._exit(0)
+    os.read(ready_r, 1)
+    start = time.perf_counter()
+    with _compile_turn():
+        waited = time.perf_counter() - start
+    os.waitpid(pid, 0)
+    os.close(ready_r)
+    os.close(ready_w)
+    assert 0.4 < waited < 5.0

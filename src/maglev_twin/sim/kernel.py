@@ -35,8 +35,14 @@ exactly when its magnet point's displacement reaches +-stop, the test MuJoCo's c
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import hashlib
+import os
+import tempfile
 import threading
 from collections import namedtuple
+from collections.abc import Iterator
 
 import llvmlite.binding as llvm
 import mujoco
@@ -576,13 +582,34 @@ def _callback(m, d):
 
 def compile_callback() -> None:
     """Make the callback once per process: compiled on the first run ever, then loaded from
-    numba's on-disk cache (the registry address is resolved when the code is loaded)."""
+    numba's on-disk cache (the registry address is resolved when the code is loaded). Processes
+    take turns (a file lock), so that several started at once on a fresh install (pytest
+    workers, Dask workers) compile it once: the others wait, then load the cache."""
     global _compiled
     with _lock:
         if _compiled is None:
             llvm.add_symbol(REGISTRY_SYMBOL, _table.ctypes.data)
-            _compiled = cfunc(types.void(types.voidptr, types.voidptr), nogil=True,
-                              error_model="numpy", cache=True)(_callback)
+            with _compile_turn():
+                _compiled = cfunc(types.void(types.voidptr, types.voidptr), nogil=True,
+                                  error_model="numpy", cache=True)(_callback)
+
+
+@contextlib.contextmanager
+def _compile_turn() -> Iterator[None]:
+    """Hold an exclusive lock on a file named after this module's path (in the temporary
+    folder) while compiling or loading; without a usable lock file, go on unlocked (a second
+    compile then costs time, not correctness: numba's cache writes are atomic)."""
+    name = hashlib.sha1(os.path.abspath(__file__).encode()).hexdigest()[:16]
+    path = os.path.join(tempfile.gettempdir(), f"maglev_twin-kernel-{name}.lock")
+    try:
+        handle = open(path, "a")  # noqa: SIM115 (held for the block below)
+    except OSError:
+        yield
+        return
+    with handle:
+        with contextlib.suppress(OSError):  # a file system without locks: go on unlocked
+            fcntl.flock(handle, fcntl.LOCK_EX)
+        yield
 
 
 class Installed:
