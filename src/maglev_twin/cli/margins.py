@@ -69,8 +69,7 @@ def run(args: argparse.Namespace) -> int:
                 top = 0.06 if d is Direction.VERTICAL else 0.12
                 kp, kd = region_grid(p, digital=controller.digital)
                 like = controller if controller.digital else None
-                mask, method = stability_map(p, d, kp, kd, method="eig" if p.geometry.delta
-                                             else "auto", controller=like)
+                mask, method = stability_map(p, d, kp, kd, controller=like)
                 zkp, zkd = np.geomspace(0.3, 300.0, 32), np.geomspace(5e-5, top, 30)
                 ms = sensitivity_map(p, d, zkp, zkd, controller=like)
                 g = getattr(p.control, d.gains_key)
