@@ -78,3 +78,19 @@ def pytest_configure(config: pytest.Config) -> None:
     from maglev_twin.sim.kernel import compile_callback
 
     threading.Thread(target=compile_callback, name="kernel-compile", daemon=True).start()
+
+
+KERNEL_FREE = frozenset({"test_digital_views.py", "test_files.py", "test_frequency.py",
+                         "test_geometry.py", "test_linear_model.py", "test_margins.py",
+                         "test_motor.py", "test_parameters.py", "test_stability.py"})
+"""Test modules that never step the twin (about 17 s of the suite's CPU)."""
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Start each half of the collection (each xdist worker's first share) with half of the
+    tests that never step the twin, so that on a clean clone the workers run those while the
+    controller compiles the kernel, instead of waiting for it."""
+    free = [it for it in items if it.path.name in KERNEL_FREE]
+    rest = [it for it in items if it.path.name not in KERNEL_FREE]
+    items[:] = (free[:len(free) // 2] + rest[:len(rest) // 2]
+                + free[len(free) // 2:] + rest[len(rest) // 2:])
