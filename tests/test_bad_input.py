@@ -126,3 +126,37 @@ def test_a_numeric_option_is_named_once_with_its_true_bound(capsys):
     assert main(["stability", "--direction", "vertical", "--td", "0"]) == 2
     assert capsys.readouterr().err.strip() == ("maglev-twin: error: argument --td: must be a "
                                                "finite number > 0, got 0")
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--out", "/"], "argument --out: /: a folder; give a file name"),
+    (["--out", "tuned/"], "argument --out: tuned/: a folder; give a file name"),
+    (["--out", "scenarios/liftoff_B.toml"], "--out: scenarios/liftoff_B.toml is the input "
+                                            "scenario"),
+    (["--popsize", "100000"], "--popsize: must be in [1, 100], got 100000"),
+    (["--maxiter", "1000000"], "--maxiter: must be in [1, 1000], got 1000000"),
+    (["--polish", "-1"], "--polish: must be in [0, 100000], got -1"),
+])
+def test_tune_refuses_a_folder_its_own_input_and_unbounded_searches(args, needle, capsys,
+                                                                    monkeypatch):
+    monkeypatch.chdir(Path(__file__).resolve().parents[1])
+    before = Path("scenarios/liftoff_B.toml").read_bytes()
+    assert main(["tune", "scenarios/liftoff_B.toml", *args]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"maglev-twin: error: {needle}"
+    assert Path("scenarios/liftoff_B.toml").read_bytes() == before
+
+
+@pytest.mark.parametrize("command", ["modes", "margins", "frequency"])
+def test_a_sample_time_the_table_outgrows_is_one_line(tmp_path, command, capsys):
+    """Table 1's open-loop table grows at 590 1/s: over a 0.1 s sample by e^59, past what the
+    sampled loop's matrices can carry (e^30, T <= 0.0508 s)."""
+    path = tmp_path / "slow.toml"
+    path.write_text("[controller]\nkind = \"pid\"\nsample_time = 0.1\n[simulation]\n"
+                    "duration = 0.5\n")
+    assert main([command, str(path), "--out", str(tmp_path / "f")] if command == "frequency"
+                else [command, str(path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("maglev-twin: error: controller.sample_time: 0.1 s is too long")
+    assert "e^59" in err and "T <= 0.0508 s" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "f").exists()

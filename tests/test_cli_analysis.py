@@ -77,4 +77,5 @@ def test_stability_grid_sets_the_map_resolution(capsys):
     assert out["grid"] == 30
     assert out["kp_max"] == pytest.approx(108.13, rel=1e-3)
     assert main(["stability", "--direction", "vertical", "--grid", "5"]) == 2
-    assert "--grid: must be in [10, 1000] points, got 5" in capsys.readouterr().err
+    assert capsys.readouterr().err.strip() == ("maglev-twin: error: argument --grid: must be "
+                                               "in [10, 1000] points, got 5")

@@ -339,3 +339,34 @@ def test_sensor_offsets_are_recovered():
         e = cal.estimates[key]
         assert e.identifiable and e.ci95[0] <= true <= e.ci95[1], (key, e)
         assert e.ci95[1] - e.value < 1e-7, (key, e)
+
+
+def test_a_key_the_data_leave_undetermined_keeps_its_start_value():
+    """S of no physical loop (1/(1 + 10/(j f)) at z1): the fit drives the mass to its lower
+    bound, 0.1 kg; undetermined, it is held at its start value, in the estimates and in the
+    calibrated scenario, and the note says where the fit had gone."""
+    f = np.geomspace(1.0, 1e3, 50)
+    data = FrequencyData(f, {"S_z1": 1.0 / (1.0 + 10.0 / (1j * f))}, "synthetic.csv")
+    start = scenario({}, [], 0.01)
+    cal = calibrate(start, data, ["table.mass", "electronics.sensor_offset.z1"])
+    for key, value in (("table.mass", M0), ("electronics.sensor_offset.z1", 0.0)):
+        e = cal.estimates[key]
+        assert not e.identifiable and e.ci95 is None and e.value == value, (key, e)
+        assert e.note.startswith("held at its start value")
+    assert "its lower bound" in cal.estimates["table.mass"].note
+    assert cal.scenario.params.table.mass == M0
+
+
+def test_a_record_past_the_scenario_and_unbounded_noise_runs_are_refused(tmp_path, capsys):
+    """A record 10 s late would stretch every twin run to 10 s (t counts from the scenario's
+    start); --noise-runs is bounded (each realisation is runs and a Jacobian held)."""
+    start = scenario({}, [], 0.004)
+    t = 10.0 + np.arange(400) * 1e-5
+    late = TimeSeriesData(t, {"gap_z1": np.full(t.size, 3e-4)}, "late.csv")
+    with pytest.raises(ParameterError, match=r"late.csv: t: the samples run to 10.004 s, past the "
+                                             r"end of .* \(0.004 s\)"):
+        calibrate(start, late, ["table.mass"])
+    assert main(["identify", str(tmp_path / "x.npz"), "--scenario", "scenarios/liftoff.toml",
+                 "--fit", "table.mass", "--noise-runs", "1000000000"]) == 2
+    assert capsys.readouterr().err.strip() == ("maglev-twin: error: --noise-runs: must be in "
+                                               "[4, 256], got 1000000000")

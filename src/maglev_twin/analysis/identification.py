@@ -92,6 +92,9 @@ NOISE_RUNS = 32
 """Noise realisations simulated at the start and again at the estimate (each)."""
 MIN_NOISE_RUNS = 4
 """Fewest noise realisations (the interval's t quantile has M - 1 degrees of freedom)."""
+MAX_NOISE_RUNS = 256
+"""Most noise realisations: each is twin runs and a Jacobian held at once (32 of a 0.15 s
+record took about 1 GB), and the interval's t quantile gains nothing past a few dozen."""
 WEIGHT_GRID = (1.0, 0.3, 0.1, 0.0)
 """Multipliers tried per signal family for the weighting (the largest is 1)."""
 REWEIGHT = 1.5
@@ -488,8 +491,9 @@ def identify(model: Model, measured: Mapping[str, np.ndarray], keys: Sequence[Fi
     # Longer than ~80 lines on purpose: the stages (start and screening, fit, covariance and
     # bias, groups, report) run once each in this order and share the problem's state (free
     # keys, weights, Jacobians, realisations); split, each would pass a dozen arrays along.
-    if noise_model is not None and noise_runs < MIN_NOISE_RUNS:
-        raise ParameterError(f"noise_runs: at least {MIN_NOISE_RUNS}, got {noise_runs}")
+    if noise_model is not None and not MIN_NOISE_RUNS <= noise_runs <= MAX_NOISE_RUNS:
+        raise ParameterError(f"noise_runs: must be in [{MIN_NOISE_RUNS}, {MAX_NOISE_RUNS}], "
+                             f"got {noise_runs}")
     evaluate = _Evaluator(model, on_eval)
     noise = None if noise_model is None else _NoiseRuns(noise_model, noise_runs, on_eval)
     p = len(keys)
@@ -662,16 +666,23 @@ def _estimates(keys: Sequence[FitKey], values: np.ndarray, sd: np.ndarray, half:
             continue
         ok = math.isfinite(sd[k])
         group = next((g for g in groups if k in g), None)
+        edge = 1e-6 * key.unit_scale  # the trust region stops short of a bound
+        inside = key.low + edge < v < key.high - edge
+        side = "lower" if v <= key.low + edge else "upper"
+        if group is not None and len(group) == 1:  # the fit wandered: keep the start value
+            out[key.key] = Estimate(
+                key.start, None, None, False,
+                f"held at its start value: the data leave it undetermined (its 95 % interval "
+                f"is wider than its scale; the fit had reached {v:.6g}"
+                + ("" if inside else f", its {side} bound") + ")")
+            continue
         note = "" if group is None else (
-            "the data leave it undetermined: its 95 % interval is wider than its scale"
-            if len(group) == 1 else "fitted for its group (the others held): the value "
-            "carries the group's combination" if group[0] == k else
+            "fitted for its group (the others held): the value carries the group's "
+            "combination" if group[0] == k else
             "strongly correlated with its group: see not_identifiable")
-        if group is None and not key.low + 1e-9 * key.unit_scale < v < key.high - 1e-9 * \
-                key.unit_scale:
-            note = (f"at its {'lower' if v <= key.low + 1e-9 * key.unit_scale else 'upper'} "
-                    f"bound: the fit stopped there (a start nearer the value, or a wider "
-                    f"range, may find a better minimum)")
+        if group is None and not inside:
+            note = (f"at its {side} bound: the fit stopped there (a start nearer the value, "
+                    f"or a wider range, may find a better minimum)")
         out[key.key] = Estimate(v, float(sd[k]) if ok else None,
                                 (v - float(half[k]), v + float(half[k])) if ok else None,
                                 ok and group is None and not note, note)

@@ -34,7 +34,7 @@ import scipy.linalg
 
 from ..controllers.controller import Controller, pid_from_parameters
 from ..controllers.modal import MODES
-from ..model.parameters import CHANNELS, Parameters
+from ..model.parameters import CHANNELS, ParameterError, Parameters
 from ..model.plant import Plant, build_plant, dof_indices
 
 N_CH = len(CHANNELS)
@@ -156,6 +156,12 @@ def _plant_kinds(plant: Plant) -> tuple[list[str], list[str | None]]:
     return kinds, keys
 
 
+MAX_GROWTH_PER_SAMPLE = 30.0
+"""Largest p T (p the open-loop plant's most unstable pole) the sampled loop is built for:
+e^30 = 1e13 per sample, beyond which its transition matrix loses every digit of the stable
+part (a 1 s sample of Table 1's table: e^590, and inf at 10 s)."""
+
+
 def zoh(a: np.ndarray, b: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
     """Exact zero-order-hold discretisation (e^{a t}, int_0^t e^{a s} ds b) of dx/dt = a x + b w."""
     n, m = a.shape[0], b.shape[1]
@@ -174,6 +180,14 @@ def _close_loop_discrete(plant: Plant, ctl: Controller) -> LinearModel:
     h <- y[k]; the plant advances by its exact ZOH transition over T with u[k] held.
     """
     t = float(ctl.sample_time)
+    growth = float(np.linalg.eigvals(plant.a).real.max()) * t
+    if growth > MAX_GROWTH_PER_SAMPLE:
+        raise ParameterError(
+            f"controller.sample_time: {t:g} s is too long for the sampled-loop analysis: the "
+            f"open-loop table's unstable pole ({growth / t:.4g} 1/s) grows by e^{growth:.3g} "
+            f"over a sample (at most e^{MAX_GROWTH_PER_SAMPLE:g}, T <= "
+            f"{MAX_GROWTH_PER_SAMPLE * t / growth:.3g} s here); no loop sampled this slowly "
+            f"holds the table")
     ak, bk, ck, dk = _controller_matrices(ctl)
     npl, nk = plant.a.shape[0], ak.shape[0]
     phi, gam = zoh(plant.a, plant.b, t)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 from collections.abc import Callable
 from pathlib import Path
 
@@ -33,6 +34,15 @@ def output_path(text: str) -> Path:
     if not text:
         raise argparse.ArgumentTypeError("empty path (give a file or folder name)")
     return Path(text)
+
+
+def output_file_path(text: str) -> Path:
+    """argparse type of an output option naming one file: output_path's rules, and a name
+    that is not a folder's (no trailing separator, not a root)."""
+    path = output_path(text)
+    if text.endswith(("/", os.sep)) or not path.name:
+        raise argparse.ArgumentTypeError(f"{text}: a folder; give a file name")
+    return path
 
 
 def seed(text: str) -> int:

@@ -63,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     """Read, check outputs, fit, write; print the estimates (or the JSON object)."""
     import tomli_w
 
-    from ..analysis.identification import MIN_NOISE_RUNS, NOISE_RUNS
+    from ..analysis.identification import MAX_NOISE_RUNS, MIN_NOISE_RUNS, NOISE_RUNS
     from ..io.files import (
         OutputFile,
         OutputFolder,
@@ -78,8 +78,9 @@ def run(args: argparse.Namespace) -> int:
     if args.max_evaluations < 1:
         raise ParameterError(f"--max-evaluations: must be >= 1, got {args.max_evaluations}")
     noise_runs = NOISE_RUNS if args.noise_runs is None else args.noise_runs
-    if noise_runs < MIN_NOISE_RUNS:
-        raise ParameterError(f"--noise-runs: must be >= {MIN_NOISE_RUNS}, got {noise_runs}")
+    if not MIN_NOISE_RUNS <= noise_runs <= MAX_NOISE_RUNS:
+        raise ParameterError(f"--noise-runs: must be in [{MIN_NOISE_RUNS}, {MAX_NOISE_RUNS}], "
+                             f"got {noise_runs}")
     scenario = load_scenario(args.scenario, args.sets)
     data = read_measurement(args.data)
     if args.rrd is not None and not isinstance(data, TimeSeriesData):

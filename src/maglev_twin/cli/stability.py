@@ -26,9 +26,9 @@ def grid_points(text: str) -> int:
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--grid: not an integer: {text!r}") from None
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
     if not lo <= value <= hi:
-        raise argparse.ArgumentTypeError(f"--grid: must be in [{lo}, {hi}] points, got {text}")
+        raise argparse.ArgumentTypeError(f"must be in [{lo}, {hi}] points, got {text}")
     return value
 
 

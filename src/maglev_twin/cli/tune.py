@@ -5,10 +5,15 @@ controller is tuned on its sampled loop and stays digital (sample time, delay, d
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 from typing import Any
 
-from .common import output_path, positive_float, seed
+from .common import output_file_path, positive_float, seed
+
+SEARCH_LIMITS = {"maxiter": (1, 1000), "popsize": (1, 100), "polish": (0, 100_000)}
+"""Allowed [least, most] of the search options: each generation holds popsize x the tuned
+variables candidates, each a linear analysis (20-90 ms for a digital law)."""
 
 MAX_LIFTOFF_TRIES = 4
 """Candidates (best first) whose lift-off is tried before the command gives up."""
@@ -25,7 +30,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                           "loops only, or the mode loops only (modal)")
     cmd.add_argument("--per-channel", action="store_true",
                      help="one PID per channel instead of one per direction (PID only)")
-    cmd.add_argument("--out", type=output_path, default=None, metavar="FILE",
+    cmd.add_argument("--out", type=output_file_path, default=None, metavar="FILE",
                      help="tuned scenario TOML (default runs/<scenario stem>_tuned.toml); the "
                           "report goes next to it as <FILE stem>.report.json")
     cmd.add_argument("--seed", type=seed, default=0, help="seed of the search (default 0)")
@@ -64,13 +69,16 @@ def run(args: argparse.Namespace) -> int:
     from ..io.scenario import load_scenario, scenario_from_dict
     from ..model.parameters import ParameterError
 
-    for name, least in (("maxiter", 1), ("popsize", 1), ("polish", 0)):
-        if getattr(args, name) < least:
-            raise ParameterError(f"--{name}: must be at least {least}, got "
+    for name, (least, most) in SEARCH_LIMITS.items():
+        if not least <= getattr(args, name) <= most:
+            raise ParameterError(f"--{name}: must be in [{least}, {most}], got "
                                  f"{getattr(args, name)}")
     scenario = load_scenario(args.scenario)
     out = args.out or Path("runs") / f"{args.scenario.stem}_tuned.toml"
     report_path = out.with_name(f"{out.stem}.report.json")
+    for option, path in (("--out", out), ("--out (report)", report_path)):
+        if os.path.realpath(path) == os.path.realpath(args.scenario):
+            raise ParameterError(f"{option}: {path} is the input scenario")
     check_outputs(OutputFile("--out", out), OutputFile("--out (report)", report_path))
     import tomli_w  # after the checks: seconds of imports
 

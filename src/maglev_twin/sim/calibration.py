@@ -423,6 +423,12 @@ def calibrate(scenario: Scenario, data: TimeSeriesData | FrequencyData, keys: Se
     fkeys = fit_keys(scenario, keys)
     names = [k.key for k in fkeys]
     if isinstance(data, TimeSeriesData):
+        end = scenario.simulation.duration
+        if data.t[-1] > end + scenario.simulation.timestep:  # each run would be stretched
+            raise ParameterError(
+                f"{data.source}: t: the samples run to {data.t[-1]:g} s, past the end of "
+                f"{scenario.source} ({end:g} s); t counts from the scenario's start (shift "
+                f"the record, or lengthen simulation.duration)")
         measured = _pick(data.signals, signals, data.source)
         currents = predicted_currents(scenario, data, list(measured))
         model = twin_model(scenario, names, data.t, nthread, currents)
