@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
-from matplotlib.ticker import FuncFormatter
+from matplotlib.ticker import FuncFormatter, LogLocator
 
 from ..analysis.frequency import COMPLIANCE_UNITS, FrequencyViews
 from ..analysis.margins import ISO_ZONE_LIMITS
@@ -48,8 +48,9 @@ def _grouped(curves: Mapping[str, np.ndarray]) -> list[tuple[str, np.ndarray]]:
     return [(", ".join(names), y) for names, y in out]
 
 
-_PLAIN = FuncFormatter(lambda v, _pos: f"{v:g}")
-"""Tick labels as plain numbers (mathtext powers of ten cost most of a log figure's time)."""
+_PLAIN = FuncFormatter(lambda v, _pos: f"{v / 1000:g}k" if v >= 1000 else f"{v:g}")
+"""Frequency tick labels as plain numbers, kHz as "10k" (mathtext powers of ten cost most of
+a log figure's time; "10000" and "100000" ran into each other)."""
 
 
 def _loop_note(views: FrequencyViews) -> str:
@@ -64,6 +65,7 @@ def _hz_axis(ax: Axes, views: FrequencyViews) -> None:
     f = views.omega / (2 * np.pi)
     ax.set_xlim(f[0], f[-1])
     ax.xaxis.set_major_formatter(_PLAIN)
+    ax.xaxis.set_minor_locator(LogLocator(subs=(2.0, 5.0)))  # a third of the ticks' cost
     ax.grid(True, alpha=0.3)
 
 
@@ -126,7 +128,8 @@ def loops_figure(views: FrequencyViews) -> Figure:
     for n, ((label, lw), row) in enumerate(zip(rows, axes, strict=True)):
         _loop_row(views, label, lw, tuple(row), legend=n == 0)
     fig.suptitle(f"{views.scenario}: loop at a time, L = -(controller output)/(injected "
-                 f"signal), the other loops closed{_loop_note(views)}", y=1 - 0.12 / height)
+                 f"signal), the other loops closed"
+                 + (f"\n{_loop_note(views).strip()}" if views.dt else ""), y=1 - 0.12 / height)
     return fig
 
 
