@@ -20,6 +20,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 from matplotlib.text import Annotation
+from matplotlib.ticker import LogLocator
 from matplotlib.transforms import Bbox
 from scipy.interpolate import RectBivariateSpline
 from scipy.ndimage import gaussian_filter
@@ -121,6 +122,8 @@ def region_figure(mask: np.ndarray, kp: np.ndarray, kd: np.ndarray, *,
     ax = fig.subplots()
     ax.set_xscale("log")
     ax.set_yscale("log")
+    for axis in (ax.xaxis, ax.yaxis):  # minor ticks at 2 and 5: a third of their cost
+        axis.set_minor_locator(LogLocator(subs=(2.0, 5.0)))
     handles: list[object] = []
     if mask.any():
         # the blur puts the 0.5 level inside the boundary cells, not on their edges
