@@ -14,29 +14,12 @@ import sys
 import time
 
 import numpy as np
+from ident_common import LOADS, TRUE, nested
 
 from maglev_twin.analysis import identification as ident
 from maglev_twin.io.scenario import scenario_from_dict
 from maglev_twin.sim.batch import run_batch
 from maglev_twin.sim.calibration import fit_keys, time_signals, twin_model
-
-M0, TA0, TS0 = 11.49855, 6.3e-5, 3.1e-5
-TRUE = {"table.mass": 1.1 * M0, "electronics.amplifier_time_constant": 1.2 * TA0,
-        "electronics.sensor_time_constant": 0.85 * TS0, "geometry.delta": 5e-3,
-        "electronics.sensor_scale.z1": 0.95}
-LOADS = [{"time": 0.001, "kind": "torque", "value": [5.0, 5.0, 0.0], "duration": 1e-3},
-         {"time": 0.006, "kind": "force", "value": [0.0, 50.0, 0.0], "duration": 1e-3}]
-
-
-def nested(values):
-    out = {}
-    for key, v in values.items():
-        node = out
-        *head, last = key.split(".")
-        for part in head:
-            node = node.setdefault(part, {})
-        node[last] = v
-    return out
 
 
 def case(name):

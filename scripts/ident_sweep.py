@@ -14,18 +14,13 @@ import sys
 import time
 
 import numpy as np
+from ident_common import LOADS, TRUE, nested
 
 from maglev_twin.io.measurements import TimeSeriesData
 from maglev_twin.io.scenario import scenario_from_dict
 from maglev_twin.sim.calibration import calibrate, time_signals
 from maglev_twin.sim.twin import run_scenario
 
-M0, TA0, TS0 = 11.49855, 6.3e-5, 3.1e-5
-TRUE = {"table.mass": 1.1 * M0, "electronics.amplifier_time_constant": 1.2 * TA0,
-        "electronics.sensor_time_constant": 0.85 * TS0, "geometry.delta": 5e-3,
-        "electronics.sensor_scale.z1": 0.95}
-LOADS = [{"time": 0.001, "kind": "torque", "value": [5.0, 5.0, 0.0], "duration": 1e-3},
-         {"time": 0.006, "kind": "force", "value": [0.0, 50.0, 0.0], "duration": 1e-3}]
 LAGS4 = ["table.mass", "electronics.amplifier_time_constant",
          "electronics.sensor_time_constant", "electronics.sensor_scale.z1"]
 CASES = {
@@ -36,17 +31,6 @@ CASES = {
     "disturbance4": dict(duration=0.012, loads=LOADS, initial={}, keys=LAGS4,
                          known=["geometry.delta"], pose=True),
 }
-
-
-def nested(values):
-    out = {}
-    for key, v in values.items():
-        node = out
-        *head, last = key.split(".")
-        for part in head:
-            node = node.setdefault(part, {})
-        node[last] = v
-    return out
 
 
 def scenario(params, events, c):

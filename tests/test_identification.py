@@ -20,7 +20,7 @@ import pytest
 
 from maglev_twin.cli.main import main
 from maglev_twin.io.measurements import FrequencyData, TimeSeriesData, read_measurement
-from maglev_twin.io.scenario import scenario_from_dict
+from maglev_twin.io.scenario import scenario_from_dict, set_dotted
 from maglev_twin.model.parameters import CHANNELS, ParameterError
 from maglev_twin.sim.calibration import (
     calibrate,
@@ -41,11 +41,7 @@ def nested(values: dict[str, float]) -> dict:
     """{'a.b': v} -> {'a': {'b': v}}."""
     out: dict = {}
     for key, v in values.items():
-        node = out
-        *head, last = key.split(".")
-        for part in head:
-            node = node.setdefault(part, {})
-        node[last] = v
+        set_dotted(out, key.split("."), v)
     return out
 
 
