@@ -25,6 +25,7 @@ from maglev_twin.model.parameters import CHANNELS, ParameterError
 from maglev_twin.sim.calibration import (
     calibrate,
     fit_keys,
+    predicted_currents,
     sensitivity,
     time_signals,
 )
@@ -366,3 +367,14 @@ def test_a_record_past_the_scenario_and_unbounded_noise_runs_are_refused(tmp_pat
                  "--fit", "table.mass", "--noise-runs", "1000000000"]) == 2
     assert capsys.readouterr().err.strip() == ("maglev-twin: error: --noise-runs: must be in "
                                                "[4, 256], got 1000000000")
+
+
+def test_currents_are_predicted_from_the_voltages_only_when_noise_is_stated():
+    """Without noise the twin's own currents are exact and the prediction's hold between
+    samples is not (a noise-free lift-off put T_a 0.2 % off, outside its interval): the
+    currents are then fitted as output error."""
+    quiet, noisy = scenario({}, [], 0.002), scenario({}, [NOISE], 0.002)
+    data = measured(quiet)
+    fitted = list(data.signals)
+    assert predicted_currents(quiet, data, fitted) is None
+    assert predicted_currents(noisy, data, fitted) is not None

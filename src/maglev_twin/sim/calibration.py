@@ -189,11 +189,15 @@ class PredictedCurrents:
 
 def predicted_currents(scenario: Scenario, data: TimeSeriesData, fitted: Sequence[str]
                        ) -> PredictedCurrents | None:
-    """The prediction of the fitted currents from the sensor voltages, when it applies: every
-    channel's vs_<ch> is in the data, some i_<ch> is fitted, the samples are uniform and the
-    controller is analog; else None (the currents are fitted as output error)."""
+    """The prediction of the fitted currents from the sensor voltages, when it applies: the
+    scenario states sensor noise, every channel's vs_<ch> is in the data, some i_<ch> is
+    fitted, the samples are uniform and the controller is analog; else None (the currents are
+    fitted as output error). Without noise the twin's own currents are exact, while the
+    prediction's hold between samples is not (a noise-free lift-off logged every 10 us put
+    T_a 0.2 % off, far outside intervals from its tiny residual)."""
     chans = tuple(k for k, ch in enumerate(CHANNELS) if f"i_{ch}" in fitted)
-    if not chans or not all(f"vs_{ch}" in data.signals for ch in CHANNELS) or \
+    if not chans or not has_noise(scenario) or \
+            not all(f"vs_{ch}" in data.signals for ch in CHANNELS) or \
             uniform_interval(data.t) is None or not predictable(scenario.controller):
         return None
     vs = np.column_stack([data.signals[f"vs_{ch}"] for ch in CHANNELS])
