@@ -446,10 +446,10 @@ def test_ctrl_c_prints_one_line_and_the_cli_resumes_to_the_whole_table(tmp_path,
     """Ctrl-C in a terminal (SIGINT to the driver and its local cluster's workers) mid-sweep:
     one line, exit 130, the finished chunks kept. The CLI run again computes only the rest
     and prints one line and no Dask noise; the table holds every point once, each row equal to
-    its point evaluated alone (every 37th checked)."""
-    kp = tuple(float(v) for v in np.geomspace(2, 200, 20))
-    kd = tuple(float(v) for v in np.geomspace(2e-4, 0.1, 10))
-    path = write_sweep(tmp_path, duration=None, chunk=5, kp=kp, kd=kd, evaluate=("linear",))
+    its point evaluated alone (every 13th checked)."""
+    kp = tuple(float(v) for v in np.geomspace(2, 200, 10))
+    kd = tuple(float(v) for v in np.geomspace(2e-4, 0.1, 8))
+    path = write_sweep(tmp_path, duration=None, chunk=2, kp=kp, kd=kd, evaluate=("linear",))
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "maglev_twin", "sweep", str(path),
                              "--out", str(out)], stdout=subprocess.PIPE,
@@ -468,16 +468,16 @@ def test_ctrl_c_prints_one_line_and_the_cli_resumes_to_the_whole_table(tmp_path,
     captured = capfd.readouterr()
     assert captured.err == ""
     assert captured.out.splitlines() == [
-        f"200 points in 40 chunks ({len(kept)} already done, {40 - len(kept)} computed) -> "
+        f"80 points in 40 chunks ({len(kept)} already done, {40 - len(kept)} computed) -> "
         f"{out / 'results.parquet'}, {out / 'sweep.png'}"]
     assert {p.name: p.stat().st_mtime_ns for p in (out / "chunks").glob("chunk_*.parquet")
             if p.name in kept} == kept  # nothing computed twice
     assert (out / "sweep.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert json.loads((out / "manifest.json").read_text())["points"] == 200
+    assert json.loads((out / "manifest.json").read_text())["points"] == 80
     rows = read_results(out)
-    assert [r["point"] for r in rows] == list(range(200))
+    assert [r["point"] for r in rows] == list(range(80))
     assert sorted((r[KP], r[KD]) for r in rows) == sorted((a, b) for a in kp for b in kd)
-    for row in rows[::37]:
+    for row in rows[::13]:
         alone = linear_metrics(load_scenario(LIFTOFF, [f"{KP}={row[KP]!r}",
                                                        f"{KD}={row[KD]!r}"]))
         assert {k: row[k] for k in alone} == alone
