@@ -137,6 +137,16 @@ def test_full_disk_is_refused_before_the_work_and_leaves_nothing(mount_tmpfs, ca
     assert needed == pytest.approx((2 ** 20 + 400 * ROW_BYTES) / 2 ** 20, abs=0.005)
 
 
+def test_outputs_on_one_disk_need_their_free_space_together(mount_tmpfs, capfd):
+    """tune writes its TOML and its report: 1 MiB each, so a disk with 1.5 MiB free holds
+    either alone but not both, and is refused before the search."""
+    disk = mount_tmpfs("disk", size="1536k")
+    line = one_error_line(capfd, main(["tune", LIFTOFF, "--out", str(disk / "t.toml")]))
+    assert line == (f"maglev-twin: error: --out and --out (report): No space left on device "
+                    f"in {disk}: 1.5 MiB free, 2 MiB needed")
+    assert tree(disk) == []
+
+
 def test_recording_too_big_for_the_disk_is_refused_before_writing(mount_tmpfs, tmp_path,
                                                                    capfd):
     """rerun can hang on a disk that fills while it writes: ask for the recording's estimated

@@ -224,6 +224,22 @@ def check_outputs(*outputs: OutputFile | OutputFolder) -> None:
             if resolved in target.parents:
                 raise OutputError(f"{target_option}: {target_path} lies below {path}, a file "
                                   f"this command writes ({option})")
+    _check_free_together(outputs)
+
+
+def _check_free_together(outputs: tuple[OutputFile | OutputFolder, ...]) -> None:
+    """The outputs that share a file system need their free space together (each was checked
+    alone): refused naming the first of them."""
+    shared: dict[int, list[tuple[OutputFile | OutputFolder, Path]]] = {}
+    for out in outputs:
+        home = out.path.parent if isinstance(out, OutputFile) else out.path
+        with contextlib.suppress(OSError):
+            shared.setdefault(os.stat(_nearest_existing(home)).st_dev, []).append((out, home))
+    for group in shared.values():
+        need = sum(out.min_free_bytes if isinstance(out, OutputFile) else
+                   out.free_bytes_needed for out, _ in group)
+        if len(group) > 1:
+            _check_free(" and ".join(out.option for out, _ in group), group[0][1], need)
 
 
 # ---- staging
