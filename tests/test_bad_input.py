@@ -160,3 +160,13 @@ def test_a_sample_time_the_table_outgrows_is_one_line(tmp_path, command, capsys)
     assert err.startswith("maglev-twin: error: controller.sample_time: 0.1 s is too long")
     assert "e^59" in err and "T <= 0.0508 s" in err and len(err.splitlines()) == 1
     assert not (tmp_path / "f").exists()
+
+
+def test_an_option_that_sets_a_key_is_named_with_it(capsys):
+    """--delta 1 puts the magnet plane 1 m below the CoM, outside the table: the refusal
+    names the option the user set and the key it sets."""
+    assert main(["stability", "--direction", "vertical", "--delta", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("maglev-twin: error: --delta: geometry.delta: magnet plane (delta "
+                          "= 1 m: the CoM's height above it) at z = -1 m lies outside")
+    assert len(err.splitlines()) == 1

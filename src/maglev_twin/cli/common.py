@@ -8,7 +8,13 @@ import os
 from collections.abc import Callable
 from pathlib import Path
 
-from ..model.parameters import Parameters, check_value, load_parameters, parameters_from_dict
+from ..model.parameters import (
+    ParameterError,
+    Parameters,
+    check_value,
+    load_parameters,
+    parameters_from_dict,
+)
 
 
 def positive_float(allow_zero: bool = False) -> Callable[[str], float]:
@@ -65,6 +71,9 @@ def parameters_from_args(args: argparse.Namespace, delta: float | None = None) -
     p = load_parameters(args.params) if args.params else Parameters()
     if delta is not None:
         check_value("--delta", delta, "finite")
-        p = parameters_from_dict({"geometry": {"delta": delta}}, base=p)
+        try:
+            p = parameters_from_dict({"geometry": {"delta": delta}}, base=p)
+        except ParameterError as exc:  # the user set --delta, not the file's key
+            raise ParameterError(f"--delta: {exc}") from None
     return p
 
