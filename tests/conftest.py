@@ -87,10 +87,9 @@ KERNEL_FREE = frozenset({"test_digital_views.py", "test_files.py", "test_frequen
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """Start each half of the collection (each xdist worker's first share) with half of the
-    tests that never step the twin, so that on a clean clone the workers run those while the
-    controller compiles the kernel, instead of waiting for it."""
-    free = [it for it in items if it.path.name in KERNEL_FREE]
-    rest = [it for it in items if it.path.name not in KERNEL_FREE]
-    items[:] = (free[:len(free) // 2] + rest[:len(rest) // 2]
-                + free[len(free) // 2:] + rest[len(rest) // 2:])
+    """The tests that never step the twin first: xdist's load scheduling deals the first
+    items out to the workers in turn, so that on a clean clone both run those while the
+    controller compiles the kernel, instead of waiting for it. (Work stealing, `--dist
+    worksteal`, hung once at the end of a run here, both workers waiting: its known race.)"""
+    items[:] = ([it for it in items if it.path.name in KERNEL_FREE]
+                + [it for it in items if it.path.name not in KERNEL_FREE])
