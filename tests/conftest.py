@@ -9,6 +9,7 @@ import select
 import subprocess
 import sys
 import termios
+import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -73,11 +74,23 @@ def pytest_configure(config: pytest.Config) -> None:
     instead of each compiling it at once."""
     if hasattr(config, "workerinput"):  # an xdist worker: it loads what the controller made
         return
-    import threading
-
     from maglev_twin.sim.kernel import compile_callback
 
-    threading.Thread(target=compile_callback, name="kernel-compile", daemon=True).start()
+    thread = threading.Thread(target=compile_callback, name="kernel-compile", daemon=True)
+    thread.start()
+    config.stash[_COMPILE] = thread
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    """Let the kernel's compile finish before the interpreter exits (a short run on a clean
+    clone can end first; numba's cache writes must complete, not be cut off)."""
+    thread = config.stash.get(_COMPILE, None)
+    if thread is not None:
+        thread.join()
+
+
+_COMPILE = pytest.StashKey[threading.Thread]()
+"""The controller's kernel-compile thread."""
 
 
 KERNEL_FREE = frozenset({"test_digital_views.py", "test_files.py", "test_frequency.py",
