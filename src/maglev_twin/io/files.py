@@ -153,9 +153,14 @@ def recording_free_bytes(series_bytes: int, rrd: Path, others: tuple[Path, ...] 
     return max(RECORDING_MIN_FREE_BYTES, series_bytes * (1 + shared))
 
 
+def _device(path: Path) -> int:
+    """The file system (st_dev) that `path`, existing or to be created, lies on."""
+    return os.stat(_nearest_existing(path)).st_dev
+
+
 def same_file_system(a: Path, b: Path) -> bool:
     """Whether paths `a` and `b` (existing or to be created) lie on one file system."""
-    return os.stat(_nearest_existing(a)).st_dev == os.stat(_nearest_existing(b)).st_dev
+    return _device(a) == _device(b)
 
 
 _SPECIAL_KINDS = ((stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
@@ -234,7 +239,7 @@ def _check_free_together(outputs: tuple[OutputFile | OutputFolder, ...]) -> None
     for out in outputs:
         home = out.path.parent if isinstance(out, OutputFile) else out.path
         with contextlib.suppress(OSError):
-            shared.setdefault(os.stat(_nearest_existing(home)).st_dev, []).append((out, home))
+            shared.setdefault(_device(home), []).append((out, home))
     for group in shared.values():
         need = sum(out.min_free_bytes if isinstance(out, OutputFile) else
                    out.free_bytes_needed for out, _ in group)
