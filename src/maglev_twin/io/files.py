@@ -74,6 +74,11 @@ class OutputFile:
     path: Path
     min_free_bytes: int = FILE_MIN_FREE_BYTES
 
+    @property
+    def free_bytes_needed(self) -> int:
+        """min_free_bytes (as OutputFolder.free_bytes_needed)."""
+        return self.min_free_bytes
+
 
 @dataclass(frozen=True)
 class OutputFolder:
@@ -241,8 +246,7 @@ def _check_free_together(outputs: tuple[OutputFile | OutputFolder, ...]) -> None
         with contextlib.suppress(OSError):
             shared.setdefault(_device(home), []).append((out, home))
     for group in shared.values():
-        need = sum(out.min_free_bytes if isinstance(out, OutputFile) else
-                   out.free_bytes_needed for out, _ in group)
+        need = sum(out.free_bytes_needed for out, _ in group)
         if len(group) > 1:
             _check_free(" and ".join(out.option for out, _ in group), group[0][1], need)
 
