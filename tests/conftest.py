@@ -68,15 +68,20 @@ def on_terminal(monkeypatch: pytest.MonkeyPatch) -> Callable[..., tuple[object, 
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    """In the controlling process, compile (or load) the step kernel's callback in a thread
-    while the workers start and collect: on a clean clone one process compiles it (about 12 s
-    of CPU) and the workers load numba's cache after it (they wait on the kernel's file lock)
-    instead of each compiling it at once."""
+    """In the controlling process, compile (or load) the frequency-response solver and the
+    step kernel's callback in a thread while the workers start and collect: on a clean clone
+    one process compiles them (about 2 s and 12 s of CPU) and the workers load numba's cache
+    after it (they wait on the kernel's file lock) instead of each compiling them at once."""
     if hasattr(config, "workerinput"):  # an xdist worker: it loads what the controller made
         return
+    from maglev_twin.analysis.response import compile_responses
     from maglev_twin.sim.kernel import compile_callback
 
-    thread = threading.Thread(target=compile_callback, name="kernel-compile", daemon=True)
+    def compile_both() -> None:
+        compile_responses()  # first: the never-stepping tests that lead need it at once
+        compile_callback()
+
+    thread = threading.Thread(target=compile_both, name="kernel-compile", daemon=True)
     thread.start()
     config.stash[_COMPILE] = thread
 
@@ -94,6 +99,7 @@ _COMPILE = pytest.StashKey[threading.Thread]()
 
 
 KERNEL_FREE = frozenset({"test_digital_views.py", "test_files.py", "test_frequency.py",
+                         "test_response.py",
                          "test_geometry.py", "test_linear_model.py", "test_margins.py",
                          "test_motor.py", "test_parameters.py", "test_stability.py"})
 """Test modules that never step the twin (about 17 s of the suite's CPU)."""

@@ -69,7 +69,6 @@ from ..controllers.modal import MODES
 from ..model.parameters import CHANNELS, Parameters
 from .linear_model import LinearModel, build_linear_model, continuous_equivalent
 from .margins import (
-    RESPONSE_CHUNK,
     Margins,
     broken_at,
     channel_cut,
@@ -77,9 +76,12 @@ from .margins import (
     frequency_response,
     loop_margins,
     mode_cut,
-    responses,
 )
+from .response import responses
 
+RESPONSE_CHUNK = 256
+"""Frequencies solved at once by `sampled_compliance` (bounds its (chunk, n, n) complex work
+array)."""
 F_MIN_HZ = 0.1
 """Lowest frequency of the default grid (Hz): below the integral corners of the shipped gains."""
 F_MAX_HZ = 1e5

@@ -40,6 +40,7 @@ from ..controllers.modal import MODES
 from ..model.parameters import CHANNELS, Parameters
 from .linear_model import LinearModel, build_linear_model, structural_zero_count
 from .modes import spectral_abscissa
+from .response import FrequencyResponse
 
 ISO_ZONE_LIMITS: tuple[tuple[float, str], ...] = ((3.0, "A"), (4.0, "B"), (5.0, "C"))
 """ISO 14839-3:2006 peak-sensitivity limits: zone A below 3 (9.5 dB), B below 4 (12 dB),
@@ -145,33 +146,14 @@ def mode_loop(model: LinearModel, mode: int) -> control.StateSpace:
     return broken_at(model, *mode_cut(model, mode))
 
 
-RESPONSE_CHUNK = 256
-"""Frequencies solved at once by `responses` (bounds its (chunk, n, n) complex work array)."""
-
-
-def responses(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray,
-              omega: np.ndarray, dt: float = 0.0) -> np.ndarray:
-    """C (pI - A)^-1 B + D at p = jω (ω in rad/s), or p = e^{jω dt} for a discrete system
-    (dt > 0), shape (outputs, inputs, len(ω)), by direct solves (accurate for non-normal A),
-    RESPONSE_CHUNK frequencies at a time."""
-    a, b, c, d = (np.atleast_2d(np.asarray(m, float)) for m in (a, b, c, d))
-    n = a.shape[0]
-    out = np.empty((c.shape[0], b.shape[1], omega.size), complex)
-    eye = np.eye(n)
-    points = np.exp(1j * omega * dt) if dt else 1j * omega
-    for start in range(0, omega.size, RESPONSE_CHUNK):
-        w = points[start:start + RESPONSE_CHUNK]
-        x = np.linalg.solve(w[:, None, None] * eye - a,
-                            np.broadcast_to(b, (w.size, *b.shape)))
-        out[:, :, start:start + w.size] = np.einsum("ij,wjk->ikw", c, x) + d[:, :, None]
-    return out
-
-
 def frequency_response(sys: control.StateSpace, omega: np.ndarray) -> np.ndarray:
-    """SISO response at j omega (rad/s) by direct solves (accurate for non-normal A); for a
-    discrete system (dt > 0) at z = e^{j omega dt}."""
-    return responses(sys.A, sys.B, sys.C, sys.D, np.atleast_1d(omega),
-                     float(sys.dt) if sys.dt else 0.0)[0, 0]
+    """SISO response at j omega (rad/s); for a discrete system (dt > 0) at z = e^{j omega dt}."""
+    return response_of(sys)(omega)[0, 0]
+
+
+def response_of(sys: control.StateSpace) -> FrequencyResponse:
+    """The frequency response of a StateSpace, factored once (analysis.response)."""
+    return FrequencyResponse(sys.A, sys.B, sys.C, sys.D, float(sys.dt) if sys.dt else 0.0)
 
 
 def nyquist_grid(omega: np.ndarray, dt: float) -> np.ndarray:
@@ -195,8 +177,10 @@ def loop_margins(loop: control.LTI, channel: str = "", omega: np.ndarray = OMEGA
     dt = float(sys.dt) if sys.dt else 0.0
     omega = nyquist_grid(omega, dt)
 
+    evaluate = response_of(sys)
+
     def resp(w: np.ndarray) -> np.ndarray:
-        return frequency_response(sys, np.atleast_1d(w))
+        return evaluate(w)[0, 0]
 
     lw = resp(omega)
     # phase crossovers: Im L changes sign where Re L < 0
