@@ -33,6 +33,7 @@ from maglev_twin.io.scenario import load_scenario
 from maglev_twin.io.sweep import (
     CONNECT_TIMEOUT_S,
     chunk_path,
+    dask_client,
     evaluate_chunk,
     linear_metrics,
     load_sweep,
@@ -442,11 +443,12 @@ def test_killed_worker_loses_nothing(reference, tmp_path, cluster):
     assert read_results(out) == reference
 
 
-def test_ctrl_c_prints_one_line_and_the_cli_resumes_to_the_whole_table(tmp_path, capfd):
+def test_ctrl_c_prints_one_line_and_the_cli_resumes_to_the_whole_table(tmp_path, capfd,
+                                                                     cluster):
     """Ctrl-C in a terminal (SIGINT to the driver and its local cluster's workers) mid-sweep:
-    one line, exit 130, the finished chunks kept. The CLI run again computes only the rest
-    and prints one line and no Dask noise; the table holds every point once, each row equal to
-    its point evaluated alone (every 13th checked)."""
+    one line, exit 130, the finished chunks kept. The CLI run again (on the shared cluster)
+    computes only the rest and prints one line and no Dask noise; the table holds every point
+    once, each row equal to its point evaluated alone (every 13th checked)."""
     kp = tuple(float(v) for v in np.geomspace(2, 200, 10))
     kd = tuple(float(v) for v in np.geomspace(2e-4, 0.1, 8))
     path = write_sweep(tmp_path, duration=None, chunk=2, kp=kp, kd=kd, evaluate=("linear",))
@@ -464,7 +466,8 @@ def test_ctrl_c_prints_one_line_and_the_cli_resumes_to_the_whole_table(tmp_path,
     kept = {p.name: p.stat().st_mtime_ns for p in (out / "chunks").glob("chunk_*.parquet")}
     assert 2 <= len(kept) < 40 and not (out / "results.parquet").exists()
     capfd.readouterr()
-    assert main(["sweep", str(path), "--out", str(out)]) == 0
+    assert main(["sweep", str(path), "--out", str(out),
+                 "--scheduler", cluster.scheduler_address]) == 0
     captured = capfd.readouterr()
     assert captured.err == ""
     assert captured.out.splitlines() == [
@@ -481,6 +484,17 @@ def test_ctrl_c_prints_one_line_and_the_cli_resumes_to_the_whole_table(tmp_path,
         alone = linear_metrics(load_scenario(LIFTOFF, [f"{KP}={row[KP]!r}",
                                                        f"{KD}={row[KD]!r}"]))
         assert {k: row[k] for k in alone} == alone
+
+
+def test_a_local_cluster_starts_and_ends_without_dask_noise(capfd):
+    """The cluster a sweep starts without --scheduler (two spawned worker processes): a task
+    runs, and neither its start nor its end writes to stdout or stderr (Dask's heartbeat
+    tracebacks once followed a sweep that ended well)."""
+    with dask_client(None) as client:
+        assert client.submit(sum, [1, 2]).result() == 3
+        assert len(client.scheduler_info()["workers"]) == 2
+    captured = capfd.readouterr()
+    assert captured.out == "" and captured.err == ""
 
 
 # ---------------------------------------------------------------- schedulers
