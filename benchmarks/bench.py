@@ -20,6 +20,8 @@ import mujoco
 import numpy as np
 
 from maglev_twin.analysis.linear_model import build_linear_model
+from maglev_twin.analysis.margins import channel_loop
+from maglev_twin.analysis.response import FrequencyResponse
 from maglev_twin.analysis.stability import Direction, GainPlane, default_grid, stability_map
 from maglev_twin.controllers import MODES, modal
 from maglev_twin.io.recording import write_recording
@@ -190,6 +192,50 @@ def bench_map(n: int = 200, sub: int = 20) -> list[tuple[str, float, str, float]
     return rows
 
 
+def bench_response(points: int = 2000) -> list[tuple[str, float, str, float]]:
+    """Frequency response of the 34-state loop at channel z1 (set B) on `points` frequencies
+    and at one, against a dense LU solve of (jωI - A) x = B at every point (numpy, batched
+    256 points a call), timed in the same run."""
+    loop = control.ss(channel_loop(build_linear_model(Parameters()), 0))
+    a, b, c = loop.A, loop.B, loop.C
+    omega = 2 * np.pi * np.geomspace(0.1, 1e5, points)
+    eye = np.eye(a.shape[0])
+
+    def dense(w: np.ndarray) -> float:
+        start = time.perf_counter()
+        for s in range(0, w.size, 256):
+            x = np.linalg.solve(1j * w[s:s + 256, None, None] * eye - a,
+                                np.broadcast_to(b, (w[s:s + 256].size, *b.shape)))
+            np.einsum("ij,wjk->ikw", c, x)
+        return time.perf_counter() - start
+
+    def ours(w: np.ndarray) -> float:
+        start = time.perf_counter()
+        FrequencyResponse(a, b, c, loop.D)(w)
+        return time.perf_counter() - start
+
+    factored = FrequencyResponse(a, b, c, loop.D)
+
+    def one_more(w: np.ndarray) -> float:
+        start = time.perf_counter()
+        factored(w)
+        return time.perf_counter() - start
+
+    ours(omega[:1])  # load the compiled solver
+    rows = []
+    for label, fn, w, repeat in (
+            (f"{points} frequencies (balancing and Hessenberg form included)", ours, omega, 5),
+            ("one more frequency of a factored system (a refinement step)", one_more,
+             omega[:1], 200)):
+        t_ours, t_dense = [], []
+        for _ in range(5):  # interleaved
+            t_ours.append(sum(fn(w) for _ in range(repeat)) / repeat)
+            t_dense.append(sum(dense(w) for _ in range(repeat)) / repeat)
+        rows.append((f"frequency response, 34-state loop, {label}", min(t_ours),
+                     "dense LU solve at every point (numpy, batched)", min(t_dense)))
+    return rows
+
+
 def bench_recording() -> list[tuple[str, float, str, float]]:
     """Recording's added time against the same run written without it."""
     sc = load_scenario(LIFTOFF)
@@ -226,7 +272,8 @@ def profile_liftoff() -> list[tuple[str, float]]:
 
 def main() -> None:
     compile_s = timed(kernel.compile_callback)
-    rows = [*bench_step(), *bench_batch(), *bench_recording(), *bench_map()]
+    rows = [*bench_step(), *bench_batch(), *bench_recording(), *bench_response(),
+            *bench_map()]
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, load "
           f"{os.getloadavg()[0]:.1f}; mujoco {mujoco.__version__}, control "
           f"{control.__version__}; {time.strftime('%Y-%m-%d %H:%M')}")
