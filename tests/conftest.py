@@ -5,6 +5,10 @@ import os
 # the suite runs two workers on two cores and its matrices are small: BLAS threads would only
 # oversubscribe them (python-control's c2d twice as slow in the digital tuning tests)
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+# the workers, the CLI subprocesses and the Dask workers all import the same modules: let the
+# first compile them to bytecode for the others (this machine sets PYTHONDONTWRITEBYTECODE;
+# the caches are gitignored __pycache__ folders in the clone)
+os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
 import select
 import subprocess
 import sys
@@ -16,6 +20,8 @@ from pathlib import Path
 import pytest
 
 from maglev_twin.model.parameters import Parameters, parameters_from_dict
+
+sys.dont_write_bytecode = False
 
 
 @pytest.fixture
