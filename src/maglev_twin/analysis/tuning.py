@@ -9,8 +9,8 @@ Objective (``worst``, the default): the largest peak sensitivity M_s over the lo
 channel loops and, for a modal controller, the mode loops (``channels`` or ``modes`` take one
 set only), plus SECONDARY_WEIGHT times their mean. Constraints: the closed loop is stable, and
 the compliance peak of every rigid-body DOF is at most (1 - COMPLIANCE_MARGIN) times the
-scenario's own, so the accurate check afterwards (direct solves, refined peaks; the gains
-written to 6 significant digits) cannot find it above. A candidate over a bound scores its
+scenario's own, so the accurate check afterwards (responses solved per point, refined peaks;
+the gains written to 6 significant digits) cannot find it above. A candidate over a bound scores its
 objective plus PENALTY_SLOPE times its relative violation; an unstable one UNSTABLE_SCORE.
 
 The search is scipy's differential evolution (seeded; ``tol`` on the population's spread of
@@ -20,7 +20,7 @@ polish; then Nelder-Mead (xatol 1e-4 in log10 gain, fatol 1e-5, at most POLISH_E
 each) polishes from the best candidate and from the scenario's own gains. Each candidate is
 scored on the fast path (one eigendecomposition of the closed loop, every transfer as a sum
 over its modes on the adaptive grid); the result is re-assessed on the accurate path
-(:func:`assess`: loop_margins and compliance by direct solves). A digital controller keeps
+(:func:`assess`: loop_margins and compliance solved per point). A digital controller keeps
 its rate options and is scored on its sampled loop (:class:`FastLoop`), the loop `margins` and
 `frequency` analyse. The lift-off check (the twin) is the caller's, see ``maglev_twin.cli.tune``.
 """
@@ -348,7 +348,7 @@ class Assessment:
 
 def assess(p: Parameters, controller: Controller) -> Assessment:
     """The accurate numbers of `controller`: loop_margins of each loop, compliance peaks by
-    direct solves on the adaptive grid (refined), the mode table's damping."""
+    responses solved per point on the adaptive grid (refined), the mode table's damping."""
     model = close_loop(build_plant(p), controller)
     loops = named_loops(model)
     stable = closed_loop_stable(model)
