@@ -1,11 +1,13 @@
 """Benchmarks (not tests): each hot path against a named baseline, timed in the same run.
 
 Run: python benchmarks/bench.py  (prints Markdown tables; a few minutes on 2 cores).
-Every twin/bare pair steps the same model in the same state class: levitated, no contacts.
+Every twin/bare pair steps the same model in the same state class: levitated, no contacts,
+and under the same clock: MuJoCo's stage timers off, as while twins step (sim/kernel.py).
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import platform
@@ -62,15 +64,18 @@ def mimo_order_30(p: Parameters):
 
 
 def bench_step(steps: int = 20_000) -> list[tuple[str, float, str, float]]:
-    """A levitated twin step (PID, and an order-30 MIMO law) against bare levitated mj_step."""
+    """A levitated twin step (PID, and an order-30 MIMO law) against bare levitated mj_step
+    under the clock the twin steps with (MuJoCo's stage timers off), and the PID step also
+    against bare mj_step as the bindings come (their timers on)."""
     sc = load_scenario(LIFTOFF, HOLD, duration=steps * 2e-6)
     bare_twin = Twin(load_scenario(LIFTOFF, ["initial.on_pads=false"]))
     weight = bare_twin.forces(np.zeros(6), np.zeros(6))
 
-    def bare() -> float:
+    def bare(timers_off: bool = True) -> float:
         bare_twin.reset()
         bare_twin.data.ctrl[:6] = weight
-        t = timed(lambda: mujoco.mj_step(bare_twin.model, bare_twin.data, nstep=steps))
+        with kernel.mujoco_timers_off() if timers_off else contextlib.nullcontext():
+            t = timed(lambda: mujoco.mj_step(bare_twin.model, bare_twin.data, nstep=steps))
         assert bare_twin.data.ncon == 0
         return t / steps
 
@@ -85,12 +90,16 @@ def bench_step(steps: int = 20_000) -> list[tuple[str, float, str, float]]:
     for name, fn in (("twin step, PID (6 SISO), levitated", lambda: twin(sc)),
                      ("twin step, 6x6 MIMO order 30, levitated", lambda: _mimo(mimo, steps))):
         fn()  # compile and warm
-        t_twin, t_bare = [], []
-        for _ in range(5):  # interleaved, so both see the same machine
+        t_twin, t_bare, t_timed = [], [], []
+        for _ in range(5):  # interleaved, so all see the same machine
             t_twin.append(fn())
             t_bare.append(bare())
-        rows.append((name, min(t_twin), "bare mj_step(nstep=N), levitated, weight in ctrl",
-                     min(t_bare)))
+            t_timed.append(bare(timers_off=False))
+        rows.append((name, min(t_twin), "bare mj_step(nstep=N), levitated, weight in ctrl, "
+                     "MuJoCo's stage timers off as in the twin", min(t_bare)))
+        if "PID" in name:
+            rows.append((name, min(t_twin), "same, MuJoCo's stage timers on (the bindings' "
+                         "default)", min(t_timed)))
     return rows
 
 
@@ -117,10 +126,11 @@ def bench_batch(n: int = 16, duration: float = 0.05) -> list[tuple[str, float, s
         mujoco.mj_step(tw.model, tw.data, nstep=nstep)
 
     def bare() -> float:
-        return timed(lambda: bare_run(bare_twins[0], 20_000)) / 20_000
+        with kernel.mujoco_timers_off():
+            return timed(lambda: bare_run(bare_twins[0], 20_000)) / 20_000
 
     def bare_batch() -> float:
-        with ThreadPoolExecutor(max_workers=2) as pool:
+        with kernel.mujoco_timers_off(), ThreadPoolExecutor(max_workers=2) as pool:
             return timed(lambda: list(pool.map(lambda tw: bare_run(tw, steps // n),
                                                bare_twins))) / steps
 
@@ -131,9 +141,10 @@ def bench_batch(n: int = 16, duration: float = 0.05) -> list[tuple[str, float, s
         t_bare_batch.append(bare_batch())
     name = (f"{n} lift-offs of {duration:g} s on 2 threads (run_summaries), per twin-step, "
             "end to end")
-    return [(name, min(t_batch), "bare single mj_step, levitated", min(t_bare)),
+    return [(name, min(t_batch), "bare single mj_step, levitated, timers off as in the twin",
+             min(t_bare)),
             (name, min(t_batch), f"bare mj_step, {n} levitated runs of as many steps on 2 "
-             "threads, per step", min(t_bare_batch))]
+             "threads, per step, timers off", min(t_bare_batch))]
 
 
 def bench_map(n: int = 200, sub: int = 20) -> list[tuple[str, float, str, float]]:

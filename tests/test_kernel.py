@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import ctypes
+import itertools
 from pathlib import Path
 
 import mujoco
@@ -126,3 +128,28 @@ def test_processes_take_turns_to_compile_the_kernel():
     os.close(ready_r)
     os.close(ready_w)
     assert 0.4 < waited < 5.0
+
+
+def test_mujoco_timers_stand_still_while_twins_step_and_come_back_after() -> None:
+    """The bindings time every stage of mj_step with clock_gettime (13 % of a levitated step
+    here): while twins step, that clock stands still; after the run the bindings' clock is
+    back; a user's own mjcb_time is never replaced."""
+    sc = load_scenario(SCENARIOS / "liftoff_B.toml", duration=0.002)
+    stepped = Twin(sc)
+    steps = stepped.run().summary["steps"]
+    timer = stepped.data.timer[mujoco.mjtTimer.mjTIMER_STEP]
+    assert timer.number == steps and timer.duration == 0.0
+    assert mujoco.get_mjcb_time() is None
+    bare = Twin(sc)
+    mujoco.mj_step(bare.model, bare.data, nstep=100)
+    assert bare.data.timer[mujoco.mjtTimer.mjTIMER_STEP].duration > 0.0
+    ticks = itertools.count()
+    own = ctypes.CFUNCTYPE(ctypes.c_double)(lambda: float(next(ticks)))
+    mujoco.set_mjcb_time(own)
+    try:
+        theirs = Twin(load_scenario(SCENARIOS / "liftoff_B.toml", duration=2e-5))
+        theirs.run()
+        assert mujoco.get_mjcb_time() is own
+        assert theirs.data.timer[mujoco.mjtTimer.mjTIMER_STEP].duration > 0.0
+    finally:
+        mujoco.set_mjcb_time(None)

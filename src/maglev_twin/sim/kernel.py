@@ -8,7 +8,8 @@ fields, no offsets):
 
 1. :func:`apply_faults`: the fault state scheduled for this step (sim/faults.py);
 2. :func:`read_points`: sensor and magnet displacements along the pair axes, pad contact;
-3. :func:`log_state`: every `every` steps, a row of the state at the step's start time;
+3. :func:`log_state`: every `every` steps, a row of the state at the step's start time (an
+   analog controller's output U_out formed for it by :func:`analog_outputs`);
 4. :func:`read_sensors`: what the sensors report (fault modes, bias, noise), and
    :func:`inject`: a test voltage added at one channel's sensor output (ISO 14839-3);
 5. :func:`sample_controller`: a digital controller's update every `sample_steps` steps;
@@ -22,7 +23,9 @@ fields, no offsets):
 Per-simulation state only. ``mjcb_control`` is process-global, so the callback looks up the
 calling ``mjData`` address in a registry (:data:`_table`) and does nothing for any other data
 (``mj_forward``, ``mjd_transitionFD``, other simulations). It is installed while at least one
-twin is stepping, and a run refuses to start if a foreign callback is installed. The bindings'
+twin is stepping, and a run refuses to start if a foreign callback is installed. While twins
+step, MuJoCo's stage timers read a clock that stands still (:func:`_stop_clock`): the bindings'
+clock_gettime per stage cost 13 % of a levitated step here. The bindings'
 ``mujoco.mj_step(m, d, nstep)`` releases the GIL and the callback needs none, so twins step in
 parallel threads (measured: see the README's Performance section).
 
@@ -296,7 +299,7 @@ def _input(ch, idx):
 def advance_analog(c, ch, an):
     """Each analog block by one exact step over its vector z = [states; inputs] (the rows of
     realisation.Realisation.step_rows): the mean current over the step into `applied`, the
-    states to z+ = A_d z + B_d w, and (analog controller) the new U_out."""
+    states to z+ = A_d z + B_d w."""
     v = c.amp_variant
     for b in range(an.nx.shape[0]):
         n, nw, no = an.nx[b], an.nw[b], an.no[b]
@@ -310,14 +313,21 @@ def advance_analog(c, ch, an):
             an.z_new[b, i] = _dot(rows[i], z, n + nw)
         for i in range(n):
             z[i] = an.z_new[b, i]
-        if c.sample_steps == 0:
-            for i in range(no):
-                out = _dot(an.ux[b, i], z, n)
-                if c.inj_channel >= 0:  # an injected voltage feeds through as v_s does
-                    k = c.inj_channel
-                    if an.vs_at[k, 0] == b:
-                        out += an.ux[b, i, an.vs_at[k, 1]] * ch[k].inj
-                ch[an.out_channel[b, i]].u_out = out
+
+
+@_stage
+def analog_outputs(c, ch, an):
+    """An analog controller's output U_out (V) of each channel at the states z: only the log
+    reads it (the loop runs on the states), so it is formed on logged steps only."""
+    for b in range(an.nx.shape[0]):
+        n = an.nx[b]
+        for i in range(an.no[b]):
+            out = _dot(an.ux[b, i], an.z[b], n)
+            if c.inj_channel >= 0:  # the voltage injected over the last step feeds through
+                k = c.inj_channel
+                if an.vs_at[k, 0] == b:
+                    out += an.ux[b, i, an.vs_at[k, 1]] * ch[k].inj
+            ch[an.out_channel[b, i]].u_out = out
 
 
 @_stage
@@ -335,24 +345,34 @@ def clamp_currents(c, ch, an, dg, aw):
     (its current state clipped, its digital output clipped, or its pair dead or unpowered)
     further into its limit."""
     limited = False
+    clamped = 0
+    unpowered = c.power_on == 0
     for k in range(N_CH):
         b, s = an.cur_at[k, 0], an.cur_at[k, 1]
         low, high = ch[k].low, ch[k].high
+        over, under = ch[k].over, ch[k].under  # a digital output clipped at its sample
         i = an.z[b, s]
         if i > high:
-            ch[k].over = 1
-            c.clamped += 1
-        if i < low:
-            ch[k].under = 1
-            c.clamped += 1
+            over = 1
+            clamped += 1
+            an.z[b, s] = high
+        elif i < low:
+            under = 1
+            clamped += 1
+            an.z[b, s] = low
         a = ch[k].applied
-        ch[k].applied = low if a < low else (high if a > high else a)
-        an.z[b, s] = low if i < low else (high if i > high else i)
-        if ch[k].dead != 0 or c.power_on == 0:  # no current can follow: limited both ways
+        if a < low:
+            ch[k].applied = low
+        elif a > high:
+            ch[k].applied = high
+        if unpowered or ch[k].dead != 0:  # no current can follow: limited both ways
             an.z[b, s] = 0.0
-            ch[k].over = 1
-            ch[k].under = 1
-        limited = limited or ch[k].over != 0 or ch[k].under != 0
+            over = under = 1
+        if over != 0 or under != 0:
+            ch[k].over = over
+            ch[k].under = under
+            limited = True
+    c.clamped += clamped
     if not limited:  # no channel limited (the levitated case): no integrator can freeze
         return
     for j in range(c.ni):
@@ -446,6 +466,9 @@ _table = np.zeros((MAX_SLOTS, 2), dtype=np.int64)
 _lock = threading.Lock()
 _users = 0
 _compiled = None
+_clock = None
+_clock_users = 0
+_clock_ours = False
 REGISTRY_SYMBOL = "maglev_twin_kernel_registry"
 
 
@@ -528,6 +551,8 @@ def step(addr):
     sensor_voltages(ch, an)
     logging = c.n == c.next_log
     if logging:
+        if c.sample_steps == 0:
+            analog_outputs(c, ch, an)
         log_state(c, ch, mj, an, lg, touching)
     if c.n + 1 == (c.next_log + c.every if logging else c.next_log):
         keep_previous(ch, mj)  # the next step logs the midpoint of its positions and these
@@ -580,18 +605,59 @@ def _callback(m, d):
             return
 
 
+def _no_time() -> float:
+    """mjcb_time while twins step: a clock that stands still (MuJoCo's stage timers read 0)."""
+    return 0.0
+
+
 def compile_callback() -> None:
-    """Make the callback once per process: compiled on the first run ever, then loaded from
-    numba's on-disk cache (the registry address is resolved when the code is loaded). Processes
-    take turns (a file lock), so that several started at once on a fresh install (pytest
-    workers, Dask workers) compile it once: the others wait, then load the cache."""
-    global _compiled
+    """Make the callback (and the still clock) once per process: compiled on the first run
+    ever, then loaded from numba's on-disk cache (the registry address is resolved when the
+    code is loaded). Processes take turns (a file lock), so that several started at once on a
+    fresh install (pytest workers, Dask workers) compile it once: the others wait, then load
+    the cache."""
+    global _compiled, _clock
     with _lock:
         if _compiled is None:
             llvm.add_symbol(REGISTRY_SYMBOL, _table.ctypes.data)
             with _compile_turn():
+                _clock = cfunc(types.float64(), nogil=True, cache=True)(_no_time)
                 _compiled = cfunc(types.void(types.voidptr, types.voidptr), nogil=True,
                                   error_model="numpy", cache=True)(_callback)
+
+
+def _stop_clock() -> None:
+    """(Under _lock.) MuJoCo's stage timers off while anyone needs them off: the bindings
+    time every stage of mj_step with clock_gettime, about 13 % of a levitated step here, and
+    the twin reads no mjData.timer. A user's own mjcb_time is left in place."""
+    global _clock_users, _clock_ours
+    if _clock_users == 0:
+        _clock_ours = mujoco.get_mjcb_time() is None
+        if _clock_ours:
+            mujoco.set_mjcb_time(_clock.ctypes)
+    _clock_users += 1
+
+
+def _restart_clock() -> None:
+    """(Under _lock.) The bindings' own timer back once nobody needs the clock stopped."""
+    global _clock_users
+    _clock_users -= 1
+    if _clock_users == 0 and _clock_ours:
+        mujoco.set_mjcb_time(None)  # the bindings' default clock, as before
+
+
+@contextlib.contextmanager
+def mujoco_timers_off() -> Iterator[None]:
+    """MuJoCo's stage timers off inside, as while twins step (benchmarks time bare MuJoCo
+    under the same clock)."""
+    compile_callback()
+    with _lock:
+        _stop_clock()
+    try:
+        yield
+    finally:
+        with _lock:
+            _restart_clock()
 
 
 @contextlib.contextmanager
@@ -631,6 +697,7 @@ class Installed:
                     raise RuntimeError("another mjcb_control callback is installed; the twin "
                                        "will not overwrite it")
                 mujoco.set_mjcb_control(_compiled.ctypes)
+                _stop_clock()
             _users += 1
             self.slot = int(free[0])
             _table[self.slot, 1] = self.run.ctypes.data
@@ -646,7 +713,8 @@ class Installed:
             _users -= 1
             if _users == 0:
                 mujoco.set_mjcb_control(None)
+                _restart_clock()
 
 
 __all__ = ["CHANNEL", "FAULT_CHANNEL", "FAULT_STATE", "LOG_FIELDS", "N_LOG", "RUN",
-           "Installed", "compile_callback", "step"]
+           "Installed", "compile_callback", "mujoco_timers_off", "step"]

@@ -451,7 +451,6 @@ class StepArrays:
         0 A."""
         e = twin.params.electronics
         vs = e.sensor_gains * (twin.sensor_displacement() + e.sensor_offsets)
-        ch = self.channels
         for b, s in enumerate(real.systems):
             for j, k in enumerate(s.channels):
                 self.z[b, s.vs[j]] = vs[k]
@@ -463,8 +462,6 @@ class StepArrays:
             return
         for b, (blk, s) in enumerate(zip(ctl.blocks, real.systems, strict=True)):
             self.z[b, s.ctrl] = blk.settled_state(-vs[list(blk.channels)])
-            for j, k in enumerate(s.channels):
-                ch[k]["u_out"] = float(s.cu[j] @ self.z[b, :s.a.shape[0]])
 
     def _payload(self, m: mujoco.MjModel, sched: fl.FaultSchedule) -> None:
         """Payload model patches: (step, variant), field addresses and the variants' bytes."""
