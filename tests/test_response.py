@@ -31,24 +31,58 @@ def exact(sys: control.StateSpace, points: np.ndarray) -> np.ndarray:
 FREQUENCIES = 2 * np.pi * np.array([0.16, 120.0, 2967.0, 1.0e5])
 
 
-@pytest.mark.parametrize(("name", "rtol"), [("Table 1, set B", 1e-8),
-                                            ("PID x notch x low-pass", 1e-8),
-                                            ("digital, 20 kHz", 1e-8)])
-def test_loop_responses_agree_with_30_digit_solves(name, rtol):
-    """The loop at channel z1 of three models whose states span many decades of scale (µm,
-    A, V; a companion form with entries near 1e26; a sampled loop on z = e^{jωT})."""
-    if name == "Table 1, set B":
+def loop_of(name: str, channel: int, sets: tuple[str, ...] = ()) -> control.StateSpace:
+    """The loop broken at `channel` of Table 1 ("table1") or of a shipped scenario."""
+    if name == "table1":
         model = build_linear_model(Parameters())
     else:
-        sc = load_scenario(SCENARIOS / ("pid_notch.toml" if "notch" in name
-                                        else "digital_20khz.toml"))
+        sc = load_scenario(SCENARIOS / f"{name}.toml", list(sets))
         model = build_linear_model(sc.params, controller=sc.controller)
-    loop = control.ss(channel_loop(model, 0))
+    return control.ss(channel_loop(model, channel))
+
+
+@pytest.mark.parametrize(("name", "channel"), [("table1", 2), ("pid_notch", 2),
+                                               ("digital_20khz", 0)])
+def test_loop_responses_agree_with_30_digit_solves(name, channel):
+    """Loops whose states span many decades of scale (µm, A, V; a companion form with entries
+    near 5e17; a sampled loop on z = e^{jωT}) on the Hessenberg route, to 3e-8 (the worst
+    measured, 1.4e-8, is the notch loop's at 100 kHz, where |L| is 1.5e-5)."""
+    loop = loop_of(name, channel)
     dt = float(loop.dt) if loop.dt else 0.0
     omega = FREQUENCIES[np.pi / dt > FREQUENCIES] if dt else FREQUENCIES
     points = np.exp(1j * omega * dt) if dt else 1j * omega
-    got = responses(loop.A, loop.B, loop.C, loop.D, omega, dt)[0, 0]
-    np.testing.assert_allclose(got, exact(loop, points), rtol=rtol)
+    response = FrequencyResponse(loop.A, loop.B, loop.C, loop.D, dt)
+    got = response(omega)[0, 0]
+    assert response.method == "hessenberg"
+    np.testing.assert_allclose(got, exact(loop, points), rtol=3e-8)
+
+
+def test_a_long_sample_time_falls_back_to_the_dense_solve():
+    """At T = 0.03 s (p T = 17.7, near the longest sample time the analysis accepts) the
+    sampled loop holds e^{pT} of the unstable plant: the Hessenberg route is off by 2e-2 (the
+    first call's check sees it) and the system takes the dense solve, within 3e-6 of a
+    30-digit solve."""
+    loop = loop_of("digital_20khz", 0, ("controller.sample_time=0.03",))
+    omega = 2 * np.pi * np.array([0.16, 1.0, 9.0])
+    response = FrequencyResponse(loop.A, loop.B, loop.C, loop.D, float(loop.dt))
+    got = response(omega)[0, 0]
+    assert response.method == "dense"
+    np.testing.assert_allclose(got, exact(loop, np.exp(1j * omega * float(loop.dt))),
+                               rtol=3e-6)
+
+
+def test_shapes_are_checked_and_a_pole_on_a_point_is_singular():
+    a, w = np.array([[0.0, 1.0], [-4.0, -0.4]]), np.array([1.0])
+    with pytest.raises(ValueError, match="B: expected shape"):
+        responses(a, np.arange(6.0).reshape(3, 2), [[1.0, 0.0]], np.zeros((1, 2)), w)
+    with pytest.raises(ValueError, match="C: expected shape"):
+        responses(a, np.ones((2, 1)), np.ones((2, 3)), np.zeros((3, 1)), w)
+    with pytest.raises(ValueError, match="A: expected a square"):
+        responses(np.ones((2, 3)), np.ones((2, 1)), np.ones((1, 2)), [[0.0]], w)
+    with pytest.raises(ValueError, match="omega"):
+        responses(a, np.ones((2, 1)), np.ones((1, 2)), [[0.0]], np.array([1j]))
+    with pytest.raises(np.linalg.LinAlgError, match="Singular"):
+        responses([[0.0]], [[1.0]], [[1.0]], [[0.0]], np.array([0.0]))
 
 
 def test_hand_cases():

@@ -77,11 +77,8 @@ from .margins import (
     loop_margins,
     mode_cut,
 )
-from .response import responses
+from .response import RESPONSE_CHUNK, responses
 
-RESPONSE_CHUNK = 256
-"""Frequencies solved at once by `sampled_compliance` (bounds its (chunk, n, n) complex work
-array)."""
 F_MIN_HZ = 0.1
 """Lowest frequency of the default grid (Hz): below the integral corners of the shipped gains."""
 F_MAX_HZ = 1e5

@@ -156,10 +156,11 @@ def _plant_kinds(plant: Plant) -> tuple[list[str], list[str | None]]:
     return kinds, keys
 
 
-MAX_GROWTH_PER_SAMPLE = 30.0
+MAX_GROWTH_PER_SAMPLE = 18.0
 """Largest p T (p the open-loop plant's most unstable pole) the sampled loop is built for:
-e^30 = 1e13 per sample, beyond which its transition matrix loses every digit of the stable
-part (a 1 s sample of Table 1's table: e^590, and inf at 10 s)."""
+e^18 = 7e7 per sample. The transition matrix's growth costs the loop's frequency responses
+their digits: measured on Table 1 against 30- and 40-digit solves, 2.4e-7 to 1.1e-6 relative
+at p T = 18, 4e-5 at 24 and 1.5e-2 at 30 (and e^590 for a 1 s sample, inf at 10 s)."""
 
 
 def zoh(a: np.ndarray, b: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:

@@ -6,13 +6,15 @@ elimination with partial pivoting, which for a Hessenberg matrix touches one sub
 per column: O(n^2) per point instead of the O(n^3) of a dense solve.
 
 Measured on this 2-core machine, against a dense LU at every point (the route before) and a
-40-digit mpmath solve, for the 34-state loop of Table 1: 13 ms for 2,000 points against 73 ms,
-and 9 µs against 70 µs for one point. Relative error at most 3e-10 (Table 1) and 1.5e-9 (the
-42-state PID x notch x low-pass loop, whose companion form holds entries near 5e17), the
-largest at 100 kHz where the loop gain is 1e-5; the dense solve: 2e-13. The balancing of the
-whole system (:func:`balancing`) is what makes this work: without it the error is 4e-6 for
-Table 1 (the states' scales, µm, A and V, span many decades), and of order 1 for the notch
-loop with A balanced alone.
+30- or 40-digit mpmath solve, for the 34-state loop of Table 1: 13 ms for 2,000 points against
+73 ms, and 15 µs against 89 µs for one more point of a factored system. Relative error: at
+most 1.4e-8 over every loop of the shipped scenarios (channel, sensor and mode loops,
+compliances; 600 points each), 4.5e-9 for Table 1's channel loops, the largest at 100 kHz
+where |L| is about 1.5e-5; the dense solve: 2e-13. The balancing of the whole system
+(:func:`balancing`) is what makes this work: without it the error is 4e-6 for Table 1 (the
+states' scales, µm, A and V, span many decades), and of order 1 for the PID x notch loop with
+A balanced alone. Where the Hessenberg route still loses accuracy (a long sample time, see
+:class:`FrequencyResponse`), a check at the first call falls back to the dense solve.
 """
 
 from __future__ import annotations
@@ -80,33 +82,103 @@ def balancing(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, 
     return scale[:n], scale[n:]
 
 
+CHECK_RTOL = 1e-7
+"""Largest relative difference from a dense LU solve, at the first call's check points (its
+first, middle and last), at which a system keeps the Hessenberg route."""
+RESPONSE_CHUNK = 256
+"""Points solved at once on the dense route (bounds its (chunk, n, n) complex work array)."""
+
+
 class FrequencyResponse:
-    """C (pI - A)^-1 B + D of one system, factored once (balance, Hessenberg form) and then
-    evaluated at any points: p = jω (ω in rad/s), or p = e^{jω dt} for a discrete system
-    (dt > 0, s)."""
+    """C (pI - A)^-1 B + D of one system (A n x n, B n x m, C p x n, D p x m), factored once
+    (balanced, Hessenberg form) and then evaluated at any points: p = jω (ω in rad/s), or
+    p = e^{jω dt} for a discrete system (dt > 0, s).
+
+    The first call compares the Hessenberg route with a dense LU solve at its first, middle
+    and last points; if they differ by more than CHECK_RTOL, the system keeps the dense route
+    (`method` says which). A sampled loop with a long sample time is such a system: e^{pT} of
+    the unstable plant puts entries near 2e11 in A (T = 0.03 s), balancing cannot shrink them,
+    and the orthogonal reduction then loses the O(1) part (relative error 2e-2, measured; the
+    dense solve's there is 1e-6)."""
 
     def __init__(self, a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray,
                  dt: float = 0.0) -> None:
-        a, b, c, d = (np.atleast_2d(np.asarray(v, float)) for v in (a, b, c, d))
-        n, m, p = a.shape[0] if a.size else 0, d.shape[1], d.shape[0]
-        scale, io = balancing(a.reshape(n, n), b.reshape(n, m), c.reshape(p, n))
-        h, q = scipy.linalg.hessenberg(a.reshape(n, n) * scale[None, :] / scale[:, None],
-                                       calc_q=True)
-        self._h = np.ascontiguousarray(h)
-        self._b = np.ascontiguousarray(q.T @ (b.reshape(n, m) * io[None, :m]
-                                              / scale[:, None]), complex)
-        self._c = np.ascontiguousarray((c.reshape(p, n) * scale[None, :] / io[:p, None]) @ q,
-                                       complex)
+        a, b, c, d = _shaped(a, b, c, d)
+        n, m, p = a.shape[0], d.shape[1], d.shape[0]
+        scale, io = balancing(a, b, c)
+        self._a = a * scale[None, :] / scale[:, None]
+        self._bb = b * io[None, :m] / scale[:, None]
+        self._cb = c * scale[None, :] / io[:p, None]
         self._d = np.ascontiguousarray(d / io[:p, None] * io[None, :m])
+        h, q = scipy.linalg.hessenberg(self._a, calc_q=True)
+        self._h = np.ascontiguousarray(h)
+        self._b = np.ascontiguousarray(q.T @ self._bb, complex)
+        self._c = np.ascontiguousarray(self._cb @ q, complex)
         self._undo = io[:p, None, None] / io[None, :m, None]
         self.dt = dt
+        self.method: str | None = None  # "hessenberg" or "dense", chosen at the first call
+        self._n = n
 
     def __call__(self, omega: np.ndarray) -> np.ndarray:
-        """The response at frequencies `omega` (rad/s): shape (outputs, inputs, len(omega))."""
-        omega = np.atleast_1d(np.asarray(omega, float))
-        points = np.exp(1j * omega * self.dt) if self.dt else 1j * omega
-        return self._undo * _hessenberg_responses(self._h, self._b, self._c, self._d,
-                                                  np.ascontiguousarray(points))
+        """The response at frequencies `omega` (rad/s, real, a scalar or 1-D): shape (outputs,
+        inputs, len(omega)). A pole at a requested point raises LinAlgError."""
+        omega = np.asarray(omega)
+        if np.iscomplexobj(omega) or omega.ndim > 1:
+            raise ValueError(f"omega: real frequencies (rad/s), a scalar or 1-D, got "
+                             f"{omega.dtype} of shape {omega.shape}")
+        omega = np.atleast_1d(omega.astype(float))
+        points = np.ascontiguousarray(np.exp(1j * omega * self.dt) if self.dt else 1j * omega)
+        if self.method is None and points.size:
+            check = points[np.unique([0, points.size // 2, points.size - 1])]
+            fast, dense = self._hessenberg(check), self._dense(check)
+            floor = 1e-12 * float(np.abs(dense).max(initial=0.0))
+            agree = np.abs(fast - dense) <= CHECK_RTOL * np.maximum(np.abs(dense), floor)
+            self.method = "hessenberg" if bool(np.all(agree)) else "dense"
+        route = self._dense if self.method == "dense" else self._hessenberg
+        return self._undo * route(points)
+
+    def _hessenberg(self, points: np.ndarray) -> np.ndarray:
+        try:
+            return _hessenberg_responses(self._h, self._b, self._c, self._d, points)
+        except ZeroDivisionError:
+            raise np.linalg.LinAlgError("Singular matrix: a pole at a requested point") from None
+
+    def _dense(self, points: np.ndarray) -> np.ndarray:
+        """The response by a dense LU solve of (pI - A) x = B at each point (balanced)."""
+        out = np.empty((self._cb.shape[0], self._bb.shape[1], points.size), complex)
+        eye = np.eye(self._n)
+        for start in range(0, points.size, RESPONSE_CHUNK):
+            w = points[start:start + RESPONSE_CHUNK]
+            x = np.linalg.solve(w[:, None, None] * eye - self._a,
+                                np.broadcast_to(self._bb, (w.size, *self._bb.shape)))
+            out[:, :, start:start + w.size] = (np.einsum("ij,wjk->ikw", self._cb, x)
+                                               + self._d[:, :, None])
+        return out
+
+
+def _shaped(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A, B, C, D as float arrays of consistent shapes (n x n, n x m, p x n, p x m; n may be
+    0), or a ValueError naming the one that does not fit."""
+    d = np.atleast_2d(np.asarray(d, float))
+    if d.ndim != 2:
+        raise ValueError(f"D: expected a p x m matrix, got shape {d.shape}")
+    p, m = d.shape
+    a = np.asarray(a, float)
+    n = 0 if a.size == 0 else (a.shape[0] if a.ndim == 2 else -1)
+    if a.size and (a.ndim != 2 or a.shape != (n, n)):
+        raise ValueError(f"A: expected a square matrix, got shape {a.shape}")
+    a = a.reshape(n, n)
+    b, c = np.asarray(b, float), np.asarray(c, float)
+    if b.size == 0 and n == 0:
+        b = b.reshape(0, m)
+    if c.size == 0 and n == 0:
+        c = c.reshape(p, 0)
+    for name, value, shape in (("B", b, (n, m)), ("C", c, (p, n))):
+        if value.shape != shape:
+            raise ValueError(f"{name}: expected shape {shape} for A {a.shape} and D {d.shape}, "
+                             f"got {value.shape}")
+    return a, b, c, d
 
 
 def responses(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray,
@@ -118,8 +190,8 @@ def responses(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray,
 
 def compile_responses() -> None:
     """Compile (or load from numba's cache) the solver, e.g. ahead of parallel workers."""
-    FrequencyResponse(np.eye(1), np.ones((1, 1)), np.ones((1, 1)), np.zeros((1, 1)))(
+    FrequencyResponse(-np.eye(1), np.ones((1, 1)), np.ones((1, 1)), np.zeros((1, 1)))(
         np.ones(1))
 
 
-__all__ = ["FrequencyResponse", "compile_responses", "responses"]
+__all__ = ["CHECK_RTOL", "RESPONSE_CHUNK", "FrequencyResponse", "compile_responses", "responses"]
