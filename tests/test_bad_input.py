@@ -150,7 +150,7 @@ def test_tune_refuses_a_folder_its_own_input_and_unbounded_searches(args, needle
 @pytest.mark.parametrize("command", ["modes", "margins", "frequency"])
 def test_a_sample_time_the_table_outgrows_is_one_line(tmp_path, command, capsys):
     """Table 1's open-loop table grows at 590 1/s: over a 0.1 s sample by e^59, past what the
-    sampled loop's frequency responses keep their digits for (e^18, T <= 0.0305 s)."""
+    sampled loop's frequency responses keep their digits for (e^15, T <= 0.0254113 s)."""
     path = tmp_path / "slow.toml"
     path.write_text("[controller]\nkind = \"pid\"\nsample_time = 0.1\n[simulation]\n"
                     "duration = 0.5\n")
@@ -158,7 +158,7 @@ def test_a_sample_time_the_table_outgrows_is_one_line(tmp_path, command, capsys)
                 else [command, str(path)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("maglev-twin: error: controller.sample_time: 0.1 s is too long")
-    assert "e^59" in err and "T <= 0.0305 s" in err and len(err.splitlines()) == 1
+    assert "e^59" in err and "T <= 0.0254113 s" in err and len(err.splitlines()) == 1
     assert not (tmp_path / "f").exists()
 
 

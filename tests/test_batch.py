@@ -92,3 +92,18 @@ def test_run_batch_refuses_a_thread_count_that_is_not_a_whole_number_from_one(nt
 
     with pytest.raises(ValueError, match="nthread: a whole number >= 1"):
         run_batch([], nthread=nthread)
+
+
+def test_a_failed_run_drops_the_runs_not_started() -> None:
+    """An exception in a run's thread (here its `done` callback; Ctrl-C reaches the batch the
+    same way) ends the batch once the runs under way finish: the queued ones never start."""
+    scenarios = [load_scenario(SCENARIOS / "liftoff_B.toml", duration=0.002)] * 12
+    finished = []
+
+    def done() -> None:
+        finished.append(1)
+        raise RuntimeError("stop")
+
+    with pytest.raises(RuntimeError, match="stop"):
+        run_batch(scenarios, nthread=2, done=done)
+    assert 1 <= len(finished) <= 4

@@ -143,6 +143,8 @@ def test_compare_cli_json_keys(tmp_path: Path, capsys: pytest.CaptureFixture[str
     ("[[events]]\ntime = 0.01\nkind = \"amplifier_fail\"\nchannel = \"z1\"\n",
      "faults are not analysed: the linear model is the healthy machine"),
     ("[simulation]\nduration = -1\n", "duration"),
+    ("[controller]\nkind = \"pid\"\nsample_time = 0.02\n[simulation]\nduration = 0.05\n",
+     "controller.sample_time: 0.02 s is longer than compare's small-signal runs (0.01 s)"),
 ])
 def test_compare_bad_input_one_line_nothing_written(tmp_path: Path, text: str, needle: str,
                                                     capsys: pytest.CaptureFixture[str]) -> None:

@@ -153,3 +153,9 @@ def test_mujoco_timers_stand_still_while_twins_step_and_come_back_after() -> Non
         assert theirs.data.timer[mujoco.mjtTimer.mjTIMER_STEP].duration > 0.0
     finally:
         mujoco.set_mjcb_time(None)
+    with kn.mujoco_timers_off():  # a clock installed while ours stands in is kept after
+        mujoco.set_mjcb_time(own)
+    try:
+        assert mujoco.get_mjcb_time() is own
+    finally:
+        mujoco.set_mjcb_time(None)

@@ -58,17 +58,17 @@ def test_loop_responses_agree_with_30_digit_solves(name, channel):
 
 
 def test_a_long_sample_time_falls_back_to_the_dense_solve():
-    """At T = 0.03 s (p T = 17.7, near the longest sample time the analysis accepts) the
-    sampled loop holds e^{pT} of the unstable plant: the Hessenberg route is off by 2e-2 (the
-    first call's check sees it) and the system takes the dense solve, within 3e-6 of a
-    30-digit solve."""
-    loop = loop_of("digital_20khz", 0, ("controller.sample_time=0.03",))
+    """At T = 0.025 s (p T = 14.8, near the longest sample time the analysis accepts) the
+    sampled loop holds e^{pT} of the unstable plant: the Hessenberg route is off by 2e-5 (the
+    first call's check sees it) and the system takes the dense solve, within 1e-7 of a
+    30-digit solve (7e-9 measured)."""
+    loop = loop_of("digital_20khz", 0, ("controller.sample_time=0.025",))
     omega = 2 * np.pi * np.array([0.16, 1.0, 9.0])
     response = FrequencyResponse(loop.A, loop.B, loop.C, loop.D, float(loop.dt))
     got = response(omega)[0, 0]
     assert response.method == "dense"
     np.testing.assert_allclose(got, exact(loop, np.exp(1j * omega * float(loop.dt))),
-                               rtol=3e-6)
+                               rtol=1e-7)
 
 
 def test_shapes_are_checked_and_a_pole_on_a_point_is_singular():

@@ -626,3 +626,13 @@ def test_progress_draws_on_a_terminal_only(monkeypatch, on_terminal):
             bar.update(5)
     with os.fdopen(read_end) as piped:
         assert piped.read() == ""
+
+
+def test_a_point_the_sampled_loop_analysis_refuses_gets_empty_linear_columns():
+    """A 0.03 s sample (the open-loop table grows by e^17.7 over it): no linear columns, where
+    a 50 µs sample of the same controller gets them; the sweep goes on (the twin runs both)."""
+    slow, fast = (linear_metrics(load_scenario(LIFTOFF, ["controller.kind='pid'",
+                                                         f"controller.sample_time={t}"]))
+                  for t in (0.03, 5e-5))
+    assert slow["linear_stable"] is None and slow["peak_sensitivity"] is None
+    assert fast["linear_stable"] is not None and fast["least_damping_ratio"] is not None

@@ -156,11 +156,12 @@ def _plant_kinds(plant: Plant) -> tuple[list[str], list[str | None]]:
     return kinds, keys
 
 
-MAX_GROWTH_PER_SAMPLE = 18.0
+MAX_GROWTH_PER_SAMPLE = 15.0
 """Largest p T (p the open-loop plant's most unstable pole) the sampled loop is built for:
-e^18 = 7e7 per sample. The transition matrix's growth costs the loop's frequency responses
-their digits: measured on Table 1 against 30- and 40-digit solves, 2.4e-7 to 1.1e-6 relative
-at p T = 18, 4e-5 at 24 and 1.5e-2 at 30 (and e^590 for a 1 s sample, inf at 10 s)."""
+e^15 = 3e6 per sample. The transition matrix's growth costs the loop's frequency responses
+their digits: measured on gain set B's channel loop against 30-digit solves (zoh, with and
+without the delay; Tustin loses fewer), 9e-10 relative at p T = 5.9, 9e-8 at 11.8, 1.1e-6 at
+14.8, 4e-5 at 17.7 and 1.5e-2 at 30 (a 1 s sample: e^590, inf at 10 s)."""
 
 
 def zoh(a: np.ndarray, b: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
@@ -185,9 +186,9 @@ def _close_loop_discrete(plant: Plant, ctl: Controller) -> LinearModel:
     if growth > MAX_GROWTH_PER_SAMPLE:
         raise ParameterError(
             f"controller.sample_time: {t:g} s is too long for the sampled-loop analysis: the "
-            f"open-loop table's unstable pole ({growth / t:.4g} 1/s) grows by e^{growth:.3g} "
+            f"open-loop table's unstable pole ({growth / t:.4g} 1/s) grows by e^{growth:.5g} "
             f"over a sample (at most e^{MAX_GROWTH_PER_SAMPLE:g}, T <= "
-            f"{MAX_GROWTH_PER_SAMPLE * t / growth:.3g} s here); no loop sampled this slowly "
+            f"{MAX_GROWTH_PER_SAMPLE * t / growth:.6g} s here); no loop sampled this slowly "
             f"holds the table")
     ak, bk, ck, dk = _controller_matrices(ctl)
     npl, nk = plant.a.shape[0], ak.shape[0]

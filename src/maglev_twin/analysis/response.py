@@ -97,24 +97,25 @@ class FrequencyResponse:
     The first call compares the Hessenberg route with a dense LU solve at its first, middle
     and last points; if they differ by more than CHECK_RTOL, the system keeps the dense route
     (`method` says which). A sampled loop with a long sample time is such a system: e^{pT} of
-    the unstable plant puts entries near 2e11 in A (T = 0.03 s), balancing cannot shrink them,
-    and the orthogonal reduction then loses the O(1) part (relative error 2e-2, measured; the
-    dense solve's there is 1e-6)."""
+    the unstable plant puts entries near 1e10 in A (T = 0.025 s), balancing cannot shrink them,
+    and the orthogonal reduction then loses the small part (relative error 2e-5, measured; the
+    dense solve's there: 7e-9)."""
 
     def __init__(self, a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray,
                  dt: float = 0.0) -> None:
         a, b, c, d = _shaped(a, b, c, d)
         n, m, p = a.shape[0], d.shape[1], d.shape[0]
         scale, io = balancing(a, b, c)
-        self._a = a * scale[None, :] / scale[:, None]
-        self._bb = b * io[None, :m] / scale[:, None]
-        self._cb = c * scale[None, :] / io[:p, None]
+        balanced = a * scale[None, :] / scale[:, None]
+        b_in = b * io[None, :m] / scale[:, None]
+        c_out = c * scale[None, :] / io[:p, None]
         self._d = np.ascontiguousarray(d / io[:p, None] * io[None, :m])
-        h, q = scipy.linalg.hessenberg(self._a, calc_q=True)
+        h, q = scipy.linalg.hessenberg(balanced, calc_q=True)
         self._h = np.ascontiguousarray(h)
-        self._b = np.ascontiguousarray(q.T @ self._bb, complex)
-        self._c = np.ascontiguousarray(self._cb @ q, complex)
+        self._b = np.ascontiguousarray(q.T @ b_in, complex)
+        self._c = np.ascontiguousarray(c_out @ q, complex)
         self._undo = io[:p, None, None] / io[None, :m, None]
+        self._original = (a, b, c, d)
         self.dt = dt
         self.method: str | None = None  # "hessenberg" or "dense", chosen at the first call
         self._n = n
@@ -135,24 +136,25 @@ class FrequencyResponse:
             agree = np.abs(fast - dense) <= CHECK_RTOL * np.maximum(np.abs(dense), floor)
             self.method = "hessenberg" if bool(np.all(agree)) else "dense"
         route = self._dense if self.method == "dense" else self._hessenberg
-        return self._undo * route(points)
+        return route(points)
 
     def _hessenberg(self, points: np.ndarray) -> np.ndarray:
         try:
-            return _hessenberg_responses(self._h, self._b, self._c, self._d, points)
+            return self._undo * _hessenberg_responses(self._h, self._b, self._c, self._d,
+                                                      points)
         except ZeroDivisionError:
             raise np.linalg.LinAlgError("Singular matrix: a pole at a requested point") from None
 
     def _dense(self, points: np.ndarray) -> np.ndarray:
-        """The response by a dense LU solve of (pI - A) x = B at each point (balanced)."""
-        out = np.empty((self._cb.shape[0], self._bb.shape[1], points.size), complex)
+        """The response by a dense LU solve of (pI - A) x = B at each point, on the system as
+        given (balancing it made a long sample time's loop 5x less accurate, measured)."""
+        a, b, c, d = self._original
+        out = np.empty((c.shape[0], b.shape[1], points.size), complex)
         eye = np.eye(self._n)
         for start in range(0, points.size, RESPONSE_CHUNK):
             w = points[start:start + RESPONSE_CHUNK]
-            x = np.linalg.solve(w[:, None, None] * eye - self._a,
-                                np.broadcast_to(self._bb, (w.size, *self._bb.shape)))
-            out[:, :, start:start + w.size] = (np.einsum("ij,wjk->ikw", self._cb, x)
-                                               + self._d[:, :, None])
+            x = np.linalg.solve(w[:, None, None] * eye - a, np.broadcast_to(b, (w.size, *b.shape)))
+            out[:, :, start:start + w.size] = np.einsum("ij,wjk->ikw", c, x) + d[:, :, None]
         return out
 
 

@@ -82,6 +82,11 @@ def run(args: argparse.Namespace) -> int:
 
     liftoff = 0.05 if args.quick else cmp.LIFTOFF_DURATION
     grid = (5, 4) if args.quick else (8, 7)
+    sample = scenario.controller.sample_time if scenario.controller.digital else 0.0
+    if sample > cmp.SMALL_DURATION:  # the runs' own check would name their durations
+        raise ParameterError(f"{args.scenario}: controller.sample_time: {sample:g} s is longer "
+                             f"than compare's small-signal runs ({cmp.SMALL_DURATION:g} s); "
+                             "compare takes sample times up to that")
 
     # progress in twin runs (the eigenvalue comparison and each map count as one)
     total = 1 + len(cmp.SMALL_OFFSETS) + 1 + 1 + (

@@ -453,7 +453,9 @@ def peak_sensitivity(model: LinearModel, n_structural: int, eigenvalues: np.ndar
 
 
 def linear_metrics(scenario: Scenario) -> dict[str, Any]:
-    """Linear-model columns of one point (see the module docstring)."""
+    """Linear-model columns of one point (see the module docstring); empty (None) where the
+    linear model is not finite or its analysis refuses the point (a sample time over which the
+    open-loop table grows by more than linear_model.MAX_GROWTH_PER_SAMPLE)."""
     from ..analysis.linear_model import (
         build_linear_model,
         loop_description,
@@ -465,7 +467,10 @@ def linear_metrics(scenario: Scenario) -> dict[str, Any]:
     empty = {"linear_stable": None, "least_damping_ratio": None, "least_damped_mode": None,
              "peak_sensitivity": None, "linear_loop": loop_description(scenario.controller)}
     with np.errstate(all="ignore"):
-        model = build_linear_model(p, controller=scenario.controller)
+        try:
+            model = build_linear_model(p, controller=scenario.controller)
+        except ParameterError:  # a sample time too long for the sampled-loop analysis: the
+            return empty        # twin still runs the point
         if not np.isfinite(model.a).all():
             return empty
         modes = [m for m in mode_table(model, p) if not m.structural]

@@ -86,7 +86,12 @@ def _map(scenarios: Sequence[Scenario], nthread: int, finish: Callable[[RunResul
     if nthread <= 1:
         return [one(k) for k in range(len(scenarios))]
     with ThreadPoolExecutor(max_workers=nthread) as pool:
-        return list(pool.map(one, range(len(scenarios))))
+        futures = [pool.submit(one, k) for k in range(len(scenarios))]
+        try:
+            return [f.result() for f in futures]
+        except BaseException:  # Ctrl-C or a failed run: the runs not started are dropped
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
 
 
 def run_batch(scenarios: Sequence[Scenario], nthread: int | None = 2,

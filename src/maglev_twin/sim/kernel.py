@@ -639,10 +639,11 @@ def _stop_clock() -> None:
 
 
 def _restart_clock() -> None:
-    """(Under _lock.) The bindings' own timer back once nobody needs the clock stopped."""
+    """(Under _lock.) The bindings' own timer back once nobody needs the clock stopped,
+    unless a user installed a clock of their own meanwhile (theirs stays)."""
     global _clock_users
     _clock_users -= 1
-    if _clock_users == 0 and _clock_ours:
+    if _clock_users == 0 and _clock_ours and mujoco.get_mjcb_time() is _clock.ctypes:
         mujoco.set_mjcb_time(None)  # the bindings' default clock, as before
 
 
