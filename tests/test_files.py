@@ -1,6 +1,7 @@
 """Output files (io/files.py) on real file systems: checks before the work, staging on the
 target's file system, OS errors as one OutputError with nothing left, stale staging cleanup."""
 
+import json
 import os
 import re
 import shutil
@@ -9,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from maglev_twin.io import files
@@ -20,7 +22,9 @@ from maglev_twin.io.files import (
     OutputFolder,
     WriteError,
     atomic_write_bytes,
+    atomic_write_json,
     check_outputs,
+    json_text,
     recording_free_bytes,
     staged_dir,
     staged_file,
@@ -290,3 +294,20 @@ def test_a_folder_written_again_loses_the_outputs_this_run_did_not_write(tmp_pat
         (tmp / "bode_z2.png").write_text("second")
     assert sorted(p.name for p in out.iterdir()) == ["bode_z2.png", "notes.txt", "summary.json"]
     assert (out / "bode_z2.png").read_text() == "second"
+
+
+def test_json_outputs_are_strict_json_whatever_the_numbers(tmp_path):
+    """Non-finite and numpy values (a loop with no gain has an infinite gain margin and a
+    -inf dB one) become "inf"/"-inf"/null and plain numbers: the file and the printed text
+    parse as strict JSON, where json.dumps(allow_nan=False) had raised after the work."""
+    data = {"gm": float("inf"), "gm_db": -np.inf, "ms": np.float64(1.5), "bad": float("nan"),
+            "curve": np.array([1.0, np.inf]), 3: (np.int64(2), None)}
+    want = {"gm": "inf", "gm_db": "-inf", "ms": 1.5, "bad": None, "curve": [1.0, "inf"],
+            "3": [2, None]}
+    path = atomic_write_json(tmp_path / "r.json", data)
+
+    def strict(text: str) -> object:
+        return json.loads(text, parse_constant=lambda c: pytest.fail(f"{c} in the JSON"))
+
+    assert strict(path.read_text()) == want
+    assert strict(json_text(data)) == want

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
-import math
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -19,6 +17,8 @@ from ..io.files import (
     OutputFolder,
     atomic_write_json,
     check_outputs,
+    json_safe,
+    json_text,
     recording_free_bytes,
     staged_dir,
     staged_file,
@@ -42,19 +42,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help="short lift-offs (0.05 s) and a 5 x 4 verdict grid (for smoke tests)")
     cmd.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
     cmd.set_defaults(run=run)
-
-
-def _finite(obj: Any) -> Any:
-    """JSON-safe: NaN -> None, inf -> 'inf', numpy scalars -> Python."""
-    if isinstance(obj, dict):
-        return {str(k): _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_finite(v) for v in obj]
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None if math.isnan(obj) else ("inf" if obj > 0 else "-inf")
-    return obj
 
 
 CONCURRENT_PARTS = 3
@@ -113,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
         report = _report(scenario, eig, small, large, sweeps, own_entry, pid)
         _write(args, scenario, report, sweeps, own, linear, own_entry, bar.update)
     if args.json:
-        print(json.dumps(report))
+        print(json_text(report))
         return 0
     _print(report, args)
     return 0
@@ -149,7 +136,7 @@ def _report(scenario: Any, eig: dict[str, Any], small: dict[str, Any], large: di
             f"the fig. 6 lift-offs A-D and the (K_p, K_d) verdict sweep vary the PID gains; "
             f"this scenario's controller is {scenario.controller.kind!r}"),
     }
-    return _finite(report)
+    return json_safe(report)
 
 
 def _write(args: argparse.Namespace, scenario: Any, report: dict[str, Any],
@@ -201,7 +188,7 @@ def _verdict_map(scenario: Any, direction: Direction, sweep: dict[str, Any], pat
 
 def _number(value: Any) -> str:
     """A JSON-safe metric for print: 3 digits, or 'inf' / 'n/a (the linear response
-    diverged)' where _finite replaced a non-finite value."""
+    diverged)' where json_safe replaced a non-finite value."""
     if isinstance(value, int | float):
         return f"{value:.3g}"
     return str(value) if value is not None else "n/a (the linear response diverged)"

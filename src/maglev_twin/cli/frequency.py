@@ -5,10 +5,10 @@ digital controller those of the sampled loop, up to the Nyquist frequency."""
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from pathlib import Path
 
+from ..io.files import json_text
 from .common import output_path
 
 JSON_NAME = "frequency.json"
@@ -61,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
                                         "unit": data["compliance"][k]["unit"]}
                                     for k, p in views.compliance_peaks.items()}}
     if args.json:
-        print(json.dumps(summary))
+        print(json_text(summary))
         return 0
     f_lo, f_hi = views.omega[0] / math.tau, views.omega[-1] / math.tau
     top = " (the Nyquist frequency)" if views.nyquist_hz and f_hi >= views.nyquist_hz else ""

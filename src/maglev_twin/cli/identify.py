@@ -12,10 +12,10 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from ..io.files import json_text
 from ..model.parameters import ParameterError
 from .common import output_path
 
@@ -113,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
         atomic_write_json(tmp / OUT_FILES[1], report)
         plot_identification(cal, tmp / OUT_FILES[2])
     if args.json:
-        print(json.dumps(report, indent=1))
+        print(json_text(report, indent=1))
         return 0
     for key, e in ident.estimates.items():
         span = (f" ± {e.ci95[1] - e.value:.3g} (95 %)" if e.ci95 is not None else "")

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from ..io.files import OutputFolder, check_outputs, staged_dir
+from ..io.files import OutputFolder, check_outputs, json_text, staged_dir
 from ..model.parameters import Direction, ParameterError
 from .common import output_path
 
@@ -79,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
                                   f"contours (peak sensitivity 3, 4, 5), {loop}")
                 bar.update()
     if args.json:
-        print(json.dumps({"scenario": scenario.name, "zone": zone, "loop": loop,
+        print(json_text({"scenario": scenario.name, "zone": zone, "loop": loop,
                           "sample_time_s": controller.sample_time,
                           "faults_analysed": note is None, "note": note,
                           "zone_limits": limits, "standard": "ISO 14839-3:2006",

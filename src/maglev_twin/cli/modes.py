@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from typing import TYPE_CHECKING
 
+from ..io.files import json_text
 from ..model.parameters import Parameters
 
 if TYPE_CHECKING:
@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
     if note is not None:
         print(f"note: {note}", file=sys.stderr)
     if args.json:
-        print(json.dumps({"stable": not unstable, "loop": model.describe(),
+        print(json_text({"stable": not unstable, "loop": model.describe(),
                           "sample_time_s": model.dt or None, "faults_analysed": note is None,
                           "note": note, "modes": [m.as_dict() for m in modes]}))
         return 0

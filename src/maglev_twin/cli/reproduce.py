@@ -3,14 +3,19 @@
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from collections.abc import Callable, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from ..io.files import OutputFolder, atomic_write_text, check_outputs, staged_dir
+from ..io.files import (
+    OutputFolder,
+    atomic_write_json,
+    atomic_write_text,
+    check_outputs,
+    staged_dir,
+)
 from ..model.parameters import Direction, Parameters
 from .common import add_parameter_options, output_path, parameters_from_args
 
@@ -154,7 +159,7 @@ def run(args: argparse.Namespace) -> int:
         with staged_dir(out) as tmp:
             data["figures"] = _region_figures(p, tmp, bounds, bar.update)
             data["seconds"] = round(time.perf_counter() - start, 2)
-            atomic_write_text(tmp / "reproduction.json", json.dumps(data, indent=2) + "\n")
+            atomic_write_json(tmp / "reproduction.json", data)
             atomic_write_text(tmp / "report.md", render_report(data))
     print(f"reproduction written to {out}/report.md, {out}/reproduction.json and "
           f"{len(data['figures'])} region figures ({data['seconds']} s)")

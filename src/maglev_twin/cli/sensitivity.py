@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import time
 from pathlib import Path
 from typing import Any
@@ -16,6 +15,7 @@ from ..io.files import (
     OutputFile,
     OutputFolder,
     check_outputs,
+    json_text,
 )
 from ..model.parameters import CHANNELS, ParameterError
 from .common import output_path, positive_float, seed
@@ -173,7 +173,7 @@ def run(args: argparse.Namespace) -> int:
                        f"(zone {e['zone_analytic']})"),
                 note=f"analytic: {pl.analytic_kind}")
     if args.json:
-        print(json.dumps(report, allow_nan=False))
+        print(json_text(report))
         return 0
     _print(report, out, args.rrd)
     return 0

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from ..io.files import OutputFile, check_outputs
+from ..io.files import OutputFile, check_outputs, json_text
 from ..model.parameters import MODE_DIRECTION, MODES, Direction, ParameterError, Parameters
 from .common import add_parameter_options, output_path, parameters_from_args, positive_float
 
@@ -138,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
                           f"{result['loop']}")
         result["plot"] = str(args.plot)
     if args.json:
-        print(json.dumps(result))
+        print(json_text(result))
     else:
         print(f"{args.mode + ' mode' if args.mode else direction.value + ' direction'}, "
               f"K_i = {ki:g} 1/s, T_d = {td:g} s, "

@@ -9,6 +9,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+from ..io.files import json_text
 from .common import output_file_path, positive_float, seed
 
 SEARCH_LIMITS = {"maxiter": (1, 1000), "popsize": (1, 100), "polish": (0, 100_000)}
@@ -63,7 +64,6 @@ def _liftoff(data: dict[str, Any], source: str, base_dir: Path) -> dict[str, Any
 
 def run(args: argparse.Namespace) -> int:
     import contextlib
-    import json
 
     from ..io.files import OutputFile, check_outputs, staged_file
     from ..io.scenario import load_scenario, scenario_from_dict
@@ -138,12 +138,12 @@ def run(args: argparse.Namespace) -> int:
                              for k in before.compliance_peaks},
     }
     texts = {out: tomli_w.dumps(data),
-             report_path: json.dumps(report, indent=2, allow_nan=False) + "\n"}
+             report_path: json_text(report, indent=2) + "\n"}
     with contextlib.ExitStack() as stack:  # both staged first, renamed into place together
         for path, text in texts.items():
             stack.enter_context(staged_file(path)).write_text(text, encoding="utf-8")
     if args.json:
-        print(json.dumps(report))
+        print(json_text(report))
         return 0
     _print_report(report)
     return 0
