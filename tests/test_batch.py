@@ -96,8 +96,10 @@ def test_run_batch_refuses_a_thread_count_that_is_not_a_whole_number_from_one(nt
 
 def test_a_failed_run_drops_the_runs_not_started() -> None:
     """An exception in a run's thread (here its `done` callback; Ctrl-C reaches the batch the
-    same way) ends the batch once the runs under way finish: the queued ones never start."""
-    scenarios = [load_scenario(SCENARIOS / "liftoff_B.toml", duration=0.002)] * 12
+    same way) ends the batch once the runs under way finish: the queued ones never start. Each
+    run is 10 000 steps, so the batch is cancelled long before a third pair of runs could
+    start (a thread starts its next run as soon as its last one fails: at most 4 finish)."""
+    scenarios = [load_scenario(SCENARIOS / "liftoff_B.toml", duration=0.02)] * 12
     finished = []
 
     def done() -> None:
