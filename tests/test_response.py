@@ -9,7 +9,7 @@ import pytest
 
 from maglev_twin.analysis.linear_model import build_linear_model
 from maglev_twin.analysis.margins import channel_loop
-from maglev_twin.analysis.response import FrequencyResponse, responses
+from maglev_twin.analysis.response import FrequencyResponse, SingularResponseError, responses
 from maglev_twin.io.scenario import load_scenario
 from maglev_twin.model.parameters import Parameters
 
@@ -81,7 +81,8 @@ def test_shapes_are_checked_and_a_pole_on_a_point_is_singular():
         responses(np.ones((2, 3)), np.ones((2, 1)), np.ones((1, 2)), [[0.0]], w)
     with pytest.raises(ValueError, match="omega"):
         responses(a, np.ones((2, 1)), np.ones((1, 2)), [[0.0]], np.array([1j]))
-    with pytest.raises(np.linalg.LinAlgError, match="Singular"):
+    with pytest.raises(SingularResponseError, match="singular between 0 and 0 Hz: a pole on the "
+                                               "imaginary axis"):
         responses([[0.0]], [[1.0]], [[1.0]], [[0.0]], np.array([0.0]))
 
 

@@ -23,6 +23,8 @@ import numpy as np
 import scipy.linalg
 from numba import njit
 
+from ..model.parameters import ParameterError
+
 
 @njit(cache=True, nogil=True)
 def _hessenberg_responses(h: np.ndarray, bt: np.ndarray, ct: np.ndarray, d: np.ndarray,
@@ -82,6 +84,10 @@ def balancing(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, 
     return scale[:n], scale[n:]
 
 
+class SingularResponseError(ParameterError):
+    """A frequency response that cannot be evaluated at a requested point (one CLI line)."""
+
+
 CHECK_RTOL = 1e-7
 """Largest relative difference from a dense LU solve, at the first call's check points (its
 first, middle and last), at which a system keeps the Hessenberg route."""
@@ -122,28 +128,33 @@ class FrequencyResponse:
 
     def __call__(self, omega: np.ndarray) -> np.ndarray:
         """The response at frequencies `omega` (rad/s, real, a scalar or 1-D): shape (outputs,
-        inputs, len(omega)). A pole at a requested point raises LinAlgError."""
+        inputs, len(omega)). A pole at a requested point (or a loop too ill-conditioned to
+        solve there) raises SingularResponseError."""
         omega = np.asarray(omega)
         if np.iscomplexobj(omega) or omega.ndim > 1:
             raise ValueError(f"omega: real frequencies (rad/s), a scalar or 1-D, got "
                              f"{omega.dtype} of shape {omega.shape}")
         omega = np.atleast_1d(omega.astype(float))
         points = np.ascontiguousarray(np.exp(1j * omega * self.dt) if self.dt else 1j * omega)
-        if self.method is None and points.size:
-            check = points[np.unique([0, points.size // 2, points.size - 1])]
-            fast, dense = self._hessenberg(check), self._dense(check)
-            floor = 1e-12 * float(np.abs(dense).max(initial=0.0))
-            agree = np.abs(fast - dense) <= CHECK_RTOL * np.maximum(np.abs(dense), floor)
-            self.method = "hessenberg" if bool(np.all(agree)) else "dense"
-        route = self._dense if self.method == "dense" else self._hessenberg
-        return route(points)
+        try:
+            if self.method is None and points.size:
+                check = points[np.unique([0, points.size // 2, points.size - 1])]
+                fast, dense = self._hessenberg(check), self._dense(check)
+                floor = 1e-12 * float(np.abs(dense).max(initial=0.0))
+                agree = np.abs(fast - dense) <= CHECK_RTOL * np.maximum(np.abs(dense), floor)
+                self.method = "hessenberg" if bool(np.all(agree)) else "dense"
+            route = self._dense if self.method == "dense" else self._hessenberg
+            return route(points)
+        except (ZeroDivisionError, np.linalg.LinAlgError):
+            where = "unit circle" if self.dt else "imaginary axis"
+            raise SingularResponseError(
+                f"controller: the loop's frequency response is singular between "
+                f"{omega.min() / (2 * np.pi):g} and {omega.max() / (2 * np.pi):g} Hz: a pole "
+                f"on the {where} at a requested frequency, or a loop too ill-conditioned to "
+                f"solve there") from None
 
     def _hessenberg(self, points: np.ndarray) -> np.ndarray:
-        try:
-            return self._undo * _hessenberg_responses(self._h, self._b, self._c, self._d,
-                                                      points)
-        except ZeroDivisionError:
-            raise np.linalg.LinAlgError("Singular matrix: a pole at a requested point") from None
+        return self._undo * _hessenberg_responses(self._h, self._b, self._c, self._d, points)
 
     def _dense(self, points: np.ndarray) -> np.ndarray:
         """The response by a dense LU solve of (pI - A) x = B at each point, on the system as
@@ -196,4 +207,5 @@ def compile_responses() -> None:
         np.ones(1))
 
 
-__all__ = ["CHECK_RTOL", "RESPONSE_CHUNK", "FrequencyResponse", "compile_responses", "responses"]
+__all__ = ["CHECK_RTOL", "RESPONSE_CHUNK", "FrequencyResponse", "SingularResponseError",
+           "compile_responses", "responses"]
