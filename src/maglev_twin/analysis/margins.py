@@ -75,20 +75,17 @@ class Margins:
     closed_loop_stable: bool
 
     def as_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        for k, v in d.items():
-            if isinstance(v, float) and not np.isfinite(v):
-                d[k] = None if np.isnan(v) else ("inf" if v > 0 else "-inf")
-        d["gm_high_db"] = _db(self.gm_high)
-        d["gm_low_db"] = _db(self.gm_low)
-        return d
+        """The fields and the gain window in dB; infinite values stay floats (the JSON
+        writers, io.files.json_safe, write them as "inf" and "-inf")."""
+        return {**asdict(self), "gm_high_db": _db(self.gm_high), "gm_low_db": _db(self.gm_low)}
 
 
-def _db(x: float) -> float | str:
+def _db(x: float) -> float:
+    """20 log10 x (dB): -inf for a gain of 0, inf for an infinite (or undefined) one."""
     if x == 0:
-        return "-inf"
+        return -np.inf
     if not np.isfinite(x):
-        return "inf"
+        return np.inf
     return float(20 * np.log10(x))
 
 
