@@ -207,8 +207,8 @@ class Twin:
         rows = (steps + every - 1) // every
         sched = self.schedule(steps)
         arrays = self._arrays = StepArrays(self, sched, rows)
-        monitor = _Monitor(self.stop + mjcf.CONTACT_ALLOWANCE,
-                           sched.rows(np.arange(rows) * every)["power_on"])
+        fault_rows = sched.rows(np.arange(rows) * every)  # the fault state at each log row
+        monitor = _Monitor(self.stop + mjcf.CONTACT_ALLOWANCE, fault_rows["power_on"])
         t_log = np.arange(rows) * every * sim.timestep
         u_log = arrays.log[:, kn.L_UM:kn.L_UM + 6]
         contact = arrays.contact.view(bool)
@@ -234,7 +234,8 @@ class Twin:
         row = int(arrays.run[0]["row"])
         if divergence is not None:
             row = min(row, monitor.first_bad_row)
-        return self._result(arrays, row, divergence, done, wall, sched)
+        return self._result(arrays, row, divergence, done, wall, sched,
+                            {k: v[:row] for k, v in fault_rows.items()})
 
     def electronics_state(self) -> dict[str, float]:
         """The electronics and controller states (V, A, V s) after the last run, by name
@@ -275,7 +276,8 @@ class Twin:
         return out
 
     def _result(self, arrays: StepArrays, rows: int, divergence: tuple[float, str] | None,
-                steps_done: int, wall: float, sched: fl.FaultSchedule) -> RunResult:
+                steps_done: int, wall: float, sched: fl.FaultSchedule,
+                fault_rows: dict[str, np.ndarray]) -> RunResult:
         sc, p = self.scenario, self.params
         dt, every = sc.simulation.timestep, sc.simulation.log_interval
         t = np.arange(rows) * every * dt
@@ -286,7 +288,6 @@ class Twin:
         pose = np.hstack([position - self.com_nominal, quat_to_rotvec(quat)])
         gap = p.channel_arrays()["gap"]
         u_m, u_s = log["u_magnet"], log["u_sensor"]
-        fault_rows = sched.rows(np.arange(rows) * every)
         ts = {
             "t": t, "pose": pose, "position": position, "quaternion": quat,
             "u_magnet": u_m, "u_sensor": u_s, "gap_magnet": gap - u_m, "gap_sensor": gap - u_s,
