@@ -205,19 +205,16 @@ def bench_map(n: int = 200, sub: int = 20) -> list[tuple[str, float, str, float]
 
 def bench_response(points: int = 2000) -> list[tuple[str, float, str, float]]:
     """Frequency response of the 34-state loop at channel z1 (set B) on `points` frequencies
-    and at one, against a dense LU solve of (jωI - A) x = B at every point (numpy, batched
+    and at one, against the dense route (a numpy LU solve of (jωI - A) x = B at every point,
     256 points a call), timed in the same run."""
     loop = control.ss(channel_loop(build_linear_model(Parameters()), 0))
     a, b, c = loop.A, loop.B, loop.C
     omega = 2 * np.pi * np.geomspace(0.1, 1e5, points)
-    eye = np.eye(a.shape[0])
+    dense_route = FrequencyResponse(a, b, c, loop.D, method="dense")
 
     def dense(w: np.ndarray) -> float:
         start = time.perf_counter()
-        for s in range(0, w.size, 256):
-            x = np.linalg.solve(1j * w[s:s + 256, None, None] * eye - a,
-                                np.broadcast_to(b, (w[s:s + 256].size, *b.shape)))
-            np.einsum("ij,wjk->ikw", c, x)
+        dense_route(w)
         return time.perf_counter() - start
 
     def ours(w: np.ndarray) -> float:
@@ -233,6 +230,7 @@ def bench_response(points: int = 2000) -> list[tuple[str, float, str, float]]:
         return time.perf_counter() - start
 
     ours(omega[:1])  # load the compiled solver
+    factored(omega[:1])  # its route checked once, before the timing
     rows = []
     for label, fn, w, repeat in (
             (f"{points} frequencies (balancing and Hessenberg form included)", ours, omega, 5),

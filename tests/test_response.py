@@ -97,6 +97,10 @@ def test_hand_cases():
     for k, om in enumerate(w):
         want = c @ np.linalg.solve(1j * om * np.eye(2) - a, b) + d
         np.testing.assert_allclose(got[:, :, k], want, rtol=1e-14, atol=1e-16)
+    dense = FrequencyResponse(a, b, c, d, method="dense")(w)  # the route fixed, as asked
+    np.testing.assert_allclose(dense, got, rtol=1e-14, atol=1e-16)
+    with pytest.raises(ValueError, match="method"):
+        FrequencyResponse(a, b, c, d, method="lu")
     static = FrequencyResponse(np.zeros((0, 0)), np.zeros((0, 2)), np.zeros((1, 0)),
                                [[1.5, -2.0]])(w)
     assert static.shape == (1, 2, 4) and np.all(static[0, 0] == 1.5)

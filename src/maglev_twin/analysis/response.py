@@ -5,15 +5,15 @@ Hessenberg form H = Q^T A Q, then at each point solve (pI - H) x = Q^T B by Gaus
 elimination with partial pivoting, which for a Hessenberg matrix touches one subdiagonal entry
 per column: O(n^2) per point instead of the O(n^3) of a dense solve.
 
-Measured on this 2-core machine, against a dense LU at every point (the route before) and a
-30- or 40-digit mpmath solve, for the 34-state loop of Table 1: 13 ms for 2,000 points against
-73 ms, and 15 µs against 89 µs for one more point of a factored system. Relative error: at
-most 1.4e-8 over every loop of the shipped scenarios (channel, sensor and mode loops,
-compliances; 600 points each), 4.5e-9 for Table 1's channel loops, the largest at 100 kHz
-where |L| is about 1.5e-5; the dense solve: 2e-13. The balancing of the whole system
+Measured on this 2-core machine, against a dense LU at every point (the route before) and a 30-
+or 40-digit mpmath solve, for the 34-state loop of Table 1 (benchmarks/bench.py): 10 ms for
+2,000 points against 67 ms, and 17 µs against 108 µs for one more point of a factored system.
+Relative error: at most 1.4e-8 over every loop of the shipped scenarios (channel, sensor and
+mode loops, compliances; 600 points each), 4.5e-9 for Table 1's channel loops, the largest at
+100 kHz where |L| is about 1.5e-5; the dense solve: 2e-13. The balancing of the whole system
 (:func:`balancing`) is what makes this work: without it the error is 4e-6 for Table 1 (the
-states' scales, µm, A and V, span many decades), and of order 1 for the PID x notch loop with
-A balanced alone. Where the Hessenberg route still loses accuracy (a long sample time, see
+states' scales, µm, A and V, span many decades), and of order 1 for the PID x notch loop with A
+balanced alone. Where the Hessenberg route still loses accuracy (a long sample time, see
 :class:`FrequencyResponse`), a check at the first call falls back to the dense solve.
 """
 
@@ -91,6 +91,9 @@ class SingularResponseError(ParameterError):
 CHECK_RTOL = 1e-7
 """Largest relative difference from a dense LU solve, at the first call's check points (its
 first, middle and last), at which a system keeps the Hessenberg route."""
+METHODS = (None, "hessenberg", "dense")
+"""A FrequencyResponse's routes: None (checked at its first call, the default), or one fixed
+(the dense one is the benchmark's baseline)."""
 RESPONSE_CHUNK = 256
 """Points solved at once on the dense route (bounds its (chunk, n, n) complex work array)."""
 
@@ -108,7 +111,9 @@ class FrequencyResponse:
     dense solve's there: 7e-9)."""
 
     def __init__(self, a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray,
-                 dt: float = 0.0) -> None:
+                 dt: float = 0.0, method: str | None = None) -> None:
+        if method not in METHODS:
+            raise ValueError(f"method: one of {METHODS}, got {method!r}")
         a, b, c, d = _shaped(a, b, c, d)
         n, m, p = a.shape[0], d.shape[1], d.shape[0]
         scale, io = balancing(a, b, c)
@@ -123,7 +128,7 @@ class FrequencyResponse:
         self._undo = io[:p, None, None] / io[None, :m, None]
         self._original = (a, b, c, d)
         self.dt = dt
-        self.method: str | None = None  # "hessenberg" or "dense", chosen at the first call
+        self.method = method  # "hessenberg" or "dense"; None: chosen at the first call
         self._n = n
 
     def __call__(self, omega: np.ndarray) -> np.ndarray:
