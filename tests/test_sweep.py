@@ -32,6 +32,7 @@ from maglev_twin.io.progress import progress
 from maglev_twin.io.scenario import load_scenario
 from maglev_twin.io.sweep import (
     CONNECT_TIMEOUT_S,
+    WORKER_MODULES,
     chunk_path,
     dask_client,
     evaluate_chunk,
@@ -96,6 +97,10 @@ std = 0.002
     return path
 
 
+QUIET = {"show_progress": False, "figure": False}
+"""run_sweep options of the tests that check the table, not the figure."""
+
+
 @pytest.fixture(scope="module")
 def cluster():
     """A two-worker LocalCluster shared by the module's tests (reached by --scheduler). Its
@@ -112,7 +117,7 @@ def reference(tmp_path_factory, cluster) -> list[dict]:
     """The uninterrupted twin + linear sweep's table (the module's comparison baseline)."""
     folder = tmp_path_factory.mktemp("ref")
     run_sweep(load_sweep(write_sweep(folder)), folder / "out",
-              scheduler=cluster.scheduler_address, show_progress=False)
+              scheduler=cluster.scheduler_address, **QUIET)
     return read_results(folder / "out")
 
 
@@ -331,7 +336,7 @@ chunk_size = 2
     sweep = load_sweep(path, upfront_points=4)
     with pytest.raises(ParameterError, match=r"interplay.toml point 4: .*timestep"):
         run_sweep(sweep, tmp_path / "o", scheduler=cluster.scheduler_address,
-                  show_progress=False)
+                  **QUIET)
     assert not (tmp_path / "o" / "results.parquet").exists()
     assert not chunk_path(tmp_path / "o", 2).exists()
 
@@ -356,26 +361,26 @@ def _linear_sweep(folder: Path, kp: tuple = (10.0, 20.0, 40.0), name: str = "lin
 def test_chunks_of_another_sweep_are_refused_without_the_manifest(tmp_path, cluster):
     out = tmp_path / "out"
     run_sweep(_linear_sweep(tmp_path), out, scheduler=cluster.scheduler_address,
-              show_progress=False)
+              **QUIET)
     (out / "manifest.json").unlink()
     before = {p.name: p.read_bytes() for p in (out / "chunks").iterdir()}
     other = _linear_sweep(tmp_path, kp=(11.0, 22.0, 44.0), name="other.toml")
     with pytest.raises(ParameterError, match="chunk of a different sweep"):
-        run_sweep(other, out, scheduler=cluster.scheduler_address, show_progress=False)
+        run_sweep(other, out, scheduler=cluster.scheduler_address, **QUIET)
     assert {p.name: p.read_bytes() for p in (out / "chunks").iterdir()} == before
     assert not (out / "manifest.json").exists()
     # with the manifest in place, the different sweep is refused by it
     run_sweep(_linear_sweep(tmp_path), out, scheduler=cluster.scheduler_address,
-              show_progress=False)
+              **QUIET)
     with pytest.raises(ParameterError, match="different sweep"):
-        run_sweep(other, out, scheduler=cluster.scheduler_address, show_progress=False)
+        run_sweep(other, out, scheduler=cluster.scheduler_address, **QUIET)
 
 
 @pytest.mark.parametrize("damage", ["empty", "garbage", "truncated", "inputs", "schema"])
 def test_damaged_chunks_are_recomputed(tmp_path, cluster, damage):
     sweep = _linear_sweep(tmp_path)
     out = tmp_path / "out"
-    run_sweep(sweep, out, scheduler=cluster.scheduler_address, show_progress=False)
+    run_sweep(sweep, out, scheduler=cluster.scheduler_address, **QUIET)
     good = read_results(out)
     path = chunk_path(out, 1)
     if damage == "empty":
@@ -391,7 +396,7 @@ def test_damaged_chunks_are_recomputed(tmp_path, cluster, damage):
         else:
             table = table.drop_columns(["least_damped_mode"])
         pq.write_table(table, path)
-    result = run_sweep(sweep, out, scheduler=cluster.scheduler_address, show_progress=False)
+    result = run_sweep(sweep, out, scheduler=cluster.scheduler_address, **QUIET)
     assert (result["resumed_chunks"], result["computed_chunks"]) == (2, 1)
     assert read_results(out) == good
 
@@ -413,9 +418,9 @@ def test_a_manifest_that_is_not_ours_is_refused_and_kept(tmp_path, capsys, text)
 def test_finished_sweep_reassembles_without_a_cluster(tmp_path, cluster):
     sweep = _linear_sweep(tmp_path)
     out = tmp_path / "out"
-    run_sweep(sweep, out, scheduler=cluster.scheduler_address, show_progress=False)
+    run_sweep(sweep, out, scheduler=cluster.scheduler_address, **QUIET)
     (out / "results.parquet").unlink()
-    result = run_sweep(sweep, out, scheduler="tcp://127.0.0.1:1", show_progress=False)
+    result = run_sweep(sweep, out, scheduler="tcp://127.0.0.1:1", **QUIET)
     assert (result["resumed_chunks"], result["computed_chunks"]) == (3, 0)
     assert [r[KP] for r in read_results(out)] == [10.0, 10.0, 20.0, 20.0, 40.0, 40.0]
     csv = (out / "results.csv").read_text()
@@ -429,7 +434,7 @@ def test_killed_worker_loses_nothing(reference, tmp_path, cluster):
         pids = client.run(os.getpid)
         done: dict = {}
         worker = threading.Thread(target=lambda: done.update(
-            run_sweep(sweep, out, scheduler=cluster.scheduler_address, show_progress=False)))
+            run_sweep(sweep, out, scheduler=cluster.scheduler_address, **QUIET)))
         worker.start()
         deadline = time.time() + 60
         while not list((out / "chunks").glob("chunk_*.parquet")) and time.time() < deadline:
@@ -487,14 +492,30 @@ def test_ctrl_c_prints_one_line_and_the_cli_resumes_to_the_whole_table(tmp_path,
 
 
 def test_a_local_cluster_starts_and_ends_without_dask_noise(capfd):
-    """The cluster a sweep starts without --scheduler (two spawned worker processes): a task
-    runs, and neither its start nor its end writes to stdout or stderr (Dask's heartbeat
-    tracebacks once followed a sweep that ended well)."""
+    """The cluster a sweep starts without --scheduler (two worker processes forked from a
+    forkserver): a task runs, the workers ignore SIGINT and hold the analysis modules before
+    their first task (imported once, in the forkserver), and neither the cluster's start nor
+    its end writes to stdout or stderr (Dask's heartbeat tracebacks once followed a sweep
+    that ended well)."""
     with dask_client(None) as client:
         assert client.submit(sum, [1, 2]).result() == 3
         assert len(client.scheduler_info()["workers"]) == 2
+        assert set(client.run(signal.getsignal, signal.SIGINT).values()) == {signal.SIG_IGN}
+        loaded = client.run(eval, f"{sorted(WORKER_MODULES)} and {{'control', 'mujoco'}}"
+                                  " <= set(__import__('sys').modules)")
+        assert set(loaded.values()) == {True}
     captured = capfd.readouterr()
     assert captured.out == "" and captured.err == ""
+
+
+def test_no_figure_writes_the_table_only(tmp_path, capsys, cluster):
+    path = write_sweep(tmp_path, duration=None, evaluate=("linear",))
+    out = tmp_path / "out"
+    assert main(["sweep", str(path), "--out", str(out), "--scheduler",
+                 cluster.scheduler_address, "--no-figure", "--quiet"]) == 0
+    assert capsys.readouterr().out.splitlines() == [
+        f"6 points in 3 chunks (0 already done, 3 computed) -> {out / 'results.parquet'}"]
+    assert not (out / "sweep.png").exists() and len(read_results(out)) == 6
 
 
 # ---------------------------------------------------------------- schedulers
@@ -602,7 +623,7 @@ def test_sweep_figure_is_a_verdict_map_or_a_scatter(reference, tmp_path, cluster
     # Monte Carlo: a scatter of the first two keys
     mc = load_sweep(write_montecarlo(tmp_path, 6, chunk=3))
     out = tmp_path / "mc"
-    run_sweep(mc, out, scheduler=cluster.scheduler_address, show_progress=False)
+    run_sweep(mc, out, scheduler=cluster.scheduler_address, **QUIET)
     ax, colour_bar = sweep_figure(mc, out / "results.parquet").axes
     assert (ax.get_xlabel(), ax.get_ylabel()) == ("table.mass", "vertical.kd")
     assert colour_bar.get_ylabel() == "least damping ratio of the linear model"

@@ -18,6 +18,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                           "workers on this machine)")
     cmd.add_argument("--out", type=output_path, default=None,
                      help="output folder (default runs/sweep_<stem>); rerun to resume")
+    cmd.add_argument("--no-figure", action="store_true",
+                     help="write the table only, not sweep.png")
     cmd.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
     cmd.set_defaults(run=run)
 
@@ -26,8 +28,10 @@ def run(args: argparse.Namespace) -> int:
     scheduler = parse_scheduler_address(args.scheduler) if args.scheduler is not None else None
     sweep = load_sweep(args.sweep)
     out = args.out or Path("runs") / f"sweep_{args.sweep.stem}"
-    result = run_sweep(sweep, out, scheduler=scheduler, show_progress=not args.quiet)
+    result = run_sweep(sweep, out, scheduler=scheduler, show_progress=not args.quiet,
+                       figure=not args.no_figure)
+    written = ", ".join(w for w in (result["table"], result["plot"]) if w)
     print(f"{result['points']} points in {result['chunks']} chunks "
           f"({result['resumed_chunks']} already done, {result['computed_chunks']} computed) "
-          f"-> {result['table']}, {result['plot']}")
+          f"-> {written}")
     return 0

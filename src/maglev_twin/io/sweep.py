@@ -647,6 +647,31 @@ def _workers_ignore_sigint() -> Iterator[None]:
         signal.signal(signal.SIGINT, previous)
 
 
+WORKER_MODULES = ("numpy", "distributed", "maglev_twin.io.sweep", "maglev_twin.io.scenario",
+                  "maglev_twin.analysis.modes", "maglev_twin.analysis.margins",
+                  "maglev_twin.sim.batch")
+"""What a local cluster's workers import before their first task: once, in the forkserver
+they are forked from, instead of once per worker (python-control alone takes 2 s of CPU)."""
+
+
+def _forked_workers() -> contextlib.AbstractContextManager[Any]:
+    """Dask configuration under which a LocalCluster's worker processes fork from a
+    forkserver that imported WORKER_MODULES (where the platform has forkserver; elsewhere
+    Dask's default, spawn). The forkserver starts with the first worker, so inside
+    _workers_ignore_sigint it and the workers it forks ignore SIGINT as spawned ones do."""
+    import multiprocessing
+
+    import dask
+    from distributed.utils import get_mp_context
+
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return contextlib.nullcontext()
+    method = {"distributed.worker.multiprocessing-method": "forkserver"}
+    with dask.config.set(method):
+        get_mp_context().set_forkserver_preload(list(WORKER_MODULES))  # after Dask's own
+    return dask.config.set(method)
+
+
 @contextlib.contextmanager
 def dask_client(scheduler: str | None,
                 connect_timeout_s: float = CONNECT_TIMEOUT_S) -> Iterator[Any]:
@@ -662,7 +687,7 @@ def dask_client(scheduler: str | None,
         stack.enter_context(warnings.catch_warnings())
         warnings.filterwarnings("ignore", module=r"distributed(\.|$)")
         if address is None:
-            with _workers_ignore_sigint():
+            with _workers_ignore_sigint(), _forked_workers():
                 cluster = stack.enter_context(LocalCluster(
                     n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
                     silence_logs=logging.CRITICAL))
@@ -741,14 +766,16 @@ def _write_rows(rows: Sequence[Mapping[str, Any]], path: Path, schema: pa.Schema
 
 def run_sweep(sweep: Sweep, out: str | Path, scheduler: str | None = None,
               show_progress: bool = True,
-              connect_timeout_s: float = CONNECT_TIMEOUT_S) -> dict[str, Any]:
-    """Compute the missing chunks on Dask, then write results.parquet/.csv and sweep.png.
+              connect_timeout_s: float = CONNECT_TIMEOUT_S,
+              figure: bool = True) -> dict[str, Any]:
+    """Compute the missing chunks on Dask, then write results.parquet/.csv and (`figure`)
+    sweep.png.
 
     scheduler: address of an existing Dask scheduler (see parse_scheduler_address); None
     starts a LocalCluster on this machine. Nothing is written before the cluster answers
     (within `connect_timeout_s`).
     show_progress: a bar on stderr over the points (only on a terminal). Returns counts and
-    the paths written.
+    the paths written ("plot": None without the figure).
     """
     from .files import atomic_write_json
     from .progress import progress
@@ -777,12 +804,14 @@ def run_sweep(sweep: Sweep, out: str | Path, scheduler: str | None = None,
     else:
         write_manifest()
     table = assemble(sweep, out)
-    from .sweep_plot import plot_sweep
+    plot = None
+    if figure:
+        from .sweep_plot import plot_sweep
 
-    figure = plot_sweep(sweep, table, out / "sweep.png")
+        plot = str(plot_sweep(sweep, table, out / "sweep.png"))
     return {"points": sweep.n_points, "chunks": sweep.n_chunks,
             "resumed_chunks": len(reusable), "computed_chunks": len(pending),
-            "table": str(table), "plot": str(figure)}
+            "table": str(table), "plot": plot}
 
 
 def assemble(sweep: Sweep, out: Path) -> Path:

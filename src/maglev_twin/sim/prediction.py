@@ -114,11 +114,22 @@ def predict_currents(p: Parameters, controller: Controller, t: np.ndarray, vs: n
 def _run(phi: np.ndarray, ga: np.ndarray, gb: np.ndarray, x: np.ndarray, v: np.ndarray,
          cur: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
     """x_k+1 = phi x_k + ga v_k + gb v_k+1, the current states clipped to [low, high] after
-    each step; the current states at every sample (n, 6)."""
+    each step; the current states at every sample (n, 6). Written as loops, not `@`: the
+    matrices are small, and numba's BLAS route took 2.2 s to compile and ran 2x slower."""
     n, m = v.shape
+    nr = x.shape[0]
     out = np.zeros((n, m))
+    x = x.copy()
+    y = np.empty(nr)
     for k in range(1, n):
-        x = phi @ x + ga @ v[k - 1] + gb @ v[k]
+        for i in range(nr):
+            acc = 0.0
+            for j in range(nr):
+                acc += phi[i, j] * x[j]
+            for j in range(m):
+                acc += ga[i, j] * v[k - 1, j] + gb[i, j] * v[k, j]
+            y[i] = acc
+        x[:] = y
         for j in range(m):
             x[cur[j]] = min(max(x[cur[j]], low[j]), high[j])
             out[k, j] = x[cur[j]]
