@@ -136,5 +136,13 @@ def _run(phi: np.ndarray, ga: np.ndarray, gb: np.ndarray, x: np.ndarray, v: np.n
     return out
 
 
-__all__ = ["COMPARE_AFTER", "compared_samples", "predict_currents",
+def compile_predictor() -> None:
+    """Compile (or load from numba's cache) the predictor, e.g. ahead of parallel workers:
+    a first compile in a fresh process costs about 3 s of CPU."""
+    one = np.ones(1)
+    _run(np.eye(1), np.zeros((1, 1)), np.zeros((1, 1)), np.zeros(1), np.zeros((2, 1)),
+         np.zeros(1, dtype=np.int64), -one, one)
+
+
+__all__ = ["COMPARE_AFTER", "compared_samples", "compile_predictor", "predict_currents",
            "predictable", "uniform_interval"]
