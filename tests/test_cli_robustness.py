@@ -10,9 +10,10 @@ import time
 from pathlib import Path
 
 import pytest
+from threadpoolctl import threadpool_info, threadpool_limits
 
 from maglev_twin.cli import main
-from maglev_twin.cli.main import build_parser
+from maglev_twin.cli.main import BLAS_THREAD_VARIABLES, _blas_limit, build_parser
 from maglev_twin.sim.twin import ROW_BYTES
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -286,3 +287,25 @@ def test_simulate_line_tells_what_happened(tmp_path, capsys, args, start):
     summary = json.loads((out / "summary.json").read_text())
     assert "overshoot" not in summary and set(summary["overshoot_ratio"]) == {
         "z1", "z2", "z3", "z4", "y1", "y2"}
+
+
+def _blas_threads() -> set[int]:
+    return {pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"}
+
+
+def test_commands_run_with_one_blas_thread_unless_the_user_sets_a_count(monkeypatch):
+    """numpy's and scipy's OpenBLAS at 2 threads: a command runs with 1 (and the count is
+    restored after it); with OPENBLAS_NUM_THREADS (or OMP_, MKL_) set, the user's count
+    stays."""
+    if (os.cpu_count() or 1) < 2:
+        pytest.skip("OpenBLAS caps its threads at the core count")
+    for name in BLAS_THREAD_VARIABLES:
+        monkeypatch.delenv(name, raising=False)
+    with threadpool_limits(limits=2, user_api="blas"):
+        assert _blas_threads() == {2}
+        with _blas_limit():
+            assert _blas_threads() == {1}
+        assert _blas_threads() == {2}
+        monkeypatch.setenv("OMP_NUM_THREADS", "2")
+        with _blas_limit():
+            assert _blas_threads() == {2}

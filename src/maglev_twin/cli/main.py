@@ -58,11 +58,28 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+"""Environment variables through which a user sets the BLAS thread count themselves."""
+
+
+def _blas_limit() -> contextlib.AbstractContextManager[object]:
+    """One BLAS thread while a command runs, unless the user set a count. The matrices are
+    small (at most about a hundred states), so BLAS threads only spin, on CPU the twins
+    stepping in parallel threads need: `compare` took 25.9 s of CPU and 15.9 s wall with
+    OpenBLAS's default threads on 2 cores, 20.9 s and 15.1 s with one."""
+    if any(name in os.environ for name in BLAS_THREAD_VARIABLES):
+        return contextlib.nullcontext()
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 def _run(argv: Sequence[str] | None) -> int:
     """Parse and run one command; returns the exit status."""
     try:
         args = build_parser().parse_args(argv)
-        status = int(args.run(args) or 0)
+        with _blas_limit():
+            status = int(args.run(args) or 0)
         sys.stdout.flush()  # a closed pipe shows here, not at interpreter exit
         return status
     except (UsageError, ParameterError, OutputError) as exc:
