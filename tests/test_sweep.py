@@ -491,14 +491,16 @@ def test_ctrl_c_prints_one_line_and_the_cli_resumes_to_the_whole_table(tmp_path,
         assert {k: row[k] for k in alone} == alone
 
 
-def test_a_local_cluster_starts_and_ends_without_dask_noise(capfd):
+def test_a_local_cluster_starts_and_ends_without_dask_noise(tmp_path, capfd):
     """The cluster a sweep starts without --scheduler (two worker processes forked from a
     forkserver): a task runs, the workers ignore SIGINT and hold the analysis modules before
-    their first task (imported once, in the forkserver), and neither the cluster's start nor
-    its end writes to stdout or stderr (Dask's heartbeat tracebacks once followed a sweep
-    that ended well)."""
+    their first task (imported once, in the forkserver), a twin chunk evaluated there equals
+    the same chunk evaluated here, and neither the cluster's start nor its end writes to
+    stdout or stderr (Dask's heartbeat tracebacks once followed a sweep that ended well)."""
+    chunk = load_sweep(write_sweep(tmp_path, duration=0.002, kp=(20.0,), kd=(0.03,),
+                                   evaluate=("twin",))).chunk(0)
     with dask_client(None) as client:
-        assert client.submit(sum, [1, 2]).result() == 3
+        assert client.submit(evaluate_chunk, chunk).result() == evaluate_chunk(chunk)
         assert len(client.scheduler_info()["workers"]) == 2
         assert set(client.run(signal.getsignal, signal.SIGINT).values()) == {signal.SIG_IGN}
         loaded = client.run(eval, f"{sorted(WORKER_MODULES)} and {{'control', 'mujoco'}}"
