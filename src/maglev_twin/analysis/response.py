@@ -28,14 +28,13 @@ from ..model.parameters import ParameterError
 
 @njit(cache=True, nogil=True)
 def _hessenberg_responses(h: np.ndarray, bt: np.ndarray, ct: np.ndarray, d: np.ndarray,
-                          points: np.ndarray) -> np.ndarray:
-    """ct (pI - h)^-1 bt + d at each point p (h upper Hessenberg), shape (outputs, inputs,
-    points): elimination with partial pivoting between each row and the next, then back
-    substitution."""
+                          points: np.ndarray, out: np.ndarray, u: np.ndarray,
+                          x: np.ndarray) -> None:
+    """ct (pI - h)^-1 bt + d at each point p (h upper Hessenberg) into `out` (outputs,
+    inputs, points): elimination with partial pivoting between each row and the next, then
+    back substitution; u (n, n) and x (n, inputs) are complex work arrays. No array is made
+    here: allocating in compiled code tripled the first compile in a process (measured)."""
     n, m = bt.shape
-    out = np.empty((ct.shape[0], m, points.size), np.complex128)
-    u = np.empty((n, n), np.complex128)
-    x = np.empty((n, m), np.complex128)
     for w in range(points.size):
         p = points[w]
         for i in range(n):
@@ -68,7 +67,6 @@ def _hessenberg_responses(h: np.ndarray, bt: np.ndarray, ct: np.ndarray, d: np.n
                 for k in range(n):
                     s += ct[i, k] * x[k, j]
                 out[i, j, w] = s
-    return out
 
 
 def balancing(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -159,7 +157,11 @@ class FrequencyResponse:
                 f"solve there") from None
 
     def _hessenberg(self, points: np.ndarray) -> np.ndarray:
-        return self._undo * _hessenberg_responses(self._h, self._b, self._c, self._d, points)
+        n, m = self._b.shape
+        out = np.empty((self._c.shape[0], m, points.size), complex)
+        _hessenberg_responses(self._h, self._b, self._c, self._d, points, out,
+                              np.empty((n, n), complex), np.empty((n, m), complex))
+        return self._undo * out
 
     def _dense(self, points: np.ndarray) -> np.ndarray:
         """The response by a dense LU solve of (pI - A) x = B at each point, on the system as

@@ -101,9 +101,10 @@ def predict_currents(p: Parameters, controller: Controller, t: np.ndarray, vs: n
     phi, g0, g1 = e[:nr, :nr], e[:nr, nr:nr + len(CHANNELS)], e[:nr, nr + len(CHANNELS):]
     low, high = p.current_limits()
     x0[cur_rows] = current[0]
-    out = _run(np.ascontiguousarray(phi), np.ascontiguousarray(g0 - g1),
-               np.ascontiguousarray(g1), x0, np.ascontiguousarray(vs, dtype=float), cur_rows,
-               np.asarray(low, float), np.asarray(high, float))
+    out = np.zeros(vs.shape)
+    _run(np.ascontiguousarray(phi), np.ascontiguousarray(g0 - g1), np.ascontiguousarray(g1),
+         x0, np.ascontiguousarray(vs, dtype=float), cur_rows, np.asarray(low, float),
+         np.asarray(high, float), out, np.empty(nr))
     out[0] = current[0]
     shift = np.array([np.mean((current - out)[compared[:, k], k]) if compared[:, k].any()
                       else 0.0 for k in range(len(CHANNELS))])
@@ -112,15 +113,14 @@ def predict_currents(p: Parameters, controller: Controller, t: np.ndarray, vs: n
 
 @njit(cache=True, nogil=True)
 def _run(phi: np.ndarray, ga: np.ndarray, gb: np.ndarray, x: np.ndarray, v: np.ndarray,
-         cur: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
-    """x_k+1 = phi x_k + ga v_k + gb v_k+1, the current states clipped to [low, high] after
-    each step; the current states at every sample (n, 6). Written as loops, not `@`: the
-    matrices are small, and numba's BLAS route took 2.2 s to compile and ran 2x slower."""
+         cur: np.ndarray, low: np.ndarray, high: np.ndarray, out: np.ndarray,
+         y: np.ndarray) -> None:
+    """x_k+1 = phi x_k + ga v_k + gb v_k+1 from x (updated in place), the current states
+    clipped to [low, high] after each step, into out[k] (n, 6; out[0] untouched); y is a work
+    vector of x's size. Loops, not `@`, and no array made here: numba's BLAS route compiled
+    2.2 s and ran 2x slower, and allocating in compiled code tripled the first compile."""
     n, m = v.shape
     nr = x.shape[0]
-    out = np.zeros((n, m))
-    x = x.copy()
-    y = np.empty(nr)
     for k in range(1, n):
         for i in range(nr):
             acc = 0.0
@@ -129,11 +129,11 @@ def _run(phi: np.ndarray, ga: np.ndarray, gb: np.ndarray, x: np.ndarray, v: np.n
             for j in range(m):
                 acc += ga[i, j] * v[k - 1, j] + gb[i, j] * v[k, j]
             y[i] = acc
-        x[:] = y
+        for i in range(nr):
+            x[i] = y[i]
         for j in range(m):
             x[cur[j]] = min(max(x[cur[j]], low[j]), high[j])
             out[k, j] = x[cur[j]]
-    return out
 
 
 def compile_predictor() -> None:
@@ -141,7 +141,7 @@ def compile_predictor() -> None:
     a first compile in a fresh process costs about 3 s of CPU."""
     one = np.ones(1)
     _run(np.eye(1), np.zeros((1, 1)), np.zeros((1, 1)), np.zeros(1), np.zeros((2, 1)),
-         np.zeros(1, dtype=np.int64), -one, one)
+         np.zeros(1, dtype=np.int64), -one, one, np.zeros((2, 1)), np.empty(1))
 
 
 __all__ = ["COMPARE_AFTER", "compared_samples", "compile_predictor", "predict_currents",
