@@ -76,7 +76,7 @@ def on_terminal(monkeypatch: pytest.MonkeyPatch) -> Callable[..., tuple[object, 
 def pytest_configure(config: pytest.Config) -> None:
     """In the controlling process, compile (or load) the frequency-response solver and the
     step kernel's callback and the current predictor in a thread while the workers start and
-    collect: on a clean clone one process compiles them (about 2, 12 and 3 s of CPU) and the
+    collect: on a clean clone one process compiles them (about 2, 11 and 0.5 s of CPU) and the
     workers load numba's cache after it (they wait on the kernel's file lock) instead of each
     compiling them at once."""
     if hasattr(config, "workerinput"):  # an xdist worker: it loads what the controller made
@@ -88,7 +88,7 @@ def pytest_configure(config: pytest.Config) -> None:
     def compile_all() -> None:
         compile_responses()  # first: the never-stepping tests that lead need it at once
         compile_callback()
-        compile_predictor()  # the identification tests' current predictor (3 s cold)
+        compile_predictor()  # the identification tests' current predictor
 
     thread = threading.Thread(target=compile_all, name="kernel-compile", daemon=True)
     thread.start()

@@ -499,13 +499,33 @@ def test_a_local_cluster_starts_and_ends_without_dask_noise(tmp_path, capfd):
     stdout or stderr (Dask's heartbeat tracebacks once followed a sweep that ended well)."""
     chunk = load_sweep(write_sweep(tmp_path, duration=0.002, kp=(20.0,), kd=(0.03,),
                                    evaluate=("twin",))).chunk(0)
-    with dask_client(None) as client:
+    with dask_client(None, forked_workers=True) as client:
         assert client.submit(evaluate_chunk, chunk).result() == evaluate_chunk(chunk)
         assert len(client.scheduler_info()["workers"]) == 2
         assert set(client.run(signal.getsignal, signal.SIGINT).values()) == {signal.SIG_IGN}
         loaded = client.run(eval, f"{sorted(WORKER_MODULES)} and {{'control', 'mujoco'}}"
                                   " <= set(__import__('sys').modules)")
         assert set(loaded.values()) == {True}
+        blas = client.run(eval, "{p['num_threads'] for p in __import__('threadpoolctl')"
+                                ".threadpool_info() if p['user_api'] == 'blas'}")
+        assert list(blas.values()) == [{1}, {1}]  # Dask's worker environment, as spawned
+    captured = capfd.readouterr()
+    assert captured.out == "" and captured.err == ""
+
+
+def test_ctrl_c_while_a_local_cluster_starts_is_raised_once_it_is_up(capfd):
+    """SIGINT to this process 50 ms into a forked-worker cluster's start (the driver used to
+    ignore SIGINT then, and a Ctrl-C in the first seconds of a sweep was lost): held until the
+    cluster is up, then KeyboardInterrupt, before the caller's block runs; the cluster closes
+    without a line from Dask."""
+    timer = threading.Timer(0.05, os.kill, (os.getpid(), signal.SIGINT))
+    entered = []
+    timer.start()
+    with pytest.raises(KeyboardInterrupt), dask_client(None, forked_workers=True):
+        entered.append(True)
+        time.sleep(10)
+    timer.join()
+    assert entered == []
     captured = capfd.readouterr()
     assert captured.out == "" and captured.err == ""
 

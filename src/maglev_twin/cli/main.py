@@ -65,11 +65,12 @@ BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THR
 def _blas_limit() -> contextlib.AbstractContextManager[object]:
     """One BLAS thread while a command runs, unless the user set a count. The matrices are
     small (at most about a hundred states), so BLAS threads only spin, on CPU the twins
-    stepping in parallel threads need: `compare` took 25.9 s of CPU and 15.9 s wall with
-    OpenBLAS's default threads on 2 cores, 20.9 s and 15.1 s with one."""
+    stepping in parallel threads need (`compare scenarios/liftoff.toml` on 2 cores: 14.5-14.7 s
+    wall and 20.5-20.7 s of CPU with one, 15.0 s and 24.7 s with two: README)."""
     if any(name in os.environ for name in BLAS_THREAD_VARIABLES):
         return contextlib.nullcontext()
-    from threadpoolctl import threadpool_limits
+    import scipy.linalg  # noqa: F401  (loads scipy's own OpenBLAS: a limit covers only
+    from threadpoolctl import threadpool_limits  # the libraries loaded when it is set)
 
     return threadpool_limits(limits=1, user_api="blas")
 

@@ -29,7 +29,7 @@ def run(args: argparse.Namespace) -> int:
     sweep = load_sweep(args.sweep)
     out = args.out or Path("runs") / f"sweep_{args.sweep.stem}"
     result = run_sweep(sweep, out, scheduler=scheduler, show_progress=not args.quiet,
-                       figure=not args.no_figure)
+                       figure=not args.no_figure, forked_workers=True)
     written = ", ".join(w for w in (result["table"], result["plot"]) if w)
     print(f"{result['points']} points in {result['chunks']} chunks "
           f"({result['resumed_chunks']} already done, {result['computed_chunks']} computed) "

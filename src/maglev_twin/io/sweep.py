@@ -647,37 +647,77 @@ def _workers_ignore_sigint() -> Iterator[None]:
         signal.signal(signal.SIGINT, previous)
 
 
+@contextlib.contextmanager
+def _held_sigint() -> Iterator[list[int]]:
+    """A Ctrl-C inside is recorded in the yielded list instead of raised (the caller raises
+    it when it can: one half-way through a LocalCluster's start would leave processes and
+    tracebacks behind). In a thread other than the main one, nothing changes."""
+    held: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield held
+        return
+    previous = signal.signal(signal.SIGINT, lambda signum, _frame: held.append(signum))
+    try:
+        yield held
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 WORKER_MODULES = ("numpy", "distributed", "maglev_twin.io.sweep", "maglev_twin.io.scenario",
                   "maglev_twin.analysis.modes", "maglev_twin.analysis.margins",
                   "maglev_twin.sim.batch")
-"""What a local cluster's workers import before their first task: once, in the forkserver
-they are forked from, instead of once per worker (python-control alone takes 2 s of CPU)."""
+"""What a local cluster's forked workers import before their first task: once, in the
+forkserver, instead of once per worker (python-control alone takes 2 s of CPU)."""
+
+FORKSERVER = {"distributed.worker.multiprocessing-method": "forkserver"}
+"""Dask configuration under which a LocalCluster's workers fork from the forkserver."""
 
 
-def _forked_workers() -> contextlib.AbstractContextManager[Any]:
-    """Dask configuration under which a LocalCluster's worker processes fork from a
-    forkserver that imported WORKER_MODULES (where the platform has forkserver; elsewhere
-    Dask's default, spawn). The forkserver starts with the first worker, so inside
-    _workers_ignore_sigint it and the workers it forks ignore SIGINT as spawned ones do."""
+def _start_forkserver() -> bool:
+    """Start this process's forkserver importing WORKER_MODULES, with SIGINT ignored (the
+    workers forked from it inherit that) and Dask's worker environment (one BLAS thread...);
+    False where the platform has no forkserver. Process-wide: a forkserver that is already
+    running (started by other code) is used as it is."""
     import multiprocessing
+    from multiprocessing import forkserver
 
     import dask
     from distributed.utils import get_mp_context
 
     if "forkserver" not in multiprocessing.get_all_start_methods():
-        return contextlib.nullcontext()
-    method = {"distributed.worker.multiprocessing-method": "forkserver"}
-    with dask.config.set(method):
+        return False
+    with dask.config.set(FORKSERVER):
         get_mp_context().set_forkserver_preload(list(WORKER_MODULES))  # after Dask's own
-    return dask.config.set(method)
+    environ = {k: str(v) for k, v in
+               dask.config.get("distributed.nanny.pre-spawn-environ").items()}
+    saved = {k: os.environ.get(k) for k in environ}
+    os.environ.update(environ)  # read by numpy's BLAS when the forkserver imports it
+    try:
+        with _workers_ignore_sigint():
+            forkserver.ensure_running()
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    return True
 
 
 @contextlib.contextmanager
-def dask_client(scheduler: str | None,
-                connect_timeout_s: float = CONNECT_TIMEOUT_S) -> Iterator[Any]:
+def dask_client(scheduler: str | None, connect_timeout_s: float = CONNECT_TIMEOUT_S,
+                forked_workers: bool = False) -> Iterator[Any]:
     """A connected Client: to `scheduler` (within `connect_timeout_s`) or to a new LocalCluster
-    of two single-threaded worker processes. Dask's own logging and warnings are silenced
-    throughout, and the cluster is closed on the way out (also on KeyboardInterrupt)."""
+    of two single-threaded worker processes that ignore SIGINT. Dask's own logging and
+    warnings are silenced throughout, and the cluster is closed on the way out (also on
+    KeyboardInterrupt).
+
+    forked_workers: the workers fork from this process's forkserver, which imports the
+    analysis and the twin once (_start_forkserver; an 80-point linear sweep took 6.8 s of CPU
+    instead of 10.9 s), and a Ctrl-C while the cluster starts is raised once it is up (spawned
+    workers inherit SIGINT ignored from the driver, so a Ctrl-C during their start is lost).
+    It sets the process-wide forkserver (its preload, its children ignoring SIGINT): the CLI
+    uses it, library calls get spawned workers unless they ask."""
     from dask.distributed import Client, LocalCluster
     from distributed.utils import silence_logging_cmgr
 
@@ -687,10 +727,16 @@ def dask_client(scheduler: str | None,
         stack.enter_context(warnings.catch_warnings())
         warnings.filterwarnings("ignore", module=r"distributed(\.|$)")
         if address is None:
-            with _workers_ignore_sigint(), _forked_workers():
+            import dask
+
+            forked = forked_workers and _start_forkserver()
+            with (_held_sigint() if forked else _workers_ignore_sigint()) as held, \
+                    dask.config.set(FORKSERVER if forked else {}):
                 cluster = stack.enter_context(LocalCluster(
                     n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
                     silence_logs=logging.CRITICAL))
+            if held:  # a Ctrl-C while the cluster started: it is up, so it closes cleanly
+                raise KeyboardInterrupt
             client = stack.enter_context(Client(cluster, set_as_default=False))
         else:
             _probe_scheduler(address, connect_timeout_s)
@@ -767,15 +813,16 @@ def _write_rows(rows: Sequence[Mapping[str, Any]], path: Path, schema: pa.Schema
 def run_sweep(sweep: Sweep, out: str | Path, scheduler: str | None = None,
               show_progress: bool = True,
               connect_timeout_s: float = CONNECT_TIMEOUT_S,
-              figure: bool = True) -> dict[str, Any]:
+              figure: bool = True, forked_workers: bool = False) -> dict[str, Any]:
     """Compute the missing chunks on Dask, then write results.parquet/.csv and (`figure`)
     sweep.png.
 
     scheduler: address of an existing Dask scheduler (see parse_scheduler_address); None
     starts a LocalCluster on this machine. Nothing is written before the cluster answers
     (within `connect_timeout_s`).
-    show_progress: a bar on stderr over the points (only on a terminal). Returns counts and
-    the paths written ("plot": None without the figure).
+    show_progress: a bar on stderr over the points (only on a terminal). forked_workers: see
+    dask_client (the CLI sets it). Returns counts and the paths written ("plot": None without
+    the figure).
     """
     from .files import atomic_write_json
     from .progress import progress
@@ -795,7 +842,7 @@ def run_sweep(sweep: Sweep, out: str | Path, scheduler: str | None = None,
                 "points": sweep.n_points, "chunks": sweep.n_chunks})
 
     if pending:
-        with dask_client(scheduler, connect_timeout_s) as client:
+        with dask_client(scheduler, connect_timeout_s, forked_workers) as client:
             write_manifest()
             resumed_points = sum(sweep.chunk_length(c) for c in reusable)
             with progress(sweep.n_points, "sweep", show_progress, initial=resumed_points,

@@ -137,8 +137,8 @@ def _run(phi: np.ndarray, ga: np.ndarray, gb: np.ndarray, x: np.ndarray, v: np.n
 
 
 def compile_predictor() -> None:
-    """Compile (or load from numba's cache) the predictor, e.g. ahead of parallel workers:
-    a first compile in a fresh process costs about 3 s of CPU."""
+    """Compile (or load from numba's cache) the predictor, e.g. ahead of parallel workers
+    (a first compile in a fresh process: about 0.8 s of CPU)."""
     one = np.ones(1)
     _run(np.eye(1), np.zeros((1, 1)), np.zeros((1, 1)), np.zeros(1), np.zeros((2, 1)),
          np.zeros(1, dtype=np.int64), -one, one, np.zeros((2, 1)), np.empty(1))
