@@ -13,7 +13,12 @@ import pytest
 from threadpoolctl import threadpool_info, threadpool_limits
 
 from maglev_twin.cli import main
-from maglev_twin.cli.main import BLAS_THREAD_VARIABLES, _blas_limit, build_parser
+from maglev_twin.cli.main import (
+    BLAS_THREAD_VARIABLES,
+    _blas_limit,
+    _caused_by_interrupt,
+    build_parser,
+)
 from maglev_twin.sim.twin import ROW_BYTES
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -309,3 +314,27 @@ def test_commands_run_with_one_blas_thread_unless_the_user_sets_a_count(monkeypa
         monkeypatch.setenv("OMP_NUM_THREADS", "2")
         with _blas_limit():
             assert _blas_threads() == {2}
+
+
+def _raised(make) -> BaseException:
+    try:
+        make()
+    except BaseException as exc:  # the exception itself is the result
+        return exc
+    raise AssertionError("nothing raised")
+
+
+def _interrupted_import() -> None:
+    """The chain MuJoCo's extension raises when Ctrl-C lands in `import mujoco`."""
+    try:
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as interrupt:
+            raise ImportError("initialization failed") from interrupt
+    except ImportError as inner:
+        raise ImportError("initialization failed") from inner
+
+
+def test_an_import_failed_by_ctrl_c_counts_as_an_interrupt_and_no_other_does():
+    assert _caused_by_interrupt(_raised(_interrupted_import))
+    assert not _caused_by_interrupt(_raised(lambda: __import__("no_such_module_here")))

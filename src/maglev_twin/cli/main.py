@@ -91,10 +91,32 @@ def _run(argv: Sequence[str] | None) -> int:
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 128 + signal.SIGPIPE
     except KeyboardInterrupt:
-        print("maglev-twin: interrupted", file=sys.stderr)
-        # objects torn down half-way (e.g. Dask futures) must not print "Exception ignored"
-        sys.unraisablehook = lambda _unraisable: None
-        return 130
+        return _interrupted()
+    except ImportError as exc:  # a compiled module interrupted while it loads (MuJoCo's)
+        if not _caused_by_interrupt(exc):
+            raise
+        return _interrupted()
+
+
+def _caused_by_interrupt(exc: BaseException) -> bool:
+    """True if a KeyboardInterrupt is in exc's chain of causes: MuJoCo's extension turns a
+    Ctrl-C during `import mujoco` into ImportError("initialization failed")."""
+    seen: set[int] = set()
+    link: BaseException | None = exc
+    while link is not None and id(link) not in seen:
+        if isinstance(link, KeyboardInterrupt):
+            return True
+        seen.add(id(link))
+        link = link.__cause__ or link.__context__
+    return False
+
+
+def _interrupted() -> int:
+    """The one line and exit status of a Ctrl-C."""
+    print("maglev-twin: interrupted", file=sys.stderr)
+    # objects torn down half-way (e.g. Dask futures) must not print "Exception ignored"
+    sys.unraisablehook = lambda _unraisable: None
+    return 130
 
 
 def _print_warnings(caught: Sequence[warnings.WarningMessage]) -> None:

@@ -688,8 +688,9 @@ def _start_forkserver() -> bool:
         return False
     with dask.config.set(FORKSERVER):
         get_mp_context().set_forkserver_preload(list(WORKER_MODULES))  # after Dask's own
-    environ = {k: str(v) for k, v in
-               dask.config.get("distributed.nanny.pre-spawn-environ").items()}
+    environ = {k: os.environ.get(k, str(v))  # a user's own setting wins, as in Dask
+               for k, v in dask.config.get("distributed.nanny.pre-spawn-environ").items()
+               if v is not None}
     saved = {k: os.environ.get(k) for k in environ}
     os.environ.update(environ)  # read by numpy's BLAS when the forkserver imports it
     try:
