@@ -514,17 +514,34 @@ def test_a_local_cluster_starts_and_ends_without_dask_noise(tmp_path, capfd):
 
 
 def test_ctrl_c_while_a_local_cluster_starts_is_raised_once_it_is_up(capfd):
-    """SIGINT to this process 50 ms into a forked-worker cluster's start (the driver used to
-    ignore SIGINT then, and a Ctrl-C in the first seconds of a sweep was lost): held until the
-    cluster is up, then KeyboardInterrupt, before the caller's block runs; the cluster closes
-    without a line from Dask."""
-    timer = threading.Timer(0.05, os.kill, (os.getpid(), signal.SIGINT))
+    """SIGINT to this process as soon as a forked-worker cluster's start has taken over
+    SIGINT (the driver used to ignore it then, and a Ctrl-C in the first seconds of a sweep
+    was lost): held until the cluster is up, then KeyboardInterrupt, before the caller's block
+    runs; the cluster closes without a line from Dask."""
+    own = signal.getsignal(signal.SIGINT)
+
+    def holding() -> bool:  # the start's handler is in place (not ours, not SIG_IGN)
+        handler = signal.getsignal(signal.SIGINT)
+        return callable(handler) and handler is not own
+
+    done = threading.Event()
+
+    def interrupt_the_start() -> None:
+        while not holding() and not done.is_set():
+            time.sleep(0.0005)
+        if not done.is_set():
+            os.kill(os.getpid(), signal.SIGINT)
+
+    sender = threading.Thread(target=interrupt_the_start)
     entered = []
-    timer.start()
-    with pytest.raises(KeyboardInterrupt), dask_client(None, forked_workers=True):
-        entered.append(True)
-        time.sleep(10)
-    timer.join()
+    sender.start()
+    try:
+        with pytest.raises(KeyboardInterrupt), dask_client(None, forked_workers=True):
+            entered.append(True)
+            time.sleep(10)
+    finally:
+        done.set()  # no stray SIGINT after the test, whatever happened
+        sender.join()
     assert entered == []
     captured = capfd.readouterr()
     assert captured.out == "" and captured.err == ""
