@@ -316,14 +316,6 @@ def test_commands_run_with_one_blas_thread_unless_the_user_sets_a_count(monkeypa
             assert _blas_threads() == {2}
 
 
-def _raised(make) -> BaseException:
-    try:
-        make()
-    except BaseException as exc:  # the exception itself is the result
-        return exc
-    raise AssertionError("nothing raised")
-
-
 def _interrupted_import() -> None:
     """The chain MuJoCo's extension raises when Ctrl-C lands in `import mujoco`."""
     try:
@@ -336,5 +328,9 @@ def _interrupted_import() -> None:
 
 
 def test_an_import_failed_by_ctrl_c_counts_as_an_interrupt_and_no_other_does():
-    assert _caused_by_interrupt(_raised(_interrupted_import))
-    assert not _caused_by_interrupt(_raised(lambda: __import__("no_such_module_here")))
+    with pytest.raises(ImportError) as interrupted:
+        _interrupted_import()
+    with pytest.raises(ImportError) as missing:
+        __import__("no_such_module_here")
+    assert _caused_by_interrupt(interrupted.value)
+    assert not _caused_by_interrupt(missing.value)

@@ -633,30 +633,18 @@ def parse_scheduler_address(text: str) -> str:
 
 
 @contextlib.contextmanager
-def _workers_ignore_sigint() -> Iterator[None]:
-    """Worker processes started inside ignore SIGINT (inherited through spawn): a Ctrl-C in
-    the terminal reaches the whole process group, and only the driver should handle it (it
-    closes the cluster, which stops the workers)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
-
-
-@contextlib.contextmanager
-def _held_sigint() -> Iterator[list[int]]:
-    """A Ctrl-C inside is recorded in the yielded list instead of raised (the caller raises
-    it when it can: one half-way through a LocalCluster's start would leave processes and
-    tracebacks behind). In a thread other than the main one, nothing changes."""
+def _sigint_deferred(hold: bool = False) -> Iterator[list[int]]:
+    """SIGINT ignored inside (processes started inside inherit that: a Ctrl-C in the
+    terminal reaches the whole process group, and only the driver should handle it, by
+    closing the cluster), or with `hold`, recorded in the yielded list instead of raised (the
+    caller raises it when it can: one half-way through a LocalCluster's start would leave
+    processes and tracebacks behind). In a thread other than the main one, nothing changes."""
     held: list[int] = []
     if threading.current_thread() is not threading.main_thread():
         yield held
         return
-    previous = signal.signal(signal.SIGINT, lambda signum, _frame: held.append(signum))
+    handler = (lambda signum, _frame: held.append(signum)) if hold else signal.SIG_IGN
+    previous = signal.signal(signal.SIGINT, handler)
     try:
         yield held
     finally:
@@ -694,7 +682,7 @@ def _start_forkserver() -> bool:
     saved = {k: os.environ.get(k) for k in environ}
     os.environ.update(environ)  # read by numpy's BLAS when the forkserver imports it
     try:
-        with _workers_ignore_sigint():
+        with _sigint_deferred():
             forkserver.ensure_running()
     finally:
         for k, v in saved.items():
@@ -731,7 +719,7 @@ def dask_client(scheduler: str | None, connect_timeout_s: float = CONNECT_TIMEOU
             import dask
 
             forked = forked_workers and _start_forkserver()
-            with (_held_sigint() if forked else _workers_ignore_sigint()) as held, \
+            with _sigint_deferred(hold=forked) as held, \
                     dask.config.set(FORKSERVER if forked else {}):
                 cluster = stack.enter_context(LocalCluster(
                     n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
