@@ -4,6 +4,7 @@ against a local optimiser, loop views against loop_margins, the CLI once."""
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +15,7 @@ from maglev_twin.analysis.frequency import (
     COMPLIANCE_DOFS,
     compliance_system,
     frequency_grid,
+    frequency_views,
     loop_poles,
     named_loops,
     pair_stiffness,
@@ -24,7 +26,10 @@ from maglev_twin.analysis.linear_model import build_linear_model
 from maglev_twin.analysis.margins import channel_loop, loop_margins
 from maglev_twin.cli import main
 from maglev_twin.controllers.controller import pid_from_parameters
+from maglev_twin.io.files import json_text
+from maglev_twin.io.frequency_plot import loops_figure, sensitivity_figure
 from maglev_twin.io.scenario import load_scenario
+from maglev_twin.model.parameters import parameters_from_dict
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 
@@ -119,3 +124,24 @@ def test_frequency_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> No
     assert data["compliance"]["heave"]["peak"] == summary["compliance_peaks"]["heave"]["value"]
     for name in ("loops.png", "sensitivity.png", "compliance.png", "stiffness.png"):
         assert (out / name).stat().st_size > 10_000
+
+
+def test_a_loop_with_no_gain_has_s_of_one_and_draws_without_warnings() -> None:
+    """All gains 0: L = 0 at every frequency, so |S| = 1 (M_s = 1, 0 dB) and |L| is -inf dB in
+    the JSON (strict: "-inf") and the Bode plot, with no RuntimeWarning from log10 (the CLI
+    printed two); the loop is unstable (negative stiffness, no control), so zone D."""
+    zero = {"kp": 0.0, "ki": 0.0, "kd": 0.0}
+    p = parameters_from_dict({"control": {"vertical": zero, "lateral": zero}})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        views = frequency_views(p, pid_from_parameters(p), "no gain",
+                                omega=2 * np.pi * np.logspace(-1, 5, 61))
+        data = json.loads(json_text(views.as_dict()))
+        loops_figure(views)
+        sensitivity_figure(views)
+    for ch in ("z1", "y2"):
+        assert set(data["loops"][ch]["magnitude_db"]) == {"-inf"}
+        assert np.allclose(data["loops"][ch]["sensitivity"], 1.0)
+        assert data["loops"][ch]["margins"]["ms_db"] == 0.0
+        assert data["loops"][ch]["margins"]["zone"] == "D"
+    assert not data["stable"]

@@ -73,6 +73,7 @@ from .margins import (
     broken_at,
     channel_cut,
     closed_loop_stable,
+    decibels,
     frequency_response,
     loop_margins,
     mode_cut,
@@ -246,7 +247,7 @@ class FrequencyViews:
         loops = {}
         for name, lw in self.loops.items():
             loops[name] = {"re": num(lw.real), "im": num(lw.imag),
-                           "magnitude_db": num(20 * np.log10(np.abs(lw))),
+                           "magnitude_db": num(decibels(lw)),
                            "phase_deg": num(np.degrees(np.unwrap(np.angle(lw)))),
                            "sensitivity": num(1.0 / np.abs(1.0 + lw)),
                            "margins": self.margins[name].as_dict()}

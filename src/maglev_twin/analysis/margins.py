@@ -77,16 +77,16 @@ class Margins:
     def as_dict(self) -> dict[str, Any]:
         """The fields and the gain window in dB; infinite values stay floats (the JSON
         writers, io.files.json_safe, write them as "inf" and "-inf")."""
-        return {**asdict(self), "gm_high_db": _db(self.gm_high), "gm_low_db": _db(self.gm_low)}
+        return {**asdict(self), "gm_high_db": float(decibels(self.gm_high)),
+                "gm_low_db": float(decibels(self.gm_low))}
 
 
-def _db(x: float) -> float:
-    """20 log10 x (dB): -inf for a gain of 0, inf for an infinite (or undefined) one."""
-    if x == 0:
-        return -np.inf
-    if not np.isfinite(x):
-        return np.inf
-    return float(20 * np.log10(x))
+def decibels(x: np.ndarray | float) -> np.ndarray:
+    """20 log10 |x| (dB), elementwise: -inf for a gain of 0 (a loop with no gain), inf for an
+    infinite or undefined (NaN) one, without a warning."""
+    mag = np.abs(x)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(np.isnan(mag), np.inf, 20.0 * np.log10(mag))
 
 
 def broken_at(model: LinearModel, inject: np.ndarray, command: np.ndarray
@@ -225,7 +225,7 @@ def loop_margins(loop: control.LTI, channel: str = "", omega: np.ndarray = OMEGA
         poles = control.poles(control.feedback(sys, 1))
         closed_loop_stable = bool(np.all(np.abs(poles) < 1) if dt else np.all(poles.real < 0))
     return Margins(channel, float(gm_high), float(gm_low), float(pm),
-                   float(pm_w / (2 * np.pi)), ms, float(20 * np.log10(ms)),
+                   float(pm_w / (2 * np.pi)), ms, float(decibels(ms)),
                    ms_w / (2 * np.pi), iso_zone(ms) if closed_loop_stable else "D",
                    closed_loop_stable)
 

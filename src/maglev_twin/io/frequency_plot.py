@@ -23,7 +23,7 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import FuncFormatter, LogLocator
 
 from ..analysis.frequency import COMPLIANCE_UNITS, FrequencyViews
-from ..analysis.margins import ISO_ZONE_LIMITS
+from ..analysis.margins import ISO_ZONE_LIMITS, decibels
 from ..model.parameters import CHANNELS
 from .figures import save_png
 
@@ -76,7 +76,7 @@ def _loop_row(views: FrequencyViews, label: str, lw: np.ndarray,
     mag, phase, nyq = axes
     m = views.margins[label.split(", ")[0]]
     f = views.omega / (2 * np.pi)
-    mag.semilogx(f, 20 * np.log10(np.abs(lw)), color=_COLORS[0])
+    mag.semilogx(f, decibels(lw), color=_COLORS[0])
     mag.axhline(0.0, color="k", lw=0.8)
     mag.set_ylabel("|L| (dB)")
     ph = np.degrees(np.unwrap(np.angle(lw)))
@@ -139,7 +139,7 @@ def sensitivity_figure(views: FrequencyViews) -> Figure:
     ax = fig.add_subplot()
     fig.subplots_adjust(left=0.07, right=0.98, bottom=0.1, top=0.93)
     f = views.omega / (2 * np.pi)
-    sens = {k: 20 * np.log10(v) for k, v in views.sensitivity.items()}
+    sens = {k: decibels(v) for k, v in views.sensitivity.items()}
     for n, (label, y) in enumerate(_grouped(sens)):
         first = label.split(", ")[0]
         ax.semilogx(f, y, color=_COLORS[n % len(_COLORS)],
@@ -147,7 +147,7 @@ def sensitivity_figure(views: FrequencyViews) -> Figure:
     top = max(16.0, max(float(y.max()) for y in sens.values()) + 1.0)
     low = 0.0
     for limit, zone in ISO_ZONE_LIMITS:
-        db = 20 * np.log10(limit)
+        db = float(decibels(limit))
         ax.axhspan(low, db, color=_ZONE_COLORS[zone], alpha=0.08)
         ax.axhline(db, color=_ZONE_COLORS[zone], lw=1.0, ls="--")
         ax.text(f[0] * 1.2, (low + db) / 2, f"zone {zone}", va="center", fontsize=9,

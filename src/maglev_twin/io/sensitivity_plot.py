@@ -12,14 +12,9 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from ..analysis.margins import ISO_ZONE_LIMITS
+from ..analysis.margins import ISO_ZONE_LIMITS, decibels
 
 _ZONE_COLORS = {"A": "#d9f0d3", "B": "#fff7bc", "C": "#fdd0a2", "D": "#fcbba1"}
-
-
-def db(x: np.ndarray | float) -> np.ndarray:
-    """20 log10 |x| (dB)."""
-    return 20.0 * np.log10(np.abs(x))
 
 
 def plot_sensitivity(path: Path, channel: str, frequency_hz: np.ndarray, measured: np.ndarray,
@@ -31,12 +26,12 @@ def plot_sensitivity(path: Path, channel: str, frequency_hz: np.ndarray, measure
     ax = fig.add_subplot()
     f_all = np.concatenate([frequency_hz, dense_hz])
     lo, hi = float(f_all.min()), float(f_all.max())
-    bounds = [-np.inf, *(float(db(limit)) for limit, _ in ISO_ZONE_LIMITS), np.inf]
+    bounds = [-np.inf, *(float(decibels(limit)) for limit, _ in ISO_ZONE_LIMITS), np.inf]
     zones = [zone for _, zone in ISO_ZONE_LIMITS] + ["D"]
     shown = measured if analytic is None else np.concatenate([measured, analytic])
-    top = max(float(db(shown).max()), bounds[-2]) + 3.0
-    bottom = float(db(shown).min()) - 3.0
-    labels = [f"zone {z}: M_s < {lim:g} ({db(lim):.1f} dB)" for lim, z in ISO_ZONE_LIMITS]
+    top = max(float(decibels(shown).max()), bounds[-2]) + 3.0
+    bottom = float(decibels(shown).min()) - 3.0
+    labels = [f"zone {z}: M_s < {lim:g} ({decibels(lim):.1f} dB)" for lim, z in ISO_ZONE_LIMITS]
     labels.append(f"zone D: M_s >= {ISO_ZONE_LIMITS[-1][0]:g}")
     for (b0, b1), zone, text in zip(pairwise(bounds), zones, labels, strict=True):
         lo_b, hi_b = max(b0, bottom), min(b1, top)
@@ -48,13 +43,13 @@ def plot_sensitivity(path: Path, channel: str, frequency_hz: np.ndarray, measure
     for b in bounds[1:-1]:
         ax.axhline(b, color="0.4", lw=0.8, ls="--", zorder=1)
     if analytic is not None:
-        ax.semilogx(dense_hz, db(analytic), color="k", lw=1.4, label="analytic (linear model)",
-                    zorder=2)
+        ax.semilogx(dense_hz, decibels(analytic), color="k", lw=1.4,
+                    label="analytic (linear model)", zorder=2)
     ok = ~saturated
-    ax.semilogx(frequency_hz[ok], db(measured[ok]), "o", ms=3.5, color="#1f77b4",
+    ax.semilogx(frequency_hz[ok], decibels(measured[ok]), "o", ms=3.5, color="#1f77b4",
                 label="measured (twin)", zorder=3)
     if saturated.any():
-        ax.semilogx(frequency_hz[saturated], db(measured[saturated]), "x", ms=6,
+        ax.semilogx(frequency_hz[saturated], decibels(measured[saturated]), "x", ms=6,
                     color="#d62728", label="measured, current at its limit", zorder=4)
     ax.set_xlim(lo, hi)
     ax.set_ylim(bottom, top)
@@ -68,4 +63,4 @@ def plot_sensitivity(path: Path, channel: str, frequency_hz: np.ndarray, measure
     fig.savefig(path, dpi=110)
 
 
-__all__ = ["db", "plot_sensitivity"]
+__all__ = ["plot_sensitivity"]
