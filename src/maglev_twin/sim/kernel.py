@@ -14,7 +14,8 @@ fields, no offsets):
    :func:`inject`: a test voltage added at one channel's sensor output (ISO 14839-3);
 5. :func:`sample_controller`: a digital controller's update every `sample_steps` steps;
 6. :func:`advance_analog`: the analog blocks (sensor and amplifier lags, an analog controller)
-   by one exact step, and the mean current over the step;
+   by one exact step, and the mean current over the step (the states alternate between two
+   buffers, so that no step copies them back);
 7. :func:`clamp_currents`: the current limits, and conditional anti-windup;
 8. :func:`pair_forces`: the force law of each pair into its actuator;
 9. :func:`motor_force`: the linear motor's tracking law on the trapezoid reference;
@@ -85,10 +86,10 @@ FAULT_CHANNEL = np.dtype([("s_mode", "i8"), ("s_value", "f8"), ("s_bias", "f8"),
 
 _ADDRESSES = ("site", "ctrl", "qpos", "qprev", "qvel", "xipos", "xfrc", "channels", "rows",
               "ux", "nx", "nw", "no", "w_index", "out_channel", "z",
-              "z_new",
+              "z_alt",
               "cad", "cbd", "ccd", "cdd", "dx", "dn", "d_channel", "xd", "xd_new", "de", "int_at",
               "int_weight", "int_prev", "fault_state", "fault_channel", "ev_step", "ev_value",
-              "held", "log", "contact", "noise", "amp_gain", "vs_at", "cur_at", "p_step", "p_addr",
+              "held", "log", "contact", "noise", "vs_at", "cur_at", "p_step", "p_addr",
               "p_value", "inj_noise")
 RUN = np.dtype(
     [(f"a_{name}", "i8") for name in _ADDRESSES]
@@ -122,8 +123,7 @@ LOG_FIELDS = (("qpos", L_QPOS, 7), ("u_magnet", L_UM, 6), ("u_sensor", L_US, 6),
               ("u_read", L_UR, 6), ("x_reference", L_XREF, 1))
 
 Mj = namedtuple("Mj", "site ctrl qpos qprev qvel xipos xfrc")
-Analog = namedtuple("Analog", "rows ux nx nw no w_index out_channel z z_new amp_gain vs_at "
-                    "cur_at")
+Analog = namedtuple("Analog", "rows ux nx nw no w_index out_channel z z_new vs_at cur_at")
 Digital = namedtuple("Digital", "cad cbd ccd cdd dx dn d_channel xd xd_new de")
 Windup = namedtuple("Windup", "int_at int_weight int_prev")
 Schedule = namedtuple("Schedule", "fault_state fault_channel ev_step ev_value noise held "
@@ -299,7 +299,7 @@ def _input(ch, idx):
 def advance_analog(c, ch, an):
     """Each analog block by one exact step over its vector z = [states; inputs] (the rows of
     realisation.Realisation.step_rows): the mean current over the step into `applied`, the
-    states to z+ = A_d z + B_d w."""
+    states z+ = A_d z + B_d w into z_new, which is the next step's z (see :func:`views`)."""
     v = c.amp_variant
     for b in range(an.nx.shape[0]):
         n, nw, no = an.nx[b], an.nw[b], an.no[b]
@@ -311,8 +311,6 @@ def advance_analog(c, ch, an):
             ch[an.out_channel[b, i]].applied = _dot(rows[n + i], z, n + nw)
         for i in range(n):
             an.z_new[b, i] = _dot(rows[i], z, n + nw)
-        for i in range(n):
-            z[i] = an.z_new[b, i]
 
 
 @_stage
@@ -340,10 +338,10 @@ def save_integrators(c, an, dg, aw):
 
 @_stage
 def clamp_currents(c, ch, an, dg, aw):
-    """Clip each applied and state current to its limits (0 A for a dead or unpowered pair),
-    then freeze every integrating state whose change over the step pushes a limited channel
-    (its current state clipped, its digital output clipped, or its pair dead or unpowered)
-    further into its limit."""
+    """Clip each applied and new state current (z_new) to its limits (0 A for a dead or
+    unpowered pair), then freeze every integrating state whose change over the step pushes a
+    limited channel (its current state clipped, its digital output clipped, or its pair dead
+    or unpowered) further into its limit."""
     limited = False
     clamped = 0
     unpowered = c.power_on == 0
@@ -351,22 +349,22 @@ def clamp_currents(c, ch, an, dg, aw):
         b, s = an.cur_at[k, 0], an.cur_at[k, 1]
         low, high = ch[k].low, ch[k].high
         over, under = ch[k].over, ch[k].under  # a digital output clipped at its sample
-        i = an.z[b, s]
+        i = an.z_new[b, s]
         if i > high:
             over = 1
             clamped += 1
-            an.z[b, s] = high
+            an.z_new[b, s] = high
         elif i < low:
             under = 1
             clamped += 1
-            an.z[b, s] = low
+            an.z_new[b, s] = low
         a = ch[k].applied
         if a < low:
             ch[k].applied = low
         elif a > high:
             ch[k].applied = high
         if unpowered or ch[k].dead != 0:  # no current can follow: limited both ways
-            an.z[b, s] = 0.0
+            an.z_new[b, s] = 0.0
             over = under = 1
         if over != 0 or under != 0:
             ch[k].over = over
@@ -377,7 +375,7 @@ def clamp_currents(c, ch, an, dg, aw):
         return
     for j in range(c.ni):
         b, s = aw.int_at[j, 0], aw.int_at[j, 1]
-        now = dg.xd[b, s] if c.int_digital else an.z[b, s]
+        now = dg.xd[b, s] if c.int_digital else an.z_new[b, s]
         freeze = False
         for k in range(N_CH):
             w = aw.int_weight[j, k]
@@ -390,7 +388,7 @@ def clamp_currents(c, ch, an, dg, aw):
             if c.int_digital:
                 dg.xd[b, s] = aw.int_prev[j]
             else:
-                an.z[b, s] = aw.int_prev[j]
+                an.z_new[b, s] = aw.int_prev[j]
     for k in range(N_CH):
         ch[k].over = 0
         ch[k].under = 0
@@ -509,12 +507,13 @@ def views(addr):
             _f64(c.a_qprev, (c.nq,)), _f64(c.a_qvel, (c.nv,)), _f64(c.a_xipos, (c.nbody, 3)),
             _f64(c.a_xfrc, (c.nbody, 6)))
     nb, nx, nw, no, nv = c.nb, c.nxmax, c.nwmax, c.nomax, c.nvariant
+    z, z_new = _f64(c.a_z, (nb, nx + nw)), _f64(c.a_z_alt, (nb, nx + nw))
+    if c.n % 2 == 1:  # the analog states alternate between two buffers: no copy per step
+        z, z_new = z_new, z
     an = Analog(_f64(c.a_rows, (nv, nb, nx + no, nx + nw)), _f64(c.a_ux, (nb, no, nx)),
                 _i64(c.a_nx, (nb,)), _i64(c.a_nw, (nb,)), _i64(c.a_no, (nb,)),
-                _i64(c.a_w_index, (nb, nw)), _i64(c.a_out_channel, (nb, no)),
-                _f64(c.a_z, (nb, nx + nw)), _f64(c.a_z_new, (nb, nx)),
-                _f64(c.a_amp_gain, (nv, N_CH)), _i64(c.a_vs_at, (N_CH, 2)),
-                _i64(c.a_cur_at, (N_CH, 2)))
+                _i64(c.a_w_index, (nb, nw)), _i64(c.a_out_channel, (nb, no)), z, z_new,
+                _i64(c.a_vs_at, (N_CH, 2)), _i64(c.a_cur_at, (N_CH, 2)))
     nd, dx, dn = c.nd, c.dxmax, c.dnmax
     dg = Digital(_f64(c.a_cad, (nd, dx, dx)), _f64(c.a_cbd, (nd, dx, dn)),
                  _f64(c.a_ccd, (nd, dn, dx)), _f64(c.a_cdd, (nd, dn, dn)),

@@ -241,15 +241,16 @@ class Twin:
         """The electronics and controller states (V, A, V s) after the last run, by name
         (``<ch>.sensor_v``, ``<ch>.current``, the controller's state labels)."""
         arrays = self._arrays
+        z = arrays.analog_states()
         out: dict[str, float] = {}
         ctl = self.controller
         for b, s in enumerate(arrays.real.systems):
             for j, k in enumerate(s.channels):
-                out[f"{CHANNELS[k]}.sensor_v"] = float(arrays.z[b, s.vs[j]])
-                out[f"{CHANNELS[k]}.current"] = float(arrays.z[b, s.cur[j]])
+                out[f"{CHANNELS[k]}.sensor_v"] = float(z[b, s.vs[j]])
+                out[f"{CHANNELS[k]}.current"] = float(z[b, s.cur[j]])
             if not arrays.real.sample_steps:
                 labels = ctl.blocks[b].state_labels
-                out.update(zip(labels, map(float, arrays.z[b, s.ctrl]), strict=True))
+                out.update(zip(labels, map(float, z[b, s.ctrl]), strict=True))
         if arrays.real.sample_steps:
             for b, blk in enumerate(ctl.blocks):
                 labels = blk.state_labels
@@ -352,7 +353,7 @@ class StepArrays:
         ch["ks"], ch["ki"], ch["i_weight"] = consts["ks"], consts["ki"], consts["i_weight"]
         ch["hold_event"] = -1
         self.z = np.zeros((real.ad.shape[1], real.ad.shape[2] + real.bd.shape[3]))
-        self.z_new = np.zeros(real.ad.shape[1:3])
+        self.z_alt = np.zeros_like(self.z)
         self.step_rows = real.step_rows()
         self.xd = np.zeros(real.cad.shape[:2])
         self.xd_new = np.zeros_like(self.xd)
@@ -375,7 +376,6 @@ class StepArrays:
         self.log = np.zeros((max(rows, 1), kn.N_LOG))
         self.contact = np.zeros(max(rows, 1), dtype=np.uint8)
         self.noise = np.zeros((CHECK_STEPS + 1, len(CHANNELS)))
-        self.amp_gain = np.array(sched.amp_variants, dtype=float)
         inj = twin.injection
         self.inj_noise = np.ascontiguousarray(
             inj.noise if inj is not None and inj.noise is not None else np.zeros(1), float)
@@ -391,7 +391,7 @@ class StepArrays:
             "xipos": d.xipos, "xfrc": d.xfrc_applied, "channels": ch, "rows": self.step_rows,
             "ux": real.ux,
             "nx": real.nx, "nw": real.nw, "no": real.no, "w_index": real.w_index,
-            "out_channel": real.out_channel, "z": self.z, "z_new": self.z_new,
+            "out_channel": real.out_channel, "z": self.z, "z_alt": self.z_alt,
             "cad": real.cad, "cbd": real.cbd, "ccd": real.ccd, "cdd": real.cdd, "dx": real.dx,
             "dn": real.dn, "d_channel": real.d_channel, "xd": self.xd, "xd_new": self.xd_new,
             "de": self.de,
@@ -400,7 +400,7 @@ class StepArrays:
             "int_prev": self.int_prev, "fault_state": self.fault_state,
             "fault_channel": self.fault_channel, "ev_step": self.ev_step,
             "ev_value": self.ev_value, "held": self.held, "log": self.log,
-            "contact": self.contact, "noise": self.noise, "amp_gain": self.amp_gain,
+            "contact": self.contact, "noise": self.noise,
             "vs_at": real.vs_at, "cur_at": real.cur_at, "p_step": self.p_step,
             "p_addr": self.p_addr, "p_value": self.p_value, "inj_noise": self.inj_noise,
         }
@@ -434,6 +434,11 @@ class StepArrays:
         }
         for key, value in sizes.items():
             r[key] = value
+
+    def analog_states(self) -> np.ndarray:
+        """The analog blocks' current vectors [states; inputs] (nb, nx + nw): the kernel steps
+        from z into z_alt on even steps and back on odd ones."""
+        return self.z if int(self.run[0]["n"]) % 2 == 0 else self.z_alt
 
     @staticmethod
     def _injection(inj: Injection | None) -> dict[str, float]:
