@@ -117,15 +117,22 @@ def test_sensitivity_channels_are_distinct_known_names(channels, capsys):
     assert len(err.splitlines()) == 1 and err.startswith("maglev-twin: error: --channels:")
 
 
-def test_a_numeric_option_is_named_once_with_its_true_bound(capsys):
-    """--ki allows 0 (PD control), so its refusal says '>= 0'; argparse names the option
-    once."""
-    assert main(["stability", "--direction", "vertical", "--ki", "-1"]) == 2
-    assert capsys.readouterr().err.strip() == ("maglev-twin: error: argument --ki: must be a "
-                                               "finite number >= 0, got -1")
-    assert main(["stability", "--direction", "vertical", "--td", "0"]) == 2
-    assert capsys.readouterr().err.strip() == ("maglev-twin: error: argument --td: must be a "
-                                               "finite number > 0, got 0")
+@pytest.mark.parametrize(("option", "value", "bound"), [
+    ("--ki", "-1", "in [0, 100000] 1/s, got -1.0"),  # 0 allowed: PD control
+    ("--ki", "1e6", "in [0, 100000] 1/s, got 1000000.0"),
+    ("--td", "0", "in [1e-08, 1] s, got 0.0"),
+    ("--td", "1e-300", "in [1e-08, 1] s, got 1e-300"),  # was a LinAlgError traceback
+    ("--td", "1e-20", "in [1e-08, 1] s, got 1e-20"),  # was accepted
+    ("--td", "nan", None),
+])
+def test_a_gain_option_is_named_once_with_the_parameter_range(capsys, option, value, bound):
+    """stability's --ki and --td take the ranges of control.*.ki and control.*.td (one line,
+    exit 2, nothing computed)."""
+    assert main(["stability", "--direction", "vertical", option, value]) == 2
+    err = capsys.readouterr().err.strip()
+    expected = (f"maglev-twin: error: {option}: must be finite, got nan" if bound is None
+                else f"maglev-twin: error: {option}: must be {bound}")
+    assert err == expected
 
 
 @pytest.mark.parametrize("args, needle", [
@@ -170,3 +177,34 @@ def test_an_option_that_sets_a_key_is_named_with_it(capsys):
     assert err.startswith("maglev-twin: error: --delta: geometry.delta: magnet plane (delta "
                           "= 1 m: the CoM's height above it) at z = -1 m lies outside")
     assert len(err.splitlines()) == 1
+
+
+@pytest.mark.parametrize("content", [b"", b"PK\x03\x04", b"not a zip at all"],
+                         ids=["empty", "truncated", "garbage"])
+def test_every_npz_reader_refuses_an_unreadable_file_in_one_line(tmp_path, capsys, content):
+    """plot's timeseries.npz, identify's measurement and a state_space controller's file: an
+    empty, truncated or foreign .npz is one line (an empty one was an EOFError traceback)."""
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "summary.json").write_text("{}")
+    for path in (run / "timeseries.npz", tmp_path / "m.npz", tmp_path / "law.npz"):
+        path.write_bytes(content)
+    check_one_line(capsys, main(["plot", str(run)]), "not a readable .npz file")
+    check_one_line(capsys, main(["identify", str(tmp_path / "m.npz"), "--scenario",
+                                 str(ROOT / "scenarios" / "liftoff.toml"), "--fit", "table.mass",
+                                 "--out", str(tmp_path / "id")]), "not a readable .npz file")
+    toml = tmp_path / "ss.toml"
+    toml.write_text('[scenario]\nname = "ss"\n[controller]\nkind = "state_space"\n'
+                    'file = "law.npz"\n')
+    check_one_line(capsys, main(["modes", str(toml)]),
+                   f"controller.file: cannot read {tmp_path / 'law.npz'}")
+    assert not (tmp_path / "id").exists() and not (run / "plot.png").exists()
+
+
+@pytest.mark.parametrize("name", ["fig.svg", "noext", "fig.png.txt"])
+def test_stability_plot_must_be_a_png_name(tmp_path, capsys, name):
+    """--plot writes a PNG: any other name is refused before the work, as `plot --out` does
+    (it wrote PNG bytes under fig.svg)."""
+    check_one_line(capsys, main(["stability", "--direction", "vertical", "--plot",
+                                 str(tmp_path / name)]), "the figure is a PNG")
+    assert list(tmp_path.iterdir()) == []

@@ -280,6 +280,31 @@ def test_a_recording_asks_for_its_arrays_again_for_each_output_on_its_disk(tmp_p
     assert recording_free_bytes(1000, rrd, (tmp_path / "run",)) == RECORDING_MIN_FREE_BYTES
 
 
+@pytest.mark.parametrize("target", ["/nonexistent/x.rrd", "later.rrd"])
+def test_a_symlink_output_is_replaced_and_a_dangling_one_is_no_crash(tmp_path, target):
+    """A symlink at an output path counts where it stands: its folder's file system for the
+    free-space checks, and the staged write replaces the link (its target is not created).
+    A dangling link made the recording's free-space estimate raise FileNotFoundError after
+    the whole run."""
+    link = tmp_path / "r.rrd"
+    link.symlink_to(target if target.startswith("/") else tmp_path / target)
+    assert recording_free_bytes(5 << 20, link, (tmp_path / "run",)) == 10 << 20
+    check_outputs(OutputFile("--rrd", link))
+    atomic_write_bytes(link, b"rrd")
+    assert not link.is_symlink() and link.read_bytes() == b"rrd"
+    assert not (tmp_path / "later.rrd").exists()
+
+
+def test_a_dangling_link_above_an_output_is_refused(tmp_path):
+    """A folder on the output's path that is a dangling link cannot take the file: refused
+    before any work (and the free-space estimate does not raise)."""
+    (tmp_path / "gone").symlink_to(tmp_path / "nowhere")
+    rrd = tmp_path / "gone" / "r.rrd"
+    assert recording_free_bytes(5 << 20, rrd, (tmp_path / "run",)) == 5 << 20
+    with pytest.raises(OutputError, match="not a folder"):
+        check_outputs(OutputFile("--rrd", rrd))
+
+
 def test_a_folder_written_again_loses_the_outputs_this_run_did_not_write(tmp_path):
     """staged_dir(path, outputs): an earlier run's output this run does not write goes (an
     earlier channel's figure); a file that is not one of the command's outputs stays."""

@@ -4,15 +4,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import zipfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ..io.files import OutputFile, check_outputs
+from ..io.files import OutputFile, check_outputs, load_npz
 from ..model.parameters import ParameterError
-from .common import output_path
+from .common import check_png_path, output_path
 
 REQUIRED_SERIES: tuple[str, ...] = ("t", "pose", "pose_names", "u_magnet", "gap_magnet",
                                     "current", "force", "motor_force", "x_reference")
@@ -30,17 +29,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--out", type=output_path, default=None, metavar="FILE",
                         help="PNG to write (default: RUN_DIR/plot.png)")
     parser.set_defaults(run=run)
-
-
-def check_png_path(path: Path) -> None:
-    """Refuse an output path that cannot become a PNG file, before any work is done."""
-    if path.is_dir():
-        raise ParameterError(f"{path}: is a folder; give a .png file name")
-    if path.suffix.lower() != ".png":
-        raise ParameterError(f"{path}: the figure is a PNG; give a .png file name")
-    parent = next((p for p in path.absolute().parents if p.exists()), None)
-    if parent is not None and not parent.is_dir():
-        raise ParameterError(f"{path}: {parent} is not a folder")
 
 
 def _is_number(value: object) -> bool:
@@ -78,11 +66,7 @@ def read_timeseries(path: Path) -> dict[str, np.ndarray]:
     """timeseries.npz of a run, with the REQUIRED_SERIES present and one row per sample."""
     if not path.is_file():
         raise ParameterError(f"{path}: not found (is this a `maglev-twin simulate` folder?)")
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            ts = {k: data[k] for k in data.files}
-    except (OSError, ValueError, zipfile.BadZipFile) as exc:
-        raise ParameterError(f"{path}: not a readable .npz file ({exc})") from None
+    ts = load_npz(path)
     missing = [k for k in REQUIRED_SERIES if k not in ts]
     if missing:
         raise ParameterError(f"{path}: missing time series {', '.join(missing)}")

@@ -9,8 +9,15 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from ..io.files import OutputFile, check_outputs, json_text
-from ..model.parameters import MODE_DIRECTION, MODES, Direction, ParameterError, Parameters
-from .common import add_parameter_options, output_path, parameters_from_args, positive_float
+from ..model.parameters import (
+    GAIN_SPECS,
+    MODE_DIRECTION,
+    MODES,
+    Direction,
+    ParameterError,
+    Parameters,
+)
+from .common import add_parameter_options, check_png_path, output_path, parameters_from_args
 
 if TYPE_CHECKING:
     from ..controllers.controller import Controller
@@ -34,10 +41,12 @@ def grid_points(text: str) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     cmd = sub.add_parser("stability", help="stable (Kp, Kd) region and its bounding ranges")
     cmd.add_argument("--direction", choices=[d.value for d in Direction], required=True)
-    cmd.add_argument("--ki", type=positive_float(allow_zero=True), default=None,
-                     help="integral gain K_i (1/s); default: the parameter set's")
-    cmd.add_argument("--td", type=positive_float(), default=None,
-                     help="derivative filter time constant T_d (s)")
+    cmd.add_argument("--ki", type=float, default=None,
+                     help="integral gain K_i (1/s, in the range of control.*.ki); default: "
+                          "the parameter set's")
+    cmd.add_argument("--td", type=float, default=None,
+                     help="derivative filter time constant T_d (s, in the range of "
+                          "control.*.td); default: the parameter set's")
     cmd.add_argument("--delta", type=float, default=None,
                      help="CoM height above the magnet plane (m)")
     cmd.add_argument("--scenario", type=Path, default=None,
@@ -95,6 +104,7 @@ def system(args: argparse.Namespace) -> tuple[Parameters, Controller | None]:
 def run(args: argparse.Namespace) -> int:
     p, controller = system(args)
     if args.plot is not None:
+        check_png_path(args.plot)
         check_outputs(OutputFile("--plot", args.plot))
     # after the input checks
     from ..analysis.linear_model import loop_description
@@ -104,8 +114,8 @@ def run(args: argparse.Namespace) -> int:
              else getattr(p.control, direction.gains_key))
     if args.mode is not None and (args.ki is not None or args.td is not None):
         raise ParameterError("--ki/--td: a mode plane keeps its law's K_i and T_d")
-    ki = gains.ki if args.ki is None else args.ki
-    td = gains.td if args.td is None else args.td
+    ki = gains.ki if args.ki is None else GAIN_SPECS["ki"].check("--ki", args.ki)
+    td = gains.td if args.td is None else GAIN_SPECS["td"].check("--td", args.td)
     start = time.perf_counter()
     bounds = stability_bounds(p, direction, ki=ki, td=td, controller=controller,
                               mode=args.mode, **({} if args.grid is None else

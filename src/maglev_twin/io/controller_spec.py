@@ -48,6 +48,7 @@ from ..model.parameters import (
     check_input_file,
     check_value,
 )
+from .files import load_npz
 
 if TYPE_CHECKING:
     import control
@@ -167,14 +168,10 @@ def _state_space(table: Mapping[str, Any], base_dir: Path) -> control.StateSpace
         path = base_dir / str(table["file"])
         try:
             check_input_file(path)
+            raw = load_npz(path)
         except ParameterError as exc:  # "<path>: <reason>", said as this key's
             reason = str(exc).removeprefix(f"{path}: ")
             raise ParameterError(f"controller.file: cannot read {path} ({reason})") from None
-        try:
-            with np.load(path) as data:
-                raw = {k: data[k] for k in data.files}
-        except (OSError, ValueError) as exc:
-            raise ParameterError(f"controller.file: cannot read {path} ({exc})") from None
         for k in ("A", "B", "C", "D"):
             if k not in raw:
                 raise ParameterError(f"controller.file: {path} has no array {k!r}")

@@ -22,12 +22,15 @@ import secrets
 import shutil
 import socket
 import stat
+import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from ..model.parameters import ParameterError
 
 WRITE_ERRNOS = frozenset({
     errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EACCES, errno.EPERM,
@@ -161,14 +164,21 @@ def recording_free_bytes(series_bytes: int, rrd: Path, others: tuple[Path, ...] 
     return max(RECORDING_MIN_FREE_BYTES, series_bytes * (1 + shared))
 
 
-def _device(path: Path) -> int:
-    """The file system (st_dev) that `path`, existing or to be created, lies on."""
-    return os.stat(_nearest_existing(path)).st_dev
+def _device(path: Path) -> int | None:
+    """The file system (st_dev) that `path`, existing or to be created, lies on: a symlink at
+    `path` itself counts where it stands (a staged write replaces the link, dangling or not);
+    None where that cannot be told (a dangling link above it, which check_outputs refuses)."""
+    near = _nearest_existing(path)
+    try:
+        return (os.lstat(near) if near == path else os.stat(near)).st_dev
+    except OSError:
+        return None
 
 
 def same_file_system(a: Path, b: Path) -> bool:
-    """Whether paths `a` and `b` (existing or to be created) lie on one file system."""
-    return _device(a) == _device(b)
+    """Whether paths `a` and `b` (existing or to be created) lie on one known file system."""
+    device = _device(a)
+    return device is not None and device == _device(b)
 
 
 _SPECIAL_KINDS = ((stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
@@ -246,8 +256,9 @@ def _check_free_together(outputs: tuple[OutputFile | OutputFolder, ...]) -> None
     shared: dict[int, list[tuple[OutputFile | OutputFolder, Path]]] = {}
     for out in outputs:
         home = out.path.parent if isinstance(out, OutputFile) else out.path
-        with contextlib.suppress(OSError):
-            shared.setdefault(_device(home), []).append((out, home))
+        device = _device(home)
+        if device is not None:
+            shared.setdefault(device, []).append((out, home))
     for group in shared.values():
         need = sum(out.free_bytes_needed for out, _ in group)
         if len(group) > 1:
@@ -449,6 +460,16 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
 def atomic_write_text(path: str | Path, text: str) -> Path:
     """Text version of :func:`atomic_write_bytes` (UTF-8)."""
     return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def load_npz(path: Path) -> dict[str, np.ndarray]:
+    """Every array of the .npz file at `path` (no pickles), or a ParameterError "<path>: not a
+    readable .npz file (<why>)" for one that is empty, truncated or not an npz."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {k: data[k] for k in data.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        raise ParameterError(f"{path}: not a readable .npz file ({exc})") from None
 
 
 def json_safe(obj: Any) -> Any:

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import csv
 import difflib
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,6 +30,7 @@ import numpy as np
 
 from ..model.geometry import POSE
 from ..model.parameters import CHANNELS, ParameterError, check_input_file
+from .files import load_npz
 
 SIGNAL_FAMILIES: dict[str, tuple[str, str, str]] = {
     "gap": ("gap_read", "m", "air gap to the upper core at the sensor point, as the sensor "
@@ -88,11 +88,7 @@ def read_measurement(path: str | Path) -> TimeSeriesData | FrequencyData:
 
 
 def _read_npz(path: Path) -> TimeSeriesData | FrequencyData:
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError, zipfile.BadZipFile) as exc:
-        raise ParameterError(f"{path}: not a readable .npz file ({exc})") from None
+    arrays = load_npz(path)
     if "frequency_hz" in arrays:
         for key in ("channels", "s_measured"):
             if key not in arrays:

@@ -311,6 +311,11 @@ class Gains:
     )
 
 
+GAIN_SPECS: dict[str, Spec] = {f.name: f.metadata["spec"] for f in fields(Gains)}
+"""The Spec (unit, physical range) of each PID gain, for values given outside a parameter set
+(the stability command's --ki and --td)."""
+
+
 @dataclass(frozen=True)
 class Control:
     """Gains per direction; `channels` overrides single channels (keys z1..z4, y1, y2)."""
