@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import control
@@ -99,3 +100,19 @@ def test_margins_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None
     assert main(["margins", str(tmp_path / "missing.toml"), "--maps", str(tmp_path / "m")]) == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
     assert not (tmp_path / "m").exists()
+
+
+def test_gains_near_the_smallest_double_are_the_no_gain_loop_without_warnings(tmp_path, capsys):
+    """K_p = K_i = K_d = 1e-300 (in range) is the loop with no gain: |S| = 1, no gain
+    crossover (printed "none", not "nan"), and no RuntimeWarning (scipy's balancing warned
+    casting its unused permutation once the scales reached 2^491)."""
+    toml = tmp_path / "tiny.toml"
+    toml.write_text('[scenario]\nname = "tiny"\n[parameters.control.vertical]\n'
+                    'kp = 1e-300\nkd = 1e-300\nki = 1e-300\ntd = 1.0\n')
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert main(["margins", str(toml)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    z1 = next(line.split() for line in out if line.startswith("z1"))
+    assert z1[3:7] == ["inf", "none", "1.000", "0.00"]
+    assert "nan" not in "\n".join(out)

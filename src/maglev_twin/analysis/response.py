@@ -78,7 +78,9 @@ def balancing(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, 
     k = max(m, p)
     system = np.zeros((n + k, n + k))
     system[:n, :n], system[:n, n:n + m], system[n:n + p, :n] = a, b, c
-    _, (scale, _) = scipy.linalg.matrix_balance(system, permute=False, separate=True)
+    with np.errstate(invalid="ignore"):  # scipy casts the unused permutation to int, which
+        # warns when the scales reach 2^±300 (gains near 1e-300): the scales are still right
+        _, (scale, _) = scipy.linalg.matrix_balance(system, permute=False, separate=True)
     return scale[:n], scale[n:]
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -91,8 +92,10 @@ def run(args: argparse.Namespace) -> int:
     print(f"{'ch':4s} {'GM up':>9s} {'GM down':>9s} {'PM (deg)':>9s} {'at (Hz)':>9s} "
           f"{'Ms':>7s} {'Ms dB':>7s} {'at (Hz)':>9s}  zone")
     for m in margins + modal_margins:
+        crossing = ("none" if math.isnan(m.pm_frequency_hz)  # |L| never crosses 1
+                    else f"{m.pm_frequency_hz:.4g}")
         print(f"{m.channel:4s} {m.gm_high:9.3g} {m.gm_low:9.3g} {m.pm_deg:9.2f} "
-              f"{m.pm_frequency_hz:9.4g} {m.ms:7.3f} {m.ms_db:7.2f} {m.ms_frequency_hz:9.4g}  "
+              f"{crossing:>9s} {m.ms:7.3f} {m.ms_db:7.2f} {m.ms_frequency_hz:9.4g}  "
               f"{m.zone}")
     print(f"worst zone {zone} (ISO 14839-3:2006: Ms < 3 A, < 4 B, < 5 C, else D)"
           + (f"; maps in {args.maps}" if args.maps is not None else ""))
