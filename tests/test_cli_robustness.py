@@ -233,7 +233,7 @@ def test_diverging_run_writes_no_mujoco_log_and_prints_one_line(tmp_path, monkey
 @pytest.mark.parametrize(("args", "needle"), [
     (["simulate", str(SCENARIOS / "faults" / "payload.toml"), "--out", "o", "--set",
       'events=[{time=0.02,kind="payload",value=[-11.49855,0,0,0]}]'], "leaves the table with"),
-    (["stability", "--direction", "vertical", "--ki", "1e300"], "no stable gains"),
+    (["stability", "--direction", "vertical", "--ki", "1e300"], "--ki: must be in [0, 100000]"),
 ])
 def test_no_runtime_warning_before_the_error(tmp_path, monkeypatch, capfd, args, needle):
     monkeypatch.chdir(tmp_path)

@@ -234,6 +234,35 @@ def test_an_output_folder_that_is_a_file_is_refused_first(tmp_path, capsys, wher
     assert not (tmp_path / "out" / "manifest.json").exists()
 
 
+def test_a_point_over_the_memory_limit_is_refused_before_the_cluster(tmp_path, capsys):
+    """A twin sweep's points are checked against simulation.memory_limit_mb up front: one
+    line naming the point, nothing written, no cluster started (it failed in a worker after
+    about 5 s and left manifest.json)."""
+    path = write_sweep(tmp_path, duration=20, kp=(20.0,), kd=(0.03,),
+                       extra='"simulation.log_interval" = [1, 2]')
+    out = tmp_path / "out"
+    assert main(["sweep", str(path), "--out", str(out), "--scheduler", "tcp://127.0.0.1:1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "point 0: simulation.memory_limit_mb: this run would keep" in err[0]
+    assert not out.exists()
+
+
+def test_a_sweep_the_disk_cannot_hold_is_refused_before_the_work(tmp_path, capsys,
+                                                                 mount_tmpfs):
+    """32 bytes a table value (19 measured) and 1 MiB a file: 3600 points of 9 columns on a
+    tmpfs of 1 MiB are refused at once, and nothing is written (the sweep ran, then failed
+    writing results.csv, leaving its manifest and chunks)."""
+    disk = mount_tmpfs("small", size="1m")
+    path = write_sweep(tmp_path, duration=None, evaluate=("linear",), chunk=100,
+                       kp=tuple(float(k) for k in range(1, 61)),
+                       kd=tuple(0.001 * k for k in range(1, 61)))
+    assert main(["sweep", str(path), "--out", str(disk / "out"), "--scheduler",
+                 "tcp://127.0.0.1:1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "No space left on device" in err[0], err
+    assert list(disk.iterdir()) == []
+
+
 # ---------------------------------------------------------------- lazy points, small tasks
 
 def test_grid_points_are_generated_per_chunk_and_tasks_carry_only_their_own(tmp_path):

@@ -42,16 +42,16 @@ def output_path(text: str) -> Path:
     return Path(text)
 
 
-def check_png_path(path: Path) -> None:
-    """Refuse an output path that cannot become a PNG file (the figure options of `plot` and
-    `stability`), before any work is done."""
+def check_png_path(option: str, path: Path) -> None:
+    """Refuse an output path given with `option` that cannot become a PNG file (the figure
+    options of `plot` and `stability`), before any work is done."""
     if path.is_dir():
-        raise ParameterError(f"{path}: is a folder; give a .png file name")
+        raise ParameterError(f"{option}: {path} is a folder; give a .png file name")
     if path.suffix.lower() != ".png":
-        raise ParameterError(f"{path}: the figure is a PNG; give a .png file name")
-    parent = next((p for p in path.absolute().parents if p.exists()), None)
+        raise ParameterError(f"{option}: {path}: the figure is a PNG; give a .png file name")
+    parent = next((p for p in path.parents if p.exists()), None)
     if parent is not None and not parent.is_dir():
-        raise ParameterError(f"{path}: {parent} is not a folder")
+        raise ParameterError(f"{option}: {parent} is not a folder")
 
 
 def output_file_path(text: str) -> Path:

@@ -86,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
     if not run_dir.is_dir():
         raise ParameterError(f"{run_dir}: not a folder")
     out: Path = args.out or run_dir / "plot.png"
-    check_png_path(out)
+    check_png_path("--out", out)
     check_outputs(OutputFile("--out", out))
     summary = read_summary(run_dir / "summary.json")
     ts = read_timeseries(run_dir / "timeseries.npz")

@@ -104,7 +104,7 @@ def system(args: argparse.Namespace) -> tuple[Parameters, Controller | None]:
 def run(args: argparse.Namespace) -> int:
     p, controller = system(args)
     if args.plot is not None:
-        check_png_path(args.plot)
+        check_png_path("--plot", args.plot)
         check_outputs(OutputFile("--plot", args.plot))
     # after the input checks
     from ..analysis.linear_model import loop_description

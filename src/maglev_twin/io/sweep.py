@@ -117,6 +117,11 @@ AT_NOMINAL_M = 1e-6
 FINE_GRID_DAMPING = 0.2
 """Modes damped less than this get a fine frequency grid for peak_sensitivity."""
 MANIFEST = "manifest.json"
+OUTPUTS = (MANIFEST, "results.parquet", "results.csv", "sweep.png")
+"""What a sweep writes in its folder, beside chunks/."""
+VALUE_BYTES = 32
+"""Disk allowed per table value (bytes), the chunk's copy, results.parquet and results.csv
+together (measured: 19 bytes for a 1000-point linear grid of 9 columns)."""
 _META_KEY = b"maglev_twin.sweep"
 
 
@@ -420,9 +425,14 @@ def load_sweep(path: str | Path, upfront_points: int = UPFRONT_POINTS) -> Sweep:
                   duration=duration, **rule)
     from .scenario import scenario_from_dict
 
+    if "twin" in sweep.evaluate:
+        from ..sim.twin import check_memory
     for i in _upfront_ids(sweep, upfront_points):
-        scenario_from_dict(point_data(sweep.base, keys, sweep.point(i), duration),
-                           f"{path} point {i}", sweep.name)
+        where = f"{path} point {i}"
+        scenario = scenario_from_dict(point_data(sweep.base, keys, sweep.point(i), duration),
+                                      where, sweep.name)
+        if "twin" in sweep.evaluate:
+            check_memory(scenario, where)
     return sweep
 
 
@@ -608,8 +618,12 @@ def _check_out(out: Path) -> None:
         raise ParameterError(f"{out}: cannot write in {existing}")
 
 
-def plan(sweep: Sweep, out: str | Path) -> tuple[bool, list[int]]:
-    """(manifest present, reusable chunk indices) of `out`; nothing is written."""
+def plan(sweep: Sweep, out: str | Path, figure: bool = True) -> tuple[bool, list[int]]:
+    """(manifest present, reusable chunk indices) of `out`, after refusing a folder the sweep
+    cannot fill (OutputError: not a folder, unwritable, or short of VALUE_BYTES per table
+    value and FILE_MIN_FREE_BYTES per file); nothing is written."""
+    from .files import FILE_MIN_FREE_BYTES, OutputFolder, check_outputs
+
     out = Path(out)
     _check_out(out)
     has_manifest = _read_manifest(sweep, out)
@@ -617,7 +631,12 @@ def plan(sweep: Sweep, out: str | Path) -> tuple[bool, list[int]]:
     present = sorted(int(m.group(1)) for p in (chunk_dir.iterdir() if chunk_dir.is_dir()
                                                 else ())
                      if (m := re.fullmatch(r"chunk_(\d+)\.parquet", p.name)))
-    return has_manifest, [c for c in present if c < sweep.n_chunks and _reusable(sweep, out, c)]
+    reusable = [c for c in present if c < sweep.n_chunks and _reusable(sweep, out, c)]
+    values = sweep.n_points * len(sweep.schema())
+    names = OUTPUTS if figure else OUTPUTS[:-1]
+    check_outputs(OutputFolder("--out", out, names,
+                               values * VALUE_BYTES + FILE_MIN_FREE_BYTES * len(names)))
+    return has_manifest, reusable
 
 
 # ---------------------------------------------------------------- Dask
@@ -819,7 +838,7 @@ def run_sweep(sweep: Sweep, out: str | Path, scheduler: str | None = None,
     out = Path(out)
     if scheduler is not None:
         scheduler = parse_scheduler_address(scheduler)
-    has_manifest, reusable = plan(sweep, out)
+    has_manifest, reusable = plan(sweep, out, figure)
     done = set(reusable)
     pending = [c for c in range(sweep.n_chunks) if c not in done]
 

@@ -97,6 +97,19 @@ def memory_estimate(scenario: Scenario) -> int:
     return rows * ROW_BYTES
 
 
+def check_memory(scenario: Scenario, where: str | None = None) -> None:
+    """Refuse (one ParameterError line, naming `where` or the scenario's file) a run that
+    would keep more samples than simulation.memory_limit_mb."""
+    sim = scenario.simulation
+    need = memory_estimate(scenario)
+    if need > sim.memory_limit_mb * 2**20:
+        raise ParameterError(
+            f"{where or scenario.source}: simulation.memory_limit_mb: this run would keep "
+            f"{need / 2**20:.0f} MB of samples, over the memory limit of "
+            f"{sim.memory_limit_mb:g} MB (raise simulation.log_interval, shorten "
+            f"simulation.duration, or raise simulation.memory_limit_mb)")
+
+
 class Twin:
     """One simulated table: MjModel/MjData, controller, electronics and motor of a scenario."""
 
@@ -195,14 +208,7 @@ class Twin:
     def run(self) -> RunResult:
         """Step the scenario to its end (or to divergence) and summarise it."""
         sim = self.scenario.simulation
-        budget = sim.memory_limit_mb * 2**20
-        need = memory_estimate(self.scenario)
-        if need > budget:
-            raise ParameterError(
-                f"{self.scenario.source}: simulation.memory_limit_mb: this run would keep "
-                f"{need / 2**20:.0f} MB of samples, over the memory limit of "
-                f"{sim.memory_limit_mb:g} MB (raise simulation.log_interval, shorten "
-                f"simulation.duration, or raise simulation.memory_limit_mb)")
+        check_memory(self.scenario)
         steps, every = sim.steps, sim.log_interval
         rows = (steps + every - 1) // every
         sched = self.schedule(steps)
@@ -581,4 +587,4 @@ def write_run(result: RunResult, out_dir: str | Path) -> Path:
     return out_dir
 
 
-__all__ = ["RunResult", "Twin", "memory_estimate", "run_scenario", "write_run"]
+__all__ = ["RunResult", "Twin", "check_memory", "memory_estimate", "run_scenario", "write_run"]
