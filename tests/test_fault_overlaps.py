@@ -60,6 +60,40 @@ def test_power_restore_ends_every_earlier_loss() -> None:
     assert ts["power_on"][between(r, 0.02, 0.04)].all()
 
 
+def test_what_follows_a_restore_belongs_to_the_next_outage_not_the_last() -> None:
+    """Loss at 10 ms, restore at 15 ms, loss at 20-30 ms: the magnets catch the table before
+    the pads (no contact in 10-20 ms), so the first loss has no touchdown; the touchdown at
+    27.6 ms is the second loss's (it was reported as both)."""
+    r = run('[{time=0.01,kind="power_loss"},{time=0.015,kind="power_restore"},'
+            '{time=0.02,kind="power_loss",duration=0.01}]')
+    ts = r.timeseries
+    assert not ts["contact"][between(r, 0.01, 0.02)].any()
+    first, second = (f for f in r.summary["faults"] if f["kind"] == "power_loss")
+    assert first["touchdown_time_s"] is None and first["relift_time_s"] is None
+    assert first["restore_time_s"] == pytest.approx(0.015)
+    touch = float(ts["t"][np.flatnonzero(ts["contact"])[0]])
+    assert second["touchdown_time_s"] == pytest.approx(touch) and 0.02 < touch < 0.03
+    assert second["fall_time_s"] == pytest.approx(touch - 0.02)
+    assert second["restore_time_s"] == pytest.approx(0.03) and second["relift_time_s"] > 0.03
+    text = describe(r.summary)
+    assert "power lost at 10 ms: no touchdown, power back at 15 ms;" in text
+
+
+def test_a_loss_that_starts_as_another_ends_continues_its_outage() -> None:
+    """Losses at 10-20 ms and 20-30 ms: the power never comes on at 20 ms, so the second is
+    part of the first's outage (no new fall, restore at 30 ms); it was reported as a 0 ms
+    fall onto the pads the table had been on since 16 ms."""
+    r = run('[{time=0.01,kind="power_loss",duration=0.01},'
+            '{time=0.02,kind="power_loss",duration=0.01}]')
+    assert not r.timeseries["power_on"][between(r, 0.01, 0.03)].any()
+    first, second = (f for f in r.summary["faults"] if f["kind"] == "power_loss")
+    assert 0.01 < first["touchdown_time_s"] < 0.02
+    assert first["restore_time_s"] == second["restore_time_s"] == pytest.approx(0.03)
+    assert second["within_outage_from_s"] == pytest.approx(0.01)
+    assert second["touchdown_time_s"] is None and second["fall_time_s"] is None
+    assert "power lost at 20 ms: power already off (outage from 10 ms" in describe(r.summary)
+
+
 def test_overlapping_amplifier_fails_keep_the_pair_dead_and_flagged() -> None:
     r = run('[{time=0.01,kind="amplifier_fail",channel="z1",duration=0.03},'
             '{time=0.015,kind="amplifier_fail",channel="z1",duration=0.005}]')

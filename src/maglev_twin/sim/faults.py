@@ -465,70 +465,90 @@ def summarize_faults(plan: FaultSchedule, t: np.ndarray, u_magnet: np.ndarray,
                      contact: np.ndarray, power_on: np.ndarray, dt: float, gap0: np.ndarray
                      ) -> list[dict[str, Any]]:
     """Fault records for summary.json; power_loss ones get touchdown time, impact speed and,
-    if power came back, the re-lift time.
+    if power came back, the re-lift and resettling times.
 
     The table falls once per outage: a loss that starts while an earlier one still holds the
-    power off (nested in it) gets `within_outage_from_s` (the start of the outage) and no
-    touchdown, fall or impact of its own; its restore is the outage's.
-    Touchdown = first logged sample in contact at or after the loss; fall time = touchdown
-    minus the loss (the power goes at the loss, the table falls from there); impact speed = the
-    largest downward speed of a vertical magnet point over the last logged interval before it
+    power off (nested in it, or starting the step the earlier one ends, so that the power
+    never comes on) gets `within_outage_from_s` (the start of the outage) and no touchdown,
+    fall or impact of its own; its restore, re-lift and resettling are the outage's. What follows an outage is its own
+    until the power goes off again: its window runs from the loss to the start of the next
+    outage after its restore (or the end of the log).
+    Touchdown = first logged sample in contact in the window; fall time = touchdown minus the
+    loss (the power goes at the loss, the table falls from there); impact speed = the largest
+    downward speed of a vertical magnet point over the last logged interval before it
     (backward difference of u, m/s; the interval that ends in contact is already braked by
-    the pads); relift = first sample after the restore with every skid
-    free of the pads; resettle = time after the restore from which every |u| stays within
-    SETTLING_BAND of the nominal gap.
+    the pads); restore = first sample with the power on again; relift = first sample after
+    the restore and the touchdown with every skid free of the pads; resettle = time after the
+    restore from which every |u| stays within SETTLING_BAND of the nominal gap to the window's
+    end (a fall caught before touchdown resettles too).
     """
     from .summary import SETTLING_BAND
 
     out = []
-    nested = _nested_losses(plan.records)
+    nested = _nested_losses(plan.records, dt)
     for n, rec in enumerate(plan.records):
         rec = dict(rec)
         if rec["kind"] == "power_loss":
-            loss = rec["time_s"]
-            k0 = int(np.searchsorted(t, loss - dt / 4))
-            hits = np.flatnonzero(contact[k0:]) + k0
-            outage = nested[n]
-            rec.update({"touchdown_time_s": None, "fall_time_s": None,
-                        "impact_speed_m_s": None, "restore_time_s": None,
-                        "relift_time_s": None, "relift_delay_s": None,
-                        "resettle_time_s": None, "within_outage_from_s": outage})
-            if hits.size and hits[0] > 1 and outage is None:  # nested: the table fell already
-                k = int(hits[0])
-                v = (u_magnet[k - 1, VERTICAL] - u_magnet[k - 2, VERTICAL]) / (
-                    t[k - 1] - t[k - 2])
-                rec["touchdown_time_s"] = float(t[k])
-                rec["fall_time_s"] = float(t[k] - loss)
-                rec["impact_speed_m_s"] = float(max(0.0, -v.min()))
-            back = np.flatnonzero(power_on[k0:]) + k0
-            if back.size:
-                kr = int(back[0])
-                rec["restore_time_s"] = float(t[kr])
-                free = np.flatnonzero(~contact[kr:]) + kr
-                if free.size and (hits.size and hits[0] < kr):
-                    rec["relift_time_s"] = float(t[free[0]])
-                    rec["relift_delay_s"] = float(t[free[0]] - t[kr])
-                    gap = np.abs(u_magnet[kr:]) <= SETTLING_BAND * gap0
-                    out_band = np.flatnonzero(~gap.all(axis=1))
-                    if gap[-1].all():
-                        last = out_band[-1] + 1 if out_band.size else 0
-                        rec["resettle_time_s"] = float(t[kr + last] - t[kr])
+            _power_loss_outcome(rec, nested[n], t, u_magnet, contact, power_on, dt,
+                                SETTLING_BAND * gap0)
         out.append(rec)
     return out
 
 
-def _nested_losses(records: Sequence[Mapping[str, Any]]) -> dict[int, float | None]:
+def _power_loss_outcome(rec: dict[str, Any], outage: float | None, t: np.ndarray,
+                        u_magnet: np.ndarray, contact: np.ndarray, power_on: np.ndarray,
+                        dt: float, band: np.ndarray) -> None:
+    """Add to power_loss record `rec` what its outage did (see summarize_faults); `outage`:
+    the start (s) of the outage it is nested in, None if it starts one; `band` (m): each
+    gap's settling band."""
+    k0 = int(np.searchsorted(t, rec["time_s"] - dt / 4))
+    back = np.flatnonzero(power_on[k0:]) + k0
+    kr = int(back[0]) if back.size else None
+    off_again = np.flatnonzero(~power_on[kr:]) + kr if kr is not None else np.empty(0, int)
+    end = int(off_again[0]) if off_again.size else t.size  # the window: [k0, end)
+    rec.update({"touchdown_time_s": None, "fall_time_s": None, "impact_speed_m_s": None,
+                "restore_time_s": None if kr is None else float(t[kr]),
+                "relift_time_s": None, "relift_delay_s": None, "resettle_time_s": None,
+                "within_outage_from_s": outage})
+    hits = np.flatnonzero(contact[k0:end]) + k0
+    kt = int(hits[0]) if hits.size and hits[0] > 1 else None
+    if kt is not None and outage is None:  # nested: the fall is the outage record's
+        v = (u_magnet[kt - 1, VERTICAL] - u_magnet[kt - 2, VERTICAL]) / (t[kt - 1] - t[kt - 2])
+        rec["touchdown_time_s"] = float(t[kt])
+        rec["fall_time_s"] = float(t[kt] - rec["time_s"])
+        rec["impact_speed_m_s"] = float(max(0.0, -v.min()))
+    if kr is None:
+        return
+    if kt is not None:
+        free = np.flatnonzero(~contact[max(kr, kt):end]) + max(kr, kt)
+        if not free.size:
+            return  # still on the pads at the window's end: no re-lift, no resettling
+        rec["relift_time_s"] = float(t[free[0]])
+        rec["relift_delay_s"] = float(t[free[0]] - t[kr])
+    inside = (np.abs(u_magnet[kr:end]) <= band).all(axis=1)
+    if inside.size and inside[-1]:
+        outside = np.flatnonzero(~inside)
+        rec["resettle_time_s"] = float(t[kr + (outside[-1] + 1 if outside.size else 0)]
+                                       - t[kr])
+
+
+def _nested_losses(records: Sequence[Mapping[str, Any]], dt: float
+                   ) -> dict[int, float | None]:
     """For each power_loss record (by index): the start (s) of the outage that already holds
     the power off when it starts, or None if the power is on then (it starts an outage). The
     power is off over the union of the losses' [time_s, end_s) intervals (end_s None: never
-    restored); of losses at one time the first listed starts the outage."""
+    restored), in steps of dt: a loss starting the step an earlier one ends continues its
+    outage; of losses at one time the first listed starts the outage."""
+    def step(x: float) -> float:
+        return round(x / dt)
+
     losses = sorted((r["time_s"], j) for j, r in enumerate(records) if r["kind"] == "power_loss")
     out: dict[int, float | None] = {}
     start, end = None, -math.inf
     for t, j in losses:
         stop = records[j]["end_s"]
-        stop = math.inf if stop is None else stop
-        if start is not None and t < end:
+        stop = math.inf if stop is None else step(stop)
+        if start is not None and step(t) <= end:
             out[j] = start
             end = max(end, stop)
         else:
