@@ -263,6 +263,18 @@ def test_a_sweep_the_disk_cannot_hold_is_refused_before_the_work(tmp_path, capsy
     assert list(disk.iterdir()) == []
 
 
+def test_a_folder_named_like_a_chunk_is_refused_before_the_work(tmp_path, capsys):
+    """chunks/chunk_00000.parquet as a folder: one line before any work (it was found only
+    when the computed chunk could not be written)."""
+    out = tmp_path / "out"
+    (out / "chunks" / "chunk_00000.parquet").mkdir(parents=True)
+    path = write_sweep(tmp_path, duration=None, evaluate=("linear",))
+    assert main(["sweep", str(path), "--out", str(out), "--scheduler", "tcp://127.0.0.1:1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "chunk_00000.parquet is a folder" in err[0], err
+    assert not (out / "manifest.json").exists()
+
+
 # ---------------------------------------------------------------- lazy points, small tasks
 
 def test_grid_points_are_generated_per_chunk_and_tasks_carry_only_their_own(tmp_path):

@@ -631,6 +631,10 @@ def plan(sweep: Sweep, out: str | Path, figure: bool = True) -> tuple[bool, list
     present = sorted(int(m.group(1)) for p in (chunk_dir.iterdir() if chunk_dir.is_dir()
                                                 else ())
                      if (m := re.fullmatch(r"chunk_(\d+)\.parquet", p.name)))
+    for c in present:
+        if chunk_path(out, c).is_dir():
+            raise ParameterError(f"--out: {chunk_path(out, c)} is a folder, and the sweep "
+                                 "writes a chunk of that name")
     reusable = [c for c in present if c < sweep.n_chunks and _reusable(sweep, out, c)]
     values = sweep.n_points * len(sweep.schema())
     names = OUTPUTS if figure else OUTPUTS[:-1]

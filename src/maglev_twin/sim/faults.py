@@ -470,9 +470,9 @@ def summarize_faults(plan: FaultSchedule, t: np.ndarray, u_magnet: np.ndarray,
     The table falls once per outage: a loss that starts while an earlier one still holds the
     power off (nested in it, or starting the step the earlier one ends, so that the power
     never comes on) gets `within_outage_from_s` (the start of the outage) and no touchdown,
-    fall or impact of its own; its restore, re-lift and resettling are the outage's. What follows an outage is its own
-    until the power goes off again: its window runs from the loss to the start of the next
-    outage after its restore (or the end of the log).
+    fall or impact of its own; its restore, re-lift and resettling are the outage's. What
+    follows an outage is its own until the power goes off again: its window runs from the
+    loss to the start of the next outage after its restore (or the end of the log).
     Touchdown = first logged sample in contact in the window; fall time = touchdown minus the
     loss (the power goes at the loss, the table falls from there); impact speed = the largest
     downward speed of a vertical magnet point over the last logged interval before it
