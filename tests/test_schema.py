@@ -69,6 +69,7 @@ BAD_SCENARIOS = [
     ({"events": [{"time": 0.1, "kind": "sensor_dropout", "channel": "z1", "value": "lost"}]},
      "$.events[0]"),
     ({"events": [{"time": 0.1, "kind": "hammer"}]}, "$.events[0].kind"),
+    ({"events": [{"time": 0.1, "kind": "power_restore", "duration": 0.01}]}, "$.events[0]"),
     ({"controler": {}}, "$: Additional properties"),
 ]
 

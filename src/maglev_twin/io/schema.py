@@ -134,7 +134,8 @@ def _event_value_schema(form: sc.EventValue, kind: str) -> JsonSchema:
 
 
 def _event_rules() -> Iterator[JsonSchema]:
-    """One if/then rule per event kind: its value, and which of channel and seed it takes."""
+    """One if/then rule per event kind: its value, and which of channel, seed and duration it
+    takes."""
     for kind, form in sc.EVENT_VALUES.items():
         props: dict[str, Any] = {"value": _event_value_schema(form, kind) if form.specs
                                  else False}
@@ -145,6 +146,8 @@ def _event_rules() -> Iterator[JsonSchema]:
             props["channel"] = False
         if kind != "sensor_noise":
             props["seed"] = False
+        if kind == "power_restore":  # an instant: it ends every loss then in force
+            props["duration"] = False
         then: JsonSchema = {"properties": props}
         if required:
             then["required"] = required
