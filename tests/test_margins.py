@@ -102,13 +102,19 @@ def test_margins_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None
     assert not (tmp_path / "m").exists()
 
 
-def test_gains_near_the_smallest_double_are_the_no_gain_loop_without_warnings(tmp_path, capsys):
-    """K_p = K_i = K_d = 1e-300 (in range) is the loop with no gain: |S| = 1, no gain
-    crossover (printed "none", not "nan"), and no RuntimeWarning (scipy's balancing warned
-    casting its unused permutation once the scales reached 2^491)."""
+@pytest.mark.parametrize("gains", [
+    "kp = 1e-300\nkd = 1e-300\nki = 1e-300\ntd = 1.0",
+    "kp = 0.0\nkd = 1e-310\nki = 0.0",
+    "kp = 0.0\nkd = 5e-324\nki = 0.0",
+], ids=["1e-300", "subnormal-kd", "smallest-kd"])
+def test_gains_near_the_smallest_double_are_the_no_gain_loop_without_warnings(tmp_path, capsys,
+                                                                              gains):
+    """Gains of 1e-300 or a subnormal K_d (in range) are the loop with no gain: |S| = 1, no
+    gain crossover (printed "none", not "nan"), and no RuntimeWarning (scipy's balancing
+    warned casting its unused permutation once the scales reached 2^491; 1/|L| overflowed at
+    a phase crossover of a subnormal loop)."""
     toml = tmp_path / "tiny.toml"
-    toml.write_text('[scenario]\nname = "tiny"\n[parameters.control.vertical]\n'
-                    'kp = 1e-300\nkd = 1e-300\nki = 1e-300\ntd = 1.0\n')
+    toml.write_text(f'[scenario]\nname = "tiny"\n[parameters.control.vertical]\n{gains}\n')
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert main(["margins", str(toml)]) == 0

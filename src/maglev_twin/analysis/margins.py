@@ -81,6 +81,13 @@ class Margins:
                 "gm_low_db": float(decibels(self.gm_low))}
 
 
+def _gain_to_one(value: complex) -> float:
+    """1/|value|: the gain that brings a loop value to magnitude 1 (inf, without an overflow
+    warning, for a subnormal or zero |value|: a loop with next to no gain)."""
+    with np.errstate(over="ignore", divide="ignore"):
+        return float(np.float64(1.0) / np.abs(value))
+
+
 def decibels(x: np.ndarray | float) -> np.ndarray:
     """20 log10 |x| (dB), elementwise: -inf for a gain of 0 (a loop with no gain), inf for an
     infinite or undefined (NaN) one, without a warning."""
@@ -188,13 +195,13 @@ def loop_margins(loop: control.LTI, channel: str = "", omega: np.ndarray = OMEGA
         w = omega[k] * (omega[k + 1] / omega[k]) ** f
         val = resp(w)[0]
         if val.real < 0:
-            factor = 1.0 / abs(val)
+            factor = _gain_to_one(val)
             if factor > 1:
                 gm_high = min(gm_high, factor)
             else:
                 gm_low = max(gm_low, factor)
     if dt and abs(lw[-1].imag) <= 1e-9 * abs(lw[-1]) and lw[-1].real < 0:
-        factor = 1.0 / abs(lw[-1])  # L is real at Nyquist: a crossover without a sign change
+        factor = _gain_to_one(lw[-1])  # L is real at Nyquist: a crossover without a sign change
         if factor > 1:
             gm_high = min(gm_high, factor)
         else:
