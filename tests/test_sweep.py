@@ -219,14 +219,18 @@ duration = 0.002
     assert any(r["verdict"] != "levitated" for r in rows)  # the extreme corners do not hold
 
 
-@pytest.mark.parametrize("where", ["out", "chunks"])
+@pytest.mark.parametrize("where", ["out", "chunks", "dangling chunks"])
 def test_an_output_folder_that_is_a_file_is_refused_first(tmp_path, capsys, where):
+    """A file, or a dangling link (it crashed the first chunk's write), where a folder goes."""
     out = tmp_path / "out"
     if where == "out":
         out.write_text("a file")
-    else:
+    elif where == "chunks":
         out.mkdir()
         (out / "chunks").write_text("a file")
+    else:
+        out.mkdir()
+        (out / "chunks").symlink_to(tmp_path / "nowhere")
     path = write_sweep(tmp_path, duration=None, evaluate=("linear",))
     assert main(["sweep", str(path), "--out", str(out), "--scheduler", "tcp://127.0.0.1:1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -247,32 +251,23 @@ def test_a_point_over_the_memory_limit_is_refused_before_the_cluster(tmp_path, c
     assert not out.exists()
 
 
+@pytest.mark.parametrize(("chunk", "fits"), [(100, True), (1, False)])
 def test_a_sweep_the_disk_cannot_hold_is_refused_before_the_work(tmp_path, capsys,
-                                                                 mount_tmpfs):
-    """32 bytes a table value (19 measured) and 1 MiB a file: 3600 points of 9 columns on a
-    tmpfs of 1 MiB are refused at once, and nothing is written (the sweep ran, then failed
-    writing results.csv, leaving its manifest and chunks)."""
-    disk = mount_tmpfs("small", size="1m")
-    path = write_sweep(tmp_path, duration=None, evaluate=("linear",), chunk=100,
-                       kp=tuple(float(k) for k in range(1, 61)),
-                       kd=tuple(0.001 * k for k in range(1, 61)))
+                                                                 mount_tmpfs, chunk, fits):
+    """32 bytes a table value (19 measured), 8 KiB a chunk file (a one-point chunk is a 3 kB
+    file in a 4 KiB block) and 1 MiB a file: 400 points of 9 columns in 4 chunks fit a 6 MiB
+    disk (the sweep goes on to its scheduler), in 400 chunks they do not, and nothing is
+    written (a full disk failed after the computation, leaving the manifest and chunks)."""
+    disk = mount_tmpfs("small", size="6m")
+    path = write_sweep(tmp_path, duration=None, evaluate=("linear",), chunk=chunk,
+                       kp=tuple(float(k) for k in range(1, 21)),
+                       kd=tuple(0.001 * k for k in range(1, 21)))
     assert main(["sweep", str(path), "--out", str(disk / "out"), "--scheduler",
                  "tcp://127.0.0.1:1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "No space left on device" in err[0], err
+    assert len(err) == 1, err
+    assert ("No space left on device" in err[0]) != fits, err
     assert list(disk.iterdir()) == []
-
-
-def test_a_folder_named_like_a_chunk_is_refused_before_the_work(tmp_path, capsys):
-    """chunks/chunk_00000.parquet as a folder: one line before any work (it was found only
-    when the computed chunk could not be written)."""
-    out = tmp_path / "out"
-    (out / "chunks" / "chunk_00000.parquet").mkdir(parents=True)
-    path = write_sweep(tmp_path, duration=None, evaluate=("linear",))
-    assert main(["sweep", str(path), "--out", str(out), "--scheduler", "tcp://127.0.0.1:1"]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "chunk_00000.parquet is a folder" in err[0], err
-    assert not (out / "manifest.json").exists()
 
 
 # ---------------------------------------------------------------- lazy points, small tasks

@@ -122,6 +122,9 @@ OUTPUTS = (MANIFEST, "results.parquet", "results.csv", "sweep.png")
 VALUE_BYTES = 32
 """Disk allowed per table value (bytes), the chunk's copy, results.parquet and results.csv
 together (measured: 19 bytes for a 1000-point linear grid of 9 columns)."""
+CHUNK_FILE_BYTES = 8192
+"""Disk allowed per chunk file beyond its values (bytes): a one-point chunk is a 3 kB
+parquet file, a 4 KiB block on disk (measured)."""
 _META_KEY = b"maglev_twin.sweep"
 
 
@@ -611,7 +614,7 @@ def _read_manifest(sweep: Sweep, out: Path) -> bool:
 def _check_out(out: Path) -> None:
     """The output folder can be a sweep folder: a folder (or nothing yet) we can write."""
     for path in (out, out / "chunks"):
-        if path.exists() and not path.is_dir():
+        if os.path.lexists(path) and not path.is_dir():  # a dangling link is no folder either
             raise ParameterError(f"{path}: exists and is not a folder")
     existing = next(p for p in (out, *out.parents) if p.exists())
     if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
@@ -621,7 +624,8 @@ def _check_out(out: Path) -> None:
 def plan(sweep: Sweep, out: str | Path, figure: bool = True) -> tuple[bool, list[int]]:
     """(manifest present, reusable chunk indices) of `out`, after refusing a folder the sweep
     cannot fill (OutputError: not a folder, unwritable, or short of VALUE_BYTES per table
-    value and FILE_MIN_FREE_BYTES per file); nothing is written."""
+    value, CHUNK_FILE_BYTES per chunk to compute and FILE_MIN_FREE_BYTES per file); nothing
+    is written."""
     from .files import FILE_MIN_FREE_BYTES, OutputFolder, check_outputs
 
     out = Path(out)
@@ -638,8 +642,9 @@ def plan(sweep: Sweep, out: str | Path, figure: bool = True) -> tuple[bool, list
     reusable = [c for c in present if c < sweep.n_chunks and _reusable(sweep, out, c)]
     values = sweep.n_points * len(sweep.schema())
     names = OUTPUTS if figure else OUTPUTS[:-1]
-    check_outputs(OutputFolder("--out", out, names,
-                               values * VALUE_BYTES + FILE_MIN_FREE_BYTES * len(names)))
+    pending = sweep.n_chunks - len(reusable)
+    check_outputs(OutputFolder("--out", out, names, values * VALUE_BYTES
+                               + pending * CHUNK_FILE_BYTES + FILE_MIN_FREE_BYTES * len(names)))
     return has_manifest, reusable
 
 
