@@ -1,8 +1,11 @@
 """Every kind of bad input to `simulate`: one line naming file and key, exit 2, no output."""
 
+import io
 import os
+import zipfile
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from maglev_twin.cli import main
@@ -179,20 +182,47 @@ def test_an_option_that_sets_a_key_is_named_with_it(capsys):
     assert len(err.splitlines()) == 1
 
 
-@pytest.mark.parametrize("content", [b"", b"PK\x03\x04", b"not a zip at all"],
-                         ids=["empty", "truncated", "garbage"])
-def test_every_npz_reader_refuses_an_unreadable_file_in_one_line(tmp_path, capsys, content):
+def _bare_npy() -> bytes:
+    buffer = io.BytesIO()
+    np.save(buffer, np.zeros(3))
+    return buffer.getvalue()
+
+
+def _npz(**members: bytes | np.ndarray) -> bytes:
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w") as z:
+        for name, value in members.items():
+            if isinstance(value, np.ndarray):
+                inner = io.BytesIO()
+                np.save(inner, value)
+                value = inner.getvalue()
+            z.writestr(name, value)
+    return buffer.getvalue()
+
+
+@pytest.mark.parametrize(("content", "needle"), [
+    (b"", "not a readable .npz file"),
+    (b"PK\x03\x04", "not a readable .npz file"),
+    (b"not a zip at all", "not a readable .npz file"),
+    (_bare_npy(), "a single array, not an npz archive"),  # was a TypeError traceback
+    (_npz(t=b"garbage"), "member 't' is not a .npy array"),  # an AttributeError
+    (_npz(**{"t.npy": np.array(["a", "b"]), "A.npy": np.array(["a"])}),
+     "expected numbers, got an array of <U1"),  # a ValueError in identify and plot
+], ids=["empty", "truncated", "garbage", "bare-npy", "raw-member", "text-array"])
+def test_every_npz_reader_refuses_an_unreadable_file_in_one_line(tmp_path, capsys, content,
+                                                                 needle):
     """plot's timeseries.npz, identify's measurement and a state_space controller's file: an
-    empty, truncated or foreign .npz is one line (an empty one was an EOFError traceback)."""
+    empty, truncated or foreign .npz, a bare .npy, a member that is no array, or text where
+    numbers go, is one line (each was a traceback in at least one of the three)."""
     run = tmp_path / "run"
     run.mkdir()
     (run / "summary.json").write_text("{}")
     for path in (run / "timeseries.npz", tmp_path / "m.npz", tmp_path / "law.npz"):
         path.write_bytes(content)
-    check_one_line(capsys, main(["plot", str(run)]), "not a readable .npz file")
+    check_one_line(capsys, main(["plot", str(run)]), needle)
     check_one_line(capsys, main(["identify", str(tmp_path / "m.npz"), "--scenario",
                                  str(ROOT / "scenarios" / "liftoff.toml"), "--fit", "table.mass",
-                                 "--out", str(tmp_path / "id")]), "not a readable .npz file")
+                                 "--out", str(tmp_path / "id")]), needle)
     toml = tmp_path / "ss.toml"
     toml.write_text('[scenario]\nname = "ss"\n[controller]\nkind = "state_space"\n'
                     'file = "law.npz"\n')

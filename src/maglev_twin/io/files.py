@@ -462,14 +462,36 @@ def atomic_write_text(path: str | Path, text: str) -> Path:
     return atomic_write_bytes(path, text.encode("utf-8"))
 
 
+LABEL_ARRAYS = ("channels", "pose_names")
+"""The text arrays of a run's timeseries.npz (and of identify's frequency data): column
+labels; every other array of an .npz the tool reads holds numbers."""
+
+
 def load_npz(path: Path) -> dict[str, np.ndarray]:
     """Every array of the .npz file at `path` (no pickles), or a ParameterError "<path>: not a
-    readable .npz file (<why>)" for one that is empty, truncated or not an npz."""
+    readable .npz file (<why>)" for one that is empty, truncated, not an npz archive (a bare
+    .npy array, say) or holding a member that is not an array, or "<path>: <name>: expected
+    numbers" for an array of anything but numbers or booleans, LABEL_ARRAYS apart."""
     try:
-        with np.load(path, allow_pickle=False) as data:
-            return {k: data[k] for k in data.files}
+        data = np.load(path, allow_pickle=False)
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
         raise ParameterError(f"{path}: not a readable .npz file ({exc})") from None
+    if not isinstance(data, np.lib.npyio.NpzFile):
+        raise ParameterError(f"{path}: not a readable .npz file (a single array, not an npz "
+                             "archive of named arrays)")
+    with data:
+        try:
+            arrays = {k: data[k] for k in data.files}
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+            raise ParameterError(f"{path}: not a readable .npz file ({exc})") from None
+    for name, value in arrays.items():
+        if not isinstance(value, np.ndarray):
+            raise ParameterError(f"{path}: not a readable .npz file (member {name!r} is not "
+                                 "a .npy array)")
+        if name not in LABEL_ARRAYS and value.dtype.kind not in "biufc":
+            raise ParameterError(f"{path}: {name}: expected numbers, got an array of "
+                                 f"{value.dtype}")
+    return arrays
 
 
 def json_safe(obj: Any) -> Any:
