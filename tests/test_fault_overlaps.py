@@ -94,6 +94,38 @@ def test_a_loss_that_starts_as_another_ends_continues_its_outage() -> None:
     assert "power lost at 20 ms: power already off (outage from 10 ms" in describe(r.summary)
 
 
+def test_a_restore_ends_a_loss_that_has_a_duration() -> None:
+    """A 30 ms loss at 10 ms cut short by a power_restore at 15 ms ends at 15 ms (its record
+    said 40 ms, so a loss at 30 ms counted as nested and nobody reported the touchdown at
+    36.4 ms)."""
+    r = run('[{time=0.01,kind="power_loss",duration=0.03},{time=0.015,kind="power_restore"},'
+            '{time=0.03,kind="power_loss",duration=0.01}]')
+    first, second = (f for f in r.summary["faults"] if f["kind"] == "power_loss")
+    assert first["end_s"] == pytest.approx(0.015) and first["touchdown_time_s"] is None
+    assert second["within_outage_from_s"] is None
+    touch = float(r.timeseries["t"][np.flatnonzero(r.timeseries["contact"])[0]])
+    assert second["touchdown_time_s"] == pytest.approx(touch) and 0.03 < touch < 0.04
+    ends = [e["time_s"] for e in r.summary["events"] if e["detail"] == "power_loss ends"]
+    assert ends == pytest.approx([0.015, 0.04])
+
+
+def test_a_loss_that_finds_the_table_on_its_pads_has_no_fall() -> None:
+    """Power back at 16.2 ms, the table lands at 16.4 ms anyway, the power goes again at
+    16.5 ms: the second loss finds the table on its pads (it reported a 0 ms fall)."""
+    r = run('[{time=0.01,kind="power_loss",duration=0.0062},'
+            '{time=0.0165,kind="power_loss",duration=0.01}]')
+    ts = r.timeseries
+    at = int(np.searchsorted(ts["t"], 0.0165 - 1e-9))
+    assert ts["contact"][at]
+    first, second = (f for f in r.summary["faults"] if f["kind"] == "power_loss")
+    assert 0.0162 < first["touchdown_time_s"] < 0.0165 and first["relift_time_s"] is None
+    assert not first["on_pads_at_loss"] and second["on_pads_at_loss"]
+    assert second["touchdown_time_s"] is None and second["fall_time_s"] is None
+    assert second["relift_time_s"] > 0.0265
+    assert "power lost at 16.5 ms: the table already on its pads (no fall)" in describe(
+        r.summary)
+
+
 def test_overlapping_amplifier_fails_keep_the_pair_dead_and_flagged() -> None:
     r = run('[{time=0.01,kind="amplifier_fail",channel="z1",duration=0.03},'
             '{time=0.015,kind="amplifier_fail",channel="z1",duration=0.005}]')

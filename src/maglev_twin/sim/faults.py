@@ -406,10 +406,11 @@ def build_schedule(events: Sequence[Event], p: Parameters, dt: float, steps: int
     records = []
     for _, e in faults:
         end_s = None if e.duration is None else e.time + e.duration
-        if e.kind == "power_loss" and e.duration is None:
+        if e.kind == "power_loss":  # a power_restore before its end ends it there
             on = _step(e.time, dt)
             later = [r for r in restores if r > on]
-            end_s = later[0] * dt if later else None
+            if later and (e.duration is None or later[0] < _step(end_s, dt)):
+                end_s = later[0] * dt
         rec: dict[str, Any] = {"kind": e.kind, "time_s": e.time, "end_s": end_s,
                                "channels": [CHANNELS[k] for k in e.channels],
                                "value": list(e.value) if e.value else (e.mode or None)}
@@ -473,9 +474,11 @@ def summarize_faults(plan: FaultSchedule, t: np.ndarray, u_magnet: np.ndarray,
     fall or impact of its own; its restore, re-lift and resettling are the outage's. What
     follows an outage is its own until the power goes off again: its window runs from the
     loss to the start of the next outage after its restore (or the end of the log).
-    Touchdown = first logged sample in contact in the window; fall time = touchdown minus the
-    loss (the power goes at the loss, the table falls from there); impact speed = the largest
-    downward speed of a vertical magnet point over the last logged interval before it
+    A loss that finds the table on its pads (`on_pads_at_loss`: an earlier outage's landing
+    not yet lifted off) has no fall either. Touchdown = first logged sample in contact in
+    the window; fall time = touchdown minus the loss (the power goes at the loss, the table
+    falls from there); impact speed = the largest downward speed of a vertical magnet point
+    over the last logged interval before it
     (backward difference of u, m/s; the interval that ends in contact is already braked by
     the pads); restore = first sample with the power on again; relift = first sample after
     the restore and the touchdown with every skid free of the pads; resettle = time after the
@@ -506,13 +509,14 @@ def _power_loss_outcome(rec: dict[str, Any], outage: float | None, t: np.ndarray
     kr = int(back[0]) if back.size else None
     off_again = np.flatnonzero(~power_on[kr:]) + kr if kr is not None else np.empty(0, int)
     end = int(off_again[0]) if off_again.size else t.size  # the window: [k0, end)
+    on_pads = bool(k0 < t.size and contact[k0])
     rec.update({"touchdown_time_s": None, "fall_time_s": None, "impact_speed_m_s": None,
                 "restore_time_s": None if kr is None else float(t[kr]),
                 "relift_time_s": None, "relift_delay_s": None, "resettle_time_s": None,
-                "within_outage_from_s": outage})
+                "within_outage_from_s": outage, "on_pads_at_loss": on_pads})
     hits = np.flatnonzero(contact[k0:end]) + k0
     kt = int(hits[0]) if hits.size and hits[0] > 1 else None
-    if kt is not None and outage is None:  # nested: the fall is the outage record's
+    if kt is not None and outage is None and not on_pads:  # else no fall of its own
         v = (u_magnet[kt - 1, VERTICAL] - u_magnet[kt - 2, VERTICAL]) / (t[kt - 1] - t[kt - 2])
         rec["touchdown_time_s"] = float(t[kt])
         rec["fall_time_s"] = float(t[kt] - rec["time_s"])

@@ -192,6 +192,8 @@ def _power_loss_outcome(rec: Mapping[str, Any]) -> str:
     text = f"power lost at {_ms(rec['time_s'])}: "
     if rec.get("within_outage_from_s") is not None:
         text += f"power already off (outage from {_ms(rec['within_outage_from_s'])}, no new fall)"
+    elif rec.get("on_pads_at_loss"):
+        text += "the table already on its pads (no fall)"
     elif rec["touchdown_time_s"] is None:
         text += "no touchdown"
     else:
