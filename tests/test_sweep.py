@@ -238,16 +238,20 @@ def test_an_output_folder_that_is_a_file_is_refused_first(tmp_path, capsys, wher
     assert not (tmp_path / "out" / "manifest.json").exists()
 
 
-def test_a_point_over_the_memory_limit_is_refused_before_the_cluster(tmp_path, capsys):
-    """A twin sweep's points are checked against simulation.memory_limit_mb up front: one
-    line naming the point, nothing written, no cluster started (it failed in a worker after
-    about 5 s and left manifest.json)."""
-    path = write_sweep(tmp_path, duration=20, kp=(20.0,), kd=(0.03,),
-                       extra='"simulation.log_interval" = [1, 2]')
+@pytest.mark.parametrize("n_kp", [1, 112])
+def test_a_point_over_the_memory_limit_is_refused_before_the_cluster(tmp_path, capsys, n_kp):
+    """A twin sweep's points are checked against simulation.memory_limit_mb up front, in a
+    grid of over UPFRONT_POINTS points too (every combination of the memory keys): one line
+    naming the point, nothing written, no cluster started (it failed in a worker after the
+    cluster start and left manifest.json)."""
+    path = write_sweep(tmp_path, duration=None, kp=tuple(20.0 + k for k in range(n_kp)),
+                       kd=(0.03,), extra='"simulation.duration" = [0.001, 0.5, 0.001]\n'
+                       '"simulation.log_interval" = [100, 1, 100]\n'
+                       '"simulation.memory_limit_mb" = [100.0]')
     out = tmp_path / "out"
     assert main(["sweep", str(path), "--out", str(out), "--scheduler", "tcp://127.0.0.1:1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "point 0: simulation.memory_limit_mb: this run would keep" in err[0]
+    assert len(err) == 1 and "point 4: simulation.memory_limit_mb: this run would keep" in err[0]
     assert not out.exists()
 
 

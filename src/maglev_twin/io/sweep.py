@@ -32,10 +32,12 @@ Keys varied by the sweep may not overlap: no key may equal or contain another (f
 ``simulation.duration``: the table would otherwise show durations that were not run.
 
 Validation: before anything runs, every point of a sweep of up to UPFRONT_POINTS points is
-validated as a scenario; in a larger grid, every value of every key (the other keys at their
-first value) and the grid's corners; in a larger Monte Carlo sweep, the first UPFRONT_POINTS
-samples. Each worker validates its own points again; an invalid point there stops the sweep
-with the same one-line error, and the chunks already written stay valid for a rerun.
+validated as a scenario (and, for twin runs, against its memory limit); in a larger grid,
+every value of every key (the other keys at their first value), the grid's corners and every
+combination of the keys a run's memory depends on (MEMORY_KEYS, up to MEMORY_COMBINATIONS);
+in a larger Monte Carlo sweep, the first UPFRONT_POINTS samples. Each worker validates its
+own points again; an invalid point there stops the sweep with the same one-line error, and
+the chunks already written stay valid for a rerun.
 
 Output folder: ``manifest.json`` (written only once the Dask cluster is connected),
 ``chunks/chunk_NNNNN.parquet`` written atomically as chunks finish, then ``results.parquet``,
@@ -108,6 +110,11 @@ SWEEP_KEYS = ("scenario", "evaluate", "chunk_size", "duration")
 DISTRIBUTIONS = {"normal": ("mean", "std"), "uniform": ("low", "high")}
 UPFRONT_POINTS = 1000
 """At most this many points are validated in the driver before the sweep starts."""
+MEMORY_KEYS = frozenset({"simulation.duration", "simulation.timestep",
+                         "simulation.log_interval", "simulation.memory_limit_mb"})
+"""The keys a twin run's memory estimate depends on (sim/twin.memory_estimate)."""
+MEMORY_COMBINATIONS = 10_000
+"""A grid's combinations of MEMORY_KEYS values are all validated up front, up to this many."""
 CONNECT_TIMEOUT_S = 5.0
 """How long `--scheduler` may take to answer (s)."""
 TASKS_PER_THREAD = 2
@@ -355,8 +362,9 @@ def _check_overlaps(keys: Sequence[str], table: str, duration: float | None) -> 
 
 def _upfront_ids(sweep: Sweep, limit: int) -> list[int]:
     """Points validated before the sweep starts: all of a sweep of at most `limit` points;
-    else, in a grid, every value of every key (the other keys at their first value) and the
-    grid's corners, and in a Monte Carlo sweep the first `limit` samples."""
+    else, in a grid, every value of every key (the other keys at their first value), the
+    grid's corners and every combination of the MEMORY_KEYS it varies (up to
+    MEMORY_COMBINATIONS), and in a Monte Carlo sweep the first `limit` samples."""
     n = sweep.n_points
     if n <= limit:
         return list(range(n))
@@ -372,6 +380,14 @@ def _upfront_ids(sweep: Sweep, limit: int) -> list[int]:
     if len(shape) <= 10:
         for corner in itertools.product(*((0, s - 1) for s in shape)):
             ids.add(int(np.ravel_multi_index(corner, shape)))
+    # every combination of the keys a run's memory depends on (the others at their first)
+    memory = [k for k, key in enumerate(sweep.keys) if key in MEMORY_KEYS]
+    if memory and math.prod(shape[k] for k in memory) <= MEMORY_COMBINATIONS:
+        for values in itertools.product(*(range(shape[k]) for k in memory)):
+            index = [0] * len(shape)
+            for k, j in zip(memory, values, strict=True):
+                index[k] = j
+            ids.add(int(np.ravel_multi_index(index, shape)))
     return sorted(ids)
 
 
