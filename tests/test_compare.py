@@ -154,6 +154,7 @@ def test_compare_bad_input_one_line_nothing_written(tmp_path: Path, text: str, n
     assert main(["compare", str(path), "--out", str(out), "--rrd", str(tmp_path / "x.rrd")]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and needle in err
+    assert err.count(str(path)) == 1  # the file is named once (it was named twice)
     assert not out.exists() and not (tmp_path / "x.rrd").exists()
 
 

@@ -136,6 +136,35 @@ def test_overlapping_amplifier_fails_keep_the_pair_dead_and_flagged() -> None:
     assert r.summary["verdict"] == "levitated"
     cleared = [e["time_s"] for e in r.summary["events"] if e["kind"] == "fault_cleared"]
     assert cleared == pytest.approx([0.04])
+    ends = [e for e in r.summary["events"] if e["kind"] == "fault_ends"]  # the inner end
+    assert [e["time_s"] for e in ends] == pytest.approx([0.02])
+    assert ends[0]["detail"] == "amplifier_fail ends; another amplifier_fail still in force"
+
+
+def test_a_gain_that_changes_back_inside_a_longer_fault_is_an_event() -> None:
+    """amplifier_gain x0.5 over 10-30 ms and another x0.5 over 15-20 ms: the gain goes 0.5,
+    0.25, 0.5; its change at 20 ms has an events entry (there was none)."""
+    r = run('[{time=0.01,kind="amplifier_gain",channel="z1",value=0.5,duration=0.02},'
+            '{time=0.015,kind="amplifier_gain",channel="z1",value=0.5,duration=0.005}]')
+    events = [(e["time_s"], e["kind"]) for e in r.summary["events"]
+              if e["kind"] in ("fault_ends", "fault_cleared")]
+    assert events == [(pytest.approx(0.02), "fault_ends"), (pytest.approx(0.03), "fault_cleared")]
+
+
+def test_faults_after_the_end_of_the_run_are_not_reported_as_outcomes() -> None:
+    """An amplifier_fail at the run's last instant and a power_loss after it never act: they
+    are under faults_not_reached, not in faults (whose records and the summary line said
+    "power lost at 500 ms: no touchdown, power not restored")."""
+    r = run('[{time=0.0,kind="sensor_stuck",channel="z1"},'
+            '{time=0.04,kind="amplifier_fail",channel="z2"},{time=0.5,kind="power_loss"}]',
+            duration=0.04)
+    assert r.timeseries["power_on"].all() and not r.timeseries["fault_active"][:, 1].any()
+    assert [f["kind"] for f in r.summary["faults"]] == ["sensor_stuck"]
+    assert [(f["kind"], f["time_s"]) for f in r.summary["faults_not_reached"]] == [
+        ("amplifier_fail", 0.04), ("power_loss", 0.5)]
+    text = describe(r.summary)
+    assert "power lost" not in text and "2 faults scheduled at or after the run's end" in text
+    assert all(e["time_s"] < 0.04 for e in r.summary["events"])
 
 
 def test_a_shorter_dropout_inside_a_stuck_sensor_gives_the_stuck_reading_back() -> None:
@@ -197,3 +226,19 @@ def test_off_centre_payload_is_carried_by_the_pairs_near_it() -> None:
     a, x, mg = sc.params.geometry.a, 0.05, 1.0 * sc.params.table.gravity
     assert extra_front == pytest.approx(mg * (a + x) / (2 * a), rel=0.02)
     assert extra_back == pytest.approx(mg * (a - x) / (2 * a), rel=0.02)
+
+
+def test_a_touchdown_after_a_fault_ended_is_said_to_come_after_its_end() -> None:
+    """z1 fails 10-20 ms, all vertical pairs from 15 ms: the table lands at 21.4 ms, after
+    the z1 fault ended (it read as the z1 fault's touchdown); a 2 µs dropout at 20 ms reads
+    "for 2 µs" (it read "at 20 ms to 20 ms")."""
+    r = run('[{time=0.01,kind="amplifier_fail",channel="z1",duration=0.01},'
+            '{time=0.015,kind="amplifier_fail",channel="vertical"},'
+            '{time=0.02,kind="sensor_dropout",channel="z3",duration=2e-6}]', duration=0.04)
+    touch = next(e["time_s"] for e in r.summary["events"] if e["kind"] == "touchdown")
+    assert 0.02 < touch < 0.025
+    text = describe(r.summary)
+    assert f"amplifier_fail z1 at 10 ms to 20 ms: touchdown at {touch * 1e3:.4g} ms (after its " \
+           "end)" in text
+    assert f"amplifier_fail z1,z2,z3,z4 at 15 ms: touchdown at {touch * 1e3:.4g} ms;" in text
+    assert "sensor_dropout z3 at 20 ms for 2 µs:" in text

@@ -53,8 +53,8 @@ def run(args: argparse.Namespace) -> int:
 
     scenario = load_scenario(args.scenario)
     if scenario.fault_kinds:
-        raise ParameterError(f"{args.scenario}: {scenario.linear_note()}; compare sets the "
-                             "twin against it, so it takes force and torque events only")
+        raise ParameterError(f"{scenario.linear_note()}; compare sets the twin against it, "
+                             "so it takes force and torque events only")
     pid = scenario.controller.kind == "pid"  # the A-D sets and the sweep vary the PID gains
     outputs: list[OutputFile | OutputFolder] = []
     if args.out is not None:

@@ -116,7 +116,7 @@ def _marker_events(summary: Mapping[str, Any]) -> dict[str, list[float]]:
     out: dict[str, list[float]] = {}
     for ev in summary.get("events", []):
         kind = str(ev["kind"])
-        if kind in fault_kinds or kind in ("fault_cleared", "power_restore"):
+        if kind in fault_kinds or kind in ("fault_cleared", "fault_ends", "power_restore"):
             continue
         times = out.setdefault(kind, [])
         if not any(abs(float(ev["time_s"]) - s) < 1e-9 for s in times):

@@ -217,14 +217,17 @@ def _fault_outcome(rec: Mapping[str, Any], events: list[dict[str, Any]]) -> str:
     if rec["kind"] == "power_loss":
         return _power_loss_outcome(rec)
     where = f" {','.join(rec['channels'])}" if rec["channels"] else ""
-    until = f" to {_ms(rec['end_s'])}" if rec["end_s"] is not None else ""
+    end = rec["end_s"]
+    until = "" if end is None else (f" to {_ms(end)}" if _ms(end) != _ms(rec["time_s"])
+                                    else f" for {(end - rec['time_s']) * 1e6:.3g} µs")
     text = f"{rec['kind']}{where} at {_ms(rec['time_s'])}{until}: "
     after = [e for e in events if e["kind"] in ("touchdown", "divergence")
              and e["time_s"] >= rec["time_s"]]
     if not after:
         return text + "no touchdown"
+    late = " (after its end)" if end is not None and after[0]["time_s"] >= end else ""
     return text + ("touchdown" if after[0]["kind"] == "touchdown" else "diverged") + \
-        f" at {_ms(after[0]['time_s'])}"
+        f" at {_ms(after[0]['time_s'])}{late}"
 
 
 def describe(summary: Mapping[str, Any]) -> str:
@@ -232,4 +235,9 @@ def describe(summary: Mapping[str, Any]) -> str:
     parts = [f"{summary['verdict']} ({_verdict_reason(summary)})"]
     parts += [_fault_outcome(rec, summary["events"]) for rec in summary.get("faults", [])
               if rec["kind"] != "power_restore"]
+    later = [rec for rec in summary.get("faults_not_reached", [])
+             if rec["kind"] != "power_restore"]
+    if later:
+        parts.append(f"{len(later)} fault{'s' if len(later) > 1 else ''} scheduled at or after "
+                     f"the run's end, not reached ({', '.join(rec['kind'] for rec in later)})")
     return "; ".join(parts)

@@ -310,21 +310,25 @@ class Twin:
         summary = summarize(t, u_m, ts["current"], ts["contact"],
                             (fault_rows["low"], fault_rows["high"]), gap, divergence)
         end = steps_done * dt
+
+        def reached(time_s: float) -> bool:  # acted at a step this run took
+            return round(time_s / dt) < steps_done
+
         summary["events"] += [
             {"time_s": e.time, "kind": e.kind, "detail": e.detail or _detail(e)}
-            for e in sc.events if e.time <= end
+            for e in sc.events if reached(e.time)
         ]
-        summary["events"] += [  # an event's end, unless overlapping faults keep it in force
-            {"time_s": rec["end_s"],
-             "kind": "power_restore" if rec["kind"] == "power_loss" else "fault_cleared",
-             "detail": f"{rec['kind']} ends"}
-            for rec in sched.records if rec["kind"] != "power_restore"
-            and rec["end_s"] is not None and rec["end_s"] <= end
-            and not _still_in_force(rec, sched, list(sc.events), dt)
-        ]
+        summary["events"] += [_end_entry(rec, _still_in_force(rec, sched, list(sc.events), dt))
+                              for rec in sched.records if rec["kind"] != "power_restore"
+                              and reached(rec["time_s"]) and rec["end_s"] is not None
+                              and rec["end_s"] <= end]
         if sched.records:
-            summary["faults"] = fl.summarize_faults(sched, t, u_m, ts["contact"],
-                                                    ts["power_on"], dt, gap)
+            records = fl.summarize_faults(sched, t, u_m, ts["contact"], ts["power_on"], dt, gap)
+            summary["faults"] = [rec for rec in records if reached(rec["time_s"])]
+            later = [{"kind": rec["kind"], "time_s": rec["time_s"], "channels": rec["channels"]}
+                     for rec in records if not reached(rec["time_s"])]
+            if later:  # scheduled at or after the run's end: they never acted
+                summary["faults_not_reached"] = later
         summary["events"].sort(key=lambda e: e["time_s"])
         ctl = self.controller
         summary.update({
@@ -501,6 +505,20 @@ class StepArrays:
             return
         self.noise[:count] = self.sched.noise_block(start, start + count)
         r["noise_start"], r["noise_rows"] = start, count
+
+
+def _end_entry(rec: dict[str, Any], still_in_force: bool) -> dict[str, Any]:
+    """The events-list entry at the end of fault record `rec`: a power_restore or a
+    fault_cleared, or, when overlapping events of its kind keep its effect (the power still
+    off, the channel still faulted, though a gain or a limit may change there), a
+    fault_ends that says so."""
+    if not still_in_force:
+        kind = "power_restore" if rec["kind"] == "power_loss" else "fault_cleared"
+        return {"time_s": rec["end_s"], "kind": kind, "detail": f"{rec['kind']} ends"}
+    keeps = ("the power stays off (another loss)" if rec["kind"] == "power_loss"
+             else f"another {rec['kind']} still in force")
+    return {"time_s": rec["end_s"], "kind": "fault_ends",
+            "detail": f"{rec['kind']} ends; {keeps}"}
 
 
 def _still_in_force(rec: dict[str, Any], sched: fl.FaultSchedule, events: list[Any],
