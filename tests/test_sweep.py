@@ -40,6 +40,7 @@ from maglev_twin.io.sweep import (
     load_sweep,
     parse_scheduler_address,
     peak_after_arrival,
+    plan,
     read_results,
     run_sweep,
     twin_metrics,
@@ -266,11 +267,12 @@ def test_a_sweep_the_disk_cannot_hold_is_refused_before_the_work(tmp_path, capsy
     path = write_sweep(tmp_path, duration=None, evaluate=("linear",), chunk=chunk,
                        kp=tuple(float(k) for k in range(1, 21)),
                        kd=tuple(0.001 * k for k in range(1, 21)))
-    assert main(["sweep", str(path), "--out", str(disk / "out"), "--scheduler",
-                 "tcp://127.0.0.1:1"]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1, err
-    assert ("No space left on device" in err[0]) != fits, err
+    if fits:
+        assert plan(load_sweep(path), disk / "out") == (False, [])
+    else:
+        assert main(["sweep", str(path), "--out", str(disk / "out")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "No space left on device" in err[0], err
     assert list(disk.iterdir()) == []
 
 
