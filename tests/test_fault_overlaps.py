@@ -105,8 +105,9 @@ def test_a_restore_ends_a_loss_that_has_a_duration() -> None:
     assert second["within_outage_from_s"] is None
     touch = float(r.timeseries["t"][np.flatnonzero(r.timeseries["contact"])[0]])
     assert second["touchdown_time_s"] == pytest.approx(touch) and 0.03 < touch < 0.04
-    ends = [e["time_s"] for e in r.summary["events"] if e["detail"] == "power_loss ends"]
-    assert ends == pytest.approx([0.015, 0.04])
+    ends = [(e["time_s"], e["detail"]) for e in r.summary["events"]
+            if e["kind"] == "power_restore"]  # the 15 ms restore is listed once, as itself
+    assert ends == [(0.015, "power restored"), (pytest.approx(0.04), "power_loss ends")]
 
 
 def test_a_loss_that_finds_the_table_on_its_pads_has_no_fall() -> None:
@@ -230,15 +231,66 @@ def test_off_centre_payload_is_carried_by_the_pairs_near_it() -> None:
 
 def test_a_touchdown_after_a_fault_ended_is_said_to_come_after_its_end() -> None:
     """z1 fails 10-20 ms, all vertical pairs from 15 ms: the table lands at 21.4 ms, after
-    the z1 fault ended (it read as the z1 fault's touchdown); a 2 µs dropout at 20 ms reads
-    "for 2 µs" (it read "at 20 ms to 20 ms")."""
+    the z1 fault ended and while the vertical fail acts, so it is the vertical fail's (it
+    read as the z1 fault's, and as a 2 µs dropout's at 20 ms); the dropout reads "for 2 µs"
+    (it read "at 20 ms to 20 ms")."""
     r = run('[{time=0.01,kind="amplifier_fail",channel="z1",duration=0.01},'
             '{time=0.015,kind="amplifier_fail",channel="vertical"},'
             '{time=0.02,kind="sensor_dropout",channel="z3",duration=2e-6}]', duration=0.04)
     touch = next(e["time_s"] for e in r.summary["events"] if e["kind"] == "touchdown")
     assert 0.02 < touch < 0.025
     text = describe(r.summary)
-    assert f"amplifier_fail z1 at 10 ms to 20 ms: touchdown at {touch * 1e3:.4g} ms (after its " \
-           "end)" in text
+    assert "amplifier_fail z1 at 10 ms to 20 ms: no touchdown;" in text
     assert f"amplifier_fail z1,z2,z3,z4 at 15 ms: touchdown at {touch * 1e3:.4g} ms;" in text
-    assert "sensor_dropout z3 at 20 ms for 2 µs:" in text
+    assert "sensor_dropout z3 at 20 ms for 2 µs: no touchdown" in text
+
+
+def _ends(r: RunResult) -> list[tuple[float, str]]:
+    return [(round(e["time_s"], 6), e["kind"]) for e in r.summary["events"]
+            if e["kind"] in ("fault_ends", "fault_cleared", "power_restore")]
+
+
+def test_end_entries_are_the_ones_that_happened_once_each() -> None:
+    """A loss whose end is the run's end has no end entry (the restore step never ran; it
+    read "the power stays off (another loss)"); a loss a power_restore ends has that event's
+    entry only (there were two); same-time twins on one channel and overlapping payloads end
+    with fault_ends while the other keeps the effect (they read fault_cleared)."""
+    r = run('[{time=0.02,kind="power_loss",duration=0.01}]', duration=0.03)
+    assert _ends(r) == []
+    rec = r.summary["faults"][0]
+    assert rec["restore_time_s"] is None
+    r = run('[{time=0.005,kind="power_loss",duration=0.03},{time=0.04,kind="power_loss"},'
+            '{time=0.05,kind="power_restore"}]')
+    assert _ends(r) == [(0.035, "power_restore"), (0.05, "power_restore")]
+    r = run('[{time=0.002,kind="amplifier_fail",channel="z1",duration=1e-3},'
+            '{time=0.002,kind="amplifier_fail",channel="z1",duration=3e-3},'
+            '{time=0.002,kind="payload",value=[0.5,0.0,0.0,0.0],duration=4e-3},'
+            '{time=0.003,kind="payload",value=[0.5,0.0,0.0,0.0],duration=1e-3}]', duration=0.01)
+    assert _ends(r) == [(0.003, "fault_ends"), (0.004, "fault_ends"), (0.005, "fault_cleared"),
+                        (0.006, "fault_cleared")]
+
+
+def test_a_loss_at_the_start_on_the_pads_reports_its_lift_off() -> None:
+    """A 5 ms power loss from t = 0 of a lift-off: the table is on its pads, so no fall, and
+    the lift-off after the restore is its re-lift (contact on the first logged rows left it
+    out)."""
+    sc = load_scenario(SCENARIOS / "liftoff.toml",
+                       ['events=[{time=0.0,kind="power_loss",duration=5e-3}]'], duration=0.03)
+    r = run_scenario(sc)
+    rec = r.summary["faults"][0]
+    assert rec["on_pads_at_loss"] and rec["fall_time_s"] is None
+    free = r.timeseries["t"][np.flatnonzero(~r.timeseries["contact"])[0]]
+    assert rec["relift_time_s"] == pytest.approx(free) and 0.005 <= free < 0.006
+
+
+def test_a_touchdown_is_not_pinned_on_a_fault_a_later_one_followed() -> None:
+    """A 4 µs amplifier_fail and a 2 ms sensor_bias, then a power loss at 20 ms that lands the
+    table: the landing is the loss's, not theirs (each read "touchdown ... (after its
+    end)")."""
+    r = run('[{time=0.01,kind="amplifier_fail",channel="z1",duration=4e-6},'
+            '{time=0.0113,kind="sensor_bias",channel="z2",value=1e-6,duration=2e-3},'
+            '{time=0.02,kind="power_loss",duration=0.01}]', duration=0.04)
+    text = describe(r.summary)
+    assert "amplifier_fail z1 at 10 ms for 4 µs: no touchdown;" in text
+    assert "sensor_bias z2 at 11.3 ms to 13.3 ms: no touchdown;" in text
+    assert "power lost at 20 ms: touchdown at" in text

@@ -515,8 +515,8 @@ def _power_loss_outcome(rec: dict[str, Any], outage: float | None, t: np.ndarray
                 "relift_time_s": None, "relift_delay_s": None, "resettle_time_s": None,
                 "within_outage_from_s": outage, "on_pads_at_loss": on_pads})
     hits = np.flatnonzero(contact[k0:end]) + k0
-    kt = int(hits[0]) if hits.size and hits[0] > 1 else None
-    if kt is not None and outage is None and not on_pads:  # else no fall of its own
+    kt = int(hits[0]) if hits.size else None  # the first contact of the window
+    if kt is not None and kt > 1 and outage is None and not on_pads:  # else no fall of its own
         v = (u_magnet[kt - 1, VERTICAL] - u_magnet[kt - 2, VERTICAL]) / (t[kt - 1] - t[kt - 2])
         rec["touchdown_time_s"] = float(t[kt])
         rec["fall_time_s"] = float(t[kt] - rec["time_s"])

@@ -30,6 +30,7 @@ max |u|. All metrics are taken at the logged samples (every log_interval steps).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -212,20 +213,32 @@ def _power_loss_outcome(rec: Mapping[str, Any]) -> str:
     return text
 
 
-def _fault_outcome(rec: Mapping[str, Any], events: list[dict[str, Any]]) -> str:
-    """A fault record in words, with the first touchdown or divergence at or after it."""
+def _fault_outcome(rec: Mapping[str, Any], events: list[dict[str, Any]],
+                   run_end: float, others: list[Mapping[str, Any]]) -> str:
+    """A fault record in words, with the first touchdown or divergence at or after its start:
+    while it acts, or after its end if no other fault (of `others`) started since or acts
+    then (the landing is then another fault's); `run_end`: the run's end (s)."""
     if rec["kind"] == "power_loss":
         return _power_loss_outcome(rec)
     where = f" {','.join(rec['channels'])}" if rec["channels"] else ""
     end = rec["end_s"]
     until = "" if end is None else (f" to {_ms(end)}" if _ms(end) != _ms(rec["time_s"])
                                     else f" for {(end - rec['time_s']) * 1e6:.3g} µs")
+    if end is not None and end > run_end:
+        until += " (past the run's end)"
     text = f"{rec['kind']}{where} at {_ms(rec['time_s'])}{until}: "
     after = [e for e in events if e["kind"] in ("touchdown", "divergence")
              and e["time_s"] >= rec["time_s"]]
+    late = ""
+    if after and end is not None and after[0]["time_s"] >= end:
+        at = after[0]["time_s"]
+        if any(rec["time_s"] < f["time_s"] <= at
+               or (f["time_s"] <= at and (f["end_s"] is None or at < f["end_s"]))
+               for f in others):
+            after = []  # another fault's landing
+        late = " (after its end)"
     if not after:
         return text + "no touchdown"
-    late = " (after its end)" if end is not None and after[0]["time_s"] >= end else ""
     return text + ("touchdown" if after[0]["kind"] == "touchdown" else "diverged") + \
         f" at {_ms(after[0]['time_s'])}{late}"
 
@@ -233,8 +246,10 @@ def _fault_outcome(rec: Mapping[str, Any], events: list[dict[str, Any]]) -> str:
 def describe(summary: Mapping[str, Any]) -> str:
     """One line: the verdict and what it rests on, then each fault's outcome (times in ms)."""
     parts = [f"{summary['verdict']} ({_verdict_reason(summary)})"]
-    parts += [_fault_outcome(rec, summary["events"]) for rec in summary.get("faults", [])
-              if rec["kind"] != "power_restore"]
+    faults = [rec for rec in summary.get("faults", []) if rec["kind"] != "power_restore"]
+    for rec in faults:
+        parts.append(_fault_outcome(rec, summary["events"], summary.get("sim_time_s", math.inf),
+                                    [f for f in faults if f is not rec]))
     later = [rec for rec in summary.get("faults_not_reached", [])
              if rec["kind"] != "power_restore"]
     if later:

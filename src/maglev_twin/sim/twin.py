@@ -309,7 +309,6 @@ class Twin:
         }
         summary = summarize(t, u_m, ts["current"], ts["contact"],
                             (fault_rows["low"], fault_rows["high"]), gap, divergence)
-        end = steps_done * dt
 
         def reached(time_s: float) -> bool:  # acted at a step this run took
             return round(time_s / dt) < steps_done
@@ -318,10 +317,12 @@ class Twin:
             {"time_s": e.time, "kind": e.kind, "detail": e.detail or _detail(e)}
             for e in sc.events if reached(e.time)
         ]
-        summary["events"] += [_end_entry(rec, _still_in_force(rec, sched, list(sc.events), dt))
-                              for rec in sched.records if rec["kind"] != "power_restore"
-                              and reached(rec["time_s"]) and rec["end_s"] is not None
-                              and rec["end_s"] <= end]
+        restores = {round(e.time / dt) for e in sc.events if e.kind == "power_restore"}
+        summary["events"] += [  # a loss a power_restore ends has that event's entry already
+            _end_entry(rec, _still_in_force(rec, sched, list(sc.events), dt))
+            for rec in sched.records if rec["kind"] != "power_restore"
+            and reached(rec["time_s"]) and rec["end_s"] is not None and reached(rec["end_s"])
+            and not (rec["kind"] == "power_loss" and round(rec["end_s"] / dt) in restores)]
         if sched.records:
             records = fl.summarize_faults(sched, t, u_m, ts["contact"], ts["power_on"], dt, gap)
             summary["faults"] = [rec for rec in records if reached(rec["time_s"])]
@@ -529,14 +530,22 @@ def _still_in_force(rec: dict[str, Any], sched: fl.FaultSchedule, events: list[A
     if rec["kind"] == "power_loss":
         return not sched.power_on[sched.index_at(np.array([step]))[0]]
     chans = {CHANNELS.index(c) for c in rec["channels"]}
+    own = next((e for e in events if e.kind == rec["kind"] and e.time == rec["time_s"]
+                and set(e.channels) == chans and _end_s(e) == rec["end_s"]), None)
     for e in events:
-        if e.kind != rec["kind"] or (e.time == rec["time_s"] and set(e.channels) == chans):
+        if e is own or e.kind != rec["kind"]:
             continue
         on = round(e.time / dt)
         off = None if e.duration is None else round((e.time + e.duration) / dt)
-        if on <= step and (off is None or step < off) and chans & set(e.channels):
+        overlaps = chans & set(e.channels) or not chans  # a payload: no channels, one table
+        if on <= step and (off is None or step < off) and overlaps:
             return True
     return False
+
+
+def _end_s(e: Any) -> float | None:
+    """An event's scheduled end (s), as fault records give it before a power_restore."""
+    return None if e.duration is None else e.time + e.duration
 
 
 def _detail(e: Any) -> str:
