@@ -492,13 +492,13 @@ def summarize_faults(plan: FaultSchedule, t: np.ndarray, u_magnet: np.ndarray,
     for n, rec in enumerate(plan.records):
         rec = dict(rec)
         if rec["kind"] == "power_loss":
-            _power_loss_outcome(rec, nested[n], t, u_magnet, contact, power_on, dt,
+            _add_outage_outcome(rec, nested[n], t, u_magnet, contact, power_on, dt,
                                 SETTLING_BAND * gap0)
         out.append(rec)
     return out
 
 
-def _power_loss_outcome(rec: dict[str, Any], outage: float | None, t: np.ndarray,
+def _add_outage_outcome(rec: dict[str, Any], outage: float | None, t: np.ndarray,
                         u_magnet: np.ndarray, contact: np.ndarray, power_on: np.ndarray,
                         dt: float, band: np.ndarray) -> None:
     """Add to power_loss record `rec` what its outage did (see summarize_faults); `outage`:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import copy
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -318,9 +319,11 @@ class Twin:
             for e in sc.events if reached(e.time)
         ]
         restores = {round(e.time / dt) for e in sc.events if e.kind == "power_restore"}
+        own_events = [e for e in sc.events if e.kind in fl.FAULT_KINDS]  # the records' order
         summary["events"] += [  # a loss a power_restore ends has that event's entry already
-            _end_entry(rec, _still_in_force(rec, sched, list(sc.events), dt))
-            for rec in sched.records if rec["kind"] != "power_restore"
+            _end_entry(rec, _still_in_force(rec, own, sched, sc.events, dt))
+            for rec, own in zip(sched.records, own_events, strict=True)
+            if rec["kind"] != "power_restore"
             and reached(rec["time_s"]) and rec["end_s"] is not None and reached(rec["end_s"])
             and not (rec["kind"] == "power_loss" and round(rec["end_s"] / dt) in restores)]
         if sched.records:
@@ -522,16 +525,15 @@ def _end_entry(rec: dict[str, Any], still_in_force: bool) -> dict[str, Any]:
             "detail": f"{rec['kind']} ends; {keeps}"}
 
 
-def _still_in_force(rec: dict[str, Any], sched: fl.FaultSchedule, events: list[Any],
-                    dt: float) -> bool:
-    """True if, at the end of fault record `rec`, overlapping events keep its effect: the
-    power still off (a power_loss), or another event of its kind active on its channels."""
+def _still_in_force(rec: dict[str, Any], own: Any, sched: fl.FaultSchedule,
+                    events: Sequence[Any], dt: float) -> bool:
+    """True if, at the end of fault record `rec` (of event `own`), overlapping events keep its
+    effect: the power still off (a power_loss), or another event of its kind active on its
+    channels (on the table, for a payload)."""
     step = round(rec["end_s"] / dt)
     if rec["kind"] == "power_loss":
         return not sched.power_on[sched.index_at(np.array([step]))[0]]
-    chans = {CHANNELS.index(c) for c in rec["channels"]}
-    own = next((e for e in events if e.kind == rec["kind"] and e.time == rec["time_s"]
-                and set(e.channels) == chans and _end_s(e) == rec["end_s"]), None)
+    chans = set(own.channels)
     for e in events:
         if e is own or e.kind != rec["kind"]:
             continue
@@ -541,11 +543,6 @@ def _still_in_force(rec: dict[str, Any], sched: fl.FaultSchedule, events: list[A
         if on <= step and (off is None or step < off) and overlaps:
             return True
     return False
-
-
-def _end_s(e: Any) -> float | None:
-    """An event's scheduled end (s), as fault records give it before a power_restore."""
-    return None if e.duration is None else e.time + e.duration
 
 
 def _detail(e: Any) -> str:
