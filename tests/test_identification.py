@@ -102,7 +102,9 @@ def test_disturbance_gives_delta_and_refuses_mass_and_lags():
     seed 4. The twin with the stated noise predicts +-21 % for the mass and +-32 % for T_s
     from it: they are held at their start values (here a lift-off's), reported, and the
     suggestion says what would determine them. T_a, from the currents predicted from the
-    sensor voltages, comes out +-10-13 %: reported as poorly determined. delta is fitted."""
+    sensor voltages, lies at the 10 % line (9 % or 10-13 %: the weights chosen for the record
+    change with the kernel's round-off): either fitted with an interval that covers it, or
+    held and reported as poorly determined. delta is fitted."""
     noise = {**NOISE, "seed": 4}
     data = measured(scenario(TRUE, [*DISTURBANCE, noise], 0.012), pose=True)
     known = {k: v for k, v in TRUE.items() if k != "geometry.delta"}  # from the lift-off
@@ -111,15 +113,21 @@ def test_disturbance_gives_delta_and_refuses_mass_and_lags():
     cal = calibrate(scenario(known, [*DISTURBANCE, noise], 0.012), data,
                     ["geometry.delta", *lags], noise_runs=12)
     ident = cal.identification
-    assert sorted(ident.not_identifiable) == [[k] for k in sorted(lags)]
-    for key in ("table.mass", "electronics.sensor_time_constant"):
+    ta = "electronics.amplifier_time_constant"
+    held_keys = sorted(k for k in lags if k != ta)
+    assert [g for g in sorted(ident.not_identifiable) if g != [ta]] == [[k] for k in held_keys]
+    for key in held_keys:
         held = cal.estimates[key]
         assert held.value == known[key] and held.stderr is None and not held.identifiable
-    assert not cal.estimates["electronics.amplifier_time_constant"].identifiable
     texts = {t.split(" ")[0]: t for t in ident.suggestions}
-    for key in ("table.mass", "electronics.sensor_time_constant"):
+    for key in held_keys:
         assert "not determined by these data" in texts[key] and "lift-off" in texts[key]
-    assert "poorly determined" in texts["electronics.amplifier_time_constant"]
+    lag = cal.estimates[ta]
+    if lag.identifiable:
+        assert lag.ci95[0] <= TRUE[ta] <= lag.ci95[1], lag
+        assert lag.ci95[1] - lag.value <= 0.1 * TRUE[ta]
+    else:
+        assert [ta] in ident.not_identifiable and "poorly determined" in texts[ta]
     e = cal.estimates["geometry.delta"]
     assert e.identifiable and e.ci95[0] <= TRUE["geometry.delta"] <= e.ci95[1], e
     assert e.ci95[1] - e.value <= 0.5e-3

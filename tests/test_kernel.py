@@ -159,3 +159,31 @@ def test_mujoco_timers_stand_still_while_twins_step_and_come_back_after() -> Non
         assert mujoco.get_mjcb_time() is own
     finally:
         mujoco.set_mjcb_time(None)
+
+
+@pytest.mark.parametrize("name", ["liftoff.toml", "modal.toml", "pid_notch.toml",
+                                  "digital_20khz.toml", "faults/amplifier_gain.toml"])
+def test_step_tiles_are_the_step_rows(name: str) -> None:
+    """The kernel's tiles (columns of LANE rows over their nonzero entries, inputs last, zero
+    coefficients past their count) rebuild the exact analog step of every variant and block,
+    and a block's sweep over them gives rows @ [z; w] for a random vector."""
+    from maglev_twin.sim.realisation import LANE, SHORT_TILE
+    tw = Twin(load_scenario(SCENARIOS / name, duration=0.001))
+    real = tw.realisation(tw.schedule(500).amp_variants)
+    rows, tiles = real.step_rows(), real.step_tiles()
+    nv, nb, nr, nc = rows.shape
+    rebuilt = np.zeros((nv, nb, tiles.coef.shape[2] * LANE, nc))
+    for b, t in itertools.product(range(nb), range(tiles.coef.shape[2])):
+        count = tiles.count[b, t]
+        used = tiles.index[b, t, :count]
+        assert np.all(np.diff(used) > 0) and tiles.coef.shape[3] >= SHORT_TILE
+        assert not tiles.coef[:, b, t, count:].any()
+        rebuilt[:, b, t * LANE:(t + 1) * LANE][:, :, used] = np.swapaxes(
+            tiles.coef[:, b, t, :count], 1, 2)
+    assert np.array_equal(rebuilt[:, :, :nr], rows) and not rebuilt[:, :, nr:].any()
+    z = np.random.default_rng(1).normal(size=(nb, tiles.width))
+    for v, b in itertools.product(range(nv), range(nb)):
+        swept = np.concatenate([tiles.coef[v, b, t].T @ z[b, tiles.index[b, t]]
+                                for t in range(tiles.coef.shape[2])])
+        assert np.allclose(swept[:nr], rows[v, b] @ z[b, :nc], rtol=1e-13, atol=1e-13)
+    assert tiles.width >= max(nc, tiles.coef.shape[2] * LANE)

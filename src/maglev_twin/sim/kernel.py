@@ -57,6 +57,7 @@ from numba.core import cgutils
 from numba.extending import intrinsic
 
 from ..model.motor import trapezoid_point
+from .realisation import LANE, SHORT_TILE
 
 MAX_SLOTS = 256
 """Most twins stepping at once in one process."""
@@ -84,8 +85,8 @@ FAULT_CHANNEL = np.dtype([("s_mode", "i8"), ("s_value", "f8"), ("s_bias", "f8"),
                          align=True)
 """A scheduled fault state from `step` on: global fields, and per channel (sim/faults.py)."""
 
-_ADDRESSES = ("site", "ctrl", "qpos", "qprev", "qvel", "xipos", "xfrc", "channels", "rows",
-              "ux", "nx", "nw", "no", "w_index", "out_channel", "z",
+_ADDRESSES = ("site", "ctrl", "qpos", "qprev", "qvel", "xipos", "xfrc", "channels", "coef",
+              "col_index", "col_count", "ux", "nx", "nw", "no", "w_index", "out_channel", "z",
               "z_alt",
               "cad", "cbd", "ccd", "cdd", "dx", "dn", "d_channel", "xd", "xd_new", "de", "int_at",
               "int_weight", "int_prev", "fault_state", "fault_channel", "ev_step", "ev_value",
@@ -95,8 +96,9 @@ RUN = np.dtype(
     [(f"a_{name}", "i8") for name in _ADDRESSES]
     + [(name, "i8") for name in (
         "n", "steps", "row", "rows", "every", "next_log", "count", "sample_steps", "delay",
-        "law", "body", "motor_actuator", "nsite", "nu", "nq", "nv", "nbody", "nb", "nxmax",
-        "nwmax", "nomax", "nvariant", "nd", "dxmax", "dnmax", "ni", "int_digital",
+        "law", "body", "motor_actuator", "nsite", "nu", "nq", "nv", "nbody", "nb", "width",
+        "tiles", "ncols", "nxmax", "nwmax", "nomax", "nvariant", "nd", "dxmax", "dnmax", "ni",
+        "int_digital",
         "fault_i", "n_faults", "event_i", "n_events", "noise_start",
         "noise_rows", "n_held", "power_on", "amp_variant", "payload_i", "n_payload", "n_pfields",
         "p_total", "n_pvariants", "inj_channel", "inj_start", "inj_hold", "inj_rows",
@@ -123,7 +125,8 @@ LOG_FIELDS = (("qpos", L_QPOS, 7), ("u_magnet", L_UM, 6), ("u_sensor", L_US, 6),
               ("u_read", L_UR, 6), ("x_reference", L_XREF, 1))
 
 Mj = namedtuple("Mj", "site ctrl qpos qprev qvel xipos xfrc")
-Analog = namedtuple("Analog", "rows ux nx nw no w_index out_channel z z_new vs_at cur_at")
+Analog = namedtuple("Analog", "coef col_index col_count ux nx nw no w_index out_channel z z_new "
+                    "vs_at cur_at")
 Digital = namedtuple("Digital", "cad cbd ccd cdd dx dn d_channel xd xd_new de")
 Windup = namedtuple("Windup", "int_at int_weight int_prev")
 Schedule = namedtuple("Schedule", "fault_state fault_channel ev_step ev_value noise held "
@@ -138,6 +141,7 @@ _stage = njit(cache=True, nogil=True, error_model="numpy", inline="always", fast
 """Stages and the view builder are inlined into :func:`step` (numba IR inlining): no call
 passes the array tuples, and LLVM keeps only the views a run's step reads."""
 _trapezoid = _stage(trapezoid_point)
+
 
 
 @_stage
@@ -295,22 +299,84 @@ def _input(ch, idx):
     return ch[idx - N_CH].u_out if idx < 2 * N_CH else ch[idx - 2 * N_CH].inj
 
 
+SWEEP_SUMS = 4
+"""Partial sums of a sweep (column q into sum q mod 4): four independent multiply-add chains,
+so that a long tile (an order-30 MIMO law: up to 48 columns) is not bound by one chain's
+latency."""
+
+
+def _sweep_codegen(context, builder, signature, args):
+    """LLVM IR of out[0:4] = sum over q < n of coef[4 q : 4 q + 4] * z[index[q]] (float64
+    and int64 addresses): SWEEP_SUMS 4-lane partial sums, one fused multiply-add per column
+    with z[index[q]] in every lane, one vector store. Written as IR because numba's loops over
+    raw addresses vectorise the sum over q instead (LLVM cannot rule out aliasing)."""
+    out_addr, coef_addr, z_addr, index_addr, n = args
+    f64, i64 = ir.DoubleType(), ir.IntType(64)
+    vec = ir.VectorType(f64, LANE)
+    name = f"llvm.fma.v{LANE}f64"
+    try:
+        fma = builder.module.get_global(name)
+    except KeyError:
+        fma = ir.Function(builder.module, ir.FunctionType(vec, [vec, vec, vec]), name=name)
+    coef = builder.inttoptr(coef_addr, vec.as_pointer())
+    z0 = builder.inttoptr(z_addr, f64.as_pointer())
+    index = builder.inttoptr(index_addr, i64.as_pointer())
+    lanes = ir.Constant(ir.VectorType(ir.IntType(32), LANE), [0] * LANE)
+    zero = ir.Constant(vec, [0.0] * LANE)
+    sums = [cgutils.alloca_once_value(builder, zero) for _ in range(SWEEP_SUMS)]
+
+    def add_column(q, total):
+        column = builder.load(builder.gep(coef, [q]), align=8)
+        entry = builder.load(builder.gep(z0, [builder.load(builder.gep(index, [q]))]))
+        one = builder.insert_element(ir.Constant(vec, ir.Undefined), entry,
+                                     ir.Constant(ir.IntType(32), 0))
+        zq = builder.shuffle_vector(one, ir.Constant(vec, ir.Undefined), lanes)
+        builder.store(builder.call(fma, [column, zq, builder.load(total)]), total)
+
+    groups = builder.sdiv(n, ir.Constant(i64, SWEEP_SUMS))
+    with cgutils.for_range(builder, groups) as loop:
+        first = builder.mul(loop.index, ir.Constant(i64, SWEEP_SUMS))
+        for k, total in enumerate(sums):
+            add_column(builder.add(first, ir.Constant(i64, k)), total)
+    done = builder.mul(groups, ir.Constant(i64, SWEEP_SUMS))
+    with cgutils.for_range(builder, builder.sub(n, done)) as loop:
+        add_column(builder.add(done, loop.index), sums[0])
+    partial = [builder.load(total) for total in sums]
+    while len(partial) > 1:
+        partial = [builder.fadd(partial[i], partial[i + 1]) for i in range(0, len(partial), 2)]
+    builder.store(partial[0], builder.inttoptr(out_addr, vec.as_pointer()), align=8)
+    return context.get_dummy_value()
+
+
+@intrinsic
+def _sweep(typingctx, out_addr, coef_addr, z_addr, index_addr, n):
+    """out[0:4] = sum over q < n of coef[q, 0:4] * z[index[q]] (see :func:`_sweep_codegen`)."""
+    return types.void(*[types.int64] * 5), _sweep_codegen
+
+
 @_stage
 def advance_analog(c, ch, an):
-    """Each analog block by one exact step over its vector z = [states; inputs] (the rows of
-    realisation.Realisation.step_rows): the mean current over the step into `applied`, the
-    states z+ = A_d z + B_d w into z_new, which is the next step's z (see :func:`views`)."""
+    """Each analog block by one exact step over its vector z = [states; inputs], a tile of
+    LANE rows at a time over the tile's nonzero columns (realisation.StepTiles): the states z+
+    = A_d z + B_d w into z_new (the next step's z, see :func:`views`), the mean currents over
+    the step into `applied` (z_new's rows after the states; the rows past them are zero or
+    this step's outputs, and the next step writes its inputs there first)."""
     v = c.amp_variant
     for b in range(an.nx.shape[0]):
         n, nw, no = an.nx[b], an.nw[b], an.no[b]
         z = an.z[b]
         for j in range(nw):
             z[n + j] = _input(ch, an.w_index[b, j])
-        rows = an.rows[v, b]
+        z_at, out_at = z.ctypes.data, an.z_new[b].ctypes.data
+        for t in range((n + no + LANE - 1) // LANE):
+            out, coef = out_at + 8 * LANE * t, an.coef[v, b, t].ctypes.data
+            index, count = an.col_index[b, t].ctypes.data, an.col_count[b, t]
+            if count <= SHORT_TILE:  # a constant trip count: unrolled
+                _sweep(out, coef, z_at, index, SHORT_TILE)
+            else:
+                _sweep(out, coef, z_at, index, count)
         for i in range(no):
-            ch[an.out_channel[b, i]].applied = _dot(rows[n + i], z, n + nw)
-        for i in range(n):
-            an.z_new[b, i] = _dot(rows[i], z, n + nw)
+            ch[an.out_channel[b, i]].applied = an.z_new[b, n + i]
 
 
 @_stage
@@ -342,36 +408,28 @@ def clamp_currents(c, ch, an, dg, aw):
     unpowered pair), then freeze every integrating state whose change over the step pushes a
     limited channel (its current state clipped, its digital output clipped, or its pair dead
     or unpowered) further into its limit."""
-    limited = False
+    limited = 0
     clamped = 0
     unpowered = c.power_on == 0
-    for k in range(N_CH):
+    for k in range(N_CH):  # no branches (they mispredict after MuJoCo's step): selects
         b, s = an.cur_at[k, 0], an.cur_at[k, 1]
         low, high = ch[k].low, ch[k].high
-        over, under = ch[k].over, ch[k].under  # a digital output clipped at its sample
         i = an.z_new[b, s]
-        if i > high:
-            over = 1
-            clamped += 1
-            an.z_new[b, s] = high
-        elif i < low:
-            under = 1
-            clamped += 1
-            an.z_new[b, s] = low
+        above = 1 if i > high else 0
+        below = 1 if i < low else 0
+        off = 1 if unpowered or ch[k].dead != 0 else 0  # no current can follow: both ways
+        clipped = high if i > high else (low if i < low else i)
+        an.z_new[b, s] = 0.0 if off != 0 else clipped
         a = ch[k].applied
-        if a < low:
-            ch[k].applied = low
-        elif a > high:
-            ch[k].applied = high
-        if unpowered or ch[k].dead != 0:  # no current can follow: limited both ways
-            an.z_new[b, s] = 0.0
-            over = under = 1
-        if over != 0 or under != 0:
-            ch[k].over = over
-            ch[k].under = under
-            limited = True
+        ch[k].applied = low if a < low else (high if a > high else a)
+        over = ch[k].over | above | off  # or a digital output clipped at its sample
+        under = ch[k].under | below | off
+        ch[k].over = over
+        ch[k].under = under
+        clamped += above + below
+        limited |= over | under
     c.clamped += clamped
-    if not limited:  # no channel limited (the levitated case): no integrator can freeze
+    if limited == 0:  # no channel limited (the levitated case): no integrator can freeze
         return
     for j in range(c.ni):
         b, s = aw.int_at[j, 0], aw.int_at[j, 1]
@@ -507,10 +565,13 @@ def views(addr):
             _f64(c.a_qprev, (c.nq,)), _f64(c.a_qvel, (c.nv,)), _f64(c.a_xipos, (c.nbody, 3)),
             _f64(c.a_xfrc, (c.nbody, 6)))
     nb, nx, nw, no, nv = c.nb, c.nxmax, c.nwmax, c.nomax, c.nvariant
-    z, z_new = _f64(c.a_z, (nb, nx + nw)), _f64(c.a_z_alt, (nb, nx + nw))
+    z, z_new = _f64(c.a_z, (nb, c.width)), _f64(c.a_z_alt, (nb, c.width))
     if c.n % 2 == 1:  # the analog states alternate between two buffers: no copy per step
         z, z_new = z_new, z
-    an = Analog(_f64(c.a_rows, (nv, nb, nx + no, nx + nw)), _f64(c.a_ux, (nb, no, nx)),
+    tiles, ncols = c.tiles, c.ncols
+    an = Analog(_f64(c.a_coef, (nv, nb, tiles, ncols, LANE)),
+                _i64(c.a_col_index, (nb, tiles, ncols)), _i64(c.a_col_count, (nb, tiles)),
+                _f64(c.a_ux, (nb, no, nx)),
                 _i64(c.a_nx, (nb,)), _i64(c.a_nw, (nb,)), _i64(c.a_no, (nb,)),
                 _i64(c.a_w_index, (nb, nw)), _i64(c.a_out_channel, (nb, no)), z, z_new,
                 _i64(c.a_vs_at, (N_CH, 2)), _i64(c.a_cur_at, (N_CH, 2)))

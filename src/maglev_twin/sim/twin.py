@@ -366,9 +366,9 @@ class StepArrays:
         ch["stop"], ch["gap"] = twin.stop, consts["gap"]
         ch["ks"], ch["ki"], ch["i_weight"] = consts["ks"], consts["ki"], consts["i_weight"]
         ch["hold_event"] = -1
-        self.z = np.zeros((real.ad.shape[1], real.ad.shape[2] + real.bd.shape[3]))
+        tiles = self.tiles = real.step_tiles()
+        self.z = np.zeros((real.ad.shape[1], tiles.width))
         self.z_alt = np.zeros_like(self.z)
-        self.step_rows = real.step_rows()
         self.xd = np.zeros(real.cad.shape[:2])
         self.xd_new = np.zeros_like(self.xd)
         self.de = np.zeros(real.cdd.shape[2])
@@ -402,7 +402,8 @@ class StepArrays:
         arrays = {
             "site": d.site_xpos, "ctrl": d.ctrl, "qpos": d.qpos, "qprev": self.qprev,
             "qvel": d.qvel,
-            "xipos": d.xipos, "xfrc": d.xfrc_applied, "channels": ch, "rows": self.step_rows,
+            "xipos": d.xipos, "xfrc": d.xfrc_applied, "channels": ch, "coef": tiles.coef,
+            "col_index": tiles.index, "col_count": tiles.count,
             "ux": real.ux,
             "nx": real.nx, "nw": real.nw, "no": real.no, "w_index": real.w_index,
             "out_channel": real.out_channel, "z": self.z, "z_alt": self.z_alt,
@@ -429,7 +430,9 @@ class StepArrays:
             "sample_steps": real.sample_steps, "delay": int(twin.controller.delay),
             "law": 0 if law.law is ForceLaw.LINEAR else 1, "body": twin.body,
             "motor_actuator": twin.motor_actuator, "nsite": m.nsite, "nu": m.nu, "nq": m.nq,
-            "nv": m.nv, "nbody": m.nbody, "nb": real.ad.shape[1], "nxmax": real.ad.shape[2],
+            "nv": m.nv, "nbody": m.nbody, "nb": real.ad.shape[1], "width": tiles.width,
+            "tiles": tiles.coef.shape[2], "ncols": tiles.coef.shape[3],
+            "nxmax": real.ad.shape[2],
             "nwmax": real.bd.shape[3], "nomax": real.mx.shape[2],
             "nvariant": real.ad.shape[0], "nd": real.cad.shape[0], "dxmax": real.cad.shape[1],
             "dnmax": real.cbd.shape[2], "ni": len(real.int_at),
@@ -450,8 +453,8 @@ class StepArrays:
             r[key] = value
 
     def analog_states(self) -> np.ndarray:
-        """The analog blocks' current vectors [states; inputs] (nb, nx + nw): the kernel steps
-        from z into z_alt on even steps and back on odd ones."""
+        """The analog blocks' current vectors [states; inputs; padding] (nb, step width): the
+        kernel steps from z into z_alt on even steps and back on odd ones."""
         return self.z if int(self.run[0]["n"]) % 2 == 0 else self.z_alt
 
     @staticmethod
