@@ -251,21 +251,20 @@ class Realisation:
         rows = self.step_rows()
         nv, nb, nr, nc = rows.shape
         tiles = -(-nr // LANE)
-        padded = np.zeros((nv, nb, tiles * LANE, nc))
-        padded[:, :, :nr] = rows
         ncols = max(nc, SHORT_TILE)
-        coef = np.zeros((nv, nb, tiles, ncols, LANE))
-        index = np.zeros((nb, tiles, ncols), np.int64)
-        count = np.zeros((nb, tiles), np.int64)
-        for b in range(nb):
-            for t in range(tiles):
-                block = padded[:, b, t * LANE:(t + 1) * LANE]  # (V, LANE, nc)
-                used = np.flatnonzero(np.any(block != 0.0, axis=(0, 1)))
-                count[b, t] = used.size
-                index[b, t, :used.size] = used
-                coef[:, b, t, :used.size] = np.swapaxes(block[:, :, used], 1, 2)
+        padded = np.zeros((nv, nb, tiles * LANE, ncols))
+        padded[:, :, :nr, :nc] = rows
+        cut = padded.reshape(nv, nb, tiles, LANE, ncols)
+        used = np.any(cut != 0.0, axis=(0, 3))  # (nb, tiles, ncols): some row, some variant
+        order = np.argsort(~used, axis=-1, kind="stable")  # used columns first, in order
+        count = used.sum(axis=-1)
+        kept = np.take_along_axis(used, order, axis=-1)
+        index = np.where(kept, order, 0)
+        coef = np.take_along_axis(cut, order[None, :, :, None, :], axis=-1) * kept[None, :, :, None]
+        coef = np.ascontiguousarray(np.swapaxes(coef, 3, 4))
         width = max(nc, tiles * LANE)
-        return StepTiles(coef=coef, index=index, count=count, width=width)
+        return StepTiles(coef=coef, index=index.astype(np.int64), count=count.astype(np.int64),
+                         width=width)
 
 
 @dataclass(frozen=True)
