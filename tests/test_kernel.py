@@ -167,18 +167,18 @@ def test_step_tiles_are_the_step_rows(name: str) -> None:
     """The kernel's tiles (columns of LANE rows over their nonzero entries, inputs last, zero
     coefficients past their count) rebuild the exact analog step of every variant and block,
     and a block's sweep over them gives rows @ [z; w] for a random vector."""
-    from maglev_twin.sim.realisation import LANE, SHORT_TILE
     tw = Twin(load_scenario(SCENARIOS / name, duration=0.001))
     real = tw.realisation(tw.schedule(500).amp_variants)
-    rows, tiles = real.step_rows(), real.step_tiles()
+    rows = real.step_rows()
+    tiles = kn.step_tiles(rows)
     nv, nb, nr, nc = rows.shape
-    rebuilt = np.zeros((nv, nb, tiles.coef.shape[2] * LANE, nc))
+    rebuilt = np.zeros((nv, nb, tiles.coef.shape[2] * kn.LANE, nc))
     for b, t in itertools.product(range(nb), range(tiles.coef.shape[2])):
         count = tiles.count[b, t]
         used = tiles.index[b, t, :count]
-        assert np.all(np.diff(used) > 0) and tiles.coef.shape[3] >= SHORT_TILE
+        assert np.all(np.diff(used) > 0) and tiles.coef.shape[3] >= kn.SHORT_TILE
         assert not tiles.coef[:, b, t, count:].any()
-        rebuilt[:, b, t * LANE:(t + 1) * LANE][:, :, used] = np.swapaxes(
+        rebuilt[:, b, t * kn.LANE:(t + 1) * kn.LANE][:, :, used] = np.swapaxes(
             tiles.coef[:, b, t, :count], 1, 2)
     assert np.array_equal(rebuilt[:, :, :nr], rows) and not rebuilt[:, :, nr:].any()
     z = np.random.default_rng(1).normal(size=(nb, tiles.width))
@@ -186,4 +186,23 @@ def test_step_tiles_are_the_step_rows(name: str) -> None:
         swept = np.concatenate([tiles.coef[v, b, t].T @ z[b, tiles.index[b, t]]
                                 for t in range(tiles.coef.shape[2])])
         assert np.allclose(swept[:nr], rows[v, b] @ z[b, :nc], rtol=1e-13, atol=1e-13)
-    assert tiles.width >= max(nc, tiles.coef.shape[2] * LANE)
+    assert tiles.width >= max(nc, tiles.coef.shape[2] * kn.LANE)
+
+
+def test_a_changed_inlined_function_drops_the_kernels_cache_index(tmp_path: Path) -> None:
+    """numba keys the kernel's disk cache on kernel.py alone: when the source of a function
+    it compiles in from another module (the motor's trapezoid) no longer matches the recorded
+    digest, the module's index files go (numba compiles again) and the new digest is kept;
+    with the digest matching, the cache stays."""
+    index = tmp_path / "kernel.step-1.py311.nbi"
+    data = tmp_path / "kernel.step-1.py311.1.nbc"
+    other = tmp_path / "twin.other-1.py311.nbi"
+    for path in (index, data, other):
+        path.write_text("x")
+    (tmp_path / kn.STAMP_NAME).write_text("an older trapezoid")
+    kn._drop_stale_cache(str(tmp_path))
+    assert not index.exists() and data.exists() and other.exists()
+    assert (tmp_path / kn.STAMP_NAME).read_text() == kn.inlined_digest()
+    index.write_text("x")
+    kn._drop_stale_cache(str(tmp_path))
+    assert index.exists()

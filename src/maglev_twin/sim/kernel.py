@@ -42,11 +42,13 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import hashlib
+import inspect
 import os
 import tempfile
 import threading
 from collections import namedtuple
 from collections.abc import Iterator
+from dataclasses import dataclass
 
 import llvmlite.binding as llvm
 import mujoco
@@ -57,10 +59,15 @@ from numba.core import cgutils
 from numba.extending import intrinsic
 
 from ..model.motor import trapezoid_point
-from .realisation import LANE, SHORT_TILE
 
 MAX_SLOTS = 256
 """Most twins stepping at once in one process."""
+LANE = 4
+"""Rows of one tile of the analog step: doubles in one vector register (AVX2)."""
+SHORT_TILE = 8
+"""Tiles over at most this many columns are swept over exactly this many (zero coefficients
+past their own, at entry 0), a trip count the compiler unrolls (a PID channel's tiles have 5).
+0 x entry 0 is 0 unless that state is not finite, when the run has diverged anyway."""
 
 N_CH = 6
 S_NORMAL, S_VALUE, S_HOLD = 0, 1, 2
@@ -299,6 +306,40 @@ def _input(ch, idx):
     return ch[idx - N_CH].u_out if idx < 2 * N_CH else ch[idx - 2 * N_CH].inj
 
 
+@dataclass(frozen=True)
+class StepTiles:
+    """The analog step as :func:`advance_analog` sweeps it: tile t of block b holds rows
+    t LANE .. t LANE + LANE - 1 of the block's step rows over count[b, t] columns, coef[v, b,
+    t, q] the LANE coefficients of entry index[b, t, q] of [z; w] (columns in increasing
+    order, so the inputs come last; zero coefficients at entry 0 past count[b, t], at least up
+    to SHORT_TILE). `width`: entries of a block's state vector in the kernel (room for
+    [z; w] and for whole tiles of output rows)."""
+
+    coef: np.ndarray
+    index: np.ndarray
+    count: np.ndarray
+    width: int
+
+
+def step_tiles(rows: np.ndarray) -> StepTiles:
+    """The analog step rows (V, nb, nx + no, nx + nw) of realisation.Realisation.step_rows,
+    cut into tiles of LANE rows, each over only the columns that are nonzero in some
+    variant."""
+    nv, nb, nr, nc = rows.shape
+    tiles = -(-nr // LANE)
+    ncols = max(nc, SHORT_TILE)
+    padded = np.zeros((nv, nb, tiles * LANE, ncols))
+    padded[:, :, :nr, :nc] = rows
+    cut = padded.reshape(nv, nb, tiles, LANE, ncols)
+    used = np.any(cut != 0.0, axis=(0, 3))  # (nb, tiles, ncols): some row, some variant
+    order = np.argsort(~used, axis=-1, kind="stable")  # used columns first, in order
+    kept = np.take_along_axis(used, order, axis=-1)
+    coef = np.take_along_axis(cut, order[None, :, :, None, :], axis=-1) * kept[None, :, :, None]
+    return StepTiles(coef=np.ascontiguousarray(np.swapaxes(coef, 3, 4)),
+                     index=np.where(kept, order, 0).astype(np.int64),
+                     count=used.sum(axis=-1).astype(np.int64), width=max(nc, tiles * LANE))
+
+
 SWEEP_SUMS = 4
 """Partial sums of a sweep (column q into sum q mod 4): four independent multiply-add chains,
 so that a long tile (an order-30 MIMO law: up to 48 columns) is not bound by one chain's
@@ -357,7 +398,7 @@ def _sweep(typingctx, out_addr, coef_addr, z_addr, index_addr, n):
 @_stage
 def advance_analog(c, ch, an):
     """Each analog block by one exact step over its vector z = [states; inputs], a tile of
-    LANE rows at a time over the tile's nonzero columns (realisation.StepTiles): the states z+
+    LANE rows at a time over the tile's nonzero columns (:class:`StepTiles`): the states z+
     = A_d z + B_d w into z_new (the next step's z, see :func:`views`), the mean currents over
     the step into `applied` (z_new's rows after the states; the rows past them are zero or
     this step's outputs, and the next step writes its inputs there first)."""
@@ -681,9 +722,38 @@ def compile_callback() -> None:
         if _compiled is None:
             llvm.add_symbol(REGISTRY_SYMBOL, _table.ctypes.data)
             with _compile_turn():
+                _drop_stale_cache(step._cache._cache_path)
                 _clock = cfunc(types.float64(), nogil=True, cache=True)(_no_time)
                 _compiled = cfunc(types.void(types.voidptr, types.voidptr), nogil=True,
                                   error_model="numpy", cache=True)(_callback)
+
+
+INLINED = (trapezoid_point,)
+"""Functions of other modules compiled into the kernel: numba keys its disk cache on this
+file alone, so :func:`_drop_stale_cache` watches their source."""
+STAMP_NAME = "kernel.inlined.sha1"
+
+
+def inlined_digest() -> str:
+    """SHA-1 of the source of the INLINED functions."""
+    return hashlib.sha1("".join(inspect.getsource(f) for f in INLINED).encode()).hexdigest()
+
+
+def _drop_stale_cache(folder: str) -> None:
+    """(In the compile turn.) If the INLINED functions changed since numba cached this module
+    in `folder`, remove the module's cache index files there (numba then compiles again) and
+    record the new digest. Without write access nothing changes (numba's own rule holds)."""
+    stamp = os.path.join(folder, STAMP_NAME)
+    digest = inlined_digest()
+    with contextlib.suppress(OSError), open(stamp) as handle:
+        if handle.read() == digest:
+            return
+    with contextlib.suppress(OSError):
+        for name in os.listdir(folder):
+            if name.startswith("kernel.") and name.endswith(".nbi"):
+                os.remove(os.path.join(folder, name))
+        with open(stamp, "w") as handle:
+            handle.write(digest)
 
 
 def _stop_clock() -> None:

@@ -9,8 +9,8 @@ converges to the continuous one with no delay error. With a digital controller t
 blocks are each channel's sensor and amplifier lags, and the controller runs as a discrete
 system every `sample_steps` physics steps, reading the sensor voltages.
 
-Blocks are padded to common sizes so that the kernel reads tiles ``[variant, block, tile]`` of
-:meth:`Realisation.step_tiles` rather than offsets. Variants: one set of analog matrices per
+Blocks are padded to common sizes; the kernel steps them by tiles of the rows of
+:meth:`Realisation.step_rows` (kernel.step_tiles). Variants: one set of analog matrices per
 amplifier-gain configuration the run needs (0 = nominal; ``amplifier_gain`` faults switch
 between them).
 
@@ -34,12 +34,6 @@ from ..controllers.controller import Block, Controller
 from ..model.parameters import CHANNELS, ParameterError, Parameters
 
 N_CH = len(CHANNELS)
-LANE = 4
-"""Rows of one tile of the analog step: doubles in one vector register (AVX2)."""
-SHORT_TILE = 8
-"""Tiles over at most this many columns are swept over exactly this many (zero coefficients
-past their own, at entry 0), a trip count the compiler unrolls (a PID channel's tiles have 5).
-0 x entry 0 is 0 unless that state is not finite, when the run has diverged anyway."""
 TAYLOR_ORDER = 18
 """Terms of the Taylor series of :func:`expm` after scaling to a 1-norm of at most 1/4: the
 truncation error is below 0.25^19 / 19! ~ 1e-23, far under double precision."""
@@ -244,42 +238,6 @@ class Realisation:
             rows[:, b, n:n + k, :n] = self.mx[:, b, :k, :n]
             rows[:, b, n:n + k, n:n + m] = self.mw[:, b, :k, :m]
         return rows
-
-    def step_tiles(self) -> StepTiles:
-        """The rows of :meth:`step_rows` cut into tiles of LANE rows, each over only the
-        columns that are nonzero in some variant (:class:`StepTiles`)."""
-        rows = self.step_rows()
-        nv, nb, nr, nc = rows.shape
-        tiles = -(-nr // LANE)
-        ncols = max(nc, SHORT_TILE)
-        padded = np.zeros((nv, nb, tiles * LANE, ncols))
-        padded[:, :, :nr, :nc] = rows
-        cut = padded.reshape(nv, nb, tiles, LANE, ncols)
-        used = np.any(cut != 0.0, axis=(0, 3))  # (nb, tiles, ncols): some row, some variant
-        order = np.argsort(~used, axis=-1, kind="stable")  # used columns first, in order
-        count = used.sum(axis=-1)
-        kept = np.take_along_axis(used, order, axis=-1)
-        index = np.where(kept, order, 0)
-        coef = np.take_along_axis(cut, order[None, :, :, None, :], axis=-1) * kept[None, :, :, None]
-        coef = np.ascontiguousarray(np.swapaxes(coef, 3, 4))
-        width = max(nc, tiles * LANE)
-        return StepTiles(coef=coef, index=index.astype(np.int64), count=count.astype(np.int64),
-                         width=width)
-
-
-@dataclass(frozen=True)
-class StepTiles:
-    """The analog step as the kernel sweeps it (kernel.advance_analog): tile t of block b
-    holds rows t LANE .. t LANE + LANE - 1 of its step rows over count[b, t] columns,
-    coef[v, b, t, q] the LANE coefficients of entry index[b, t, q] of [z; w] (columns in
-    increasing order, so the inputs come last; zero coefficients at entry 0 past count[b, t],
-    at least up to SHORT_TILE). `width`: entries of a block's state vector
-    in the kernel (room for [z; w] and for whole tiles of output rows)."""
-
-    coef: np.ndarray
-    index: np.ndarray
-    count: np.ndarray
-    width: int
 
 
 def sample_steps_of(ctl: Controller, dt: float) -> int:
