@@ -722,7 +722,9 @@ def compile_callback() -> None:
         if _compiled is None:
             llvm.add_symbol(REGISTRY_SYMBOL, _table.ctypes.data)
             with _compile_turn():
-                _drop_stale_cache(step._cache._cache_path)
+                folder = getattr(getattr(step, "_cache", None), "_cache_path", None)
+                if folder is not None:  # numba's cache folder for this module (private API)
+                    _drop_stale_cache(folder)
                 _clock = cfunc(types.float64(), nogil=True, cache=True)(_no_time)
                 _compiled = cfunc(types.void(types.voidptr, types.voidptr), nogil=True,
                                   error_model="numpy", cache=True)(_callback)
