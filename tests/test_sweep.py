@@ -32,7 +32,9 @@ from maglev_twin.io.progress import progress
 from maglev_twin.io.scenario import load_scenario
 from maglev_twin.io.sweep import (
     CONNECT_TIMEOUT_S,
+    FORKSERVER,
     WORKER_MODULES,
+    _start_forkserver,
     chunk_path,
     dask_client,
     evaluate_chunk,
@@ -105,9 +107,12 @@ QUIET = {"show_progress": False, "figure": False}
 @pytest.fixture(scope="module")
 def cluster():
     """A two-worker LocalCluster shared by the module's tests (reached by --scheduler). Its
-    workers are forked from this process, so they start with maglev_twin already imported
-    (spawned, each imported it again: seconds per worker)."""
-    with dask.config.set({"distributed.worker.multiprocessing-method": "fork"}), \
+    workers fork from this process's forkserver, as the CLI's local cluster's do, which
+    imported maglev_twin once (spawned, each imported it again: seconds per worker). A plain
+    fork of this process, which runs threads (pytest-xdist's, Dask's), once deadlocked both
+    workers at their start in CI: the fixture waited for them for good."""
+    forked = _start_forkserver()
+    with dask.config.set(FORKSERVER if forked else {}), \
             LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                          dashboard_address=":0") as shared:
         yield shared
