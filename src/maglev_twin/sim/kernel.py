@@ -148,7 +148,9 @@ _stage = njit(cache=True, nogil=True, error_model="numpy", inline="always", fast
 """Stages and the view builder are inlined into :func:`step` (numba IR inlining): no call
 passes the array tuples, and LLVM keeps only the views a run's step reads."""
 _trapezoid = _stage(trapezoid_point)
-
+INLINED = (trapezoid_point,)
+"""Functions of other modules compiled into the kernel: numba keys its disk cache on this
+file alone, so :func:`_drop_stale_cache` watches their modules' files."""
 
 
 @_stage
@@ -730,21 +732,24 @@ def compile_callback() -> None:
                                   error_model="numpy", cache=True)(_callback)
 
 
-INLINED = (trapezoid_point,)
-"""Functions of other modules compiled into the kernel: numba keys its disk cache on this
-file alone, so :func:`_drop_stale_cache` watches their source."""
 STAMP_NAME = "kernel.inlined.sha1"
 
 
 def inlined_digest() -> str:
-    """SHA-1 of the source of the INLINED functions."""
-    return hashlib.sha1("".join(inspect.getsource(f) for f in INLINED).encode()).hexdigest()
+    """SHA-1 of the source files of the INLINED functions (the whole file: a module constant
+    such a function reads counts too)."""
+    digest = hashlib.sha1()
+    for path in sorted({inspect.getsourcefile(f) for f in INLINED}):
+        with open(path, "rb") as handle:
+            digest.update(handle.read())
+    return digest.hexdigest()
 
 
 def _drop_stale_cache(folder: str) -> None:
-    """(In the compile turn.) If the INLINED functions changed since numba cached this module
-    in `folder`, remove the module's cache index files there (numba then compiles again) and
-    record the new digest. Without write access nothing changes (numba's own rule holds)."""
+    """(In the compile turn.) If the INLINED functions' files changed since numba cached this
+    module in `folder`, remove the module's cache index files there (numba then compiles
+    again) and record the new digest. Without write access nothing changes (numba's own rule
+    holds)."""
     stamp = os.path.join(folder, STAMP_NAME)
     digest = inlined_digest()
     with contextlib.suppress(OSError), open(stamp) as handle:

@@ -366,7 +366,7 @@ class StepArrays:
         ch["stop"], ch["gap"] = twin.stop, consts["gap"]
         ch["ks"], ch["ki"], ch["i_weight"] = consts["ks"], consts["ki"], consts["i_weight"]
         ch["hold_event"] = -1
-        tiles = self.tiles = kn.step_tiles(real.step_rows())
+        tiles = kn.step_tiles(real.step_rows())
         self.z = np.zeros((real.ad.shape[1], tiles.width))
         self.z_alt = np.zeros_like(self.z)
         self.xd = np.zeros(real.cad.shape[:2])
