@@ -65,8 +65,10 @@ def mimo_order_30(p: Parameters):
 
 def bench_step(steps: int = 20_000) -> list[tuple[str, float, str, float]]:
     """A levitated twin step (PID, and an order-30 MIMO law) against bare levitated mj_step
-    under the clock the twin steps with (MuJoCo's stage timers off), and the PID step also
-    against bare mj_step as the bindings come (their timers on)."""
+    under the clock the twin steps with (MuJoCo's stage timers off); the PID step also
+    against bare mj_step as the bindings come (their timers on), and with the twin's
+    collision gate off (MuJoCo collides every step, as in the bare step: the kernel's own
+    cost)."""
     sc = load_scenario(LIFTOFF, HOLD, duration=steps * 2e-6)
     bare_twin = Twin(load_scenario(LIFTOFF, ["initial.on_pads=false"]))
     weight = bare_twin.forces(np.zeros(6), np.zeros(6))
@@ -79,8 +81,10 @@ def bench_step(steps: int = 20_000) -> list[tuple[str, float, str, float]]:
         assert bare_twin.data.ncon == 0
         return t / steps
 
-    def twin(scenario) -> float:
-        r = Twin(scenario).run()
+    def twin(scenario, gate: bool = True) -> float:
+        tw = Twin(scenario)
+        tw.contact_gate = gate
+        r = tw.run()
         assert r.summary["verdict"] == "levitated" and not r.timeseries["contact"].any()
         return r.summary["wall_time_s"] / steps
 
@@ -88,6 +92,7 @@ def bench_step(steps: int = 20_000) -> list[tuple[str, float, str, float]]:
     mimo.controller = mimo_order_30(sc.params)
     rows = []
     for name, fn in (("twin step, PID (6 SISO), levitated", lambda: twin(sc)),
+                     ("same, the twin's collision gate off", lambda: twin(sc, gate=False)),
                      ("twin step, 6x6 MIMO order 30, levitated", lambda: _mimo(mimo, steps))):
         fn()  # compile and warm
         t_twin, t_bare, t_timed = [], [], []
@@ -97,7 +102,7 @@ def bench_step(steps: int = 20_000) -> list[tuple[str, float, str, float]]:
             t_timed.append(bare(timers_off=False))
         rows.append((name, min(t_twin), "bare mj_step(nstep=N), levitated, weight in ctrl, "
                      "MuJoCo's stage timers off as in the twin", min(t_bare)))
-        if "PID" in name:
+        if name.startswith("twin step, PID"):
             rows.append((name, min(t_twin), "same, MuJoCo's stage timers on (the bindings' "
                          "default)", min(t_timed)))
     return rows

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import itertools
 from pathlib import Path
 
@@ -14,7 +15,7 @@ from maglev_twin.io.scenario import load_scenario
 from maglev_twin.model.parameters import ParameterError
 from maglev_twin.sim import kernel as kn
 from maglev_twin.sim import mjcf
-from maglev_twin.sim.twin import Twin, memory_estimate, run_scenario
+from maglev_twin.sim.twin import StepArrays, Twin, memory_estimate, run_scenario
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 
@@ -206,3 +207,38 @@ def test_a_changed_inlined_function_drops_the_kernels_cache_index(tmp_path: Path
     index.write_text("x")
     kn._drop_stale_cache(str(tmp_path))
     assert index.exists()
+
+
+def test_the_collision_gate_skips_only_steps_mujoco_finds_no_contact_in() -> None:
+    """Single steps through a lift-off, a power loss (the table falls onto its pads) and the
+    lift-off after it: whenever the kernel turns MuJoCo's collision stage off for the next
+    step, MuJoCo's own collision at that state (on a copy, the stage on) finds no contact;
+    the stage is off on most levitated steps, and the model's flags are restored after."""
+    sc = load_scenario(SCENARIOS / "faults" / "power_loss.toml", duration=0.026)
+    lost, restored = sc.events
+    sc = dataclasses.replace(sc, events=[dataclasses.replace(lost, time=0.004),
+                                         dataclasses.replace(restored, time=0.02)])
+    tw = Twin(sc)
+    m, d = tw.model, tw.data
+    steps = sc.simulation.steps
+    arrays = StepArrays(tw, tw.schedule(steps), steps)
+    probe = mujoco.MjData(m)
+    skipped = touching = 0
+    with kn.Installed(d, arrays.run):
+        for _ in range(steps):
+            mujoco.mj_step(m, d)
+            flags = m.opt.disableflags
+            if flags & kn.DSBL_CONTACT:
+                skipped += 1
+                mujoco.mj_copyData(probe, m, d)
+                m.opt.disableflags = flags & ~kn.DSBL_CONTACT
+                mujoco.mj_fwdPosition(m, probe)  # what step n + 1 does first
+                m.opt.disableflags = flags
+                assert probe.ncon == 0, f"step {int(arrays.run[0]['n'])}: contact skipped"
+            else:
+                touching += d.ncon > 0
+    m.opt.disableflags = int(arrays.run[0]["base_flags"])
+    assert touching > 0.3 * steps  # on the pads at the start and after the power loss
+    assert skipped > 0.3 * steps  # levitated in between
+    tw.run()
+    assert m.opt.disableflags == 0

@@ -4,7 +4,8 @@ Each scenario runs as its own :class:`~maglev_twin.twin.Twin` on the compiled pa
 (:mod:`maglev_twin.fast`): ``mj_step`` releases the GIL and the control callback needs none,
 so `nthread` threads keep `nthread` cores stepping. A run gives exactly the result it gives
 alone (the same kernel on its own MjData; tests check bit equality). Scenarios whose
-parameters differ only in gains (control, electronics) share one compiled MjModel, read-only.
+parameters differ only in gains (control, electronics) and run in the same thread share one
+compiled MjModel (a run switches its collision stage on and off, so threads do not share one).
 
 ``run_batch`` returns full :class:`~maglev_twin.twin.RunResult` objects; ``run_summaries``
 returns only the summaries (the time series are dropped as each run ends, so a large grid does
@@ -18,6 +19,7 @@ target (below one bare single mj_step on two cores, see the README's Performance
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import os
 import threading
@@ -36,9 +38,12 @@ from .twin import RunResult, Twin
 
 
 class ModelCache:
-    """Compiled MjModels keyed by what the MJCF depends on (not the gains), thread-safe."""
+    """Compiled MjModels keyed by what the MJCF depends on (not the gains), one per thread:
+    each a copy of one compiled model that no run steps (a stepping run switches its model's
+    collision stage, so a copy of a model in use could start with the stage off)."""
 
     def __init__(self) -> None:
+        self._compiled: dict[Any, mujoco.MjModel] = {}
         self._models: dict[Any, mujoco.MjModel] = {}
         self._lock = threading.Lock()
 
@@ -50,14 +55,20 @@ class ModelCache:
                 timestep)
 
     def get(self, p: Parameters, timestep: float) -> mujoco.MjModel:
+        """The calling thread's model for `p` and `timestep`."""
         key = self.key(p, timestep)
+        mine = (key, threading.get_ident())
         with self._lock:
-            model = self._models.get(key)
-        if model is None:
-            model = mjcf.build_model(p, timestep)
+            model = self._models.get(mine)
+            compiled = self._compiled.get(key)
+        if model is not None:
+            return model
+        if compiled is None:
+            compiled = mjcf.build_model(p, timestep)
             with self._lock:
-                model = self._models.setdefault(key, model)
-        return model
+                compiled = self._compiled.setdefault(key, compiled)
+        with self._lock:
+            return self._models.setdefault(mine, copy.copy(compiled))
 
 
 def _threads(nthread: int | None) -> int:

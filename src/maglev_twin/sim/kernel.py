@@ -19,7 +19,9 @@ fields, no offsets):
 7. :func:`clamp_currents`: the current limits, and conditional anti-windup;
 8. :func:`pair_forces`: the force law of each pair into its actuator;
 9. :func:`motor_force`: the linear motor's tracking law on the trapezoid reference;
-10. :func:`external_loads`: timed forces and torques.
+10. :func:`external_loads`: timed forces and torques;
+11. :func:`gate_collisions`: MuJoCo's collision stage on for the next step only if some skid
+    could reach a pad during it.
 
 Per-simulation state only. ``mjcb_control`` is process-global, so the callback looks up the
 calling ``mjData`` address in a registry (:data:`_table`) and does nothing for any other data
@@ -34,12 +36,15 @@ Pad contact is read from the pad distances, not from ``mjData.ncon`` (the bindin
 address for it): each skid sphere is centred on its magnet point and each pad face lies
 ``stop`` (= nominal gap - landing clearance) along the pair axis from it, so a skid touches a pad
 exactly when its magnet point's displacement reaches +-stop, the test MuJoCo's collision makes
-(a test checks this against ``d.ncon`` over many poses).
+(a test checks this against ``d.ncon`` over many poses). The same distances let the twin
+skip MuJoCo's collision stage while the table is clear of its pads (:func:`gate_collisions`):
+a levitated step then costs MuJoCo about a quarter less, with the same result.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import fcntl
 import hashlib
 import inspect
@@ -92,7 +97,8 @@ FAULT_CHANNEL = np.dtype([("s_mode", "i8"), ("s_value", "f8"), ("s_bias", "f8"),
                          align=True)
 """A scheduled fault state from `step` on: global fields, and per channel (sim/faults.py)."""
 
-_ADDRESSES = ("site", "ctrl", "qpos", "qprev", "qvel", "xipos", "xfrc", "channels", "coef",
+_ADDRESSES = ("site", "ctrl", "qpos", "qprev", "qvel", "xipos", "xfrc", "flags", "channels",
+              "coef",
               "col_index", "col_count", "ux", "nx", "nw", "no", "w_index", "out_channel", "z",
               "z_alt",
               "cad", "cbd", "ccd", "cdd", "dx", "dn", "d_channel", "xd", "xd_new", "de", "int_at",
@@ -109,18 +115,25 @@ RUN = np.dtype(
         "fault_i", "n_faults", "event_i", "n_events", "noise_start",
         "noise_rows", "n_held", "power_on", "amp_variant", "payload_i", "n_payload", "n_pfields",
         "p_total", "n_pvariants", "inj_channel", "inj_start", "inj_hold", "inj_rows",
-        "clamped")]
+        "clamped", "gate", "base_flags")]
     + [(name, "f8") for name in (
         "dt", "bias", "k", "motor_mass", "motor_kp", "motor_kd", "motor_limit",
         "move_distance", "move_accel_time", "move_cruise_time", "move_amax", "move_start",
-        "output_limit", "inj_amplitude", "inj_omega", "inj_offset")],
+        "output_limit", "inj_amplitude", "inj_omega", "inj_offset", "inv_mass", "gravity",
+        "inv_inertia", "inertia_max", "arm", "com_arm", "torque_arm")],
     align=True)
 """Everything scalar of one run (counters, sizes, constants) and the addresses of its arrays.
 
 Injection (ISO 14839-3 sensitivity measurement, :func:`inject`): channel `inj_channel` (-1:
 none) from step `inj_start` on gets inj_amplitude sin(inj_omega (j + inj_offset) dt) V at step
 j of the injection, or (inj_rows > 0) the sequence inj_noise, each value held `inj_hold` steps
-and 0 V after its end. `clamped` counts the channel-steps whose current state was clipped."""
+and 0 V after its end. `clamped` counts the channel-steps whose current state was clipped.
+
+Collision gate (:func:`gate_collisions`, `gate` 0: off): `flags` is the address of the model's
+opt.disableflags (int32), `base_flags` its value when the run started; bounds over every model
+variant of the run (payloads): 1/smallest mass (1/kg), gravity (m/s^2), 1/smallest and largest
+principal inertia (1/(kg m^2), kg m^2), `arm` the largest distance of a skid centre from the
+body origin, `com_arm` of the CoM from it, `torque_arm` of an actuator site from the CoM (m)."""
 
 # log columns
 L_QPOS, L_UM, L_US, L_V, L_OUT, L_I, L_F, L_MOTOR, L_UR, L_XREF = (0, 7, 13, 19, 25, 31, 37,
@@ -131,7 +144,7 @@ LOG_FIELDS = (("qpos", L_QPOS, 7), ("u_magnet", L_UM, 6), ("u_sensor", L_US, 6),
               ("current", L_I, 6), ("force", L_F, 6), ("motor_force", L_MOTOR, 1),
               ("u_read", L_UR, 6), ("x_reference", L_XREF, 1))
 
-Mj = namedtuple("Mj", "site ctrl qpos qprev qvel xipos xfrc")
+Mj = namedtuple("Mj", "site ctrl qpos qprev qvel xipos xfrc flags")
 Analog = namedtuple("Analog", "coef col_index col_count ux nx nw no w_index out_channel z z_new "
                     "vs_at cur_at")
 Digital = namedtuple("Digital", "cad cbd ccd cdd dx dn d_channel xd xd_new de")
@@ -546,6 +559,47 @@ def external_loads(c, mj, sched):
 
 # ---------------------------------------------------------------------------- the callback
 
+DSBL_CONTACT = int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+GATE_SAFETY = 2.0
+"""Factor on the bound of a skid's travel over one step before the collision stage is skipped."""
+GATE_FLOOR = 1e-9
+"""Distance (m) to a pad within which the collision stage always runs (round-off of the
+positions is below 1e-15 m)."""
+
+
+@_stage
+def gate_collisions(c, ch, mj):
+    """MuJoCo's collision stage (mjDSBL_CONTACT clear) for the next step if some skid could
+    touch a pad during it, else skipped (no contact can arise: MuJoCo's result is the same).
+
+    A skid touches exactly when its magnet point's displacement reaches +-stop (module
+    docstring); over one semi-implicit Euler step a body point moves dt |v+| with v+ the
+    point's velocity after the step. Bounded with L1 norms (>= the Euclidean ones): origin
+    speed + dt |a_origin|, spin + dt |alpha|, where this step's actuator forces (ctrl, along
+    unit gears), external wrench, gravity and gyroscopic torque bound the accelerations, and
+    contact forces are absent (the gate only opens when no skid touches). NaN keeps it on."""
+    if c.gate == 0:
+        return
+    v = mj.qvel
+    speed = abs(v[0]) + abs(v[1]) + abs(v[2])
+    spin = abs(v[3]) + abs(v[4]) + abs(v[5])
+    push = 0.0
+    for j in range(c.nu):
+        push += abs(mj.ctrl[j])
+    load = abs(mj.xfrc[c.body, 0]) + abs(mj.xfrc[c.body, 1]) + abs(mj.xfrc[c.body, 2])
+    twist = abs(mj.xfrc[c.body, 3]) + abs(mj.xfrc[c.body, 4]) + abs(mj.xfrc[c.body, 5])
+    accel = (push + load) * c.inv_mass + c.gravity  # of the CoM
+    turn = (push * c.torque_arm + twist + c.inertia_max * spin * spin) * c.inv_inertia
+    dt = c.dt
+    spin_after = spin + dt * turn
+    speed_after = speed + dt * (accel + c.com_arm * (turn + spin * spin))  # of the origin
+    reach = GATE_SAFETY * dt * (speed_after + c.arm * spin_after) + GATE_FLOOR
+    clear = True
+    for k in range(N_CH):
+        clear &= ch[k].stop - abs(ch[k].um) > reach
+    mj.flags[0] = c.base_flags | DSBL_CONTACT if clear else c.base_flags
+
+
 @intrinsic
 def _as_ptr(typingctx, addr):
     def codegen(context, builder, signature, args):
@@ -606,7 +660,7 @@ def views(addr):
     ch = carray(_as_ptr(c.a_channels), (N_CH,), dtype=CHANNEL)
     mj = Mj(_f64(c.a_site, (c.nsite * 3,)), _f64(c.a_ctrl, (c.nu,)), _f64(c.a_qpos, (c.nq,)),
             _f64(c.a_qprev, (c.nq,)), _f64(c.a_qvel, (c.nv,)), _f64(c.a_xipos, (c.nbody, 3)),
-            _f64(c.a_xfrc, (c.nbody, 6)))
+            _f64(c.a_xfrc, (c.nbody, 6)), carray(_as_ptr(c.a_flags), (1,), dtype=np.int32))
     nb, nx, nw, no, nv = c.nb, c.nxmax, c.nwmax, c.nomax, c.nvariant
     z, z_new = _f64(c.a_z, (nb, c.width)), _f64(c.a_z_alt, (nb, c.width))
     if c.n % 2 == 1:  # the analog states alternate between two buffers: no copy per step
@@ -671,6 +725,7 @@ def step(addr):
     pair_forces(c, ch, mj.ctrl)
     x_ref = motor_force(c, mj)
     external_loads(c, mj, sched)
+    gate_collisions(c, ch, mj)
     if logging:
         r = c.row
         for k in range(N_CH):
@@ -816,6 +871,29 @@ def _compile_turn() -> Iterator[None]:
         yield
 
 
+_GRAVITY_AT, _DISABLEFLAGS_AT = 56, 280
+"""Byte offsets of gravity and disableflags in mjOption (mjmodel.h: 7 mjtNum before gravity;
+31 mjtNum and 8 int before disableflags)."""
+
+
+def disableflags_address(model: mujoco.MjModel) -> int | None:
+    """Address of model.opt.disableflags (int32), for the kernel's collision gate; None if it
+    cannot be confirmed. The bindings give an address only for mjOption's array fields, so
+    it is found from opt.gravity's and the header's layout, then checked by writing two
+    values through the bindings and reading them back there (the flags are restored)."""
+    address = model.opt.gravity.ctypes.data - _GRAVITY_AT + _DISABLEFLAGS_AT
+    word = ctypes.c_int32.from_address(address)
+    before = model.opt.disableflags
+    try:
+        for probe in (before ^ DSBL_CONTACT, before):
+            model.opt.disableflags = probe
+            if word.value != probe:
+                return None
+    finally:
+        model.opt.disableflags = before
+    return address
+
+
 class Installed:
     """Context manager: `run` (a RUN record array) is registered for `data` while stepping."""
 
@@ -855,4 +933,5 @@ class Installed:
 
 
 __all__ = ["CHANNEL", "FAULT_CHANNEL", "FAULT_STATE", "LOG_FIELDS", "N_LOG", "RUN",
-           "Installed", "compile_callback", "mujoco_timers_off", "step"]
+           "Installed", "compile_callback", "disableflags_address", "mujoco_timers_off",
+           "step"]

@@ -16,6 +16,7 @@ run half a step ahead), electronics states, currents and the force law at them
 from __future__ import annotations
 
 import copy
+import ctypes
 import math
 import time
 from collections.abc import Sequence
@@ -116,11 +117,15 @@ class Twin:
 
     def __init__(self, scenario: Scenario, model: mujoco.MjModel | None = None,
                  injection: Injection | None = None) -> None:
-        """`model`: a prebuilt mjcf.build_model of the same parameters and timestep (shared
-        read-only by batched runs); built here if None. `injection`: a test voltage at one
-        sensor output (sensitivity measurement), none if None."""
+        """`model`: a prebuilt mjcf.build_model of the same parameters and timestep (runs
+        in one thread may share it; not twins stepping at once: a run switches the model's
+        collision stage, see `contact_gate`); built here if None. `injection`: a test voltage
+        at one sensor output (sensitivity measurement), none if None."""
         self.scenario = scenario
         self.injection = injection
+        self.contact_gate = True
+        """Skip MuJoCo's collision stage on steps no skid can reach a pad in (the same
+        result; False: collide every step, as bare MuJoCo does)."""
         sim = scenario.simulation
         p = self.params = scenario.params
         self.controller: Controller = scenario.controller
@@ -224,19 +229,23 @@ class Twin:
         m, d = self.model, self.data
         kn.compile_callback()  # once per process; wall_time_s times the stepping alone
         wall = time.perf_counter()
-        with kn.Installed(d, arrays.run):
-            block = CHECK_STEPS + 1  # checks after steps CHECK_STEPS, 2 CHECK_STEPS, ...
-            while done < steps:
-                k = min(block, steps - done)
-                arrays.fill_noise(done, k)
-                mujoco.mj_step(m, d, nstep=k)
-                done = int(arrays.run[0]["n"])
-                block = CHECK_STEPS
-                row = int(arrays.run[0]["row"])
-                divergence = monitor.check(d, t_log, arrays.log, u_log, contact, checked, row)
-                checked = row
-                if divergence is not None:
-                    break
+        try:
+            with kn.Installed(d, arrays.run):
+                block = CHECK_STEPS + 1  # checks after steps CHECK_STEPS, 2 CHECK_STEPS, ...
+                while done < steps:
+                    k = min(block, steps - done)
+                    arrays.fill_noise(done, k)
+                    mujoco.mj_step(m, d, nstep=k)
+                    done = int(arrays.run[0]["n"])
+                    block = CHECK_STEPS
+                    row = int(arrays.run[0]["row"])
+                    divergence = monitor.check(d, t_log, arrays.log, u_log, contact, checked,
+                                               row)
+                    checked = row
+                    if divergence is not None:
+                        break
+        finally:
+            m.opt.disableflags = int(arrays.run[0]["base_flags"])  # the gate's switch undone
         wall = time.perf_counter() - wall
         row = int(arrays.run[0]["row"])
         if divergence is not None:
@@ -397,12 +406,16 @@ class StepArrays:
         self._payload(m, sched)
         self.run = np.zeros(1, kn.RUN)
         r = self.run[0]
+        flags_at = kn.disableflags_address(m) if twin.contact_gate else None
+        self.flags = (np.zeros(1, np.int32) if flags_at is None else
+                      np.ctypeslib.as_array((ctypes.c_int32 * 1).from_address(flags_at)))
         self.qprev = d.qpos.copy()
         ch["us_prev"], ch["um_prev"] = twin.sensor_displacement(), twin.magnet_displacement()
         arrays = {
             "site": d.site_xpos, "ctrl": d.ctrl, "qpos": d.qpos, "qprev": self.qprev,
             "qvel": d.qvel,
-            "xipos": d.xipos, "xfrc": d.xfrc_applied, "channels": ch, "coef": tiles.coef,
+            "xipos": d.xipos, "xfrc": d.xfrc_applied, "flags": self.flags, "channels": ch,
+            "coef": tiles.coef,
             "col_index": tiles.index, "col_count": tiles.count,
             "ux": real.ux,
             "nx": real.nx, "nw": real.nw, "no": real.no, "w_index": real.w_index,
@@ -448,6 +461,8 @@ class StepArrays:
             "output_limit": twin.controller.output_limit if math.isfinite(
                 twin.controller.output_limit) else 1e300,
             **self._injection(twin.injection),
+            "gate": int(flags_at is not None), "base_flags": m.opt.disableflags,
+            **self._gate_bounds(twin, [m, *sched.variants]),
         }
         for key, value in sizes.items():
             r[key] = value
@@ -456,6 +471,24 @@ class StepArrays:
         """The analog blocks' current vectors [states; inputs; padding] (nb, step width): the
         kernel steps from z into z_alt on even steps and back on odd ones."""
         return self.z if int(self.run[0]["n"]) % 2 == 0 else self.z_alt
+
+    @staticmethod
+    def _gate_bounds(twin: Twin, models: Sequence[mujoco.MjModel]) -> dict[str, float]:
+        """The collision gate's mass and lever bounds over the run's model variants (the
+        payloads change the table's mass, inertia and CoM; the sites and skids stay)."""
+        m, b = twin.model, twin.body
+        skids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in mjcf.SKIDS]
+        sites = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, n)
+                 for n in (*mjcf.MAGNET_SITES, mjcf.MOTOR_SITE)]
+        com = np.array([v.body_ipos[b] for v in models])
+        inertia = np.array([v.body_inertia[b] for v in models])
+        lever = np.linalg.norm(m.site_pos[sites][None, :, :] - com[:, None, :], axis=2)
+        return {"inv_mass": 1.0 / min(float(v.body_mass[b]) for v in models),
+                "gravity": float(np.linalg.norm(m.opt.gravity)),
+                "inv_inertia": 1.0 / float(inertia.min()), "inertia_max": float(inertia.max()),
+                "arm": float(np.linalg.norm(m.geom_pos[skids], axis=1).max()),
+                "com_arm": float(np.linalg.norm(com, axis=1).max()),
+                "torque_arm": float(lever.max())}
 
     @staticmethod
     def _injection(inj: Injection | None) -> dict[str, float]:
