@@ -71,11 +71,14 @@ def summarize(t: np.ndarray, u_magnet: np.ndarray, current: np.ndarray, contact:
     n = t.size
     start = t[0] + (1.0 - FINAL_WINDOW_FRACTION) * (t[-1] - t[0])
     final = t >= start
-    low, high = limits
-    at_limit = (current >= high - 1e-12) | (current <= low + 1e-12)
-    sat_fraction = at_limit[final].mean(axis=0)
-    within = np.abs(u_magnet) <= LEVITATED_BAND * gap
-    settled = np.all(np.abs(u_magnet) <= SETTLING_BAND * gap, axis=1)
+    # channel-major copies: numpy reduces (n, 6) along its rows 10-20x slower than (6, n)
+    u_ch = np.ascontiguousarray(u_magnet.T)
+    abs_u = np.abs(u_ch)
+    low, high = (np.broadcast_to(lim, (n, len(CHANNELS))).T for lim in limits)
+    current_ch = np.ascontiguousarray(current.T)
+    at_limit = (current_ch >= high - 1e-12) | (current_ch <= low + 1e-12)
+    sat_fraction = at_limit[:, final].mean(axis=1)
+    settled = np.all(abs_u <= SETTLING_BAND * gap[:, None], axis=0)
     outside = np.flatnonzero(~settled)
     if settled[-1] and divergence is None:
         settling_time = float(t[outside[-1] + 1]) if outside.size else float(t[0])
@@ -89,7 +92,7 @@ def summarize(t: np.ndarray, u_magnet: np.ndarray, current: np.ndarray, contact:
         verdict = "touchdown"
     elif np.any(sat_fraction >= SATURATION_FRACTION):
         verdict = "saturated"
-    elif within[final].all():
+    elif (abs_u[:, final] <= LEVITATED_BAND * gap[:, None]).all():
         verdict = "levitated"
     else:
         verdict = "unstable"
@@ -100,7 +103,7 @@ def summarize(t: np.ndarray, u_magnet: np.ndarray, current: np.ndarray, contact:
     events += [{"time_s": s, "kind": "touchdown", "detail": "skid strikes a pad"}
                for s in strikes]
     for k, c in enumerate(CHANNELS):
-        hits = np.flatnonzero(at_limit[:, k])
+        hits = np.flatnonzero(at_limit[k])
         if hits.size:
             events.append({"time_s": float(t[hits[0]]), "kind": "saturation_onset",
                            "detail": f"{c} current at its limit"})
@@ -115,26 +118,26 @@ def summarize(t: np.ndarray, u_magnet: np.ndarray, current: np.ndarray, contact:
     else:
         event_time = None
 
-    u0 = u_magnet[0]
+    u0 = u_ch[:, 0]
     overshoot: list[float | None] = []
-    for k in range(u_magnet.shape[1]):
+    for k in range(len(u0)):
         if abs(u0[k]) < OFFSET_FOR_OVERSHOOT:
             overshoot.append(None)
         else:
-            past = -np.sign(u0[k]) * u_magnet[:, k]
+            past = -np.sign(u0[k]) * u_ch[k]
             overshoot.append(max(0.0, float(past.max())) / abs(u0[k]))
     return {
         "verdict": verdict,
         "settling_time_s": settling_time,
         "overshoot_ratio": _by_channel(overshoot),
-        "steady_state_gap_error_m": _by_channel(-u_magnet[final].mean(axis=0)),
-        "peak_current_A": _by_channel(np.abs(current).max(axis=0)),
-        "peak_deviation_m": _by_channel(np.abs(u_magnet).max(axis=0)),
+        "steady_state_gap_error_m": _by_channel(-u_ch[:, final].mean(axis=1)),
+        "peak_current_A": _by_channel(np.abs(current_ch).max(axis=1)),
+        "peak_deviation_m": _by_channel(abs_u.max(axis=1)),
         "saturation_fraction_final": _by_channel(sat_fraction),
         "event_time_s": event_time,
         "events": events,
         "samples": int(n),
-        "current_limits_A": current_limit_schedule(t, low, high),
+        "current_limits_A": current_limit_schedule(t, *limits),
     }
 
 
