@@ -66,18 +66,24 @@ def mimo_order_30(p: Parameters):
 def bench_step(steps: int = 20_000) -> list[tuple[str, float, str, float]]:
     """A levitated twin step (PID, and an order-30 MIMO law) against bare levitated mj_step
     under the clock the twin steps with (MuJoCo's stage timers off); the PID step also
-    against bare mj_step as the bindings come (their timers on), and with the twin's
-    collision gate off (MuJoCo collides every step, as in the bare step: the kernel's own
-    cost)."""
+    against bare mj_step as the bindings come (their timers on) and against bare mj_step with
+    its collision stage off on every step (what the twin's gate skips, see sim/kernel.py);
+    and the twin with its collision gate off (MuJoCo collides every step, as in the bare
+    step: the kernel's own cost)."""
     sc = load_scenario(LIFTOFF, HOLD, duration=steps * 2e-6)
     bare_twin = Twin(load_scenario(LIFTOFF, ["initial.on_pads=false"]))
     weight = bare_twin.forces(np.zeros(6), np.zeros(6))
 
-    def bare(timers_off: bool = True) -> float:
+    def bare(timers_off: bool = True, collide: bool = True) -> float:
         bare_twin.reset()
         bare_twin.data.ctrl[:6] = weight
+        m = bare_twin.model
+        base = m.opt.disableflags
+        if not collide:
+            m.opt.disableflags = base | mujoco.mjtDisableBit.mjDSBL_CONTACT
         with kernel.mujoco_timers_off() if timers_off else contextlib.nullcontext():
-            t = timed(lambda: mujoco.mj_step(bare_twin.model, bare_twin.data, nstep=steps))
+            t = timed(lambda: mujoco.mj_step(m, bare_twin.data, nstep=steps))
+        m.opt.disableflags = base
         assert bare_twin.data.ncon == 0
         return t / steps
 
@@ -95,16 +101,21 @@ def bench_step(steps: int = 20_000) -> list[tuple[str, float, str, float]]:
                      ("same, the twin's collision gate off", lambda: twin(sc, gate=False)),
                      ("twin step, 6x6 MIMO order 30, levitated", lambda: _mimo(mimo, steps))):
         fn()  # compile and warm
-        t_twin, t_bare, t_timed = [], [], []
-        for _ in range(5):  # interleaved, so all see the same machine
+        t_twin, t_bare, t_timed, t_free = [], [], [], []
+        for _ in range(9):  # interleaved, so all see the same machine
             t_twin.append(fn())
             t_bare.append(bare())
             t_timed.append(bare(timers_off=False))
+            t_free.append(bare(collide=False))
         rows.append((name, min(t_twin), "bare mj_step(nstep=N), levitated, weight in ctrl, "
                      "MuJoCo's stage timers off as in the twin", min(t_bare)))
         if name.startswith("twin step, PID"):
             rows.append((name, min(t_twin), "same, MuJoCo's stage timers on (the bindings' "
                          "default)", min(t_timed)))
+            rows.append((name, min(t_twin), "same, timers off and MuJoCo's collision "
+                         "stage off on every step (mjDSBL_CONTACT: bare MuJoCo's cheapest "
+                         "levitated step)",
+                         min(t_free)))
     return rows
 
 
@@ -140,7 +151,7 @@ def bench_batch(n: int = 16, duration: float = 0.05) -> list[tuple[str, float, s
                                                bare_twins))) / steps
 
     t_batch, t_bare, t_bare_batch = [], [], []
-    for _ in range(3):  # interleaved, so all three see the same machine
+    for _ in range(5):  # interleaved, so all three see the same machine
         t_batch.append(timed(lambda: run_summaries(grid, nthread=2)) / steps)
         t_bare.append(best_of(bare, 3))
         t_bare_batch.append(bare_batch())
