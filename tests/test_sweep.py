@@ -34,6 +34,7 @@ from maglev_twin.io.sweep import (
     CONNECT_TIMEOUT_S,
     FORKSERVER,
     WORKER_MODULES,
+    _sigint,
     _start_forkserver,
     chunk_path,
     dask_client,
@@ -495,6 +496,36 @@ def test_killed_worker_loses_nothing(reference, tmp_path, cluster):
     assert read_results(out) == reference
 
 
+class _InterruptedWhileCollected:
+    """An object whose finaliser receives a SIGINT (sent to this process, then waited for)."""
+
+    def __del__(self) -> None:
+        os.kill(os.getpid(), signal.SIGINT)
+        deadline = time.time() + 5
+        while time.time() < deadline:  # Python runs the handler between these bytecodes
+            pass
+
+
+def test_a_ctrl_c_a_finaliser_swallows_is_still_recorded_for_the_sweep_loop():
+    """Python swallows a KeyboardInterrupt raised inside __del__ (it prints "Exception
+    ignored"); the sweep's chunk loop runs under _sigint("raise"), which records every SIGINT,
+    so the loop raises it again at its next chunk. Outside a finaliser it raises at once."""
+    swallowed: list[type] = []
+    hook, sys.unraisablehook = sys.unraisablehook, lambda u: swallowed.append(u.exc_type)
+    try:
+        with _sigint("raise") as held:
+            _InterruptedWhileCollected()  # collected at once: the interrupt lands in __del__
+            assert held == [signal.SIGINT]
+    finally:
+        sys.unraisablehook = hook
+    assert swallowed == [KeyboardInterrupt]
+    with pytest.raises(KeyboardInterrupt), _sigint("raise") as held:
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(5)
+    assert held == [signal.SIGINT]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
 def test_ctrl_c_prints_one_line_and_the_cli_resumes_to_the_whole_table(tmp_path, capfd,
                                                                      cluster):
     """Ctrl-C in a terminal (SIGINT to the driver and its local cluster's workers) mid-sweep:
@@ -513,7 +544,7 @@ def test_ctrl_c_prints_one_line_and_the_cli_resumes_to_the_whole_table(tmp_path,
         time.sleep(0.01)
     os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: driver and workers
     stdout, stderr = proc.communicate(timeout=60)
-    assert proc.returncode == 130
+    assert proc.returncode == 130, (stdout, stderr)
     assert stderr.splitlines() == ["maglev-twin: interrupted"] and stdout == ""
     kept = {p.name: p.stat().st_mtime_ns for p in (out / "chunks").glob("chunk_*.parquet")}
     assert 2 <= len(kept) < 40 and not (out / "results.parquet").exists()

@@ -677,18 +677,28 @@ def parse_scheduler_address(text: str) -> str:
 
 
 @contextlib.contextmanager
-def _sigint_deferred(hold: bool = False) -> Iterator[list[int]]:
-    """SIGINT ignored inside (processes started inside inherit that: a Ctrl-C in the
-    terminal reaches the whole process group, and only the driver should handle it, by
-    closing the cluster), or with `hold`, recorded in the yielded list instead of raised (the
-    caller raises it when it can: one half-way through a LocalCluster's start would leave
-    processes and tracebacks behind). In a thread other than the main one, nothing changes."""
+def _sigint(handling: str) -> Iterator[list[int]]:
+    """SIGINT handled inside as `handling` says; yields the list of the SIGINTs received.
+
+    "ignore": ignored (processes started inside inherit that: a Ctrl-C in the terminal
+    reaches the whole process group, and only the driver should handle it, by closing the
+    cluster). "hold": recorded, not raised (the caller raises it when it can: one half-way
+    through a LocalCluster's start would leave processes and tracebacks behind). "raise":
+    raised as usual and recorded too, for the caller to raise again: Python runs a signal's
+    handler between any two bytecodes, so it can land inside a finaliser (a Dask future's
+    ``__del__``), which swallows the KeyboardInterrupt. In a thread other than the main one,
+    nothing changes."""
     held: list[int] = []
     if threading.current_thread() is not threading.main_thread():
         yield held
         return
-    handler = (lambda signum, _frame: held.append(signum)) if hold else signal.SIG_IGN
-    previous = signal.signal(signal.SIGINT, handler)
+
+    def record(signum: int, _frame: Any) -> None:
+        held.append(signum)
+        if handling == "raise":
+            raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN if handling == "ignore" else record)
     try:
         yield held
     finally:
@@ -726,7 +736,7 @@ def _start_forkserver() -> bool:
     saved = {k: os.environ.get(k) for k in environ}
     os.environ.update(environ)  # read by numpy's BLAS when the forkserver imports it
     try:
-        with _sigint_deferred():
+        with _sigint("ignore"):
             forkserver.ensure_running()
     finally:
         for k, v in saved.items():
@@ -763,7 +773,7 @@ def dask_client(scheduler: str | None, connect_timeout_s: float = CONNECT_TIMEOU
             import dask
 
             forked = forked_workers and _start_forkserver()
-            with _sigint_deferred(hold=forked) as held, \
+            with _sigint("hold" if forked else "ignore") as held, \
                     dask.config.set(FORKSERVER if forked else {}):
                 cluster = stack.enter_context(LocalCluster(
                     n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
@@ -809,7 +819,8 @@ def _probe_scheduler(address: str, timeout_s: float) -> None:
 
 
 def _compute(client: Any, sweep: Sweep, out: Path, pending: Iterator[int], bar: Any) -> None:
-    """Submit chunks as workers free up, write each as it finishes."""
+    """Submit chunks as workers free up, write each as it finishes. A Ctrl-C a finaliser
+    swallowed is raised before the next chunk is written."""
     from dask.distributed import as_completed
 
     window = TASKS_PER_THREAD * max(1, sum(client.nthreads().values()))
@@ -824,13 +835,18 @@ def _compute(client: Any, sweep: Sweep, out: Path, pending: Iterator[int], bar: 
 
     for index in itertools.islice(pending, window):
         submit(index)
-    for future in running:
-        rows = future.result()
-        _write_rows(rows, chunk_path(out, index_of.pop(future)), schema)
-        bar.update(len(rows))
-        next_index = next(pending, None)
-        if next_index is not None:
-            submit(next_index)
+    with _sigint("raise") as interrupted:
+        for future in running:
+            rows = future.result()
+            if interrupted:
+                raise KeyboardInterrupt
+            _write_rows(rows, chunk_path(out, index_of.pop(future)), schema)
+            bar.update(len(rows))
+            next_index = next(pending, None)
+            if next_index is not None:
+                submit(next_index)
+        if interrupted:
+            raise KeyboardInterrupt
 
 
 def _write_rows(rows: Sequence[Mapping[str, Any]], path: Path, schema: pa.Schema) -> None:
