@@ -509,7 +509,21 @@ class _InterruptedWhileCollected:
 def test_a_ctrl_c_a_finaliser_swallows_is_still_recorded_for_the_sweep_loop():
     """Python swallows a KeyboardInterrupt raised inside __del__ (it prints "Exception
     ignored"); the sweep's chunk loop runs under _sigint("raise"), which records every SIGINT,
-    so the loop raises it again at its next chunk. Outside a finaliser it raises at once."""
+    so the loop raises it again at its next chunk. Outside a finaliser it raises at once. Where
+    SIGINT is ignored (a process started in the background), it stays ignored."""
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        _assert_ctrl_c_recorded()
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # as a process started in the background
+        with _sigint("raise") as held:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.2)
+        assert held == [] and signal.getsignal(signal.SIGINT) == signal.SIG_IGN  # still ignored
+    finally:
+        signal.signal(signal.SIGINT, inherited)
+
+
+def _assert_ctrl_c_recorded() -> None:
     swallowed: list[type] = []
     hook, sys.unraisablehook = sys.unraisablehook, lambda u: swallowed.append(u.exc_type)
     try:
@@ -536,9 +550,15 @@ def test_ctrl_c_prints_one_line_and_the_cli_resumes_to_the_whole_table(tmp_path,
     kd = tuple(float(v) for v in np.geomspace(2e-4, 0.1, 8))
     path = write_sweep(tmp_path, duration=None, chunk=2, kp=kp, kd=kd, evaluate=("linear",))
     out = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "maglev_twin", "sweep", str(path),
-                             "--out", str(out)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    # started as from a terminal: SIGINT not ignored, even where this process inherited it
+    # ignored (a test run started in the background: the child would keep ignoring it)
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        proc = subprocess.Popen([sys.executable, "-m", "maglev_twin", "sweep", str(path),
+                                 "--out", str(out)], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True, start_new_session=True)
+    finally:
+        signal.signal(signal.SIGINT, inherited)
     deadline = time.time() + 90
     while len(list((out / "chunks").glob("chunk_*.parquet"))) < 2 and time.time() < deadline:
         time.sleep(0.01)

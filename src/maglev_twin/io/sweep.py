@@ -687,9 +687,11 @@ def _sigint(handling: str) -> Iterator[list[int]]:
     raised as usual and recorded too, for the caller to raise again: Python runs a signal's
     handler between any two bytecodes, so it can land inside a finaliser (a Dask future's
     ``__del__``), which swallows the KeyboardInterrupt. In a thread other than the main one,
-    nothing changes."""
+    and where SIGINT is ignored already (a process started in the background inherits that,
+    by POSIX convention), nothing changes."""
     held: list[int] = []
-    if threading.current_thread() is not threading.main_thread():
+    if (threading.current_thread() is not threading.main_thread()
+            or signal.getsignal(signal.SIGINT) == signal.SIG_IGN):
         yield held
         return
 
