@@ -506,14 +506,25 @@ class _InterruptedWhileCollected:
             pass
 
 
-def test_a_ctrl_c_a_finaliser_swallows_is_still_recorded_for_the_sweep_loop():
-    """Python swallows a KeyboardInterrupt raised inside __del__ (it prints "Exception
-    ignored"); the sweep's chunk loop runs under _sigint("raise"), which records every SIGINT,
-    so the loop raises it again at its next chunk. Outside a finaliser it raises at once. Where
-    SIGINT is ignored (a process started in the background), it stays ignored."""
+def test_a_ctrl_c_a_finaliser_swallows_is_still_recorded_for_the_sweep_loop(capfd):
+    """Python swallows a KeyboardInterrupt raised inside __del__ (and prints "Exception
+    ignored" with a traceback); the sweep's chunk loop runs under _sigint("raise"), which
+    records every SIGINT and keeps that traceback off stderr, so the loop raises the
+    interrupt again at its next chunk. Outside a finaliser it raises at once. Where SIGINT is
+    ignored (a process started in the background), it stays ignored."""
+    unraisable: list[type] = []  # what reaches Python's hook for errors in finalisers
+    hook, sys.unraisablehook = sys.unraisablehook, lambda u: unraisable.append(u.exc_type)
     inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
-        _assert_ctrl_c_recorded()
+        with _sigint("raise") as held:  # no KeyboardInterrupt leaves the block: it landed
+            _InterruptedWhileCollected()  # in __del__ (collected at once), and was recorded
+        assert held == [signal.SIGINT] and unraisable == []
+        assert capfd.readouterr().err == ""
+        with pytest.raises(KeyboardInterrupt), _sigint("raise") as held:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(5)
+        assert held == [signal.SIGINT]
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # as a process started in the background
         with _sigint("raise") as held:
             os.kill(os.getpid(), signal.SIGINT)
@@ -521,23 +532,7 @@ def test_a_ctrl_c_a_finaliser_swallows_is_still_recorded_for_the_sweep_loop():
         assert held == [] and signal.getsignal(signal.SIGINT) == signal.SIG_IGN  # still ignored
     finally:
         signal.signal(signal.SIGINT, inherited)
-
-
-def _assert_ctrl_c_recorded() -> None:
-    swallowed: list[type] = []
-    hook, sys.unraisablehook = sys.unraisablehook, lambda u: swallowed.append(u.exc_type)
-    try:
-        with _sigint("raise") as held:
-            _InterruptedWhileCollected()  # collected at once: the interrupt lands in __del__
-            assert held == [signal.SIGINT]
-    finally:
         sys.unraisablehook = hook
-    assert swallowed == [KeyboardInterrupt]
-    with pytest.raises(KeyboardInterrupt), _sigint("raise") as held:
-        os.kill(os.getpid(), signal.SIGINT)
-        time.sleep(5)
-    assert held == [signal.SIGINT]
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
 def test_ctrl_c_prints_one_line_and_the_cli_resumes_to_the_whole_table(tmp_path, capfd,

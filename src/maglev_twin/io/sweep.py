@@ -87,6 +87,7 @@ import math
 import os
 import re
 import signal
+import sys
 import threading
 import warnings
 from collections.abc import Iterator, Mapping, Sequence
@@ -686,9 +687,10 @@ def _sigint(handling: str) -> Iterator[list[int]]:
     through a LocalCluster's start would leave processes and tracebacks behind). "raise":
     raised as usual and recorded too, for the caller to raise again: Python runs a signal's
     handler between any two bytecodes, so it can land inside a finaliser (a Dask future's
-    ``__del__``), which swallows the KeyboardInterrupt. In a thread other than the main one,
-    and where SIGINT is ignored already (a process started in the background inherits that,
-    by POSIX convention), nothing changes."""
+    ``__del__``), which swallows the KeyboardInterrupt (without the "Exception ignored"
+    traceback Python would print for it). In a thread other than the main one, and where
+    SIGINT is ignored already (a process started in the background inherits that, by POSIX
+    convention), nothing changes."""
     held: list[int] = []
     if (threading.current_thread() is not threading.main_thread()
             or signal.getsignal(signal.SIGINT) == signal.SIG_IGN):
@@ -700,11 +702,19 @@ def _sigint(handling: str) -> Iterator[list[int]]:
         if handling == "raise":
             raise KeyboardInterrupt
 
+    def quiet(unraisable: Any) -> None:  # a Ctrl-C a finaliser swallowed is in `held`
+        if not issubclass(unraisable.exc_type, KeyboardInterrupt):
+            hook(unraisable)
+
+    hook = sys.unraisablehook
+    if handling == "raise":
+        sys.unraisablehook = quiet
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN if handling == "ignore" else record)
     try:
         yield held
     finally:
         signal.signal(signal.SIGINT, previous)
+        sys.unraisablehook = hook
 
 
 WORKER_MODULES = ("numpy", "distributed", "maglev_twin.io.sweep", "maglev_twin.io.scenario",
