@@ -105,6 +105,15 @@ QUIET = {"show_progress": False, "figure": False}
 """run_sweep options of the tests that check the table, not the figure."""
 
 
+@pytest.fixture
+def sigint_handled():
+    """SIGINT handled for the test, as in a command started from a terminal (a test run
+    started in the background has it ignored, and so would the processes a test starts)."""
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, inherited)
+
+
 @pytest.fixture(scope="module")
 def cluster():
     """A two-worker LocalCluster shared by the module's tests (reached by --scheduler). Its
@@ -506,7 +515,8 @@ class _InterruptedWhileCollected:
             pass
 
 
-def test_a_ctrl_c_a_finaliser_swallows_is_still_recorded_for_the_sweep_loop(capfd):
+def test_a_ctrl_c_a_finaliser_swallows_is_still_recorded_for_the_sweep_loop(capfd,
+                                                                           sigint_handled):
     """Python swallows a KeyboardInterrupt raised inside __del__ (and prints "Exception
     ignored" with a traceback); the sweep's chunk loop runs under _sigint("raise"), which
     records every SIGINT and keeps that traceback off stderr, so the loop raises the
@@ -514,7 +524,6 @@ def test_a_ctrl_c_a_finaliser_swallows_is_still_recorded_for_the_sweep_loop(capf
     ignored (a process started in the background), it stays ignored."""
     unraisable: list[type] = []  # what reaches Python's hook for errors in finalisers
     hook, sys.unraisablehook = sys.unraisablehook, lambda u: unraisable.append(u.exc_type)
-    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         with _sigint("raise") as held:  # no KeyboardInterrupt leaves the block: it landed
             _InterruptedWhileCollected()  # in __del__ (collected at once), and was recorded
@@ -531,12 +540,11 @@ def test_a_ctrl_c_a_finaliser_swallows_is_still_recorded_for_the_sweep_loop(capf
             time.sleep(0.2)
         assert held == [] and signal.getsignal(signal.SIGINT) == signal.SIG_IGN  # still ignored
     finally:
-        signal.signal(signal.SIGINT, inherited)
         sys.unraisablehook = hook
 
 
 def test_ctrl_c_prints_one_line_and_the_cli_resumes_to_the_whole_table(tmp_path, capfd,
-                                                                     cluster):
+                                                                     cluster, sigint_handled):
     """Ctrl-C in a terminal (SIGINT to the driver and its local cluster's workers) mid-sweep:
     one line, exit 130, the finished chunks kept. The CLI run again (on the shared cluster)
     computes only the rest and prints one line and no Dask noise; the table holds every point
@@ -545,15 +553,9 @@ def test_ctrl_c_prints_one_line_and_the_cli_resumes_to_the_whole_table(tmp_path,
     kd = tuple(float(v) for v in np.geomspace(2e-4, 0.1, 8))
     path = write_sweep(tmp_path, duration=None, chunk=2, kp=kp, kd=kd, evaluate=("linear",))
     out = tmp_path / "out"
-    # started as from a terminal: SIGINT not ignored, even where this process inherited it
-    # ignored (a test run started in the background: the child would keep ignoring it)
-    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
-    try:
-        proc = subprocess.Popen([sys.executable, "-m", "maglev_twin", "sweep", str(path),
-                                 "--out", str(out)], stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE, text=True, start_new_session=True)
-    finally:
-        signal.signal(signal.SIGINT, inherited)
+    proc = subprocess.Popen([sys.executable, "-m", "maglev_twin", "sweep", str(path),
+                             "--out", str(out)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
     deadline = time.time() + 90
     while len(list((out / "chunks").glob("chunk_*.parquet"))) < 2 and time.time() < deadline:
         time.sleep(0.01)
@@ -606,7 +608,7 @@ def test_a_local_cluster_starts_and_ends_without_dask_noise(tmp_path, capfd):
     assert captured.out == "" and captured.err == ""
 
 
-def test_ctrl_c_while_a_local_cluster_starts_is_raised_once_it_is_up(capfd):
+def test_ctrl_c_while_a_local_cluster_starts_is_raised_once_it_is_up(capfd, sigint_handled):
     """SIGINT to this process as soon as a forked-worker cluster's start has taken over
     SIGINT (the driver used to ignore it then, and a Ctrl-C in the first seconds of a sweep
     was lost): held until the cluster is up, then KeyboardInterrupt, before the caller's block
