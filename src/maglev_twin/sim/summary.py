@@ -74,7 +74,8 @@ def summarize(t: np.ndarray, u_magnet: np.ndarray, current: np.ndarray, contact:
     # channel-major copies: numpy reduces (n, 6) along its rows 10-20x slower than (6, n)
     u_ch = np.ascontiguousarray(u_magnet.T)
     abs_u = np.abs(u_ch)
-    low, high = (np.broadcast_to(lim, (n, len(CHANNELS))).T for lim in limits)
+    low, high = (np.ascontiguousarray(np.broadcast_to(lim, (n, len(CHANNELS))).T)
+                 for lim in limits)
     current_ch = np.ascontiguousarray(current.T)
     at_limit = (current_ch >= high - 1e-12) | (current_ch <= low + 1e-12)
     sat_fraction = at_limit[:, final].mean(axis=1)
@@ -137,7 +138,7 @@ def summarize(t: np.ndarray, u_magnet: np.ndarray, current: np.ndarray, contact:
         "event_time_s": event_time,
         "events": events,
         "samples": int(n),
-        "current_limits_A": current_limit_schedule(t, *limits),
+        "current_limits_A": current_limit_schedule(t, low, high),
     }
 
 
@@ -145,17 +146,17 @@ def current_limit_schedule(t: np.ndarray, low: np.ndarray, high: np.ndarray
                            ) -> dict[str, list[list[float]]]:
     """Each channel's current limits as a step schedule: [[from s, low A, high A], ...].
 
-    low, high: (6,) or (n, 6) A at the samples t (n,) s; one entry per change (the first at
-    t[0]), so a run without a current_limit fault has one entry per channel.
+    low, high: (6, n) A, channel by channel, at the samples t (n,) s; one entry per change
+    (the first at t[0]), so a run without a current_limit fault has one entry per channel.
     """
-    low = np.broadcast_to(low, (t.size, len(CHANNELS)))
-    high = np.broadcast_to(high, (t.size, len(CHANNELS)))
+    changed = (low[:, 1:] != low[:, :-1]) | (high[:, 1:] != high[:, :-1])
     out = {}
     for k, c in enumerate(CHANNELS):
-        changed = np.flatnonzero((np.diff(low[:, k]) != 0) | (np.diff(high[:, k]) != 0)) + 1
-        out[c] = [[float(t[j]), float(low[j, k]), float(high[j, k])]
-                  for j in np.concatenate([[0], changed])]
+        rows = np.concatenate([[0], np.flatnonzero(changed[k]) + 1])
+        out[c] = [[float(t[j]), float(low[k, j]), float(high[k, j])] for j in rows]
     return out
+
+
 def _ms(t: float) -> str:
     return f"{t * 1e3:.4g} ms"
 
