@@ -242,3 +242,29 @@ def test_the_collision_gate_skips_only_steps_mujoco_finds_no_contact_in() -> Non
     assert skipped > 0.3 * steps  # levitated in between
     tw.run()
     assert m.opt.disableflags == 0
+
+
+def test_twins_sharing_a_model_step_at_once_only_with_the_gate_off_in_all() -> None:
+    """The gate writes its model's disableflags, which every MjData stepping that model
+    reads: a run refuses (before touching the model) to start on a model another run is
+    stepping when either has the gate on; with the gate off in both it runs, and gives what
+    a run on its own model gives. One after another, runs share a model freely."""
+    sc = load_scenario(SCENARIOS / "liftoff.toml", duration=0.004)
+    alone = Twin(sc).run()
+    shared = Twin(sc).model
+    for other_gate, gate in ((True, True), (True, False), (False, True)):
+        twin = Twin(sc, shared)
+        twin.contact_gate = gate
+        with kn.claimed(shared, other_gate):  # another run stepping the model
+            shared.opt.disableflags = kn.DSBL_CONTACT  # as that run's gate may leave it
+            with pytest.raises(RuntimeError, match="being stepped by another twin"):
+                twin.run()
+            assert shared.opt.disableflags == kn.DSBL_CONTACT  # untouched
+            shared.opt.disableflags = 0
+    twin = Twin(sc, shared)
+    twin.contact_gate = False
+    with kn.claimed(shared, False):
+        both_off = twin.run()
+    for result in (both_off, Twin(sc, shared).run(), Twin(sc, shared).run()):
+        for name, values in alone.timeseries.items():
+            assert np.array_equal(result.timeseries[name], values), name

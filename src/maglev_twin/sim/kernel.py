@@ -618,6 +618,8 @@ _table = np.zeros((MAX_SLOTS, 2), dtype=np.int64)
 """Registry: (mjData address, RUN record address) of each stepping twin; 0 = free."""
 _lock = threading.Lock()
 _users = 0
+_models: dict[int, tuple[int, int]] = {}
+"""mjModel address -> (runs stepping it, how many of them with the collision gate on)."""
 _compiled = None
 _clock = None
 _clock_users = 0
@@ -894,6 +896,30 @@ def disableflags_address(model: mujoco.MjModel) -> int | None:
     return address
 
 
+@contextlib.contextmanager
+def claimed(model: mujoco.MjModel, gate: bool) -> Iterator[None]:
+    """`model` counted as stepped by one more run (collision gate on or off) while inside.
+
+    RuntimeError if another run is stepping it and either run has the gate on: the gate
+    writes the model's disableflags, which every MjData stepping that model reads."""
+    at = model._address
+    with _lock:
+        runs, gated = _models.get(at, (0, 0))
+        if runs and (gated or gate):
+            raise RuntimeError(
+                "this MjModel is being stepped by another twin: a run switches its model's "
+                "collision stage (Twin.contact_gate), so twins that step at once need a "
+                "model each (copy.copy(model)), or the gate off in all of them")
+        _models[at] = (runs + 1, gated + int(gate))
+    try:
+        yield
+    finally:
+        with _lock:
+            runs, gated = _models.pop(at)
+            if runs > 1:
+                _models[at] = (runs - 1, gated - int(gate))
+
+
 class Installed:
     """Context manager: `run` (a RUN record array) is registered for `data` while stepping."""
 
@@ -933,5 +959,5 @@ class Installed:
 
 
 __all__ = ["CHANNEL", "FAULT_CHANNEL", "FAULT_STATE", "LOG_FIELDS", "N_LOG", "RUN",
-           "Installed", "compile_callback", "disableflags_address", "mujoco_timers_off",
-           "step"]
+           "Installed", "claimed", "compile_callback", "disableflags_address",
+           "mujoco_timers_off", "step"]

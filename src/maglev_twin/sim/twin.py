@@ -126,8 +126,9 @@ class Twin:
     def __init__(self, scenario: Scenario, model: mujoco.MjModel | None = None,
                  injection: Injection | None = None) -> None:
         """`model`: a prebuilt mjcf.build_model of the same parameters and timestep (runs
-        in one thread may share it; not twins stepping at once: a run switches the model's
-        collision stage, see `contact_gate`); built here if None. `injection`: a test voltage
+        one after another may share it; twins stepping at once only with `contact_gate` off
+        in all, as a run switches the model's collision stage: `run` refuses otherwise);
+        built here if None. `injection`: a test voltage
         at one sensor output (sensitivity measurement), none if None."""
         self.scenario = scenario
         self.injection = injection
@@ -220,9 +221,14 @@ class Twin:
                        amp_variants, inject=self.injection is not None)
 
     def run(self) -> RunResult:
-        """Step the scenario to its end (or to divergence) and summarise it."""
-        sim = self.scenario.simulation
+        """Step the scenario to its end (or to divergence) and summarise it. RuntimeError if
+        another twin is stepping this twin's model and either has `contact_gate` on."""
         check_memory(self.scenario)
+        with kn.claimed(self.model, self.contact_gate):
+            return self._run()
+
+    def _run(self) -> RunResult:
+        sim = self.scenario.simulation
         steps, every = sim.steps, sim.log_interval
         rows = (steps + every - 1) // every
         sched = self.schedule(steps)
