@@ -128,8 +128,8 @@ class Twin:
         """`model`: a prebuilt mjcf.build_model of the same parameters and timestep (runs
         one after another may share it; twins stepping at once only with `contact_gate` off
         in all, as a run switches the model's collision stage: `run` refuses otherwise);
-        built here if None. `injection`: a test voltage
-        at one sensor output (sensitivity measurement), none if None."""
+        built here if None. `injection`: a test voltage at one sensor output (sensitivity
+        measurement), none if None."""
         self.scenario = scenario
         self.injection = injection
         self.contact_gate = True
