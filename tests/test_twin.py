@@ -11,8 +11,9 @@ import pytest
 from maglev_twin.io.scenario import Scenario, load_scenario, scenario_from_dict
 from maglev_twin.model.geometry import build_geometry
 from maglev_twin.model.parameters import Parameters
+from maglev_twin.sim import kernel as kn
 from maglev_twin.sim import mjcf
-from maglev_twin.sim.twin import Twin, run_scenario
+from maglev_twin.sim.twin import Twin, _Monitor, run_scenario
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 
@@ -97,6 +98,42 @@ def test_diverging_run_ends_early_without_nan() -> None:
     assert r.summary["verdict"] == "unstable"
     assert r.summary["steps"] < sc.simulation.steps and r.summary["event_time_s"] is not None
     assert all(np.isfinite(v).all() for v in r.timeseries.values() if v.dtype.kind == "f")
+
+
+def test_divergence_check_finds_the_first_bad_row_of_a_block() -> None:
+    """The monitor's verdict on logged rows: the first row holding a non-finite entry (any
+    column), else the first row with a magnet point past its bound (either sign, any
+    channel, a NaN beside it or not), else nothing; an empty block passes."""
+    tw = Twin(load_scenario(SCENARIOS / "liftoff.toml", duration=0.001))
+    bound = np.full(6, 2e-4)
+    t = np.arange(8) * 1e-5
+
+    def verdict(edit) -> tuple[float, str] | None:
+        log = np.zeros((8, kn.N_LOG))
+        edit(log)
+        u = log[:, kn.L_UM:kn.L_UM + 6]
+        return _Monitor(bound).check(tw.data, t, log, u, np.zeros(8, bool), 2, 8)
+
+    def put(row: int, col: int, value: float):
+        return lambda log: log.__setitem__((row, col), value)
+
+    assert verdict(lambda log: None) is None
+    assert verdict(put(5, kn.L_UM + 3, -2.5e-4)) == (t[5], "a magnet point passed its pad "
+                                                           "(contact failed)")
+    assert verdict(put(3, kn.L_UM, 2.0000001e-4))[0] == t[3]
+    assert verdict(put(3, kn.L_UM, 2e-4)) is None  # at the bound: not past it
+    assert verdict(put(1, kn.L_UM, 1.0)) is None  # before the block
+    for col in (0, kn.L_UM + 1, kn.N_LOG - 1):
+        for value in (np.nan, np.inf, -np.inf):
+            assert verdict(put(4, col, value)) == (t[4], "non-finite state")
+
+    def past_then_nan(log: np.ndarray) -> None:
+        log[3, kn.L_UM] = 1.0
+        log[6, kn.L_UM] = np.nan
+
+    assert verdict(past_then_nan) == (t[6], "non-finite state")  # non-finite first
+    assert _Monitor(bound).check(tw.data, t, np.zeros((8, kn.N_LOG)),
+                                 np.zeros((8, 6)), np.zeros(8, bool), 4, 4) is None
 
 
 @pytest.mark.parametrize("height", [-0.03, 0.03])

@@ -620,7 +620,8 @@ class _Monitor:
         block = u[start:stop]
         rows = log[start:stop]
         # the quick tests first: a finite sum of contiguous rows has no non-finite entry, and
-        # numpy reduces a column slice one column at a time faster than across its rows
+        # numpy tests a column slice one column at a time faster than across its rows (the
+        # exact test only where some entry is not within its bound: past it, or NaN)
         bad = (np.zeros(0, bool) if np.isfinite(rows.sum())
                else ~np.isfinite(rows).all(axis=1))
         warned = bool(d.warning.number[_WARNINGS].any())
@@ -628,10 +629,12 @@ class _Monitor:
             k = start + int(np.argmax(bad)) if bad.any() else stop
             self.first_bad_row = max(k, 1)  # row 0 is the initial state, always finite
             return float(t[k]) if k < t.size else float(d.time), "non-finite state"
-        if any(np.abs(block[:, k]).max(initial=0.0) > self.bound[k]
-               for k in range(block.shape[1])):
-            deep = np.flatnonzero((np.abs(block) > self.bound).any(axis=1))
-            return float(t[start + deep[0]]), "a magnet point passed its pad (contact failed)"
+        bound = np.broadcast_to(self.bound, block.shape[1:])
+        if not all((np.abs(block[:, k]) <= bound[k]).all() for k in range(bound.size)):
+            deep = np.flatnonzero((np.abs(block) > bound).any(axis=1))
+            if deep.size:
+                return (float(t[start + deep[0]]),
+                        "a magnet point passed its pad (contact failed)")
         if stop <= start:
             return None
         # a strike: contact after a row without it (so the table had lifted), power on
