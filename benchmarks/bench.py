@@ -67,7 +67,7 @@ def bench_step(steps: int = 20_000) -> list[tuple[str, float, str, float]]:
     """A levitated twin step (PID, and an order-30 MIMO law) against bare levitated mj_step
     under the clock the twin steps with (MuJoCo's stage timers off); the PID step also
     against bare mj_step as the bindings come (their timers on) and against bare mj_step with
-    its collision stage off on every step (what the twin's gate skips, see sim/kernel.py);
+    the gate's disable bits set on every step (what the twin's gate skips, sim/kernel.py);
     and the twin with its collision gate off (MuJoCo collides every step, as in the bare
     step: the kernel's own cost)."""
     sc = load_scenario(LIFTOFF, HOLD, duration=steps * 2e-6)
@@ -79,8 +79,8 @@ def bench_step(steps: int = 20_000) -> list[tuple[str, float, str, float]]:
         bare_twin.data.ctrl[:6] = weight
         m = bare_twin.model
         base = m.opt.disableflags
-        if not collide:
-            m.opt.disableflags = base | mujoco.mjtDisableBit.mjDSBL_CONTACT
+        if not collide:  # the bits the twin's gate sets on a step no contact can arise in
+            m.opt.disableflags = base | kernel.gate_bits(m)
         with kernel.mujoco_timers_off() if timers_off else contextlib.nullcontext():
             t = timed(lambda: mujoco.mj_step(m, bare_twin.data, nstep=steps))
         m.opt.disableflags = base
@@ -112,9 +112,9 @@ def bench_step(steps: int = 20_000) -> list[tuple[str, float, str, float]]:
         if name.startswith("twin step, PID"):
             rows.append((name, min(t_twin), "same, MuJoCo's stage timers on (the bindings' "
                          "default)", min(t_timed)))
-            rows.append((name, min(t_twin), "same, timers off and MuJoCo's collision "
-                         "stage off on every step (mjDSBL_CONTACT: bare MuJoCo's cheapest "
-                         "levitated step)",
+            rows.append((name, min(t_twin), "same, timers off and MuJoCo's collision and "
+                         "constraint stages off on every step (mjDSBL_CONSTRAINT, as the "
+                         "twin's gate sets it: bare MuJoCo's cheapest levitated step)",
                          min(t_free)))
     return rows
 

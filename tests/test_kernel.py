@@ -224,14 +224,16 @@ def test_the_collision_gate_skips_only_steps_mujoco_finds_no_contact_in() -> Non
     arrays = StepArrays(tw, tw.schedule(steps), steps)
     probe = mujoco.MjData(m)
     skipped = touching = 0
+    bits = int(arrays.run[0]["gate"])
+    assert bits == kn.DSBL_CONSTRAINT  # contacts are the table's only constraints
     with kn.Installed(d, arrays.run):
         for _ in range(steps):
             mujoco.mj_step(m, d)
             flags = m.opt.disableflags
-            if flags & kn.DSBL_CONTACT:
+            if flags & bits:
                 skipped += 1
                 mujoco.mj_copyData(probe, m, d)
-                m.opt.disableflags = flags & ~kn.DSBL_CONTACT
+                m.opt.disableflags = flags & ~bits
                 mujoco.mj_fwdPosition(m, probe)  # what step n + 1 does first
                 m.opt.disableflags = flags
                 assert probe.ncon == 0, f"step {int(arrays.run[0]['n'])}: contact skipped"

@@ -129,7 +129,8 @@ none) from step `inj_start` on gets inj_amplitude sin(inj_omega (j + inj_offset)
 j of the injection, or (inj_rows > 0) the sequence inj_noise, each value held `inj_hold` steps
 and 0 V after its end. `clamped` counts the channel-steps whose current state was clipped.
 
-Collision gate (:func:`gate_collisions`, `gate` 0: off): `flags` is the address of the model's
+Collision gate (:func:`gate_collisions`): `gate` the disable bits it sets on a step no skid
+can reach a pad in (0: off; see :func:`gate_bits`), `flags` the address of the model's
 opt.disableflags (int32), `base_flags` its value when the run started; bounds over every model
 variant of the run (payloads): 1/smallest mass (1/kg), gravity (m/s^2), 1/smallest and largest
 principal inertia (1/(kg m^2), kg m^2), `arm` the largest distance of a skid centre from the
@@ -560,6 +561,7 @@ def external_loads(c, mj, sched):
 # ---------------------------------------------------------------------------- the callback
 
 DSBL_CONTACT = int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+DSBL_CONSTRAINT = int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)
 GATE_SAFETY = 2.0
 """Factor on the bound of a skid's travel over one step before the collision stage is skipped."""
 GATE_FLOOR = 1e-9
@@ -569,8 +571,8 @@ positions is below 1e-15 m)."""
 
 @_stage
 def gate_collisions(c, ch, mj):
-    """MuJoCo's collision stage (mjDSBL_CONTACT clear) for the next step if some skid could
-    touch a pad during it, else skipped (no contact can arise: MuJoCo's result is the same).
+    """MuJoCo's collision stage for the next step if some skid could touch a pad during it,
+    else skipped with the `c.gate` bits (no contact can arise: MuJoCo's result is the same).
 
     A skid touches exactly when its magnet point's displacement reaches +-stop (module
     docstring); over one semi-implicit Euler step a body point moves dt |v+| with v+ the
@@ -597,7 +599,7 @@ def gate_collisions(c, ch, mj):
     clear = True
     for k in range(N_CH):
         clear &= ch[k].stop - abs(ch[k].um) > reach
-    mj.flags[0] = c.base_flags | DSBL_CONTACT if clear else c.base_flags
+    mj.flags[0] = c.base_flags | c.gate if clear else c.base_flags
 
 
 @intrinsic
@@ -878,6 +880,17 @@ _GRAVITY_AT, _DISABLEFLAGS_AT = 56, 280
 31 mjtNum and 8 int before disableflags)."""
 
 
+def gate_bits(model: mujoco.MjModel) -> int:
+    """The disable bits the collision gate sets on a step no contact can arise in:
+    mjDSBL_CONSTRAINT where contacts are the model's only constraints (no equality, no
+    joint or tendon limits, no friction loss: the whole constraint stage then has nothing to
+    do, 0.1 µs a step less than skipping the collision alone), else mjDSBL_CONTACT."""
+    others = (model.neq or model.jnt_limited.any() or model.tendon_limited.any()
+              or model.dof_frictionloss.any() or model.tendon_frictionloss.any()
+              or model.nflex)
+    return DSBL_CONTACT if others else DSBL_CONSTRAINT
+
+
 def disableflags_address(model: mujoco.MjModel) -> int | None:
     """Address of model.opt.disableflags (int32), for the kernel's collision gate; None if it
     cannot be confirmed. The bindings give an address only for mjOption's array fields, so
@@ -959,5 +972,5 @@ class Installed:
 
 
 __all__ = ["CHANNEL", "FAULT_CHANNEL", "FAULT_STATE", "LOG_FIELDS", "N_LOG", "RUN",
-           "Installed", "claimed", "compile_callback", "disableflags_address",
+           "Installed", "claimed", "compile_callback", "disableflags_address", "gate_bits",
            "mujoco_timers_off", "step"]

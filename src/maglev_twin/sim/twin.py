@@ -475,7 +475,7 @@ class StepArrays:
             "output_limit": twin.controller.output_limit if math.isfinite(
                 twin.controller.output_limit) else 1e300,
             **self._injection(twin.injection),
-            "gate": int(flags_at is not None), "base_flags": m.opt.disableflags,
+            "gate": 0 if flags_at is None else kn.gate_bits(m), "base_flags": m.opt.disableflags,
             **self._gate_bounds(twin, [m, *sched.variants]),
         }
         for key, value in sizes.items():
