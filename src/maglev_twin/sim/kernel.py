@@ -20,8 +20,8 @@ fields, no offsets):
 8. :func:`pair_forces`: the force law of each pair into its actuator;
 9. :func:`motor_force`: the linear motor's tracking law on the trapezoid reference;
 10. :func:`external_loads`: timed forces and torques;
-11. :func:`gate_collisions`: MuJoCo's collision stage on for the next step only if some skid
-    could reach a pad during it.
+11. :func:`gate_collisions`: MuJoCo's collision (and constraint) stage on for the next step
+    only if some skid could reach a pad during it.
 
 Per-simulation state only. ``mjcb_control`` is process-global, so the callback looks up the
 calling ``mjData`` address in a registry (:data:`_table`) and does nothing for any other data
@@ -37,8 +37,9 @@ address for it): each skid sphere is centred on its magnet point and each pad fa
 ``stop`` (= nominal gap - landing clearance) along the pair axis from it, so a skid touches a pad
 exactly when its magnet point's displacement reaches +-stop, the test MuJoCo's collision makes
 (a test checks this against ``d.ncon`` over many poses). The same distances let the twin
-skip MuJoCo's collision stage while the table is clear of its pads (:func:`gate_collisions`):
-a levitated step then costs MuJoCo about a quarter less, with the same result.
+skip MuJoCo's collision stage, and with it the constraint stage, while the table is clear of
+its pads (:func:`gate_collisions`): a levitated step then costs MuJoCo about 30 % less, with
+the same result.
 """
 
 from __future__ import annotations
