@@ -377,26 +377,53 @@ class StepArrays:
     """The arrays of one run that the kernel reads and writes, and its RUN record."""
 
     def __init__(self, twin: Twin, sched: fl.FaultSchedule, rows: int) -> None:
-        sc, p = twin.scenario, twin.params
-        sim = sc.simulation
         m, d = twin.model, twin.data
-        real = twin.realisation(sched.amp_variants)
-        self.real = real
-        ch = self.channels = np.zeros(len(CHANNELS), kn.CHANNEL)
-        consts = p.channel_arrays()
-        ch["sen_index"], ch["mag_index"] = twin.sensor_index, twin.magnet_index
-        ch["sen_nominal"], ch["mag_nominal"] = twin.sensor_nominal, twin.magnet_nominal
-        ch["stop"], ch["gap"] = twin.stop, consts["gap"]
-        ch["ks"], ch["ki"], ch["i_weight"] = consts["ks"], consts["ki"], consts["i_weight"]
-        ch["hold_event"] = -1
-        tiles = kn.step_tiles(real.step_rows())
-        self.z = np.zeros((real.ad.shape[1], tiles.width))
+        real = self.real = twin.realisation(sched.amp_variants)
+        self.sched = sched
+        self.channels = self._channel_record(twin)
+        self.tiles = kn.step_tiles(real.step_rows())
+        self.z = np.zeros((real.ad.shape[1], self.tiles.width))
         self.z_alt = np.zeros_like(self.z)
         self.xd = np.zeros(real.cad.shape[:2])
         self.xd_new = np.zeros_like(self.xd)
         self.de = np.zeros(real.cdd.shape[2])
         self._settle(twin, real)
         self.int_prev = np.zeros(max(len(real.int_at), 1))
+        self._fault_records(sched)
+        changes = twin._event_changes(twin.scenario.simulation.timestep)
+        self.ev_step = np.array([c[0] for c in changes] or [-1], dtype=np.int64)
+        self.ev_value = np.array([c[1] for c in changes] or [np.zeros(6)], dtype=float)
+        self.log = np.zeros((max(rows, 1), kn.N_LOG))
+        self.contact = np.zeros(max(rows, 1), dtype=np.uint8)
+        self.noise = np.zeros((CHECK_STEPS + 1, len(CHANNELS)))
+        inj = twin.injection
+        self.inj_noise = np.ascontiguousarray(
+            inj.noise if inj is not None and inj.noise is not None else np.zeros(1), float)
+        self._payload(m, sched)
+        flags_at = kn.disableflags_address(m) if twin.contact_gate else None
+        self.flags = (np.zeros(1, np.int32) if flags_at is None else
+                      np.ctypeslib.as_array((ctypes.c_int32 * 1).from_address(flags_at)))
+        self.qprev = d.qpos.copy()
+        self.run = np.zeros(1, kn.RUN)
+        self._bind(d)
+        self._size(twin, rows, len(changes), gate=flags_at is not None)
+
+    def _channel_record(self, twin: Twin) -> np.ndarray:
+        """The kernel's CHANNEL record: each channel's site indices, nominal points, pad stop,
+        force-law constants and its sensor and magnet points' displacements now."""
+        ch = np.zeros(len(CHANNELS), kn.CHANNEL)
+        consts = twin.params.channel_arrays()
+        ch["sen_index"], ch["mag_index"] = twin.sensor_index, twin.magnet_index
+        ch["sen_nominal"], ch["mag_nominal"] = twin.sensor_nominal, twin.magnet_nominal
+        ch["stop"], ch["gap"] = twin.stop, consts["gap"]
+        ch["ks"], ch["ki"], ch["i_weight"] = consts["ks"], consts["ki"], consts["i_weight"]
+        ch["hold_event"] = -1
+        ch["us_prev"], ch["um_prev"] = twin.sensor_displacement(), twin.magnet_displacement()
+        return ch
+
+    def _fault_records(self, sched: fl.FaultSchedule) -> None:
+        """The kernel's FAULT_STATE (per schedule segment) and FAULT_CHANNEL (per segment and
+        channel) records, and the held sensor readings' slots."""
         nf = len(sched.steps)
         self.fault_state = np.zeros(nf, kn.FAULT_STATE)
         self.fault_state["step"] = sched.steps
@@ -407,36 +434,19 @@ class StepArrays:
         fc["s_bias"], fc["hold_event"] = sched.sensor_bias, sched.hold_event
         fc["dead"], fc["low"], fc["high"] = sched.dead, sched.low, sched.high
         self.held = np.full(max(sched.n_hold_events, 1), np.nan)
-        changes = twin._event_changes(sim.timestep)
-        self.ev_step = np.array([c[0] for c in changes] or [-1], dtype=np.int64)
-        self.ev_value = np.array([c[1] for c in changes] or [np.zeros(6)], dtype=float)
-        self.log = np.zeros((max(rows, 1), kn.N_LOG))
-        self.contact = np.zeros(max(rows, 1), dtype=np.uint8)
-        self.noise = np.zeros((CHECK_STEPS + 1, len(CHANNELS)))
-        inj = twin.injection
-        self.inj_noise = np.ascontiguousarray(
-            inj.noise if inj is not None and inj.noise is not None else np.zeros(1), float)
-        self.sched = sched
-        self._payload(m, sched)
-        self.run = np.zeros(1, kn.RUN)
-        r = self.run[0]
-        flags_at = kn.disableflags_address(m) if twin.contact_gate else None
-        self.flags = (np.zeros(1, np.int32) if flags_at is None else
-                      np.ctypeslib.as_array((ctypes.c_int32 * 1).from_address(flags_at)))
-        self.qprev = d.qpos.copy()
-        ch["us_prev"], ch["um_prev"] = twin.sensor_displacement(), twin.magnet_displacement()
+
+    def _bind(self, d: mujoco.MjData) -> None:
+        """Store every array's address in the RUN record (the kernel's `a_<name>` fields)."""
+        real, tiles = self.real, self.tiles
         arrays = {
             "site": d.site_xpos, "ctrl": d.ctrl, "qpos": d.qpos, "qprev": self.qprev,
-            "qvel": d.qvel,
-            "xipos": d.xipos, "xfrc": d.xfrc_applied, "flags": self.flags, "channels": ch,
-            "coef": tiles.coef,
-            "col_index": tiles.index, "col_count": tiles.count,
-            "ux": real.ux,
-            "nx": real.nx, "nw": real.nw, "no": real.no, "w_index": real.w_index,
-            "out_channel": real.out_channel, "z": self.z, "z_alt": self.z_alt,
-            "cad": real.cad, "cbd": real.cbd, "ccd": real.ccd, "cdd": real.cdd, "dx": real.dx,
-            "dn": real.dn, "d_channel": real.d_channel, "xd": self.xd, "xd_new": self.xd_new,
-            "de": self.de,
+            "qvel": d.qvel, "xipos": d.xipos, "xfrc": d.xfrc_applied, "flags": self.flags,
+            "channels": self.channels, "coef": tiles.coef, "col_index": tiles.index,
+            "col_count": tiles.count, "ux": real.ux, "nx": real.nx, "nw": real.nw,
+            "no": real.no, "w_index": real.w_index, "out_channel": real.out_channel,
+            "z": self.z, "z_alt": self.z_alt, "cad": real.cad, "cbd": real.cbd,
+            "ccd": real.ccd, "cdd": real.cdd, "dx": real.dx, "dn": real.dn,
+            "d_channel": real.d_channel, "xd": self.xd, "xd_new": self.xd_new, "de": self.de,
             "int_at": real.int_at if len(real.int_at) else np.zeros((1, 2), np.int64),
             "int_weight": real.int_weight if len(real.int_at) else np.zeros((1, 6)),
             "int_prev": self.int_prev, "fault_state": self.fault_state,
@@ -447,11 +457,19 @@ class StepArrays:
             "p_addr": self.p_addr, "p_value": self.p_value, "inj_noise": self.inj_noise,
         }
         self._keep = arrays  # the kernel holds raw addresses: keep every array alive
+        r = self.run[0]
         for name, arr in arrays.items():
             if not arr.flags.c_contiguous:
                 raise RuntimeError(f"kernel array {name} is not contiguous")
             r[f"a_{name}"] = arr.ctypes.data
+
+    def _size(self, twin: Twin, rows: int, n_events: int, gate: bool) -> None:
+        """The RUN record's sizes and constants: steps and logging, the blocks' shapes, the
+        force law, motor and move, the injection and the collision gate's bits and bounds."""
+        m, real, tiles, sched = twin.model, self.real, self.tiles, self.sched
+        sim = twin.scenario.simulation
         law, mot, mv = twin.forces, twin.motor, twin.trajectory
+        limit = twin.controller.output_limit
         sizes = {
             "steps": sim.steps, "rows": max(rows, 1), "every": sim.log_interval,
             "sample_steps": real.sample_steps, "delay": int(twin.controller.delay),
@@ -459,12 +477,11 @@ class StepArrays:
             "motor_actuator": twin.motor_actuator, "nsite": m.nsite, "nu": m.nu, "nq": m.nq,
             "nv": m.nv, "nbody": m.nbody, "nb": real.ad.shape[1], "width": tiles.width,
             "tiles": tiles.coef.shape[2], "ncols": tiles.coef.shape[3],
-            "nxmax": real.ad.shape[2],
-            "nwmax": real.bd.shape[3], "nomax": real.mx.shape[2],
+            "nxmax": real.ad.shape[2], "nwmax": real.bd.shape[3], "nomax": real.mx.shape[2],
             "nvariant": real.ad.shape[0], "nd": real.cad.shape[0], "dxmax": real.cad.shape[1],
             "dnmax": real.cbd.shape[2], "ni": len(real.int_at),
             "int_digital": int(real.int_digital),
-            "n_faults": nf, "n_events": len(changes), "n_held": len(self.held),
+            "n_faults": len(sched.steps), "n_events": n_events, "n_held": len(self.held),
             "power_on": 1, "n_payload": len(sched.payload_steps),
             "n_pfields": len(sched.fields), "p_total": self.p_value.shape[1],
             "n_pvariants": self.p_value.shape[0],
@@ -472,12 +489,12 @@ class StepArrays:
             "motor_kp": mot.kp, "motor_kd": mot.kd, "motor_limit": mot.force_limit,
             "move_distance": mv.distance, "move_accel_time": mv.accel_time,
             "move_cruise_time": mv.cruise_time, "move_amax": mv.amax, "move_start": mv.start,
-            "output_limit": twin.controller.output_limit if math.isfinite(
-                twin.controller.output_limit) else 1e300,
+            "output_limit": limit if math.isfinite(limit) else 1e300,
             **self._injection(twin.injection),
-            "gate": 0 if flags_at is None else kn.gate_bits(m), "base_flags": m.opt.disableflags,
+            "gate": kn.gate_bits(m) if gate else 0, "base_flags": m.opt.disableflags,
             **self._gate_bounds(twin, [m, *sched.variants]),
         }
+        r = self.run[0]
         for key, value in sizes.items():
             r[key] = value
 
