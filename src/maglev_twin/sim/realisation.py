@@ -296,73 +296,92 @@ def realise(p: Parameters, ctl: Controller, dt: float,
     nx = np.array([s.a.shape[0] for s in systems])
     nw = np.array([s.b.shape[1] for s in systems])
     no = np.array([len(s.channels) for s in systems])
-    mx_, nw_, no_ = int(nx.max()), int(nw.max()), int(no.max())
-    ad, bd, mx, mw = [], [], [], []
-    memo: dict[tuple[Any, ...], tuple[np.ndarray, ...]] = {}
-    for sys_list in per_variant:
-        mats = _zoh_means(sys_list, dt, memo)
-        ad.append(_pad([m[0] for m in mats], (mx_, mx_)))
-        bd.append(_pad([m[1] for m in mats], (mx_, nw_)))
-        mx.append(_pad([m[2][list(s.cur)] for m, s in zip(mats, sys_list, strict=True)],
-                       (no_, mx_)))
-        mw.append(_pad([m[3][list(s.cur)] for m, s in zip(mats, sys_list, strict=True)],
-                       (no_, nw_)))
-    w_index = _pad([np.array(s.inputs, float) for s in systems], (nw_,)).astype(np.int64)
-    out_channel = _pad([np.array(s.channels, float) for s in systems], (no_,)).astype(np.int64)
+    analog = _analog_steps(per_variant, dt, int(nx.max()), int(nw.max()), int(no.max()))
     vs_at = np.zeros((N_CH, 2), np.int64)
     cur_at = np.zeros((N_CH, 2), np.int64)
     for b, s in enumerate(systems):
         for j, k in enumerate(s.channels):
             vs_at[k] = (b, s.vs[j])
             cur_at[k] = (b, s.cur[j])
-    int_at, int_weight = [], []
-    if steps:
-        dctl = ctl.discretised()
-        dblocks = dctl.blocks
-        dm = [b.matrices() for b in dblocks]
-        dx = np.array([m[0].shape[0] for m in dm])
-        dn = np.array([len(b.channels) for b in dblocks])
-        sx, sn = max(1, int(dx.max())), int(dn.max())
-        cad = _pad([m[0] for m in dm], (sx, sx))
-        cbd = _pad([m[1] for m in dm], (sx, sn))
-        ccd = _pad([m[2] for m in dm], (sn, sx))
-        cdd = _pad([m[3] for m in dm], (sn, sn))
-        d_channel = _pad([np.array(b.channels, float) for b in dblocks], (sn,)).astype(np.int64)
-        for b, blk in enumerate(dblocks):
-            for j, flag in enumerate(blk.integrating):
-                if flag:
-                    w = np.zeros(N_CH)
-                    w[list(blk.channels)] = dm[b][2][:, j]
-                    int_at.append((b, j))
-                    int_weight.append(w)
-    else:
-        cad = cbd = ccd = cdd = np.zeros((1, 1, 1))
-        dx = dn = np.zeros(1, np.int64)
-        d_channel = np.zeros((1, 1), np.int64)
-        for b, (blk, s) in enumerate(zip(ctl.blocks, systems, strict=True)):
-            _, _, cc, _ = blk.matrices()
-            for j, flag in enumerate(blk.integrating):
-                if flag:
-                    w = np.zeros(N_CH)
-                    w[list(blk.channels)] = cc[:, j]
-                    int_at.append((b, s.ctrl.start + j))
-                    int_weight.append(w)
+    digital, int_at, int_weight = (_digital_law(ctl.discretised()) if steps else
+                                   _analog_law(ctl, systems))
     if ctl.anti_windup == "none":
         int_at, int_weight = [], []
-    for arr in (ad, bd, mx, mw, [cad], [cbd], [ccd], [cdd]):
-        if not all(np.all(np.isfinite(a)) for a in arr):
-            raise ParameterError(f"controller: its exact step at dt = {dt:g} s is not finite "
-                                 f"(the law's entries are too large for double precision)")
+    if not all(np.all(np.isfinite(arr)) for arr in (*analog.values(), *digital.values())):
+        raise ParameterError(f"controller: its exact step at dt = {dt:g} s is not finite "
+                             f"(the law's entries are too large for double precision)")
     return Realisation(
-        ad=np.stack(ad), bd=np.stack(bd), mx=np.stack(mx), mw=np.stack(mw),
-        ux=_pad([s.cu for s in systems], (no_, mx_)),
+        **analog, ux=_pad([s.cu for s in systems], (int(no.max()), int(nx.max()))),
         nx=nx.astype(np.int64), nw=nw.astype(np.int64), no=no.astype(np.int64),
-        w_index=w_index, out_channel=out_channel, vs_at=vs_at, cur_at=cur_at,
+        w_index=_pad([np.array(s.inputs, float) for s in systems],
+                     (int(nw.max()),)).astype(np.int64),
+        out_channel=_pad([np.array(s.channels, float) for s in systems],
+                         (int(no.max()),)).astype(np.int64),
+        vs_at=vs_at, cur_at=cur_at,
         int_at=np.array(int_at, np.int64).reshape(-1, 2),
         int_weight=np.array(int_weight, float).reshape(-1, N_CH), int_digital=bool(steps),
-        cad=cad, cbd=cbd, ccd=ccd, cdd=cdd, dx=np.asarray(dx, np.int64),
-        dn=np.asarray(dn, np.int64), d_channel=d_channel, sample_steps=steps,
-        systems=tuple(systems))
+        **digital, sample_steps=steps, systems=tuple(systems))
+
+
+def _analog_steps(per_variant: Sequence[Sequence[ChannelSystem]], dt: float, nx: int, nw: int,
+                  no: int) -> dict[str, np.ndarray]:
+    """The analog blocks' exact step over dt for each amplifier variant, padded to nx states,
+    nw inputs and no outputs: ad, bd (variant, block, ...) and the step-mean currents' rows
+    mx, mw."""
+    ad, bd, mx, mw = [], [], [], []
+    memo: dict[tuple[Any, ...], tuple[np.ndarray, ...]] = {}
+    for sys_list in per_variant:
+        mats = _zoh_means(sys_list, dt, memo)
+        ad.append(_pad([m[0] for m in mats], (nx, nx)))
+        bd.append(_pad([m[1] for m in mats], (nx, nw)))
+        mx.append(_pad([m[2][list(s.cur)] for m, s in zip(mats, sys_list, strict=True)],
+                       (no, nx)))
+        mw.append(_pad([m[3][list(s.cur)] for m, s in zip(mats, sys_list, strict=True)],
+                       (no, nw)))
+    return {"ad": np.stack(ad), "bd": np.stack(bd), "mx": np.stack(mx), "mw": np.stack(mw)}
+
+
+def _digital_law(dctl: Controller) -> tuple[dict[str, np.ndarray], list[tuple[int, int]],
+                                            list[np.ndarray]]:
+    """A discrete controller's padded blocks (cad, cbd, ccd, cdd, their sizes dx, dn and
+    channels d_channel) and its integrating states: (block, state) and each one's weight
+    in the six channel outputs."""
+    dblocks = dctl.blocks
+    dm = [b.matrices() for b in dblocks]
+    dx = np.array([m[0].shape[0] for m in dm], np.int64)
+    dn = np.array([len(b.channels) for b in dblocks], np.int64)
+    sx, sn = max(1, int(dx.max())), int(dn.max())
+    law = {"cad": _pad([m[0] for m in dm], (sx, sx)), "cbd": _pad([m[1] for m in dm], (sx, sn)),
+           "ccd": _pad([m[2] for m in dm], (sn, sx)), "cdd": _pad([m[3] for m in dm], (sn, sn)),
+           "dx": dx, "dn": dn,
+           "d_channel": _pad([np.array(b.channels, float) for b in dblocks],
+                             (sn,)).astype(np.int64)}
+    int_at, int_weight = [], []
+    for b, blk in enumerate(dblocks):
+        for j in np.flatnonzero(blk.integrating):
+            w = np.zeros(N_CH)
+            w[list(blk.channels)] = dm[b][2][:, j]
+            int_at.append((b, int(j)))
+            int_weight.append(w)
+    return law, int_at, int_weight
+
+
+def _analog_law(ctl: Controller, systems: Sequence[ChannelSystem]
+                ) -> tuple[dict[str, np.ndarray], list[tuple[int, int]], list[np.ndarray]]:
+    """An analog controller (stepped inside its channels' systems): empty discrete blocks and
+    its integrating states as (block, row of the block's state vector) and weights."""
+    law = {"cad": np.zeros((1, 1, 1)), "cbd": np.zeros((1, 1, 1)), "ccd": np.zeros((1, 1, 1)),
+           "cdd": np.zeros((1, 1, 1)), "dx": np.zeros(1, np.int64), "dn": np.zeros(1, np.int64),
+           "d_channel": np.zeros((1, 1), np.int64)}
+    int_at, int_weight = [], []
+    for b, (blk, s) in enumerate(zip(ctl.blocks, systems, strict=True)):
+        cc = blk.matrices()[2]
+        for j in np.flatnonzero(blk.integrating):
+            w = np.zeros(N_CH)
+            w[list(blk.channels)] = cc[:, j]
+            int_at.append((b, s.ctrl.start + int(j)))
+            int_weight.append(w)
+    return law, int_at, int_weight
 
 
 __all__ = ["ChannelSystem", "Realisation", "channel_system", "expm", "realise", "sample_steps_of",
