@@ -78,19 +78,10 @@ def _channels(text: str) -> list[int]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..io.files import atomic_write_json, recording_free_bytes, staged_dir, staged_file
     from ..io.scenario import load_scenario
 
     channels = _channels(args.channels)
-    for opt, value, most in (("--per-decade", args.per_decade, 200),
-                             ("--refine", args.refine, 50)):
-        if value is not None and value > most:
-            raise ParameterError(f"{opt}: at most {most} (each point is a twin run), got {value}")
-        if value is not None and value < (1 if opt == "--per-decade" else 0):
-            raise ParameterError(f"{opt}: must be >= {1 if opt == '--per-decade' else 0}, "
-                                 f"got {value}")
-    if args.method == "noise" and (args.per_decade is not None or args.refine is not None):
-        raise ParameterError("--per-decade/--refine: stepped sine only (--method sine)")
+    _check_point_counts(args)
     scenario = load_scenario(args.scenario, args.sets)
     out = args.out or Path("runs") / f"{args.scenario.stem}_sensitivity"
     names = [CHANNELS[k] for k in channels]
@@ -99,17 +90,42 @@ def run(args: argparse.Namespace) -> int:
     if args.rrd is not None:
         outputs.append(OutputFile("--rrd", args.rrd, RECORDING_MIN_FREE_BYTES))
     check_outputs(*outputs)
-    import numpy as np  # after the checks: seconds of imports
-
-    from ..analysis import sensitivity as sen
-    from ..io.progress import progress
-    from ..io.recording import write_recording
-    from ..io.sensitivity_plot import plot_sensitivity
-    from ..sim import sensitivity as ss
+    from ..sim import sensitivity as ss  # after the checks: seconds of imports
     from ..sim.injection import DEFAULT_AMPLITUDE
 
     amplitude = DEFAULT_AMPLITUDE if args.amplitude is None else args.amplitude
     pl = ss.plan(scenario)
+    f_low, f_high = _band(args, pl)
+    wall = time.perf_counter()
+    m = ss.assemble(pl, args.method, amplitude, channels,
+                    _measure(args, pl, channels, amplitude, f_low, f_high))
+    report = _report(m, scenario, names, time.perf_counter() - wall)
+    _write(args, out, pl, m, report, scenario.name, names, amplitude)
+    if args.json:
+        print(json_text(report))
+        return 0
+    _print(report, out, args.rrd)
+    return 0
+
+
+def _check_point_counts(args: argparse.Namespace) -> None:
+    """ParameterError unless --per-decade is in [1, 200] and --refine in [0, 50], both for
+    the stepped sine only."""
+    for opt, value, least, most in (("--per-decade", args.per_decade, 1, 200),
+                                    ("--refine", args.refine, 0, 50)):
+        if value is not None and value > most:
+            raise ParameterError(f"{opt}: at most {most} (each point is a twin run), got {value}")
+        if value is not None and value < least:
+            raise ParameterError(f"{opt}: must be >= {least}, got {value}")
+    if args.method == "noise" and (args.per_decade is not None or args.refine is not None):
+        raise ParameterError("--per-decade/--refine: stepped sine only (--method sine)")
+
+
+def _band(args: argparse.Namespace, pl: Any) -> tuple[float, float]:
+    """The measured band (Hz): --f-low/--f-high or the defaults, the top at most 0.9 of the
+    loop's Nyquist frequency (ParameterError if asked for more, or if low >= high)."""
+    from ..sim import sensitivity as ss
+
     f_low = ss.F_LOW if args.f_low is None else args.f_low
     usable = 0.9 * pl.nyquist_hz()
     if args.f_high is not None and args.f_high > usable:
@@ -119,26 +135,45 @@ def run(args: argparse.Namespace) -> int:
     if not f_low < f_high:
         raise ParameterError(f"--f-low/--f-high: need low < high (the highest usable is "
                              f"{f_high:g} Hz), got {f_low:g} Hz")
-    wall = time.perf_counter()
-    if args.method == "sine":
-        grid = sen.log_grid(f_low, f_high, ss.PER_DECADE if args.per_decade is None
-                            else args.per_decade)
-        passes = ss.REFINE_PASSES if args.refine is None else args.refine
-        bound = len(channels) * (grid.size + passes * 2 * ss.REFINE_POINTS)  # refinement
-        with progress(bound, "sensitivity", not args.quiet, unit="point") as bar:
-            points = ss.measure_sine(pl, channels, grid, amplitude, passes, tick=bar.update)
-            bar.total = bar.n  # the refinement passes may have added fewer points
-            bar.refresh()
-    else:
+    return f_low, f_high
+
+
+def _measure(args: argparse.Namespace, pl: Any, channels: list[int], amplitude: float,
+             f_low: float, f_high: float) -> Any:
+    """The twin runs of the measurement (stepped sine or noise), with a progress bar."""
+    from ..analysis import sensitivity as sen
+    from ..io.progress import progress
+    from ..sim import sensitivity as ss
+
+    if args.method == "noise":
         with progress(len(channels), "sensitivity", not args.quiet, unit="run") as bar:
-            points = ss.measure_noise(pl, channels, amplitude, f_low, f_high, args.seed,
-                                      tick=bar.update)
-    m = ss.assemble(pl, args.method, amplitude, channels, points)
-    wall = time.perf_counter() - wall
-    report = _report(m, scenario, names, wall)
+            return ss.measure_noise(pl, channels, amplitude, f_low, f_high, args.seed,
+                                    tick=bar.update)
+    grid = sen.log_grid(f_low, f_high, ss.PER_DECADE if args.per_decade is None
+                        else args.per_decade)
+    passes = ss.REFINE_PASSES if args.refine is None else args.refine
+    bound = len(channels) * (grid.size + passes * 2 * ss.REFINE_POINTS)  # refinement
+    with progress(bound, "sensitivity", not args.quiet, unit="point") as bar:
+        points = ss.measure_sine(pl, channels, grid, amplitude, passes, tick=bar.update)
+        bar.total = bar.n  # the refinement passes may have added fewer points
+        bar.refresh()
+    return points
+
+
+def _write(args: argparse.Namespace, out: Path, pl: Any, m: Any, report: dict[str, Any],
+           name: str, names: list[str], amplitude: float) -> None:
+    """summary.json, the arrays, one Bode figure per channel and the --rrd recording, all
+    staged first and renamed into place together."""
+    import numpy as np
+
+    from ..io.files import atomic_write_json, recording_free_bytes, staged_dir, staged_file
+    from ..io.recording import write_recording
+    from ..io.sensitivity_plot import plot_sensitivity
+    from ..sim import sensitivity as ss
+
     dense = np.geomspace(m.frequency_hz.min(), m.frequency_hz.max(), 250)
-    s_dense = ss.analytic(pl, channels, dense)
-    with contextlib.ExitStack() as stack:  # all staged first, renamed into place together
+    s_dense = ss.analytic(pl, [CHANNELS.index(c) for c in names], dense)
+    with contextlib.ExitStack() as stack:
         if args.rrd is not None:
             worst = max(names, key=lambda c: report["channels"][c]["ms_measured"])
             entry = report["channels"][worst]
@@ -166,17 +201,12 @@ def run(args: argparse.Namespace) -> int:
             plot_sensitivity(
                 tmp / bode_name(c), c, m.frequency_hz, m.s_measured[i], dense, s_dense[i],
                 m.clamped[i] > 0,
-                title=(f"{scenario.name}: sensitivity at the {c} sensor output ({m.method}, "
+                title=(f"{name}: sensitivity at the {c} sensor output ({m.method}, "
                        f"{amplitude:g} V)\nmeasured M_s {e['ms_measured']:.3f} at "
                        f"{e['peak_hz_measured']:.4g} Hz (zone {e['zone_measured']}), analytic "
                        f"{e['ms_analytic']:.3f} at {e['peak_hz_analytic']:.4g} Hz "
                        f"(zone {e['zone_analytic']})"),
                 note=f"analytic: {pl.analytic_kind}")
-    if args.json:
-        print(json_text(report))
-        return 0
-    _print(report, out, args.rrd)
-    return 0
 
 
 def _report(m: Any, scenario: Any, names: list[str], wall: float) -> dict[str, Any]:
