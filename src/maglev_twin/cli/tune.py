@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     import contextlib
 
     from ..io.files import OutputFile, check_outputs, staged_file
-    from ..io.scenario import load_scenario, scenario_from_dict
+    from ..io.scenario import load_scenario
     from ..model.parameters import ParameterError
 
     for name, (least, most) in SEARCH_LIMITS.items():
@@ -85,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
     from ..analysis import tuning
     from ..analysis.linear_model import loop_description
     from ..io.progress import progress
-    from ..io.tuned_scenario import gains_dict, tuned_scenario_data
+    from ..io.tuned_scenario import gains_dict
 
     p = scenario.params
     space = tuning.gain_space(p, scenario.controller, args.per_channel)
@@ -94,22 +94,9 @@ def run(args: argparse.Namespace) -> int:
                              objective=args.objective, seed=args.seed, popsize=args.popsize,
                              maxiter=args.maxiter, tol=args.tol, polish=args.polish,
                              on_generation=lambda _k: bar.update(1))
-    base_dir = args.scenario.parent
     before = tuning.assess(p, scenario.controller)
-    lift_before = _liftoff(scenario.data, str(args.scenario), base_dir)
-    tried = []
-    for gains in result.candidates[:MAX_LIFTOFF_TRIES]:
-        note = (f"tuned by maglev-twin tune ({args.objective} M_s, seed {args.seed}) from "
-                f"{args.scenario.name}")
-        data = tuned_scenario_data(scenario.data, space.kind, gains, note)
-        tuned = scenario_from_dict(data, str(out), out.stem, base_dir=base_dir)
-        lift = _liftoff(data, str(out), base_dir)
-        tried.append(lift["verdict"])
-        if lift["verdict"] == "levitated":
-            break
-    else:
-        raise ParameterError(f"tune: no tuned candidate levitates the twin from the pads "
-                             f"(lift-off verdicts {', '.join(tried)}); nothing written")
+    lift_before = _liftoff(scenario.data, str(args.scenario), args.scenario.parent)
+    data, tuned, lift, tried = _first_that_lifts_off(args, scenario, space, result, out)
     after = tuning.assess(p, tuned.controller)
     loops = tuning.objective_loops(args.objective, list(before.ms))
     report = {
@@ -117,17 +104,7 @@ def run(args: argparse.Namespace) -> int:
         "objective": args.objective, "objective_loops": loops, "kind": space.kind,
         "loop": loop_description(scenario.controller),
         "groups": list(space.groups), "improved": bool(result.improved),
-        "search": {"method": "scipy.optimize.differential_evolution (best1bin, latin "
-                             "hypercube, scenario's gains in the first population), then "
-                             "Nelder-Mead polish", "seed": args.seed,
-                   "popsize": args.popsize, "maxiter": args.maxiter, "tol": args.tol,
-                   "atol": 1e-4, "polish": {"xatol": 1e-4, "fatol": 1e-5,
-                                            "maxfev": args.polish},
-                   "secondary_weight": tuning.SECONDARY_WEIGHT,
-                   "gain_bounds": tuning.GAIN_BOUNDS, "ki_floor": "the scenario's own K_i",
-                   "compliance_margin": tuning.COMPLIANCE_MARGIN,
-                   "evaluations": result.evaluations, "generations": result.generations,
-                   "liftoff_candidates_tried": len(tried)},
+        "search": _search_record(args, result, len(tried)),
         "gains": {"before": gains_dict(space.start),
                   "after": gains_dict(space.written(tuned.controller))},
         "before": {**before.as_dict(), "objective_ms": before.worst_ms(loops),
@@ -147,6 +124,45 @@ def run(args: argparse.Namespace) -> int:
         return 0
     _print_report(report)
     return 0
+
+
+def _first_that_lifts_off(args: argparse.Namespace, scenario: Any, space: Any, result: Any,
+                          out: Path) -> tuple[dict[str, Any], Any, dict[str, Any], list[str]]:
+    """The first of the search's best candidates (at most MAX_LIFTOFF_TRIES) whose tuned
+    scenario levitates the twin from the pads: its scenario data, Scenario, lift-off check and
+    the verdicts tried. ParameterError if none does."""
+    from ..io.scenario import scenario_from_dict
+    from ..io.tuned_scenario import tuned_scenario_data
+    from ..model.parameters import ParameterError
+
+    base_dir = args.scenario.parent
+    note = (f"tuned by maglev-twin tune ({args.objective} M_s, seed {args.seed}) from "
+            f"{args.scenario.name}")
+    tried = []
+    for gains in result.candidates[:MAX_LIFTOFF_TRIES]:
+        data = tuned_scenario_data(scenario.data, space.kind, gains, note)
+        tuned = scenario_from_dict(data, str(out), out.stem, base_dir=base_dir)
+        lift = _liftoff(data, str(out), base_dir)
+        tried.append(lift["verdict"])
+        if lift["verdict"] == "levitated":
+            return data, tuned, lift, tried
+    raise ParameterError(f"tune: no tuned candidate levitates the twin from the pads "
+                         f"(lift-off verdicts {', '.join(tried)}); nothing written")
+
+
+def _search_record(args: argparse.Namespace, result: Any, liftoff_tries: int) -> dict[str, Any]:
+    """The report's account of the search: method, settings and counts."""
+    from ..analysis import tuning
+
+    return {"method": "scipy.optimize.differential_evolution (best1bin, latin hypercube, "
+                      "scenario's gains in the first population), then Nelder-Mead polish",
+            "seed": args.seed, "popsize": args.popsize, "maxiter": args.maxiter,
+            "tol": args.tol, "atol": 1e-4,
+            "polish": {"xatol": 1e-4, "fatol": 1e-5, "maxfev": args.polish},
+            "secondary_weight": tuning.SECONDARY_WEIGHT, "gain_bounds": tuning.GAIN_BOUNDS,
+            "ki_floor": "the scenario's own K_i", "compliance_margin": tuning.COMPLIANCE_MARGIN,
+            "evaluations": result.evaluations, "generations": result.generations,
+            "liftoff_candidates_tried": liftoff_tries}
 
 
 def _print_report(r: dict[str, Any]) -> None:
