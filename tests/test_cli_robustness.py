@@ -1,6 +1,7 @@
 """What a user sees from every command: output paths refused before the work, OS errors as
 one line, quiet on a closed pipe, no stray files or warnings, a truthful simulate line."""
 
+import contextlib
 import io
 import json
 import os
@@ -292,6 +293,43 @@ def test_simulate_line_tells_what_happened(tmp_path, capsys, args, start):
     summary = json.loads((out / "summary.json").read_text())
     assert "overshoot" not in summary and set(summary["overshoot_ratio"]) == {
         "z1", "z2", "z3", "z4", "y1", "y2"}
+
+
+def test_a_long_simulate_draws_a_progress_bar_on_a_terminal_and_a_short_one_none(tmp_path):
+    """In a real process with stderr on a pseudo-terminal: a run of PROGRESS_MIN_STEPS steps
+    draws a bar that ends at its step count; a short run draws none and never imports tqdm
+    (30 ms of a first run). (--quiet is `not args.quiet` in the same condition: not run here,
+    a long run costs 2 s.)"""
+    import fcntl
+    import pty
+    import struct
+    import termios
+
+    from maglev_twin.cli.simulate import PROGRESS_MIN_STEPS
+
+    def run(duration: float) -> tuple[str, str]:
+        leader, follower = pty.openpty()
+        fcntl.ioctl(follower, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))
+        code = ("import sys; from maglev_twin.cli.main import main; rc = main(sys.argv[1:]); "
+                "print('tqdm' in sys.modules); raise SystemExit(rc)")
+        proc = subprocess.run(
+            [sys.executable, "-c", code, "simulate", LIFTOFF, "--out", str(tmp_path / "o"),
+             "--duration", str(duration)], stdout=subprocess.PIPE, stderr=follower,
+            text=True, timeout=120, env={**os.environ, "PYTHONPATH": str(ROOT / "src")})
+        os.close(follower)
+        chunks = []
+        with contextlib.suppress(OSError):  # EIO: the pty's writer is gone
+            while chunk := os.read(leader, 65536):
+                chunks.append(chunk)
+        os.close(leader)
+        assert proc.returncode == 0
+        return proc.stdout, b"".join(chunks).decode()
+
+    steps = PROGRESS_MIN_STEPS
+    out, err = run(steps * 2e-6)  # the default 2 us step
+    assert out.endswith("True\n") and "simulate" in err and "1.00M/1.00M" in err
+    out, err = run(0.01)
+    assert out.endswith("False\n") and err == ""
 
 
 def _blas_threads() -> set[int]:

@@ -13,7 +13,7 @@ from maglev_twin.model.geometry import build_geometry
 from maglev_twin.model.parameters import Parameters
 from maglev_twin.sim import kernel as kn
 from maglev_twin.sim import mjcf
-from maglev_twin.sim.twin import Twin, _Monitor, run_scenario
+from maglev_twin.sim.twin import CHECK_STEPS, Twin, _Monitor, run_scenario
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 
@@ -92,12 +92,26 @@ def test_liftoff_a_does_not_levitate() -> None:
 
 
 def test_diverging_run_ends_early_without_nan() -> None:
+    """K_d = 0 is never stable: the run stops at the first block that shows it, and reports
+    its steps as they are done (progress) only for the blocks before that one."""
     sc = load_scenario(SCENARIOS / "liftoff_B.toml", ["parameters.control.vertical.kd=0.0"],
                        duration=0.1)
-    r = run_scenario(sc)
+    blocks: list[int] = []
+    r = run_scenario(sc, blocks.append)
     assert r.summary["verdict"] == "unstable"
     assert r.summary["steps"] < sc.simulation.steps and r.summary["event_time_s"] is not None
     assert all(np.isfinite(v).all() for v in r.timeseries.values() if v.dtype.kind == "f")
+    assert sum(blocks) < r.summary["steps"] <= sum(blocks) + CHECK_STEPS + 1
+
+
+def test_a_run_reports_its_steps_block_by_block() -> None:
+    """on_steps gets each block's steps as it is done: CHECK_STEPS + 1 first (a check after
+    every CHECK_STEPS steps), then CHECK_STEPS, the rest last, summing to the run's steps."""
+    sc = load_scenario(SCENARIOS / "liftoff_B.toml", duration=0.05)  # 25 000 steps
+    blocks: list[int] = []
+    r = Twin(sc).run(blocks.append)
+    assert r.summary["verdict"] == "levitated" and sum(blocks) == sc.simulation.steps == 25_000
+    assert blocks == [CHECK_STEPS + 1, CHECK_STEPS, 25_000 - 2 * CHECK_STEPS - 1]
 
 
 def test_divergence_check_finds_the_first_bad_row_of_a_block() -> None:

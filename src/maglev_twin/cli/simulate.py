@@ -16,12 +16,17 @@ from ..io.files import (
     staged_dir,
     staged_file,
 )
+from ..io.progress import shown
 from ..io.recording import RECORDING_RATE_HZ
 from ..model.parameters import ParameterError
 from .common import output_path
 
 RUN_FILES = ("summary.json", "timeseries.npz")
 """What write_run puts into the output folder."""
+
+PROGRESS_MIN_STEPS = 1_000_000
+"""Physics steps (about 2 s of stepping) from which a run draws a progress bar on a terminal:
+a shorter one would only flash it."""
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -41,6 +46,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     help=f"samples per simulated second in the recording (default "
                          f"{RECORDING_RATE_HZ:g}, enough for the 3 kHz modes; inf keeps every "
                          f"logged sample)")
+    sp.add_argument("--quiet", action="store_true",
+                    help=f"no progress bar (drawn on a terminal for runs of "
+                         f"{PROGRESS_MIN_STEPS:,} steps or more)")
     sp.set_defaults(run=run)
 
 
@@ -60,7 +68,14 @@ def run(args: argparse.Namespace) -> int:
     if args.rrd is not None:
         outputs.append(OutputFile("--rrd", args.rrd, RECORDING_MIN_FREE_BYTES))
     check_outputs(*outputs)
-    result = run_scenario(scenario)
+    steps = scenario.simulation.steps
+    with contextlib.ExitStack() as stack:
+        tick = None
+        if shown(not args.quiet and steps >= PROGRESS_MIN_STEPS):
+            from ..io.progress import progress
+
+            tick = stack.enter_context(progress(steps, "simulate", unit="step")).update
+        result = run_scenario(scenario, tick)
     with contextlib.ExitStack() as stack:  # all staged first, renamed into place together
         if args.rrd is not None:  # first: its free space is checked for both outputs
             series = sum(a.nbytes for a in result.timeseries.values())

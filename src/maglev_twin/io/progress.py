@@ -12,20 +12,29 @@ terminal; otherwise the returned object counts silently, so callers never branch
 from __future__ import annotations
 
 import sys
+from typing import TYPE_CHECKING
 
-from tqdm import tqdm
+if TYPE_CHECKING:
+    from tqdm import tqdm
+
+
+def shown(enabled: bool = True) -> bool:
+    """True if a bar asked for with `enabled` is drawn: stderr is a terminal."""
+    return enabled and sys.stderr.isatty()
 
 
 def progress(total: int, desc: str, enabled: bool = True, *, initial: int = 0,
              unit: str = "it") -> tqdm:
     """A bar over `total` units (a context manager; `update(n)` adds n done).
 
-    initial: units already done (e.g. resumed work); drawn on stderr only when `enabled`
-    and stderr is a terminal.
+    initial: units already done (e.g. resumed work); drawn on stderr only when
+    `shown(enabled)`. tqdm is imported here, not with this module (30 ms: a short command
+    that never draws a bar need not pay it).
     """
-    shown = enabled and sys.stderr.isatty()
+    from tqdm import tqdm
+
     return tqdm(total=total, desc=desc, initial=initial, unit=unit, file=sys.stderr,
-                disable=not shown, dynamic_ncols=True, unit_scale=total >= 10_000)
+                disable=not shown(enabled), dynamic_ncols=True, unit_scale=total >= 10_000)
 
 
-__all__ = ["progress"]
+__all__ = ["progress", "shown"]

@@ -19,7 +19,7 @@ import copy
 import ctypes
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -220,14 +220,16 @@ class Twin:
         return realise(self.params, self.controller, self.scenario.simulation.timestep,
                        amp_variants, inject=self.injection is not None)
 
-    def run(self) -> RunResult:
-        """Step the scenario to its end (or to divergence) and summarise it. RuntimeError if
-        another twin is stepping this twin's model and either has `contact_gate` on."""
+    def run(self, on_steps: Callable[[int], None] | None = None) -> RunResult:
+        """Step the scenario to its end (or to divergence) and summarise it. on_steps(k): called
+        after each block of (at most CHECK_STEPS) physics steps with the block's k (progress).
+        RuntimeError if another twin is stepping this twin's model and either has
+        `contact_gate` on."""
         check_memory(self.scenario)
         with kn.claimed(self.model, self.contact_gate):
-            return self._run()
+            return self._run(on_steps)
 
-    def _run(self) -> RunResult:
+    def _run(self, on_steps: Callable[[int], None] | None) -> RunResult:
         sim = self.scenario.simulation
         steps, every = sim.steps, sim.log_interval
         rows = (steps + every - 1) // every
@@ -250,7 +252,8 @@ class Twin:
                     k = min(block, steps - done)
                     arrays.fill_noise(done, k)
                     mujoco.mj_step(m, d, nstep=k)
-                    done = int(arrays.run[0]["n"])
+                    n = int(arrays.run[0]["n"])
+                    k, done = n - done, n
                     block = CHECK_STEPS
                     row = int(arrays.run[0]["row"])
                     divergence = monitor.check(d, t_log, arrays.log, u_log, contact, checked,
@@ -258,6 +261,8 @@ class Twin:
                     checked = row
                     if divergence is not None:
                         break
+                    if on_steps is not None:
+                        on_steps(k)
         finally:
             m.opt.disableflags = int(arrays.run[0]["base_flags"])  # the gate's switch undone
         wall = time.perf_counter() - wall
@@ -668,12 +673,13 @@ class _Monitor:
         return None
 
 
-def run_scenario(scenario: Scenario | str | Path) -> RunResult:
+def run_scenario(scenario: Scenario | str | Path,
+                 on_steps: Callable[[int], None] | None = None) -> RunResult:
     """Build a twin for `scenario` (a Scenario, or a scenario TOML's path), run it, return the
-    result."""
+    result. on_steps: as for Twin.run."""
     if isinstance(scenario, str | Path):
         scenario = load_scenario(scenario)
-    return Twin(scenario).run()
+    return Twin(scenario).run(on_steps)
 
 
 def write_run(result: RunResult, out_dir: str | Path) -> Path:
