@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import ctypes
 import dataclasses
 import itertools
@@ -257,7 +258,7 @@ def test_twins_sharing_a_model_step_at_once_only_with_the_gate_off_in_all() -> N
     for other_gate, gate in ((True, True), (True, False), (False, True)):
         twin = Twin(sc, shared)
         twin.contact_gate = gate
-        with kn.claimed(shared, other_gate):  # another run stepping the model
+        with kn.claimed(shared, mujoco.MjData(shared), other_gate):  # another run on it
             shared.opt.disableflags = kn.DSBL_CONTACT  # as that run's gate may leave it
             with pytest.raises(RuntimeError, match="being stepped by another twin"):
                 twin.run()
@@ -265,8 +266,41 @@ def test_twins_sharing_a_model_step_at_once_only_with_the_gate_off_in_all() -> N
             shared.opt.disableflags = 0
     twin = Twin(sc, shared)
     twin.contact_gate = False
-    with kn.claimed(shared, False):
+    with kn.claimed(shared, mujoco.MjData(shared), False):
         both_off = twin.run()
     for result in (both_off, Twin(sc, shared).run(), Twin(sc, shared).run()):
         for name, values in alone.timeseries.items():
             assert np.array_equal(result.timeseries[name], values), name
+
+
+@pytest.mark.parametrize("gate", [True, False])
+def test_one_twin_runs_one_run_at_a_time(gate: bool) -> None:
+    """Two threads running the same Twin would step one MjData at once (a crash, gate on or
+    off): the second run refuses before touching the twin, which then runs as before."""
+    sc = load_scenario(SCENARIOS / "liftoff.toml", duration=0.004)
+    twin = Twin(sc)
+    twin.contact_gate = gate
+    with (kn.claimed(twin.model, twin.data, gate=False),  # the first thread's run
+          pytest.raises(RuntimeError, match="its MjData")):
+        twin.run()
+    assert np.array_equal(twin.run().timeseries["pose"], Twin(sc).run().timeseries["pose"])
+
+
+def test_a_copy_of_a_model_in_a_gated_run_steps_with_its_contacts() -> None:
+    """A copy of a model taken while a gated run has its collision (or constraint) stage
+    switched off carries that bit: a twin on the copy still collides (it steps with the
+    model's flags less the gate's bits), so a power loss still lands the table on its pads,
+    and the copy's flags are clean after the run."""
+    sc = load_scenario(SCENARIOS / "faults" / "power_loss.toml")
+    reference = Twin(sc).run()
+    stepping = Twin(sc).model
+    stepping.opt.disableflags = kn.gate_bits(stepping)  # mid-run, the gate's bit set
+    for gate in (True, False):
+        copied = copy.copy(stepping)
+        twin = Twin(sc, copied)
+        twin.contact_gate = gate
+        result = twin.run()
+        assert result.summary["verdict"] == reference.summary["verdict"] == "levitated"
+        for name, values in reference.timeseries.items():
+            assert np.array_equal(result.timeseries[name], values), name
+        assert copied.opt.disableflags == 0

@@ -2,6 +2,7 @@
 
 import itertools
 import threading
+import warnings
 from pathlib import Path
 
 import mujoco
@@ -104,6 +105,21 @@ def test_diverging_run_ends_early_without_nan() -> None:
     assert sum(blocks) < r.summary["steps"] <= sum(blocks) + CHECK_STEPS + 1
 
 
+def test_a_digital_law_that_overflows_is_unstable_where_it_overflows() -> None:
+    """A digital law with no output limit whose state grows by e^10 a sample (A = 1e6 /s at
+    10 us, ZOH) overflows to inf after about 31 samples (e^(10 n) > 1.8e308): its output is
+    logged as inf (not clipped to a finite stand-in for "no limit"), so the run ends unstable
+    there, before the table could land, and the logged series stop before it."""
+    sc = scenario_from_dict({
+        "simulation": {"duration": 0.02},
+        "initial": {"on_pads": False, "pose": [0, 0, 1e-6, 0, 0, 0]},
+        "controller": {"kind": "state_space", "sample_time": 1e-5, "A": [[1e6]],
+                       "B": [[1.0] * 6], "C": [[1.0]] * 6, "D": [[0.0] * 6] * 6}}, "overflow")
+    r = run_scenario(sc)
+    assert r.summary["verdict"] == "unstable" and r.summary["event_time_s"] < 1e-3
+    assert all(np.isfinite(v).all() for v in r.timeseries.values() if v.dtype.kind == "f")
+
+
 def test_a_run_reports_its_steps_block_by_block() -> None:
     """on_steps gets each block's steps as it is done: CHECK_STEPS + 1 first (a check after
     every CHECK_STEPS steps), then CHECK_STEPS, the rest last, summing to the run's steps."""
@@ -146,6 +162,13 @@ def test_divergence_check_finds_the_first_bad_row_of_a_block() -> None:
         log[6, kn.L_UM] = np.nan
 
     assert verdict(past_then_nan) == (t[6], "non-finite state")  # non-finite first
+
+    def huge(log: np.ndarray) -> None:  # finite, though their sum overflows
+        log[2:, :] = 1e308
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no RuntimeWarning from the quick test's sum
+        assert verdict(huge) == (t[2], "a magnet point passed its pad (contact failed)")
     assert _Monitor(bound).check(tw.data, t, np.zeros((8, kn.N_LOG)),
                                  np.zeros((8, 6)), np.zeros(8, bool), 4, 4) is None
 

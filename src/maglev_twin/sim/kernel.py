@@ -132,7 +132,8 @@ and 0 V after its end. `clamped` counts the channel-steps whose current state wa
 
 Collision gate (:func:`gate_collisions`): `gate` the disable bits it sets on a step no skid
 can reach a pad in (0: off; see :func:`gate_bits`), `flags` the address of the model's
-opt.disableflags (int32), `base_flags` its value when the run started; bounds over every model
+opt.disableflags (int32), `base_flags` what the run steps with off the gate (the model's
+flags without the gate's bits, :func:`base_flags`); bounds over every model
 variant of the run (payloads): 1/smallest mass (1/kg), gravity (m/s^2), 1/smallest and largest
 principal inertia (1/(kg m^2), kg m^2), `arm` the largest distance of a skid centre from the
 body origin, `com_arm` of the CoM from it, `torque_arm` of an actuator site from the CoM (m)."""
@@ -623,6 +624,8 @@ _lock = threading.Lock()
 _users = 0
 _models: dict[int, tuple[int, int]] = {}
 """mjModel address -> (runs stepping it, how many of them with the collision gate on)."""
+_datas: set[int] = set()
+"""mjData addresses a run is stepping."""
 _compiled = None
 _clock = None
 _clock_users = 0
@@ -892,6 +895,17 @@ def gate_bits(model: mujoco.MjModel) -> int:
     return DSBL_CONTACT if others else DSBL_CONSTRAINT
 
 
+GATE_MASK = DSBL_CONTACT | DSBL_CONSTRAINT
+"""Every bit the gate may set."""
+
+
+def base_flags(model: mujoco.MjModel) -> int:
+    """The disableflags a run steps `model` with off the gate: the model's own without the
+    gate's bits. A twin needs its contacts, and a copy of a model taken while a gated run
+    stepped it carries that run's bits (a model from mjcf.build_model has none of them)."""
+    return int(model.opt.disableflags) & ~GATE_MASK
+
+
 def disableflags_address(model: mujoco.MjModel) -> int | None:
     """Address of model.opt.disableflags (int32), for the kernel's collision gate; None if it
     cannot be confirmed. The bindings give an address only for mjOption's array fields, so
@@ -911,13 +925,18 @@ def disableflags_address(model: mujoco.MjModel) -> int | None:
 
 
 @contextlib.contextmanager
-def claimed(model: mujoco.MjModel, gate: bool) -> Iterator[None]:
-    """`model` counted as stepped by one more run (collision gate on or off) while inside.
+def claimed(model: mujoco.MjModel, data: mujoco.MjData, gate: bool) -> Iterator[None]:
+    """`model` counted as stepped by one more run (collision gate on or off), and `data` as
+    stepped by this run alone, while inside.
 
-    RuntimeError if another run is stepping it and either run has the gate on: the gate
-    writes the model's disableflags, which every MjData stepping that model reads."""
+    RuntimeError if another run is stepping `data` (one twin run from two threads), or is
+    stepping `model` and either run has the gate on: the gate writes the model's
+    disableflags, which every MjData stepping that model reads."""
     at = model._address
     with _lock:
+        if data._address in _datas:
+            raise RuntimeError("this twin (its MjData) is being run by another thread: a twin "
+                               "runs one run at a time; make a Twin each for runs at once")
         runs, gated = _models.get(at, (0, 0))
         if runs and (gated or gate):
             raise RuntimeError(
@@ -925,10 +944,12 @@ def claimed(model: mujoco.MjModel, gate: bool) -> Iterator[None]:
                 "collision stage (Twin.contact_gate), so twins that step at once need a "
                 "model each (copy.copy(model)), or the gate off in all of them")
         _models[at] = (runs + 1, gated + int(gate))
+        _datas.add(data._address)
     try:
         yield
     finally:
         with _lock:
+            _datas.discard(data._address)
             runs, gated = _models.pop(at)
             if runs > 1:
                 _models[at] = (runs - 1, gated - int(gate))
@@ -972,6 +993,6 @@ class Installed:
                 _restart_clock()
 
 
-__all__ = ["CHANNEL", "FAULT_CHANNEL", "FAULT_STATE", "LOG_FIELDS", "N_LOG", "RUN",
-           "Installed", "claimed", "compile_callback", "disableflags_address", "gate_bits",
-           "mujoco_timers_off", "step"]
+__all__ = ["CHANNEL", "FAULT_CHANNEL", "FAULT_STATE", "GATE_MASK", "LOG_FIELDS", "N_LOG", "RUN",
+           "Installed", "base_flags", "claimed", "compile_callback", "disableflags_address",
+           "gate_bits", "mujoco_timers_off", "step"]

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import copy
 import ctypes
-import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -226,7 +225,7 @@ class Twin:
         RuntimeError if another twin is stepping this twin's model and either has
         `contact_gate` on."""
         check_memory(self.scenario)
-        with kn.claimed(self.model, self.contact_gate):
+        with kn.claimed(self.model, self.data, self.contact_gate):
             return self._run(on_steps)
 
     def _run(self, on_steps: Callable[[int], None] | None) -> RunResult:
@@ -245,6 +244,7 @@ class Twin:
         m, d = self.model, self.data
         kn.compile_callback()  # once per process; wall_time_s times the stepping alone
         wall = time.perf_counter()
+        m.opt.disableflags = int(arrays.run[0]["base_flags"])  # contacts on, as in the MJCF
         try:
             with kn.Installed(d, arrays.run):
                 block = CHECK_STEPS + 1  # checks after steps CHECK_STEPS, 2 CHECK_STEPS, ...
@@ -474,7 +474,6 @@ class StepArrays:
         m, real, tiles, sched = twin.model, self.real, self.tiles, self.sched
         sim = twin.scenario.simulation
         law, mot, mv = twin.forces, twin.motor, twin.trajectory
-        limit = twin.controller.output_limit
         sizes = {
             "steps": sim.steps, "rows": max(rows, 1), "every": sim.log_interval,
             "sample_steps": real.sample_steps, "delay": int(twin.controller.delay),
@@ -494,9 +493,9 @@ class StepArrays:
             "motor_kp": mot.kp, "motor_kd": mot.kd, "motor_limit": mot.force_limit,
             "move_distance": mv.distance, "move_accel_time": mv.accel_time,
             "move_cruise_time": mv.cruise_time, "move_amax": mv.amax, "move_start": mv.start,
-            "output_limit": limit if math.isfinite(limit) else 1e300,
+            "output_limit": twin.controller.output_limit,  # inf: none (an overflow shows)
             **self._injection(twin.injection),
-            "gate": kn.gate_bits(m) if gate else 0, "base_flags": m.opt.disableflags,
+            "gate": kn.gate_bits(m) if gate else 0, "base_flags": kn.base_flags(m),
             **self._gate_bounds(twin, [m, *sched.variants]),
         }
         r = self.run[0]
@@ -644,8 +643,9 @@ class _Monitor:
         # the quick tests first: a finite sum of contiguous rows has no non-finite entry, and
         # numpy tests a column slice one column at a time faster than across its rows (the
         # exact test only where some entry is not within its bound: past it, or NaN)
-        bad = (np.zeros(0, bool) if np.isfinite(rows.sum())
-               else ~np.isfinite(rows).all(axis=1))
+        with np.errstate(over="ignore", invalid="ignore"):  # huge finite rows may overflow
+            total = rows.sum()
+        bad = np.zeros(0, bool) if np.isfinite(total) else ~np.isfinite(rows).all(axis=1)
         warned = bool(d.warning.number[_WARNINGS].any())
         if bad.any() or not np.isfinite(d.qpos).all() or warned:
             k = start + int(np.argmax(bad)) if bad.any() else stop
