@@ -162,9 +162,16 @@ DERIVED = [
     (["simulation.timestep=5e-6", "parameters.control.lateral.td=4e-7"],
      "parameters.control.lateral.td/simulation.timestep: T_d = 4e-07 s on channel y1"),
     (["simulation.duration=1e-7"], "simulation.duration: 1e-07 s at 2e-06 s is 0 steps"),
-    (["initial.pose=[0,0,1e-3,0,0,0]"], "initial.pose: the offset moves magnet z1 0.001 m, "
-                                        "beyond its pad stop at 0.0002 m"),
-    (["initial.pose=[0,0,0,0.01,0,0]"], "initial.pose: the offset moves magnet z1"),
+    (["initial.on_pads=false", "initial.pose=[0,0,1e-3,0,0,0]"],
+     "initial.pose: the offset moves magnet z1 0.001 m, beyond its pad stop at 0.0002 m"),
+    (["initial.on_pads=false", "initial.pose=[0,0,0,0.01,0,0]"],
+     "initial.pose: the offset moves magnet z1"),
+    # on the pads (liftoff.toml's start), an offset counts from the seated pose: down or
+    # tilted, it starts through the pads (a run would end "unstable" at t = 0)
+    (["initial.pose=[0,0,-1.5e-4,0,0,0]"], "initial.pose/initial.on_pads: the offset from its "
+     "seat on the lower pads (initial.on_pads) moves magnet z1 -0.00035 m, beyond its pad stop"),
+    (["initial.pose=[0,1e-5,0,3e-4,-3e-4,2e-3]"], "seat on the lower pads (initial.on_pads) "
+                                                  "moves magnet z2 -0.000229 m"),
     (["initial.pose=[0.3,0,0,0,0,0]", "motor.distance=0.2"],
      "motor.distance/initial.pose: the move ends at x = 0.5 m, off the pads"),
 ]

@@ -71,7 +71,14 @@ from ..model.parameters import (
     read_toml,
 )
 from ..sim.faults import FAULT_KINDS, FAULT_UNITS, check_fault_event
-from ..sim.mjcf import DEFAULT_TIMESTEP, PAD_SOLREF, RAIL_HALF_LENGTH, stop_distance
+from ..sim.mjcf import (
+    DEFAULT_TIMESTEP,
+    PAD_SOLREF,
+    RAIL_HALF_LENGTH,
+    SEAT_DEPTH,
+    start_pose,
+    stop_distance,
+)
 from ..sim.realisation import sample_steps_of
 from .controller_spec import controller_from_dict, legacy_digital
 
@@ -409,15 +416,20 @@ def _check_simulation(sim: Simulation, given: set[str]) -> None:
 
 
 def _check_initial(initial: Initial, p: Parameters, given: set[str]) -> None:
-    """The pose offset may not move any magnet point beyond its pad stop (g0 - clearance)."""
-    travel = build_geometry(p).magnet_map @ np.array(initial.pose)
-    stop = stop_distance(p)
+    """The start may not put any magnet point beyond its pad stop (g0 - clearance): the
+    offsets alone, or, on the pads, the offsets from the seated pose (whose vertical points
+    sit SEAT_DEPTH past their stops)."""
+    start = start_pose(p, initial.pose, initial.on_pads)
+    travel = build_geometry(p).magnet_map @ start
+    stop = stop_distance(p) + (SEAT_DEPTH * (1 + 1e-9) if initial.on_pads else 0.0)
     worst = int(np.argmax(np.abs(travel) - stop))
     if abs(travel[worst]) > stop[worst]:
-        keys = ("initial.pose", "parameters.magnet.vertical_gap",
-                "parameters.magnet.lateral_gap", "parameters.geometry.landing_clearance")
-        raise ParameterError(f"{blame(keys, given)}: the offset moves magnet {CHANNELS[worst]} "
-                             f"{travel[worst]:.3g} m, beyond its pad stop at "
+        keys = ("initial.pose", *(("initial.on_pads",) if initial.on_pads else ()),
+                "parameters.magnet.vertical_gap", "parameters.magnet.lateral_gap",
+                "parameters.geometry.landing_clearance")
+        seated = " from its seat on the lower pads (initial.on_pads)" if initial.on_pads else ""
+        raise ParameterError(f"{blame(keys, given)}: the offset{seated} moves magnet "
+                             f"{CHANNELS[worst]} {travel[worst]:.3g} m, beyond its pad stop at "
                              f"{stop[worst]:.3g} m (gap - landing clearance)")
 
 

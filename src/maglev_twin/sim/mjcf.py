@@ -16,6 +16,7 @@ touches its pad when the gap at its magnet has closed to `geometry.landing_clear
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import mujoco
@@ -56,6 +57,20 @@ PADS = ("pad_low_left", "pad_low_right", "pad_high_left", "pad_high_right",
 def stop_distance(p: Parameters) -> np.ndarray:
     """Travel (m) of each pair point from nominal until its skid touches a pad: g0 - clearance."""
     return p.channel_arrays()["gap"] - p.geometry.landing_clearance
+
+
+SEAT_DEPTH = 1e-7
+"""Depth (m) a table starting on its pads is placed into them (about its static sink), so
+that the contact exists from t = 0."""
+
+
+def start_pose(p: Parameters, pose: Sequence[float], on_pads: bool) -> np.ndarray:
+    """The pose [x, y, z, alpha, beta, omega] (m, rad from nominal) a run starts at: `pose`,
+    lowered first onto the lower pads (SEAT_DEPTH into them) if on_pads."""
+    out = np.array(pose, dtype=float)
+    if on_pads:
+        out[2] -= stop_distance(p)[VERTICAL].min() + SEAT_DEPTH
+    return out
 
 
 def build_spec(p: Parameters, timestep: float = DEFAULT_TIMESTEP,

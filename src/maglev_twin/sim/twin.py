@@ -32,7 +32,7 @@ from ..io.scenario import Scenario, load_scenario
 from ..model.forces import ForceLaw, PairForces
 from ..model.geometry import POSE, build_geometry
 from ..model.motor import MotorController
-from ..model.parameters import CHANNELS, VERTICAL, ParameterError, Parameters
+from ..model.parameters import CHANNELS, ParameterError, Parameters
 from . import faults as fl
 from . import kernel as kn
 from . import mjcf
@@ -44,9 +44,6 @@ CHECK_STEPS = 10_000
 """Physics steps between divergence checks (20 ms at the default 2 us step): a diverging run
 stops within one such block. At 2000 the Python between blocks (checks, noise, the call)
 cost 2 % of a levitated twin step (measured: 1.157x against 1.135x bare mj_step)."""
-SEAT_DEPTH = 1e-7
-"""Depth (m) a table starting on its pads is placed into them (about its static sink), so
-that the contact exists from t = 0."""
 ROW_BYTES = 8 * (kn.N_LOG + 70) + 8
 """Memory (bytes) one logged sample costs: the kernel's log row and the time-series arrays
 derived from it (pose, position, gaps, fault rows)."""
@@ -182,10 +179,8 @@ class Twin:
 
     def initial_pose(self) -> np.ndarray:
         """The scenario's initial pose: seated on the lower pads if on_pads, plus the offsets."""
-        pose = np.array(self.scenario.initial.pose, dtype=float)
-        if self.scenario.initial.on_pads:
-            pose[2] -= self.stop[VERTICAL].min() + SEAT_DEPTH
-        return pose
+        initial = self.scenario.initial
+        return mjcf.start_pose(self.params, initial.pose, initial.on_pads)
 
     def reset(self) -> None:
         """The initial state: table at its initial pose, at rest."""
