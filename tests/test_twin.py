@@ -120,6 +120,23 @@ def test_a_digital_law_that_overflows_is_unstable_where_it_overflows() -> None:
     assert all(np.isfinite(v).all() for v in r.timeseries.values() if v.dtype.kind == "f")
 
 
+def test_a_force_mujoco_rejects_ends_the_run_where_it_arises() -> None:
+    """A 10 um gap with its stop 1 nm away: seated on the pads the force law gives more than
+    MuJoCo's 1e10 limit, so MuJoCo zeroes every control (mjWARN_BADCTRL) and the table,
+    unheld, leaves. The run ends unstable at the first logged row with such a force, says
+    why, and keeps no row after it (they ran to metres of travel at the block's end)."""
+    sc = scenario_from_dict({
+        "simulation": {"duration": 0.02}, "initial": {"on_pads": True},
+        "parameters": {"magnet": {"vertical_gap": 1e-5, "lateral_gap": 1e-5},
+                       "geometry": {"landing_clearance": 9.999e-6}}}, "tiny gap")
+    r = run_scenario(sc)
+    s, ts = r.summary, r.timeseries
+    assert s["verdict"] == "unstable" and s["event_time_s"] < 1e-3
+    assert s["events"][-1]["detail"].startswith("a force beyond MuJoCo's limit of 1e+10 N")
+    assert ts["t"][-1] < s["event_time_s"] and np.abs(ts["force"]).max() <= mujoco.mjMAXVAL
+    assert np.abs(ts["u_magnet"]).max() < 1e-5 + mjcf.CONTACT_ALLOWANCE
+
+
 def test_a_run_reports_its_steps_block_by_block() -> None:
     """on_steps gets each block's steps as it is done: CHECK_STEPS + 1 first (a check after
     every CHECK_STEPS steps), then CHECK_STEPS, the rest last, summing to the run's steps."""

@@ -50,6 +50,12 @@ derived from it (pose, position, gaps, fault rows)."""
 _WARNINGS = np.array([int(w) for w in (
     mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS,
     mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADCTRL)])
+_WARNING_TEXT = (
+    "MuJoCo found a non-finite or huge acceleration (and reset the state)",
+    "MuJoCo found a non-finite or huge position (and reset the state)",
+    "MuJoCo found a non-finite or huge velocity (and reset the state)",
+    f"a force beyond MuJoCo's limit of {mujoco.mjMAXVAL:g} N (MuJoCo zeroed every control)")
+"""What each of _WARNINGS means for the run (a divergence reason)."""
 """Indices of the MuJoCo warnings that end a run (counts in mjData.warning)."""
 
 
@@ -632,7 +638,9 @@ class _Monitor:
     def check(self, d: mujoco.MjData, t: np.ndarray, log: np.ndarray, u: np.ndarray,
               contact: np.ndarray, start: int, stop: int) -> tuple[float, str] | None:
         """(time s, reason) if logged rows start..stop (any column) or the live state show
-        divergence; u are the magnet displacement columns of the log."""
+        divergence; u are the magnet displacement columns of the log. A non-finite row, or a
+        MuJoCo warning (dated by the first row with a force MuJoCo rejects, or past the pads,
+        else the block's end), also ends the kept rows there (`first_bad_row`)."""
         block = u[start:stop]
         rows = log[start:stop]
         # the quick tests first: a finite sum of contiguous rows has no non-finite entry, and
@@ -641,17 +649,27 @@ class _Monitor:
         with np.errstate(over="ignore", invalid="ignore"):  # huge finite rows may overflow
             total = rows.sum()
         bad = np.zeros(0, bool) if np.isfinite(total) else ~np.isfinite(rows).all(axis=1)
-        warned = bool(d.warning.number[_WARNINGS].any())
-        if bad.any() or not np.isfinite(d.qpos).all() or warned:
-            k = start + int(np.argmax(bad)) if bad.any() else stop
-            self.first_bad_row = max(k, 1)  # row 0 is the initial state, always finite
-            return float(t[k]) if k < t.size else float(d.time), "non-finite state"
         bound = np.broadcast_to(self.bound, block.shape[1:])
-        if not all((np.abs(block[:, k]) <= bound[k]).all() for k in range(bound.size)):
-            deep = np.flatnonzero((np.abs(block) > bound).any(axis=1))
-            if deep.size:
-                return (float(t[start + deep[0]]),
-                        "a magnet point passed its pad (contact failed)")
+        past = (np.zeros(0, bool) if all((np.abs(block[:, k]) <= bound[k]).all()
+                                         for k in range(bound.size))
+                else (np.abs(block) > bound).any(axis=1))
+        found = []
+        if bad.any():
+            found.append((start + int(np.argmax(bad)), "non-finite state"))
+        warned = d.warning.number[_WARNINGS] > 0
+        if warned.any() or not np.isfinite(d.qpos).all():
+            ctrl = np.abs(rows[:, kn.L_F:kn.L_MOTOR + 1]) > mujoco.mjMAXVAL  # pairs and motor
+            first = np.flatnonzero(ctrl.any(axis=1) | (past if past.size else False))
+            found.append((start + int(first[0]) if first.size else stop,
+                          "; ".join(text for text, w in zip(_WARNING_TEXT, warned, strict=True)
+                                    if w) or "non-finite state"))
+        if found:
+            k, reason = min(found)
+            self.first_bad_row = max(k, 1)  # row 0 is the initial state, always finite
+            return float(t[k]) if k < t.size else float(d.time), reason
+        if past.any():
+            return (float(t[start + int(np.argmax(past))]),
+                    "a magnet point passed its pad (contact failed)")
         if stop <= start:
             return None
         # a strike: contact after a row without it (so the table had lifted), power on
