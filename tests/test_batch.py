@@ -58,17 +58,20 @@ def test_model_cache_shares_models_across_gains_only() -> None:
 
 def test_top_level_exports_are_the_entry_points_and_load_lazily() -> None:
     """maglev_twin.run_scenario, run_batch, run_summaries, load_scenario, Parameters are the
-    modules' own functions; `import maglev_twin` alone does not load MuJoCo."""
+    modules' own functions; `import maglev_twin`, and the command line's entry module, load
+    neither numpy nor MuJoCo nor numba (so the CLI catches a Ctrl-C from its first line)."""
     import subprocess
     import sys
 
     import maglev_twin
-    from maglev_twin.model.parameters import Parameters
+    from maglev_twin.model.parameters import ParameterError, Parameters
 
     assert maglev_twin.run_scenario is run_scenario and maglev_twin.run_batch is run_batch
     assert maglev_twin.run_summaries is run_summaries
     assert maglev_twin.load_scenario is load_scenario and maglev_twin.Parameters is Parameters
-    code = "import sys, maglev_twin; print(sorted({'mujoco', 'numba'} & set(sys.modules)))"
+    assert maglev_twin.ParameterError is ParameterError and "Parameters" in dir(maglev_twin)
+    code = ("import sys, maglev_twin, maglev_twin.cli.main; "
+            "print(sorted({'mujoco', 'numba', 'numpy'} & set(sys.modules)))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, timeout=60).stdout
     assert out.strip() == "[]"

@@ -2,16 +2,19 @@
 
 Entry points: ``Parameters`` (the parameter set), ``load_scenario`` (a scenario TOML),
 ``run_scenario`` (one twin run), ``run_batch`` and ``run_summaries`` (many runs on threads).
-The run functions are imported on first use (PEP 562), so ``import maglev_twin`` does not load
-MuJoCo or numba.
+Everything but the errors is imported on first use (PEP 562), so ``import maglev_twin`` loads
+neither numpy nor MuJoCo nor numba (the command line catches a Ctrl-C from its first line on).
 """
 
 from importlib import import_module
 from typing import Any
 
-from .model.parameters import CHANNELS, ParameterError, Parameters, load_parameters
+from .errors import ParameterError
 
 _LAZY = {
+    "CHANNELS": ".model.parameters",
+    "Parameters": ".model.parameters",
+    "load_parameters": ".model.parameters",
     "load_scenario": ".io.scenario",
     "run_scenario": ".sim.twin",
     "run_batch": ".sim.batch",
@@ -19,7 +22,7 @@ _LAZY = {
 }
 """Top-level name -> the module it is imported from on first access."""
 
-__all__ = ["CHANNELS", "ParameterError", "Parameters", "load_parameters", *_LAZY]
+__all__ = ["ParameterError", *_LAZY]
 __version__ = "0.1.0"
 
 

@@ -19,8 +19,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import NoReturn
 
-from ..io.files import OutputError
-from ..model.parameters import ParameterError
+from ..errors import OutputError, ParameterError  # the standard library alone (see _run)
 
 COMMANDS: tuple[str, ...] = (
     "stability",

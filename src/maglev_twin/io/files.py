@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from ..model.parameters import ParameterError
+from ..errors import OutputError, ParameterError
 
 WRITE_ERRNOS = frozenset({
     errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EACCES, errno.EPERM,
@@ -57,10 +57,6 @@ _STAGING_NAME = re.compile(r"^\..*\.maglev-(?P<host>[0-9a-f]{8})-(?P<pid>[0-9]+)
                            r"(\.[^.]*)?$")
 _NAME_KEEP = 120  # characters of the target name kept in a staging name (NAME_MAX is 255)
 _swept: set[str] = set()  # folders this process has already cleaned of stale staging
-
-
-class OutputError(Exception):
-    """An output cannot be written; the message is "<path or option>: <problem>"."""
 
 
 class WriteError(OutputError):

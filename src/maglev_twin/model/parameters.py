@@ -21,6 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import ParameterError
+
 CHANNELS: tuple[str, ...] = ("z1", "z2", "z3", "z4", "y1", "y2")
 """Channel (pair) names: 1-4 vertical, 5-6 (y1, y2) lateral, in the paper's order."""
 VERTICAL = slice(0, 4)
@@ -41,10 +43,6 @@ class Direction(StrEnum):
     def gains_key(self) -> str:
         """The Parameters.control field holding this direction's gains."""
         return "vertical" if self is Direction.VERTICAL else "lateral"
-
-
-class ParameterError(ValueError):
-    """A parameter or scenario value is invalid; the message names the key."""
 
 
 @dataclass(frozen=True)
