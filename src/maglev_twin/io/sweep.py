@@ -765,7 +765,7 @@ def dask_client(scheduler: str | None, connect_timeout_s: float = CONNECT_TIMEOU
     """A connected Client: to `scheduler` (within `connect_timeout_s`) or to a new LocalCluster
     of two single-threaded worker processes that ignore SIGINT. Dask's own logging and
     warnings are silenced throughout, and the cluster is closed on the way out (also on
-    KeyboardInterrupt).
+    KeyboardInterrupt; a Ctrl-C during the close is raised after it).
 
     forked_workers: the workers fork from this process's forkserver, which imports the
     analysis and the twin once (_start_forkserver; an 80-point linear sweep took 6.8 s of CPU
@@ -797,7 +797,13 @@ def dask_client(scheduler: str | None, connect_timeout_s: float = CONNECT_TIMEOU
             _probe_scheduler(address, connect_timeout_s)
             client = stack.enter_context(Client(address, timeout=connect_timeout_s,
                                                 set_as_default=False))
-        yield client
+        try:
+            yield client
+        finally:  # a Ctrl-C while Dask closes would be swallowed there: held, then raised
+            with _sigint("hold") as closing:
+                stack.close()
+            if closing:
+                raise KeyboardInterrupt
 
 
 def _probe_scheduler(address: str, timeout_s: float) -> None:
@@ -911,34 +917,38 @@ def run_sweep(sweep: Sweep, out: str | Path, scheduler: str | None = None,
                 _compute(client, sweep, out, iter(pending), bar)
     else:
         write_manifest()
-    table = assemble(sweep, out)
-    plot = None
-    if figure:
-        from .sweep_plot import plot_sweep
-
-        plot = str(plot_sweep(sweep, table, out / "sweep.png"))
+    table, plot = write_results(sweep, out, figure)
     return {"points": sweep.n_points, "chunks": sweep.n_chunks,
             "resumed_chunks": len(reusable), "computed_chunks": len(pending),
-            "table": str(table), "plot": plot}
+            "table": str(table), "plot": None if plot is None else str(plot)}
 
 
-def assemble(sweep: Sweep, out: Path) -> Path:
-    """Stream the chunks in order into results.parquet and results.csv (atomically)."""
+def write_results(sweep: Sweep, out: Path, figure: bool) -> tuple[Path, Path | None]:
+    """Stream the chunks in order into results.parquet and results.csv and (`figure`) draw
+    sweep.png from that table: all staged first, renamed into place together, so a
+    Ctrl-C or an error on the way leaves none of them (the chunks stay, to resume)."""
     import pyarrow.csv as pcsv
     import pyarrow.parquet as pq
 
     from .files import staged_file
 
     schema = sweep.schema()
-    path = out / "results.parquet"
-    with (staged_file(path) as parquet_tmp, staged_file(out / "results.csv") as csv_tmp,
-          pq.ParquetWriter(parquet_tmp, schema) as parquet, pcsv.CSVWriter(csv_tmp, schema)
-          as csv):
-        for c in range(sweep.n_chunks):
-            table = pq.read_table(chunk_path(out, c))
-            parquet.write_table(table)
-            csv.write_table(table)
-    return path
+    path, png = out / "results.parquet", out / "sweep.png"
+    with contextlib.ExitStack() as stack:
+        parquet_tmp = stack.enter_context(staged_file(path))
+        csv_tmp = stack.enter_context(staged_file(out / "results.csv"))
+        with pq.ParquetWriter(parquet_tmp, schema) as parquet, \
+                pcsv.CSVWriter(csv_tmp, schema) as csv:
+            for c in range(sweep.n_chunks):
+                table = pq.read_table(chunk_path(out, c))
+                parquet.write_table(table)
+                csv.write_table(table)
+        if figure:
+            from .sweep_plot import sweep_figure
+
+            png_tmp = stack.enter_context(staged_file(png))
+            sweep_figure(sweep, parquet_tmp).savefig(png_tmp, format="png", dpi=120)
+    return path, png if figure else None
 
 
 def read_results(out: str | Path) -> list[dict[str, Any]]:

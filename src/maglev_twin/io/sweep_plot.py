@@ -24,7 +24,6 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 from matplotlib.ticker import NullFormatter
 
-from .files import staged_file
 from .sweep import Sweep
 
 STYLES: dict[str, tuple[str, str]] = {
@@ -233,12 +232,4 @@ def sweep_figure(sweep: Sweep, table: str | Path) -> Figure:
     return fig
 
 
-def plot_sweep(sweep: Sweep, table: str | Path, path: str | Path) -> Path:
-    """Write sweep_figure as a PNG at `path` (atomically)."""
-    path = Path(path)
-    with staged_file(path) as tmp:
-        sweep_figure(sweep, table).savefig(tmp, format="png", dpi=120)
-    return path
-
-
-__all__ = ["plot_sweep", "sweep_figure"]
+__all__ = ["sweep_figure"]
