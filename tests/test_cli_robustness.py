@@ -69,6 +69,8 @@ BAD_OUTPUTS = [
     (["simulate", LIFTOFF, "--out", "o"], "--out: o/summary.json is a folder"),
     (["simulate", LIFTOFF, "--out", "afile/run"], "--out: afile is not a folder"),
     (["simulate", LIFTOFF, "--rrd-rate", "nan", "--out", "n"], "--rrd-rate: must be > 0"),
+    (["simulate", LIFTOFF, "--out", "/proc/run"],
+     "--out: /proc is on a file system with no storage (such as /proc or /sys)"),
     (["stability", "--direction", "vertical", "--plot", "adir"], "--plot: adir is a folder"),
     (["stability", "--direction", "vertical", "--plot", "afile/r.png"],
      "--plot: afile is not a folder"),

@@ -145,6 +145,9 @@ def _check_free(option: str, folder: Path, min_free_bytes: int) -> None:
         free = _free_bytes(folder)
     except OSError:
         return
+    if free < min_free_bytes and os.statvfs(_nearest_existing(folder)).f_blocks == 0:
+        raise OutputError(f"{option}: {_nearest_existing(folder)} is on a file system with no "
+                          f"storage (such as /proc or /sys): files cannot be written there")
     if free < min_free_bytes:
         raise OutputError(f"{option}: {os.strerror(errno.ENOSPC)} in {_nearest_existing(folder)}"
                           f": {free / 2**20:.3g} MiB free, {min_free_bytes / 2**20:.3g} MiB "
