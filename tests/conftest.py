@@ -10,6 +10,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 # the caches are gitignored __pycache__ folders in the clone)
 os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
 import select
+import signal
 import subprocess
 import sys
 import termios
@@ -121,3 +122,12 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     worksteal`, hung once at the end of a run here, both workers waiting: its known race.)"""
     items[:] = ([it for it in items if it.path.name in KERNEL_FREE]
                 + [it for it in items if it.path.name not in KERNEL_FREE])
+
+
+@pytest.fixture
+def sigint_handled():
+    """SIGINT handled for the test, as in a command started from a terminal (a test run
+    started in the background has it ignored, and so would the processes a test starts)."""
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, inherited)

@@ -70,11 +70,12 @@ def test_top_level_exports_are_the_entry_points_and_load_lazily() -> None:
     assert maglev_twin.run_summaries is run_summaries
     assert maglev_twin.load_scenario is load_scenario and maglev_twin.Parameters is Parameters
     assert maglev_twin.ParameterError is ParameterError and "Parameters" in dir(maglev_twin)
-    code = ("import sys, maglev_twin, maglev_twin.cli.main; "
-            "print(sorted({'mujoco', 'numba', 'numpy'} & set(sys.modules)))")
+    code = ("import sys, maglev_twin.cli; entry = {'argparse', 'signal'} & set(sys.modules); "
+            "import maglev_twin.cli.app; "
+            "print(sorted({'mujoco', 'numba', 'numpy'} & set(sys.modules)), sorted(entry))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, timeout=60).stdout
-    assert out.strip() == "[]"
+    assert out.strip() == "[] []"  # the process entry module: not even argparse
 
 
 def test_run_scenario_takes_a_scenario_file(tmp_path) -> None:

@@ -5,6 +5,7 @@ import contextlib
 import io
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -14,7 +15,7 @@ import pytest
 from threadpoolctl import threadpool_info, threadpool_limits
 
 from maglev_twin.cli import main
-from maglev_twin.cli.main import (
+from maglev_twin.cli.app import (
     BLAS_THREAD_VARIABLES,
     _blas_limit,
     _caused_by_interrupt,
@@ -247,7 +248,7 @@ def test_no_runtime_warning_before_the_error(tmp_path, monkeypatch, capfd, args,
 def test_warnings_of_a_successful_command_are_one_line_each(capsys):
     import warnings
 
-    from maglev_twin.cli.main import _print_warnings
+    from maglev_twin.cli.app import _print_warnings
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -312,7 +313,7 @@ def test_a_long_simulate_draws_a_progress_bar_on_a_terminal_and_a_short_one_none
     def run(duration: float) -> tuple[str, str]:
         leader, follower = pty.openpty()
         fcntl.ioctl(follower, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))
-        code = ("import sys; from maglev_twin.cli.main import main; rc = main(sys.argv[1:]); "
+        code = ("import sys; from maglev_twin.cli.app import main; rc = main(sys.argv[1:]); "
                 "print('tqdm' in sys.modules); raise SystemExit(rc)")
         proc = subprocess.run(
             [sys.executable, "-c", code, "simulate", LIFTOFF, "--out", str(tmp_path / "o"),
@@ -365,6 +366,37 @@ def _interrupted_import() -> None:
             raise ImportError("initialization failed") from interrupt
     except ImportError as inner:
         raise ImportError("initialization failed") from inner
+
+
+def test_a_ctrl_c_a_library_swallows_is_still_recorded(sigint_handled):
+    """numpy's C import turns a Ctrl-C into an ImportError that does not chain it, and a
+    weakref callback during an import swallows one: the CLI's own handler records each real
+    SIGINT (and raises it as Python's does), and puts Python's handler back after."""
+    import signal
+
+    from maglev_twin.cli.app import _recorded_sigint
+
+    with _recorded_sigint() as seen:
+        try:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(1.0)  # the handler runs here
+        except KeyboardInterrupt:
+            pass  # swallowed, as a finaliser would
+        assert seen == [signal.SIGINT]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_a_ctrl_c_after_the_command_has_ended_is_ignored():
+    """In a real process: SIGINT delivered while the interpreter exits, after `entry` ran the
+    command (its output written), no longer ends the process by signal or prints anything."""
+    code = ("import atexit, os, signal, sys; "
+            "atexit.register(lambda: os.kill(os.getpid(), signal.SIGINT)); "
+            "from maglev_twin.cli import entry; sys.argv = ['maglev-twin', 'schema', 'sweep']; "
+            "entry()")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=60, env={**os.environ, "PYTHONPATH": str(ROOT / "src")},
+                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    assert proc.returncode == 0 and proc.stderr == "" and json.loads(proc.stdout)
 
 
 def test_an_import_failed_by_ctrl_c_counts_as_an_interrupt_and_no_other_does():

@@ -18,7 +18,7 @@ import json
 import numpy as np
 import pytest
 
-from maglev_twin.cli.main import main
+from maglev_twin.cli.app import main
 from maglev_twin.io.measurements import FrequencyData, TimeSeriesData, read_measurement
 from maglev_twin.io.scenario import scenario_from_dict, set_dotted
 from maglev_twin.model.parameters import CHANNELS, ParameterError

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from maglev_twin.cli.main import main
+from maglev_twin.cli.app import main
 from maglev_twin.io import scenario as sc
 from maglev_twin.io.scenario import load_scenario, scenario_from_dict
 from maglev_twin.model.motor import FEEDFORWARD_SHARE, Trapezoid
@@ -169,9 +169,13 @@ DERIVED = [
     # on the pads (liftoff.toml's start), an offset counts from the seated pose: down or
     # tilted, it starts through the pads (a run would end "unstable" at t = 0)
     (["initial.pose=[0,0,-1.5e-4,0,0,0]"], "initial.pose/initial.on_pads: the offset from its "
-     "seat on the lower pads (initial.on_pads) moves magnet z1 -0.00035 m, beyond its pad stop"),
+     "seat on the lower pads (initial.on_pads) moves magnet z1 -0.0003501 m, beyond its pad "
+     "stop"),
     (["initial.pose=[0,1e-5,0,3e-4,-3e-4,2e-3]"], "seat on the lower pads (initial.on_pads) "
-                                                  "moves magnet z2 -0.000229 m"),
+                                                  "moves magnet z2 -0.000228735 m"),
+    # the seat's depth is allowed the vertical points, downwards, and nothing else
+    (["initial.pose=[0,2.00005e-4,0,0,0,0]"], "moves magnet y1 0.000200005 m, beyond its pad "
+                                              "stop at 0.0002 m"),
     (["initial.pose=[0.3,0,0,0,0,0]", "motor.distance=0.2"],
      "motor.distance/initial.pose: the move ends at x = 0.5 m, off the pads"),
 ]

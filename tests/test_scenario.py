@@ -10,7 +10,7 @@ from maglev_twin.model.forces import ForceLaw
 from maglev_twin.model.parameters import ParameterError
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
-CLI_MAIN = importlib.import_module("maglev_twin.cli.main")  # the module (cli.main is the function)
+CLI_MAIN = importlib.import_module("maglev_twin.cli.app")  # the module (cli.main is the function)
 
 
 @pytest.mark.parametrize("path", sorted(SCENARIOS.glob("*.toml")), ids=lambda p: p.stem)

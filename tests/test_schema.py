@@ -8,7 +8,7 @@ from pathlib import Path
 import jsonschema
 import pytest
 
-from maglev_twin.cli.main import COMMANDS
+from maglev_twin.cli.app import COMMANDS
 from maglev_twin.cli.schema import register
 from maglev_twin.io import scenario as sc
 from maglev_twin.io import schema

@@ -105,15 +105,6 @@ QUIET = {"show_progress": False, "figure": False}
 """run_sweep options of the tests that check the table, not the figure."""
 
 
-@pytest.fixture
-def sigint_handled():
-    """SIGINT handled for the test, as in a command started from a terminal (a test run
-    started in the background has it ignored, and so would the processes a test starts)."""
-    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
-    yield
-    signal.signal(signal.SIGINT, inherited)
-
-
 @pytest.fixture(scope="module")
 def cluster():
     """A two-worker LocalCluster shared by the module's tests (reached by --scheduler). Its

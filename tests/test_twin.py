@@ -94,7 +94,7 @@ def test_liftoff_a_does_not_levitate() -> None:
 
 def test_diverging_run_ends_early_without_nan() -> None:
     """K_d = 0 is never stable: the run stops at the first block that shows it, and reports
-    its steps as they are done (progress) only for the blocks before that one."""
+    the steps of every block it ran (progress), that one included."""
     sc = load_scenario(SCENARIOS / "liftoff_B.toml", ["parameters.control.vertical.kd=0.0"],
                        duration=0.1)
     blocks: list[int] = []
@@ -102,7 +102,7 @@ def test_diverging_run_ends_early_without_nan() -> None:
     assert r.summary["verdict"] == "unstable"
     assert r.summary["steps"] < sc.simulation.steps and r.summary["event_time_s"] is not None
     assert all(np.isfinite(v).all() for v in r.timeseries.values() if v.dtype.kind == "f")
-    assert sum(blocks) < r.summary["steps"] <= sum(blocks) + CHECK_STEPS + 1
+    assert sum(blocks) == r.summary["steps"] and max(blocks) <= CHECK_STEPS + 1
 
 
 def test_a_digital_law_that_overflows_is_unstable_where_it_overflows() -> None:
@@ -125,16 +125,23 @@ def test_a_force_mujoco_rejects_ends_the_run_where_it_arises() -> None:
     MuJoCo's 1e10 limit, so MuJoCo zeroes every control (mjWARN_BADCTRL) and the table,
     unheld, leaves. The run ends unstable at the first logged row with such a force, says
     why, and keeps no row after it (they ran to metres of travel at the block's end)."""
-    sc = scenario_from_dict({
-        "simulation": {"duration": 0.02}, "initial": {"on_pads": True},
-        "parameters": {"magnet": {"vertical_gap": 1e-5, "lateral_gap": 1e-5},
-                       "geometry": {"landing_clearance": 9.999e-6}}}, "tiny gap")
-    r = run_scenario(sc)
+    data = {"simulation": {"duration": 0.03}, "initial": {"on_pads": True},
+            "parameters": {"magnet": {"vertical_gap": 1e-5, "lateral_gap": 1e-5},
+                           "geometry": {"landing_clearance": 9.999e-6}}}
+    r = run_scenario(scenario_from_dict(data, "tiny gap"))
     s, ts = r.summary, r.timeseries
     assert s["verdict"] == "unstable" and s["event_time_s"] < 1e-3
     assert s["events"][-1]["detail"].startswith("a force beyond MuJoCo's limit of 1e+10 N")
     assert ts["t"][-1] < s["event_time_s"] and np.abs(ts["force"]).max() <= mujoco.mjMAXVAL
     assert np.abs(ts["u_magnet"]).max() < 1e-5 + mjcf.CONTACT_ALLOWANCE
+    # logged every 12 000 steps, no row dates it: reported from the block's first row (t =
+    # 0), with the span it lies in, never later than the steps run; only row 0 is kept
+    data["simulation"]["log_interval"] = 12_000
+    r = run_scenario(scenario_from_dict(data, "tiny gap, sparse log"))
+    s, ts = r.summary, r.timeseries
+    assert s["verdict"] == "unstable" and s["event_time_s"] == 0.0 <= s["sim_time_s"]
+    assert s["events"][-1]["detail"].endswith("between 0 and 20 ms (no logged row dates it)")
+    assert ts["t"].tolist() == [0.0]
 
 
 def test_a_run_reports_its_steps_block_by_block() -> None:

@@ -1,5 +1,5 @@
 """`python -m maglev_twin` runs the CLI."""
 
-from .cli import main
+from .cli import entry
 
-raise SystemExit(main())
+entry()

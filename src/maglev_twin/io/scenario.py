@@ -61,6 +61,7 @@ from ..model.geometry import build_geometry
 from ..model.motor import FEEDFORWARD_SHARE, Trapezoid
 from ..model.parameters import (
     CHANNELS,
+    VERTICAL,
     ParameterError,
     Parameters,
     Spec,
@@ -421,16 +422,19 @@ def _check_initial(initial: Initial, p: Parameters, given: set[str]) -> None:
     sit SEAT_DEPTH past their stops)."""
     start = start_pose(p, initial.pose, initial.on_pads)
     travel = build_geometry(p).magnet_map @ start
-    stop = stop_distance(p) + (SEAT_DEPTH * (1 + 1e-9) if initial.on_pads else 0.0)
-    worst = int(np.argmax(np.abs(travel) - stop))
-    if abs(travel[worst]) > stop[worst]:
+    stop = stop_distance(p)
+    low = -stop.copy()  # the seat: the vertical points SEAT_DEPTH into their lower pads
+    low[VERTICAL] -= SEAT_DEPTH * (1 + 1e-9) if initial.on_pads else 0.0
+    beyond = np.maximum(travel - stop, low - travel)
+    worst = int(np.argmax(beyond))
+    if beyond[worst] > 0:
         keys = ("initial.pose", *(("initial.on_pads",) if initial.on_pads else ()),
                 "parameters.magnet.vertical_gap", "parameters.magnet.lateral_gap",
                 "parameters.geometry.landing_clearance")
         seated = " from its seat on the lower pads (initial.on_pads)" if initial.on_pads else ""
         raise ParameterError(f"{blame(keys, given)}: the offset{seated} moves magnet "
-                             f"{CHANNELS[worst]} {travel[worst]:.3g} m, beyond its pad stop at "
-                             f"{stop[worst]:.3g} m (gap - landing clearance)")
+                             f"{CHANNELS[worst]} {travel[worst]:.6g} m, beyond its pad stop at "
+                             f"{stop[worst]:.6g} m (gap - landing clearance)")
 
 
 def _check_motor(motor: MotorSettings, initial: Initial, p: Parameters,

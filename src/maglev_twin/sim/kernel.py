@@ -935,8 +935,9 @@ def claimed(model: mujoco.MjModel, data: mujoco.MjData, gate: bool) -> Iterator[
     at = model._address
     with _lock:
         if data._address in _datas:
-            raise RuntimeError("this twin (its MjData) is being run by another thread: a twin "
-                               "runs one run at a time; make a Twin each for runs at once")
+            raise RuntimeError("this twin (its MjData) is in another run (another thread's, "
+                               "or the one whose callback this is): a twin runs one run at a "
+                               "time; make a Twin each for runs at once")
         runs, gated = _models.get(at, (0, 0))
         if runs and (gated or gate):
             raise RuntimeError(

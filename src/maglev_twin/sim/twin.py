@@ -136,7 +136,9 @@ class Twin:
         self.injection = injection
         self.contact_gate = True
         """Skip MuJoCo's collision stage on steps no skid can reach a pad in (the same
-        result; False: collide every step, as bare MuJoCo does)."""
+        result; False: collide every step, as bare MuJoCo does). Either way a run steps with
+        the model's disableflags less the gate's bits (contacts on: the pads are part of the
+        twin) and leaves the model so."""
         sim = scenario.simulation
         p = self.params = scenario.params
         self.controller: Controller = scenario.controller
@@ -222,7 +224,9 @@ class Twin:
 
     def run(self, on_steps: Callable[[int], None] | None = None) -> RunResult:
         """Step the scenario to its end (or to divergence) and summarise it. on_steps(k): called
-        after each block of (at most CHECK_STEPS) physics steps with the block's k (progress).
+        after each block of (at most CHECK_STEPS + 1) physics steps with the block's k, the
+        last one included (progress). The run starts from the twin's MjData as it is: the
+        initial state after construction or reset(), else where the last run ended.
         RuntimeError if another twin is stepping this twin's model and either has
         `contact_gate` on."""
         check_memory(self.scenario)
@@ -260,10 +264,10 @@ class Twin:
                     divergence = monitor.check(d, t_log, arrays.log, u_log, contact, checked,
                                                row)
                     checked = row
-                    if divergence is not None:
-                        break
                     if on_steps is not None:
                         on_steps(k)
+                    if divergence is not None:
+                        break
         finally:
             m.opt.disableflags = int(arrays.run[0]["base_flags"])  # the gate's switch undone
         wall = time.perf_counter() - wall
@@ -639,8 +643,9 @@ class _Monitor:
               contact: np.ndarray, start: int, stop: int) -> tuple[float, str] | None:
         """(time s, reason) if logged rows start..stop (any column) or the live state show
         divergence; u are the magnet displacement columns of the log. A non-finite row, or a
-        MuJoCo warning (dated by the first row with a force MuJoCo rejects, or past the pads,
-        else the block's end), also ends the kept rows there (`first_bad_row`)."""
+        MuJoCo warning (dated by the first row with a force MuJoCo rejects, or past the pads),
+        also ends the kept rows there (`first_bad_row`); a warning no logged row dates ends
+        them at the block's first row, and is reported at its time, with the time now."""
         block = u[start:stop]
         rows = log[start:stop]
         # the quick tests first: a finite sum of contiguous rows has no non-finite entry, and
@@ -660,13 +665,17 @@ class _Monitor:
         if warned.any() or not np.isfinite(d.qpos).all():
             ctrl = np.abs(rows[:, kn.L_F:kn.L_MOTOR + 1]) > mujoco.mjMAXVAL  # pairs and motor
             first = np.flatnonzero(ctrl.any(axis=1) | (past if past.size else False))
-            found.append((start + int(first[0]) if first.size else stop,
-                          "; ".join(text for text, w in zip(_WARNING_TEXT, warned, strict=True)
-                                    if w) or "non-finite state"))
+            reason = "; ".join(text for text, w in zip(_WARNING_TEXT, warned, strict=True)
+                               if w) or "non-finite state"
+            if first.size:
+                found.append((start + int(first[0]), reason))
+            else:  # somewhere in this block: keep none of its rows (a reset state's, maybe)
+                found.append((start, f"{reason}, between {1e3 * t[min(start, t.size - 1)]:.4g}"
+                                     f" and {1e3 * d.time:.4g} ms (no logged row dates it)"))
         if found:
             k, reason = min(found)
             self.first_bad_row = max(k, 1)  # row 0 is the initial state, always finite
-            return float(t[k]) if k < t.size else float(d.time), reason
+            return float(t[min(k, t.size - 1)]), reason
         if past.any():
             return (float(t[start + int(np.argmax(past))]),
                     "a magnet point passed its pad (contact failed)")

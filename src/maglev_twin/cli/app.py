@@ -1,4 +1,5 @@
-"""Command-line entry point `maglev-twin`: a thin edge over the physics modules.
+"""The command line's parser and runner (`maglev-twin`, see maglev_twin.cli.entry): a thin
+edge over the physics modules.
 
 Each subcommand lives in `maglev_twin.cli.<name>` with `register(subparsers)`; bad input
 of any kind, an output it cannot write included, ends in one line on stderr naming the key
@@ -14,12 +15,14 @@ import importlib
 import os
 import signal
 import sys
+import threading
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import NoReturn
 
 from ..errors import OutputError, ParameterError  # the standard library alone (see _run)
+from . import interrupted
 
 COMMANDS: tuple[str, ...] = (
     "stability",
@@ -74,10 +77,42 @@ def _blas_limit() -> contextlib.AbstractContextManager[object]:
     return threadpool_limits(limits=1, user_api="blas")
 
 
+@contextlib.contextmanager
+def _recorded_sigint() -> Iterator[list[int]]:
+    """Inside, SIGINT raises KeyboardInterrupt as Python's own handler does, and is also
+    recorded in the list yielded: an interrupt that a library turns into another error
+    (numpy's C extension into an ImportError) or swallows (a weakref callback during an
+    import) is still known. Only where Python's own handler is installed, in the main thread
+    (a SIGINT ignored, or handled by a caller, stays so)."""
+    seen: list[int] = []
+    if (threading.current_thread() is not threading.main_thread()
+            or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):
+        yield seen
+        return
+
+    def record(signum: int, _frame: object) -> None:
+        seen.append(signum)
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGINT, record)
+    try:
+        yield seen
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def _run(argv: Sequence[str] | None) -> int:
     """Parse and run one command; returns the exit status."""
+    with _recorded_sigint() as interrupts:
+        return _run_recorded(argv, interrupts)
+
+
+def _run_recorded(argv: Sequence[str] | None, interrupts: list[int]) -> int:
+    """_run with the SIGINTs received so far in `interrupts`."""
     try:
-        args = build_parser().parse_args(argv)
+        args = build_parser().parse_args(argv)  # imports every command's module
+        if interrupts:  # a Ctrl-C that an import swallowed
+            raise KeyboardInterrupt
         with _blas_limit():
             status = int(args.run(args) or 0)
         sys.stdout.flush()  # a closed pipe shows here, not at interpreter exit
@@ -90,11 +125,11 @@ def _run(argv: Sequence[str] | None) -> int:
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 128 + signal.SIGPIPE
     except KeyboardInterrupt:
-        return _interrupted()
-    except ImportError as exc:  # a compiled module interrupted while it loads (MuJoCo's)
-        if not _caused_by_interrupt(exc):
+        return interrupted()
+    except Exception as exc:  # e.g. a compiled module interrupted while it loads (MuJoCo's)
+        if not (interrupts or _caused_by_interrupt(exc)):
             raise
-        return _interrupted()
+        return interrupted()
 
 
 def _caused_by_interrupt(exc: BaseException) -> bool:
@@ -108,14 +143,6 @@ def _caused_by_interrupt(exc: BaseException) -> bool:
         seen.add(id(link))
         link = link.__cause__ or link.__context__
     return False
-
-
-def _interrupted() -> int:
-    """The one line and exit status of a Ctrl-C."""
-    print("maglev-twin: interrupted", file=sys.stderr)
-    # objects torn down half-way (e.g. Dask futures) must not print "Exception ignored"
-    sys.unraisablehook = lambda _unraisable: None
-    return 130
 
 
 def _print_warnings(caught: Sequence[warnings.WarningMessage]) -> None:
@@ -143,6 +170,3 @@ def main(argv: Sequence[str] | None = None) -> int:
         _print_warnings(caught)
     return status
 
-
-if __name__ == "__main__":
-    raise SystemExit(main())
