@@ -399,6 +399,70 @@ def test_a_ctrl_c_after_the_command_has_ended_is_ignored():
     assert proc.returncode == 0 and proc.stderr == "" and json.loads(proc.stdout)
 
 
+def test_an_interrupted_command_in_process_gives_back_the_handlers(sigint_handled, tmp_path):
+    """A Ctrl-C (a real SIGINT from another thread) during an in-process `main`: 130 and the
+    line; a second Ctrl-C while it winds down is ignored; after it, Python's SIGINT handler
+    and the caller's unraisable hook are back (a notebook keeps both)."""
+    import threading
+
+    hook = sys.unraisablehook
+
+    def ctrl_c(times: int) -> None:
+        time.sleep(0.3)
+        for _ in range(times):
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.005)
+
+    sender = threading.Thread(target=ctrl_c, args=(2,))
+    sender.start()
+    status = main(["simulate", LIFTOFF, "--duration", "2", "--out", str(tmp_path / "o")])
+    sender.join()
+    assert status == 130
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert sys.unraisablehook is hook
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("cli", [False, True])
+def test_a_ctrl_c_marked_unhandled_by_cpython_does_not_end_the_process_by_signal(tmp_path, cli):
+    """CPython marks a KeyboardInterrupt unhandled when one leaves code run through PyRun_*
+    (a compiled module's initialisation; here a statement), and then ends `python -m` by
+    SIGINT whatever its exit status (measured: -2 for a plain exit 130): after the CLI's
+    line, the process exits with 130."""
+    (tmp_path / "interrupted_module.py").write_text(
+        "import ctypes\nctypes.pythonapi.PyRun_SimpleString(b'raise KeyboardInterrupt')\n"
+        "from maglev_twin.cli import interrupted\n"
+        f"raise SystemExit({'interrupted()' if cli else '130'})\n")
+    proc = subprocess.run([sys.executable, "-m", "interrupted_module"], capture_output=True,
+                          text=True, timeout=60, cwd=tmp_path,
+                          env={**os.environ, "PYTHONPATH": f"{tmp_path}:{ROOT / 'src'}"},
+                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    assert proc.returncode == (130 if cli else -signal.SIGINT)  # the mechanism, and the cure
+
+
+@pytest.mark.parametrize(("stdout", "status", "err"), [
+    ("/dev/full", 2, "maglev-twin: error: standard output: cannot write: No space left on "
+                     "device\n"),
+    (None, 0, ""),  # started with stdout closed
+])
+def test_standard_output_that_cannot_be_written_is_one_line(stdout, status, err):
+    """`modes > /dev/full` (the table cannot be written) and `modes >&-`: no traceback."""
+    import subprocess as sp
+
+    with contextlib.ExitStack() as stack:
+        target = sp.DEVNULL if stdout is None else stack.enter_context(open(stdout, "w"))
+        code = "import sys; from maglev_twin.cli import entry; sys.argv[1:] = ['modes']; entry()"
+        proc = sp.run([sys.executable, "-c", code], stdout=target, stderr=sp.PIPE, text=True,
+                      timeout=120, env={**os.environ, "PYTHONPATH": str(ROOT / "src")},
+                      preexec_fn=(lambda: os.close(1)) if stdout is None else None)
+    assert (proc.returncode, proc.stderr) == (status, err)
+
+
+def test_help_returns_its_status_in_process(capsys):
+    assert main(["--help"]) == 0 and main(["modes", "--help"]) == 0
+    assert "usage: maglev-twin" in capsys.readouterr().out
+
+
 def test_an_import_failed_by_ctrl_c_counts_as_an_interrupt_and_no_other_does():
     with pytest.raises(ImportError) as interrupted:
         _interrupted_import()

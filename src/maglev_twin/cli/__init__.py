@@ -1,23 +1,41 @@
 """The command line: one module per command (``maglev_twin.cli.<name>``), run by `main`.
 
-This module imports only `typing`, so that the process entry `entry` catches a Ctrl-C from
-its first line on; `main` (``maglev_twin.cli.app.main``) is imported on first use.
+This module imports only `contextlib` and `typing`, so that the process entry `entry` catches
+a Ctrl-C from its first line on; `main` (``maglev_twin.cli.app.main``) is imported on first
+use.
 """
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Sequence
 from typing import NoReturn
 
 
 def interrupted() -> int:
-    """The one line and exit status of a Ctrl-C."""
+    """The one line and exit status of a Ctrl-C. A second Ctrl-C while the command winds
+    down is ignored (in-process, `main` puts the handler back as it returns)."""
+    import ctypes
+    import signal
     import sys
 
     print("maglev-twin: interrupted", file=sys.stderr)
-    # objects torn down half-way (e.g. Dask futures) must not print "Exception ignored"
-    sys.unraisablehook = lambda _unraisable: None
+    with contextlib.suppress(ValueError):  # not in the main thread: nothing to ignore there
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _quiet_teardown()
+    # CPython marks a KeyboardInterrupt unhandled when one leaves code it ran through
+    # PyRun_* (compiled modules' initialisation does), and then ends `python -m` and
+    # `python -c` by SIGINT whatever the exit status; each such run clears the mark first
+    ctypes.pythonapi.PyRun_SimpleString(b"pass")
     return 130
+
+
+def _quiet_teardown() -> None:
+    """Objects torn down half-way after a Ctrl-C (e.g. Dask futures) print no "Exception
+    ignored" lines."""
+    import sys
+
+    sys.unraisablehook = lambda _unraisable: None
 
 
 def entry() -> NoReturn:
@@ -35,6 +53,8 @@ def entry() -> NoReturn:
         import signal
 
         signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if status == 130:
+        _quiet_teardown()  # `main` restored the hook; the interpreter's exit tears down too
     raise SystemExit(status)
 
 

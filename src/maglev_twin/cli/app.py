@@ -1,5 +1,6 @@
-"""The command line's parser and runner (`maglev-twin`, see maglev_twin.cli.entry): a thin
-edge over the physics modules.
+"""The `maglev-twin` command line: a thin edge over the physics modules.
+
+Its parser and runner; the process entry is maglev_twin.cli.entry.
 
 Each subcommand lives in `maglev_twin.cli.<name>` with `register(subparsers)`; bad input
 of any kind, an output it cannot write included, ends in one line on stderr naming the key
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import errno
 import importlib
 import os
 import signal
@@ -19,7 +21,7 @@ import threading
 import warnings
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import NoReturn
+from typing import Any, NoReturn
 
 from ..errors import OutputError, ParameterError  # the standard library alone (see _run)
 from . import interrupted
@@ -46,9 +48,22 @@ class UsageError(Exception):
     """Bad command-line input (exit status 2)."""
 
 
+class _Done(Exception):  # noqa: N818  (not an error: --help and the like)
+    """The parser has finished the command itself (e.g. --help), with this exit status."""
+
+    def __init__(self, status: int) -> None:
+        super().__init__(status)
+        self.status = status
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:
         raise UsageError(message)
+
+    def exit(self, status: int = 0, message: str | None = None) -> NoReturn:
+        if message:
+            print(message, end="", file=sys.stderr)
+        raise _Done(status)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -59,6 +74,9 @@ def build_parser() -> argparse.ArgumentParser:
         importlib.import_module(f"maglev_twin.cli.{name}").register(sub)
     return parser
 
+
+STDOUT_ERRORS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EIO)
+"""errno of a failed write to standard output that ends a command with one line."""
 
 BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 """Environment variables through which a user sets the BLAS thread count themselves."""
@@ -81,8 +99,9 @@ def _blas_limit() -> contextlib.AbstractContextManager[object]:
 def _recorded_sigint() -> Iterator[list[int]]:
     """Inside, SIGINT raises KeyboardInterrupt as Python's own handler does, and is also
     recorded in the list yielded: an interrupt that a library turns into another error
-    (numpy's C extension into an ImportError) or swallows (a weakref callback during an
-    import) is still known. Only where Python's own handler is installed, in the main thread
+    (numpy's C extension into an ImportError) or swallows (a weakref or ctypes callback, such
+    as llvmlite's while numba loads its cache: Python's "Exception ignored", not printed
+    here) is still known. Only where Python's own handler is installed, in the main thread
     (a SIGINT ignored, or handled by a caller, stays so)."""
     seen: list[int] = []
     if (threading.current_thread() is not threading.main_thread()
@@ -94,11 +113,18 @@ def _recorded_sigint() -> Iterator[list[int]]:
         seen.append(signum)
         raise KeyboardInterrupt
 
-    previous = signal.signal(signal.SIGINT, record)
+    def quiet(unraisable: Any) -> None:  # a swallowed Ctrl-C is in `seen`: no traceback
+        if not issubclass(unraisable.exc_type, KeyboardInterrupt):
+            hook(unraisable)
+
+    previous, hook = signal.signal(signal.SIGINT, record), sys.unraisablehook
+    sys.unraisablehook = quiet
     try:
         yield seen
     finally:
         signal.signal(signal.SIGINT, previous)
+        if sys.unraisablehook is quiet:
+            sys.unraisablehook = hook
 
 
 def _run(argv: Sequence[str] | None) -> int:
@@ -115,21 +141,39 @@ def _run_recorded(argv: Sequence[str] | None, interrupts: list[int]) -> int:
             raise KeyboardInterrupt
         with _blas_limit():
             status = int(args.run(args) or 0)
-        sys.stdout.flush()  # a closed pipe shows here, not at interpreter exit
+        if interrupts:  # swallowed on the way, and the command finished: it still was one
+            raise KeyboardInterrupt
+        if sys.stdout is not None:  # None: started with stdout closed (`>&-`)
+            sys.stdout.flush()  # a closed pipe or a full disk shows here, not at exit
         return status
+    except _Done as done:
+        return done.status
     except (UsageError, ParameterError, OutputError) as exc:
         print(f"maglev-twin: error: {exc}", file=sys.stderr)
         return 2
     except BrokenPipeError:  # the reader (e.g. `head`) has gone: stop quietly, like SIGPIPE
-        with contextlib.suppress(OSError, ValueError):
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        _drop_stdout()
         return 128 + signal.SIGPIPE
+    except OSError as exc:  # a write error without a file: the terminal's, e.g. /dev/full
+        if exc.filename is not None or exc.errno not in STDOUT_ERRORS:  # (files: OutputError)
+            raise
+        _drop_stdout()
+        print(f"maglev-twin: error: standard output: cannot write: {exc.strerror}",
+              file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         return interrupted()
     except Exception as exc:  # e.g. a compiled module interrupted while it loads (MuJoCo's)
         if not (interrupts or _caused_by_interrupt(exc)):
             raise
         return interrupted()
+
+
+def _drop_stdout() -> None:
+    """Point standard output at /dev/null: what could not be written goes, and the
+    interpreter's own flush at exit does not fail again."""
+    with contextlib.suppress(OSError, ValueError, AttributeError):
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
 
 
 def _caused_by_interrupt(exc: BaseException) -> bool:
@@ -164,8 +208,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     # no command renders, so `import mujoco` need not look for an OpenGL library (0.2 s);
     # a user's MUJOCO_GL still wins
     os.environ.setdefault("MUJOCO_GL", "disable")
-    with warnings.catch_warnings(record=True) as caught:
-        status = _run(argv)
+    hook = sys.unraisablehook  # an interrupted command silences it (see interrupted)
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            status = _run(argv)
+    finally:
+        sys.unraisablehook = hook
     if status == 0:
         _print_warnings(caught)
     return status
