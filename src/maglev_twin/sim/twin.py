@@ -50,13 +50,13 @@ derived from it (pose, position, gaps, fault rows)."""
 _WARNINGS = np.array([int(w) for w in (
     mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS,
     mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADCTRL)])
+"""Indices of the MuJoCo warnings that end a run (counts in mjData.warning)."""
 _WARNING_TEXT = (
     "MuJoCo found a non-finite or huge acceleration (and reset the state)",
     "MuJoCo found a non-finite or huge position (and reset the state)",
     "MuJoCo found a non-finite or huge velocity (and reset the state)",
     f"a force beyond MuJoCo's limit of {mujoco.mjMAXVAL:g} N (MuJoCo zeroed every control)")
 """What each of _WARNINGS means for the run (a divergence reason)."""
-"""Indices of the MuJoCo warnings that end a run (counts in mjData.warning)."""
 
 
 @dataclass
