@@ -374,9 +374,9 @@ def test_a_ctrl_c_a_library_swallows_is_still_recorded(sigint_handled):
     SIGINT (and raises it as Python's does), and puts Python's handler back after."""
     import signal
 
-    from maglev_twin.cli.app import _recorded_sigint
+    from maglev_twin.interrupts import sigint
 
-    with _recorded_sigint() as seen:
+    with sigint("raise", keep_custom=True) as seen:  # as the CLI runs a command
         try:
             os.kill(os.getpid(), signal.SIGINT)
             time.sleep(1.0)  # the handler runs here
@@ -384,6 +384,17 @@ def test_a_ctrl_c_a_library_swallows_is_still_recorded(sigint_handled):
             pass  # swallowed, as a finaliser would
         assert seen == [signal.SIGINT]
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    caught: list[int] = []  # a caller's own handler (an in-process user of `main`) stays
+
+    def callers(signum: int, _frame: object) -> None:
+        caught.append(signum)
+
+    signal.signal(signal.SIGINT, callers)
+    with sigint("raise", keep_custom=True) as seen:
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.2)
+    assert seen == [] and caught == [signal.SIGINT]
+    assert signal.getsignal(signal.SIGINT) is callers
 
 
 def test_a_ctrl_c_after_the_command_has_ended_is_ignored():

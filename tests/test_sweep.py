@@ -28,13 +28,13 @@ from maglev_twin.analysis.linear_model import build_linear_model
 from maglev_twin.analysis.margins import channel_margins
 from maglev_twin.analysis.modes import mode_table
 from maglev_twin.cli import main
+from maglev_twin.interrupts import sigint
 from maglev_twin.io.progress import progress
 from maglev_twin.io.scenario import load_scenario
 from maglev_twin.io.sweep import (
     CONNECT_TIMEOUT_S,
     FORKSERVER,
     WORKER_MODULES,
-    _sigint,
     _start_forkserver,
     chunk_path,
     dask_client,
@@ -509,24 +509,24 @@ class _InterruptedWhileCollected:
 def test_a_ctrl_c_a_finaliser_swallows_is_still_recorded_for_the_sweep_loop(capfd,
                                                                            sigint_handled):
     """Python swallows a KeyboardInterrupt raised inside __del__ (and prints "Exception
-    ignored" with a traceback); the sweep's chunk loop runs under _sigint("raise"), which
+    ignored" with a traceback); the sweep's chunk loop runs under sigint("raise"), which
     records every SIGINT and keeps that traceback off stderr, so the loop raises the
     interrupt again at its next chunk. Outside a finaliser it raises at once. Where SIGINT is
     ignored (a process started in the background), it stays ignored."""
     unraisable: list[type] = []  # what reaches Python's hook for errors in finalisers
     hook, sys.unraisablehook = sys.unraisablehook, lambda u: unraisable.append(u.exc_type)
     try:
-        with _sigint("raise") as held:  # no KeyboardInterrupt leaves the block: it landed
+        with sigint("raise") as held:  # no KeyboardInterrupt leaves the block: it landed
             _InterruptedWhileCollected()  # in __del__ (collected at once), and was recorded
         assert held == [signal.SIGINT] and unraisable == []
         assert capfd.readouterr().err == ""
-        with pytest.raises(KeyboardInterrupt), _sigint("raise") as held:
+        with pytest.raises(KeyboardInterrupt), sigint("raise") as held:
             os.kill(os.getpid(), signal.SIGINT)
             time.sleep(5)
         assert held == [signal.SIGINT]
         assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # as a process started in the background
-        with _sigint("raise") as held:
+        with sigint("raise") as held:
             os.kill(os.getpid(), signal.SIGINT)
             time.sleep(0.2)
         assert held == [] and signal.getsignal(signal.SIGINT) == signal.SIG_IGN  # still ignored

@@ -17,13 +17,13 @@ import importlib
 import os
 import signal
 import sys
-import threading
 import warnings
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import NoReturn
 
 from ..errors import OutputError, ParameterError  # the standard library alone (see _run)
+from ..interrupts import sigint
 from . import interrupted
 
 COMMANDS: tuple[str, ...] = (
@@ -95,41 +95,9 @@ def _blas_limit() -> contextlib.AbstractContextManager[object]:
     return threadpool_limits(limits=1, user_api="blas")
 
 
-@contextlib.contextmanager
-def _recorded_sigint() -> Iterator[list[int]]:
-    """Inside, SIGINT raises KeyboardInterrupt as Python's own handler does, and is also
-    recorded in the list yielded: an interrupt that a library turns into another error
-    (numpy's C extension into an ImportError) or swallows (a weakref or ctypes callback, such
-    as llvmlite's while numba loads its cache: Python's "Exception ignored", not printed
-    here) is still known. Only where Python's own handler is installed, in the main thread
-    (a SIGINT ignored, or handled by a caller, stays so)."""
-    seen: list[int] = []
-    if (threading.current_thread() is not threading.main_thread()
-            or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):
-        yield seen
-        return
-
-    def record(signum: int, _frame: object) -> None:
-        seen.append(signum)
-        raise KeyboardInterrupt
-
-    def quiet(unraisable: Any) -> None:  # a swallowed Ctrl-C is in `seen`: no traceback
-        if not issubclass(unraisable.exc_type, KeyboardInterrupt):
-            hook(unraisable)
-
-    previous, hook = signal.signal(signal.SIGINT, record), sys.unraisablehook
-    sys.unraisablehook = quiet
-    try:
-        yield seen
-    finally:
-        signal.signal(signal.SIGINT, previous)
-        if sys.unraisablehook is quiet:
-            sys.unraisablehook = hook
-
-
 def _run(argv: Sequence[str] | None) -> int:
     """Parse and run one command; returns the exit status."""
-    with _recorded_sigint() as interrupts:
+    with sigint("raise", keep_custom=True) as interrupts:  # a caller's own handler stays
         return _run_recorded(argv, interrupts)
 
 

@@ -86,9 +86,6 @@ import logging
 import math
 import os
 import re
-import signal
-import sys
-import threading
 import warnings
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -97,6 +94,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ..interrupts import sigint
 from ..model.parameters import ParameterError, read_toml
 
 if TYPE_CHECKING:
@@ -677,46 +675,6 @@ def parse_scheduler_address(text: str) -> str:
     return f"tcp://{match.group(1)}:{int(match.group(2))}"
 
 
-@contextlib.contextmanager
-def _sigint(handling: str) -> Iterator[list[int]]:
-    """SIGINT handled inside as `handling` says; yields the list of the SIGINTs received.
-
-    "ignore": ignored (processes started inside inherit that: a Ctrl-C in the terminal
-    reaches the whole process group, and only the driver should handle it, by closing the
-    cluster). "hold": recorded, not raised (the caller raises it when it can: one half-way
-    through a LocalCluster's start would leave processes and tracebacks behind). "raise":
-    raised as usual and recorded too, for the caller to raise again: Python runs a signal's
-    handler between any two bytecodes, so it can land inside a finaliser (a Dask future's
-    ``__del__``), which swallows the KeyboardInterrupt (without the "Exception ignored"
-    traceback Python would print for it). In a thread other than the main one, and where
-    SIGINT is ignored already (a process started in the background inherits that, by POSIX
-    convention), nothing changes."""
-    held: list[int] = []
-    if (threading.current_thread() is not threading.main_thread()
-            or signal.getsignal(signal.SIGINT) == signal.SIG_IGN):
-        yield held
-        return
-
-    def record(signum: int, _frame: Any) -> None:
-        held.append(signum)
-        if handling == "raise":
-            raise KeyboardInterrupt
-
-    def quiet(unraisable: Any) -> None:  # a Ctrl-C a finaliser swallowed is in `held`
-        if not issubclass(unraisable.exc_type, KeyboardInterrupt):
-            hook(unraisable)
-
-    hook = sys.unraisablehook
-    if handling == "raise":
-        sys.unraisablehook = quiet
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN if handling == "ignore" else record)
-    try:
-        yield held
-    finally:
-        signal.signal(signal.SIGINT, previous)
-        sys.unraisablehook = hook
-
-
 WORKER_MODULES = ("numpy", "distributed", "maglev_twin.io.sweep", "maglev_twin.io.scenario",
                   "maglev_twin.analysis.modes", "maglev_twin.analysis.margins",
                   "maglev_twin.sim.batch")
@@ -748,7 +706,7 @@ def _start_forkserver() -> bool:
     saved = {k: os.environ.get(k) for k in environ}
     os.environ.update(environ)  # read by numpy's BLAS when the forkserver imports it
     try:
-        with _sigint("ignore"):
+        with sigint("ignore"):
             forkserver.ensure_running()
     finally:
         for k, v in saved.items():
@@ -785,7 +743,7 @@ def dask_client(scheduler: str | None, connect_timeout_s: float = CONNECT_TIMEOU
             import dask
 
             forked = forked_workers and _start_forkserver()
-            with _sigint("hold" if forked else "ignore") as held, \
+            with sigint("hold" if forked else "ignore") as held, \
                     dask.config.set(FORKSERVER if forked else {}):
                 cluster = stack.enter_context(LocalCluster(
                     n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
@@ -800,7 +758,7 @@ def dask_client(scheduler: str | None, connect_timeout_s: float = CONNECT_TIMEOU
         try:
             yield client
         finally:  # a Ctrl-C while Dask closes would be swallowed there: held, then raised
-            with _sigint("hold") as closing:
+            with sigint("hold") as closing:
                 stack.close()
             if closing:
                 raise KeyboardInterrupt
@@ -853,7 +811,7 @@ def _compute(client: Any, sweep: Sweep, out: Path, pending: Iterator[int], bar: 
 
     for index in itertools.islice(pending, window):
         submit(index)
-    with _sigint("raise") as interrupted:
+    with sigint("raise") as interrupted:
         for future in running:
             rows = future.result()
             if interrupted:
