@@ -131,9 +131,8 @@ def _check_creatable(option: str, folder: Path) -> None:
         raise OutputError(f"{option}: cannot write in {base}: {reason}")
 
 
-def _free_bytes(folder: Path) -> int:
-    """Bytes this user can still write on the file system holding `folder` (or its ancestor)."""
-    st = os.statvfs(_nearest_existing(folder))
+def _free_bytes(st: os.statvfs_result) -> int:
+    """Bytes this user can still write on the file system `st` describes."""
     return (st.f_bfree if os.geteuid() == 0 else st.f_bavail) * st.f_frsize
 
 
@@ -141,17 +140,19 @@ def _check_free(option: str, folder: Path, min_free_bytes: int) -> None:
     """At least `min_free_bytes` free where `folder` is (or will be); no check if unknown."""
     if min_free_bytes <= 0:
         return
+    home = _nearest_existing(folder)
     try:
-        free = _free_bytes(folder)
+        st = os.statvfs(home)
     except OSError:
         return
-    if free < min_free_bytes and os.statvfs(_nearest_existing(folder)).f_blocks == 0:
-        raise OutputError(f"{option}: {_nearest_existing(folder)} is on a file system with no "
-                          f"storage (such as /proc or /sys): files cannot be written there")
-    if free < min_free_bytes:
-        raise OutputError(f"{option}: {os.strerror(errno.ENOSPC)} in {_nearest_existing(folder)}"
-                          f": {free / 2**20:.3g} MiB free, {min_free_bytes / 2**20:.3g} MiB "
-                          "needed")
+    free = _free_bytes(st)
+    if free >= min_free_bytes:
+        return
+    if st.f_blocks == 0:
+        raise OutputError(f"{option}: {home} is on a file system with no storage (such as /proc"
+                          " or /sys): files cannot be written there")
+    raise OutputError(f"{option}: {os.strerror(errno.ENOSPC)} in {home}: "
+                      f"{free / 2**20:.3g} MiB free, {min_free_bytes / 2**20:.3g} MiB needed")
 
 
 def recording_free_bytes(series_bytes: int, rrd: Path, others: tuple[Path, ...] = ()) -> int:
@@ -341,9 +342,10 @@ def _remove_folders(created: list[Path]) -> None:
 def _no_space_left(folder: Path) -> bool:
     """True if the file system holding `folder` has no free block left for this user."""
     try:
-        return _free_bytes(folder) == 0
+        st = os.statvfs(_nearest_existing(folder))
     except OSError:
         return False
+    return _free_bytes(st) == 0
 
 
 def _restated(path: Path, problem: str, tmp: Path | None, target: Path) -> WriteError:

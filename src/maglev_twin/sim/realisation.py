@@ -356,14 +356,7 @@ def _digital_law(dctl: Controller) -> tuple[dict[str, np.ndarray], list[tuple[in
            "dx": dx, "dn": dn,
            "d_channel": _pad([np.array(b.channels, float) for b in dblocks],
                              (sn,)).astype(np.int64)}
-    int_at, int_weight = [], []
-    for b, blk in enumerate(dblocks):
-        for j in np.flatnonzero(blk.integrating):
-            w = np.zeros(N_CH)
-            w[list(blk.channels)] = dm[b][2][:, j]
-            int_at.append((b, int(j)))
-            int_weight.append(w)
-    return law, int_at, int_weight
+    return law, *_integrators(dblocks, [0] * len(dblocks))
 
 
 def _analog_law(ctl: Controller, systems: Sequence[ChannelSystem]
@@ -373,15 +366,22 @@ def _analog_law(ctl: Controller, systems: Sequence[ChannelSystem]
     law = {"cad": np.zeros((1, 1, 1)), "cbd": np.zeros((1, 1, 1)), "ccd": np.zeros((1, 1, 1)),
            "cdd": np.zeros((1, 1, 1)), "dx": np.zeros(1, np.int64), "dn": np.zeros(1, np.int64),
            "d_channel": np.zeros((1, 1), np.int64)}
+    return law, *_integrators(ctl.blocks, [s.ctrl.start for s in systems])
+
+
+def _integrators(blocks: Sequence[Block], first_state: Sequence[int]
+                 ) -> tuple[list[tuple[int, int]], list[np.ndarray]]:
+    """Each block's integrating states as (block, first_state[block] + state) and each one's
+    weight in the six channel outputs (its column of the block's C)."""
     int_at, int_weight = [], []
-    for b, (blk, s) in enumerate(zip(ctl.blocks, systems, strict=True)):
+    for b, (blk, first) in enumerate(zip(blocks, first_state, strict=True)):
         cc = blk.matrices()[2]
         for j in np.flatnonzero(blk.integrating):
             w = np.zeros(N_CH)
             w[list(blk.channels)] = cc[:, j]
-            int_at.append((b, s.ctrl.start + int(j)))
+            int_at.append((b, first + int(j)))
             int_weight.append(w)
-    return law, int_at, int_weight
+    return int_at, int_weight
 
 
 __all__ = ["ChannelSystem", "Realisation", "channel_system", "expm", "realise", "sample_steps_of",
