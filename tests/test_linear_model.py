@@ -52,6 +52,28 @@ def test_structural_zero_is_the_warp_integrator():
     assert structural_zero_count(build_linear_model(p.with_gains("vertical", ki=0.0))) == 0
 
 
+@pytest.mark.parametrize(("k0", "growing"), [(-1800.0, True), (1.0, False)])
+def test_a_double_integrator_leaves_only_the_warp_force_fight_structural(k0, growing):
+    """Set B's vertical PID times 1/s, plus k0 (V/(V s^2)): the warp pair of integrators is
+    the one structural (defective) pair; the slow heave, roll and pitch roots the extra
+    integrator makes (three) are not, so k0 < 0 (roots near +5.4e-4 1/s: a slow drift the wrong way)
+    is unstable, and a 1e-6-of-scale tolerance on |lambda| used to call it stable."""
+    from maglev_twin.controllers.controller import from_lti
+
+    vertical = control.tf([10020.0, 6666676.667, 3333333.333, k0], [1.0, 333333.3333, 0, 0])
+    lateral = control.tf([10020.0, 6666676.667, 3333333.333], [1.0, 333333.3333, 0.0])
+    p = Parameters()
+    model = build_linear_model(p, controller=from_lti({"vertical": vertical,
+                                                       "lateral": lateral}))
+    assert structural_zero_count(model) == 2
+    modes = mode_table(model, p)
+    assert {m.shape for m in modes if m.structural} == {"warp"}
+    slow = sorted((m for m in modes if not m.structural and abs(m.eigenvalue) < 1e-2),
+                  key=lambda m: m.eigenvalue.real)
+    assert len(slow) == 3 and {m.shape for m in slow} <= {"heave", "roll", "pitch"}
+    assert (max(m.eigenvalue.real for m in slow) > 1e-4) is growing
+
+
 def test_labels_name_the_rigid_body_modes():
     p = Parameters()
     labels = {m.label for m in mode_table(build_linear_model(p), p)}

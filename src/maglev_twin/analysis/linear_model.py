@@ -310,16 +310,31 @@ def structural_zero_count(model: LinearModel) -> int:
     These are the integrators' force-fight directions: integrating controller states whose
     combined command makes no wrench and that no sensor sees (for the decentralised PID with
     integral action on all four vertical channels, the warp z1 - z2 - z3 + z4; none for a
-    modal controller). Counted as the zero eigenvalues (|lambda| below 1e-6 of the loop's
-    scale) in which the mechanical states take no part (participation factors).
+    modal controller). Counted as the eigenvalues that are zero (z = 1 for a discrete loop)
+    to round-off and in which the mechanical states take no part (participation factors).
+
+    "Zero to round-off": |lambda| <= n kappa eps ||A_b||, with A_b the balanced loop matrix
+    (n states), kappa the eigenvalue's condition number there and eps the double precision:
+    the first-order bound on how far a computed eigenvalue lies from the exact one. Measured
+    on the shipped scenarios, the structural zeros sit at 0.001-1 of that bound (a double
+    integrator's force fight, a defective pair, at 0.01) and every other eigenvalue at 15 or
+    more of it. A tolerance on |lambda| alone (it was 1e-6 of the square root of the loop's
+    largest |lambda|, 6e-4 1/s for Table 1) also took slow modes of a controller with a
+    double integrator for structural zeros, growing ones included (+5e-4 1/s).
     """
-    lam, w, v = loop_eigenvalues(model)
-    scale = max(1.0, float(np.abs(lam).max())) ** 0.5
-    near = np.flatnonzero(np.abs(lam) < 1e-6 * scale)
+    with np.errstate(invalid="ignore"):  # scipy casts its unused permutation to int: a
+        # warning once the scales reach 2^+-300 (gains near 1e-300), the scales still right
+        balanced, _ = scipy.linalg.matrix_balance(model.a, permute=False)
+    lam, w, v = scipy.linalg.eig(balanced, left=True, right=True)
+    n = lam.size
+    kappa = (np.linalg.norm(w, axis=0) * np.linalg.norm(v, axis=0)
+             / np.maximum(np.abs(np.sum(w.conj() * v, axis=0)), np.finfo(float).tiny))
+    bound = n * kappa * np.finfo(float).eps * np.linalg.norm(balanced, 2)
+    near = np.flatnonzero(np.abs(lam - (1.0 if model.discrete else 0.0)) <= bound)
     if near.size == 0:
         return 0
     mech = np.array([k == "mechanical" for k in model.state_kinds])
-    part = np.abs(v[:, near] * w[:, near].conj())
+    part = np.abs(v[:, near] * w[:, near].conj())  # invariant under the balancing
     part /= part.sum(axis=0, keepdims=True)
     return int(np.sum(part[mech].sum(axis=0) < 1e-6))
 
