@@ -298,3 +298,24 @@ def test_a_modal_controllers_mode_plane_has_the_hand_computed_lower_bound(
                  ["--mode", "heave"]):
         assert main(["stability", "--direction", "vertical", *args]) == 2
         assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_a_controller_over_max_states_is_refused_before_it_is_realised():
+    """Order MAX_STATES + 1 on one channel is refused by its degree, before python-control
+    builds the realisation (an order-2000 law took 175 s for 500 steps); six laws within the
+    bound each but over it together are refused as a whole; MAX_STATES itself is accepted."""
+    from maglev_twin.controllers.controller import MAX_STATES, from_lti
+
+    def lowpass(order: int) -> control.TransferFunction:
+        return control.tf([1.0], np.poly(-np.linspace(0.5, 1.5, order)))
+
+    with pytest.raises(ParameterError, match=rf"order {MAX_STATES + 1}, at most {MAX_STATES}"):
+        from_lti([lowpass(MAX_STATES + 1)] + [lowpass(1)] * 5)
+    per = MAX_STATES // 6 + 1
+    with pytest.raises(ParameterError, match=rf"{6 * per} states, at most {MAX_STATES}"):
+        from_lti([lowpass(per)] * 6)
+    rng = np.random.default_rng(0)
+    a = -np.eye(MAX_STATES) * 1e3 + rng.standard_normal((MAX_STATES, MAX_STATES))
+    mimo = control.ss(a, rng.standard_normal((MAX_STATES, 6)), rng.standard_normal((6, MAX_STATES)),
+                      np.zeros((6, 6)))
+    assert from_lti(mimo, "state_space").nstates == MAX_STATES

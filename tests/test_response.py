@@ -114,3 +114,21 @@ def test_a_discrete_integrator_at_z():
     w = np.array([0.5, 2.0, 3.0])
     got = responses([[1.0]], [[1.0]], [[1.0]], [[0.0]], w, dt=1.0)[0, 0]
     np.testing.assert_allclose(got, 1.0 / (np.exp(1j * w) - 1.0), rtol=1e-14)
+
+
+def test_the_dense_route_bounds_its_work_array_and_agrees_across_chunks():
+    """A 300-state system takes the dense route in chunks of RESPONSE_CHUNK_BYTES (46 points
+    here, not 256: 256 points of a 1234-state loop took 6 GB): 100 points in three chunks,
+    each equal to a solve at that point alone."""
+    from maglev_twin.analysis.response import RESPONSE_CHUNK_BYTES
+
+    n = 300
+    rng = np.random.default_rng(3)
+    a = rng.standard_normal((n, n)) - 30.0 * np.eye(n)
+    b, c, d = rng.standard_normal((n, 2)), rng.standard_normal((1, n)), np.zeros((1, 2))
+    assert RESPONSE_CHUNK_BYTES // (16 * n * n) == 46
+    omega = np.geomspace(1.0, 1e4, 100)
+    got = FrequencyResponse(a, b, c, d, method="dense")(omega)
+    for k in (0, 45, 46, 99):
+        want = c @ np.linalg.solve(1j * omega[k] * np.eye(n) - a, b) + d
+        np.testing.assert_allclose(got[:, :, k], want, rtol=1e-12)

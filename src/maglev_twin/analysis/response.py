@@ -95,7 +95,10 @@ METHODS = (None, "hessenberg", "dense")
 """A FrequencyResponse's routes: None (checked at its first call, the default), or one fixed
 (the dense one is the benchmark's baseline)."""
 RESPONSE_CHUNK = 256
-"""Points solved at once on the dense route (bounds its (chunk, n, n) complex work array)."""
+"""Most points solved at once on the dense route."""
+RESPONSE_CHUNK_BYTES = 2**26
+"""Bound (bytes) on the dense route's (chunk, n, n) complex work array: fewer points a chunk
+for a large loop (256 points of a 1234-state loop took 6 GB)."""
 
 
 class FrequencyResponse:
@@ -171,8 +174,9 @@ class FrequencyResponse:
         a, b, c, d = self._original
         out = np.empty((c.shape[0], b.shape[1], points.size), complex)
         eye = np.eye(self._n)
-        for start in range(0, points.size, RESPONSE_CHUNK):
-            w = points[start:start + RESPONSE_CHUNK]
+        chunk = max(1, min(RESPONSE_CHUNK, RESPONSE_CHUNK_BYTES // (16 * max(1, self._n) ** 2)))
+        for start in range(0, points.size, chunk):
+            w = points[start:start + chunk]
             x = np.linalg.solve(w[:, None, None] * eye - a, np.broadcast_to(b, (w.size, *b.shape)))
             out[:, :, start:start + w.size] = np.einsum("ij,wjk->ikw", c, x) + d[:, :, None]
         return out
@@ -216,5 +220,5 @@ def compile_responses() -> None:
         np.ones(1))
 
 
-__all__ = ["CHECK_RTOL", "RESPONSE_CHUNK", "FrequencyResponse", "SingularResponseError",
-           "compile_responses", "responses"]
+__all__ = ["CHECK_RTOL", "RESPONSE_CHUNK", "RESPONSE_CHUNK_BYTES", "FrequencyResponse",
+           "SingularResponseError", "compile_responses", "responses"]

@@ -44,6 +44,11 @@ N_CH = len(CHANNELS)
 KINDS = ("pid", "modal", "transfer_function", "state_space")
 DISCRETISATIONS = ("zoh", "tustin")
 ANTI_WINDUP = ("conditional", "none")
+MAX_STATES = 256
+"""Most states a controller may have: its loop's frequency responses (margins, frequency,
+tuning) cost O(n^3) a point, about 45 s for `margins` and 55 s for `frequency` at 252
+controller states on the dense route (2026-12-24, 2-core AMD EPYC), and a twin step grows as
+the states' square. An LQG over the 34-state plant needs 34."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -167,6 +172,9 @@ class Controller:
     modal: ModalStructure | None = None
 
     def __post_init__(self) -> None:
+        if self.nstates > MAX_STATES:
+            raise ParameterError(f"controller: {self.nstates} states, at most {MAX_STATES} "
+                                 "(the cost of its loop's analysis grows as the cube)")
         seen = sorted(k for b in self.blocks for k in b.channels)
         if seen != list(range(N_CH)):
             raise ParameterError("controller: the blocks must cover each channel exactly once")
@@ -366,6 +374,12 @@ def lti_block(system: control.LTI, channels: Sequence[int], name: str) -> Block:
     with its integrating modes separated."""
     import control
 
+    order = (sum(max(len(np.trim_zeros(np.atleast_1d(den), "f")) - 1, 0)
+                 for row in system.den for den in row)
+             if isinstance(system, control.TransferFunction) else system.nstates)
+    if order > MAX_STATES:  # refused before a realisation of that order is built
+        raise ParameterError(f"controller {name}: order {order}, at most {MAX_STATES} states "
+                             "(the cost of its loop's analysis grows as the cube)")
     sys = control.ss(system)
     if sys.ninputs != len(channels) or sys.noutputs != len(channels):
         raise ParameterError(f"controller {name}: expected {len(channels)} inputs and "
@@ -412,5 +426,6 @@ def from_lti(systems: control.LTI | Sequence[control.LTI] | Mapping[str, control
     return Controller(kind, blocks, **options)
 
 
-__all__ = ["Block", "Controller", "ModalStructure", "StateMatrices", "from_lti", "lti_block", "pid",
-           "pid_block", "pid_from_gains", "pid_from_parameters", "separate_integrators"]
+__all__ = ["MAX_STATES", "Block", "Controller", "ModalStructure", "StateMatrices", "from_lti",
+           "lti_block", "pid", "pid_block", "pid_from_gains", "pid_from_parameters",
+           "separate_integrators"]
