@@ -337,6 +337,12 @@ def test_overlapping_keys_are_refused(tmp_path, capsys, head, grid, needle):
     assert not (tmp_path / "o").exists()
 
 
+GRID_OF_1E24 = "".join(f"'parameters.control.{k}' = {list(range(1, 1001))}\n" for k in (
+    "vertical.kp", "vertical.ki", "lateral.kp", "lateral.ki", "channels.z1.kp", "channels.z2.kp",
+    "channels.z3.kp", "channels.z4.kp"))
+"""Eight keys of 1000 values: more points than an int64 counts (it was a traceback)."""
+
+
 @pytest.mark.parametrize(("text", "needle"), [
     ("[sweep]\nscenario = 'x.toml'\n[grid]\n'a.b' = [1]\n", "x.toml: cannot read"),
     ("[swep]\n", "swep: unknown section"),
@@ -356,6 +362,13 @@ def test_overlapping_keys_are_refused(tmp_path, capsys, head, grid, needle):
     ("[sweep]\nscenario = 'S'\n[montecarlo]\nsamples = 4\n"
      "[montecarlo.keys.'parameters.table.mass']\ndistribution = 'normal'\nmean = 11.0\n"
      "std = 30.0\n", "parameters.table.mass: must be in [0.1"),
+    ("[sweep]\nscenario = 'S'\n[grid]\n" + GRID_OF_1E24,
+     "grid: 1e+24 points (1000 x 1000 x 1000 x 1000 x 1000 x 1000 x 1000 x 1000), at most 1e+09"),
+    ("[sweep]\nscenario = 'S'\n[montecarlo]\nsamples = 10000000000\n"
+     "[montecarlo.keys.'parameters.table.mass']\ndistribution = 'normal'\nmean = 11.0\n"
+     "std = 0.1\n", "montecarlo.samples: 1e+10, at most 1e+09"),
+    ("[sweep]\nscenario = 'S'\nchunk_size = 1000000\n[grid]\n'a.b' = [1]\n",
+     "sweep.chunk_size: 1000000, at most 100000"),
 ])
 def test_bad_sweep_files_give_one_line_and_exit_2(tmp_path, capsys, text, needle):
     path = tmp_path / "bad.toml"

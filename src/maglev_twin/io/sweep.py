@@ -107,6 +107,11 @@ if TYPE_CHECKING:
 EVALUATIONS = ("twin", "linear")
 SWEEP_KEYS = ("scenario", "evaluate", "chunk_size", "duration")
 DISTRIBUTIONS = {"normal": ("mean", "std"), "uniform": ("low", "high")}
+MAX_POINTS = 10**9
+"""Most points a sweep may have: its results table alone then takes about 30 GB a metric
+(32 B a value), and a linear point costs about 1 ms of CPU."""
+MAX_CHUNK = 100_000
+"""Most points a chunk may have: one Dask task holds its rows in memory."""
 UPFRONT_POINTS = 1000
 """At most this many points are validated in the driver before the sweep starts."""
 MEMORY_KEYS = frozenset({"simulation.duration", "simulation.timestep",
@@ -320,6 +325,8 @@ def _montecarlo(raw: Any, where: str) -> tuple[tuple[str, ...], int, int,
         raise ParameterError(f"{where}.{sorted(unknown)[0]}: unknown key "
                              "(valid: samples, seed, keys)")
     samples = _whole(f"{where}.samples", raw.get("samples", 0), 1)
+    if samples > MAX_POINTS:
+        raise ParameterError(f"{where}.samples: {samples:.3g}, at most {MAX_POINTS:.0e}")
     seed = _whole(f"{where}.seed", raw.get("seed", 0), 0)
     specs = raw.get("keys", {})
     if not isinstance(specs, Mapping) or not specs:
@@ -414,6 +421,9 @@ def load_sweep(path: str | Path, upfront_points: int = UPFRONT_POINTS) -> Sweep:
                 or any(e not in EVALUATIONS for e in evaluate)):
             raise ParameterError(f"sweep.evaluate: expected a list of {', '.join(EVALUATIONS)}")
         chunk_size = _whole("sweep.chunk_size", head.get("chunk_size", 4), 1)
+        if chunk_size > MAX_CHUNK:
+            raise ParameterError(f"sweep.chunk_size: {chunk_size}, at most {MAX_CHUNK} (one "
+                                 "task holds its chunk's rows in memory)")
         duration = head.get("duration")
         if duration is not None and (isinstance(duration, bool)
                                      or not isinstance(duration, int | float)
@@ -429,6 +439,11 @@ def load_sweep(path: str | Path, upfront_points: int = UPFRONT_POINTS) -> Sweep:
             keys = tuple(grid)
             axes = tuple(tuple(_value_list(f"grid.{k}", grid[k])) for k in keys)
             _check_overlaps(keys, "grid", duration)
+            points = math.prod(len(a) for a in axes)
+            if points > MAX_POINTS:
+                sizes = " x ".join(str(len(a)) for a in axes)
+                raise ParameterError(f"grid: {points:.3g} points ({sizes}), at most "
+                                     f"{MAX_POINTS:.0e}")
             rule: dict[str, Any] = {"axes": axes, "kinds": tuple(_value_kind(a) for a in axes)}
         else:
             keys, samples, seed, distributions = _montecarlo(data["montecarlo"], "montecarlo")
