@@ -10,12 +10,18 @@ from typing import Any
 import numpy as np
 
 from ..io.files import OutputFile, check_outputs, load_npz
-from ..model.parameters import ParameterError
+from ..io.measurements import series_block
+from ..model.geometry import POSE
+from ..model.parameters import CHANNELS, ParameterError
 from .common import check_png_path, output_path
 
 REQUIRED_SERIES: tuple[str, ...] = ("t", "pose", "pose_names", "u_magnet", "gap_magnet",
                                     "current", "force", "motor_force", "x_reference")
 """timeseries.npz keys the figure needs (see the README's time-series list)."""
+SERIES_WIDTHS: dict[str, int | None] = {
+    "t": None, "pose": len(POSE), "u_magnet": len(CHANNELS), "gap_magnet": len(CHANNELS),
+    "current": len(CHANNELS), "force": len(CHANNELS), "motor_force": None, "x_reference": None}
+"""Columns of each numeric series of REQUIRED_SERIES (None: one value per sample)."""
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -63,18 +69,24 @@ def read_summary(path: Path) -> dict[str, Any]:
 
 
 def read_timeseries(path: Path) -> dict[str, np.ndarray]:
-    """timeseries.npz of a run, with the REQUIRED_SERIES present and one row per sample."""
+    """timeseries.npz of a run, with the REQUIRED_SERIES present, one row per sample and
+    the columns of SERIES_WIDTHS (floats), and the pose named as POSE."""
     if not path.is_file():
         raise ParameterError(f"{path}: not found (is this a `maglev-twin simulate` folder?)")
     ts = load_npz(path)
     missing = [k for k in REQUIRED_SERIES if k not in ts]
     if missing:
         raise ParameterError(f"{path}: missing time series {', '.join(missing)}")
-    n = ts["t"].shape[0] if ts["t"].ndim == 1 else -1
-    short = [k for k in REQUIRED_SERIES if k != "pose_names" and ts[k].shape[:1] != (n,)]
-    if n < 2 or short:
-        raise ParameterError(f"{path}: time series of different lengths or fewer than two "
-                             f"samples ({', '.join(short) or 't'})")
+    t = ts["t"]
+    if t.ndim != 1 or t.shape[0] < 2:
+        raise ParameterError(f"{path}: 't' has shape {t.shape}, expected (n,) numbers with at "
+                             f"least two samples")
+    for key, width in SERIES_WIDTHS.items():
+        ts[key] = series_block(path, key, ts[key], t.shape[0], width)
+    names = ts["pose_names"]
+    if names.shape != (len(POSE),) or [str(s) for s in names] != list(POSE):
+        raise ParameterError(f"{path}: 'pose_names' is {names.tolist()!r}, expected "
+                             f"{list(POSE)!r}")
     return ts
 
 

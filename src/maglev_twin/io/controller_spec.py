@@ -38,7 +38,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..controllers.controller import KINDS, Controller, from_lti, pid_from_parameters
+from ..controllers.controller import (
+    KINDS,
+    MAX_STATES,
+    Controller,
+    from_lti,
+    pid_from_parameters,
+)
 from ..controllers.modal import MODES, modal
 from ..model.parameters import (
     CHANNELS,
@@ -60,6 +66,10 @@ _BY_KIND = {"pid": (), "modal": ("modes",),
 _GAIN_KEYS = ("kp", "ki", "kd", "td")
 MAX_ENTRY = 1e15
 """Largest magnitude of a state-space matrix entry or transfer-function coefficient."""
+FILE_MAX_BYTES = 16 * ((MAX_STATES + len(CHANNELS)) ** 2 + 1)
+"""Most bytes the arrays of a state_space file may declare (1.05 MiB at MAX_STATES = 256): A,
+B, C, D of MAX_STATES states ((n + 6)^2 entries) and dt, at 16 bytes an entry (the widest
+number type), checked in the file's headers before any array is read."""
 
 
 def _suggest(name: str, options: Sequence[str]) -> str:
@@ -139,6 +149,9 @@ def _flat(raw: Any) -> list[Any]:
 
 
 def _matrix(key: str, raw: Any) -> np.ndarray:
+    if isinstance(raw, np.ndarray) and raw.dtype.kind not in "iuf":  # from a file
+        problem = "must be real" if raw.dtype.kind == "c" else "expected real numbers"
+        raise ParameterError(f"{key}: {problem}, got an array of {raw.dtype}")
     if isinstance(raw, list) and any(isinstance(x, bool) or not isinstance(x, int | float)
                                      for x in _flat(raw)):
         raise ParameterError(f"{key}: expected a matrix of numbers (lists of rows)")
@@ -159,7 +172,10 @@ def _matrix(key: str, raw: Any) -> np.ndarray:
     return arr
 
 
-def _state_space(table: Mapping[str, Any], base_dir: Path) -> control.StateSpace:
+def _state_space(table: Mapping[str, Any], base_dir: Path
+                 ) -> tuple[control.StateSpace, str]:
+    """The [controller] table's A, B, C, D (inline or from its file) and dt (s) as one 6 x 6
+    StateSpace, and the key that gave dt (controller.dt or controller.file[dt])."""
     import control
 
     if "file" in table:
@@ -168,46 +184,54 @@ def _state_space(table: Mapping[str, Any], base_dir: Path) -> control.StateSpace
         path = base_dir / str(table["file"])
         try:
             check_input_file(path)
-            raw = load_npz(path)
+            raw = load_npz(path, FILE_MAX_BYTES)
         except ParameterError as exc:  # "<path>: <reason>", said as this key's
             reason = str(exc).removeprefix(f"{path}: ")
             raise ParameterError(f"controller.file: cannot read {path} ({reason})") from None
         for k in ("A", "B", "C", "D"):
             if k not in raw:
                 raise ParameterError(f"controller.file: {path} has no array {k!r}")
-        mats = {k: _matrix(f"controller.file[{k}]", raw[k]) for k in ("A", "B", "C", "D")}
-        dt = table.get("dt")
+        keys = {k: f"controller.file[{k}]" for k in ("A", "B", "C", "D")}
+        mats = {k: _matrix(keys[k], raw[k]) for k in keys}
+        dt, dt_key = table.get("dt"), "controller.dt"
         if "dt" in raw:
-            try:
-                dt = float(np.asarray(raw["dt"]).item())
-            except (TypeError, ValueError):
-                raise ParameterError(f"controller.file: {path}: dt must be one number "
-                                     f"(s)") from None
+            dt_key = "controller.file[dt]"
+            if raw["dt"].size != 1 or raw["dt"].dtype.kind not in "iuf":
+                raise ParameterError(f"{dt_key}: expected one real number (s), got an array "
+                                     f"of {raw['dt'].dtype} of shape {raw['dt'].shape}")
+            dt = float(raw["dt"].item())
     else:
         for k in ("A", "B", "C", "D"):
             if k not in table:
                 raise ParameterError(f"controller.{k}: missing (or give file)")
-        mats = {k: _matrix(f"controller.{k}", table[k]) for k in ("A", "B", "C", "D")}
-        dt = table.get("dt")
+        keys = {k: f"controller.{k}" for k in ("A", "B", "C", "D")}
+        mats = {k: _matrix(keys[k], table[k]) for k in keys}
+        dt, dt_key = table.get("dt"), "controller.dt"
     a, b, c, d = mats["A"], mats["B"], mats["C"], mats["D"]
     n, nch = a.shape[0], len(CHANNELS)
+    if n > MAX_STATES:
+        raise ParameterError(f"{keys['A']}: {n} states, more than the {MAX_STATES} a state_space "
+                             f"law may have")
     want = {"A": (n, n), "B": (n, nch), "C": (nch, n), "D": (nch, nch)}
     for k, shape in want.items():
         if mats[k].size == 0 and shape[0] * shape[1] == 0:
             continue
         if mats[k].shape != shape:
-            raise ParameterError(f"controller.{k}: expected shape {shape} (6 error inputs, 6 "
+            raise ParameterError(f"{keys[k]}: expected shape {shape} (6 error inputs, 6 "
                                  f"command outputs, {n} states), got {mats[k].shape}")
     if n == 0:
         a, b, c = np.zeros((0, 0)), np.zeros((0, nch)), np.zeros((nch, 0))
-    return control.ss(a, b, c, d, _dt("controller.dt", dt))
+    return control.ss(a, b, c, d, _dt(dt_key, dt)), dt_key
 
 
 def controller_from_dict(raw: Any, params: Parameters, legacy: Mapping[str, Any],
-                         base_dir: Path) -> Controller:
+                         base_dir: Path, *, timestep: float, duration: float) -> Controller:
     """The Controller of a scenario's [controller] table (validated; errors name the key).
 
-    legacy: sample_time and delay from the older [simulation] digital keys, if set.
+    legacy: sample_time and delay from the older [simulation] digital keys, if set. A digital
+    law's sample time must be a whole number of physics steps (timestep, s) and at most the
+    run's duration (s); errors name the key that set it (controller.sample_time, or a law's
+    own dt: controller.dt, controller.file[dt], controller.vertical.dt, ...).
     """
     table = {} if raw is None else raw
     if not isinstance(table, Mapping):
@@ -248,17 +272,52 @@ def controller_from_dict(raw: Any, params: Parameters, legacy: Mapping[str, Any]
         if _owner(top) != kind:
             raise _not_this_kind(top, kind) from None
         raise
-    mimo = _state_space(table, base_dir) if kind == "state_space" else None
+    mimo, dt_key = _state_space(table, base_dir) if kind == "state_space" else (None, "")
     for key in table:
         if _owner(key) not in (None, kind):
             raise _not_this_kind(key, kind)
     if kind == "pid":
-        return pid_from_parameters(params, **options)
-    if kind == "modal":
-        return modal(params, laws, **options)
-    if kind == "transfer_function":
-        return from_lti(systems, "transfer_function", **options)
-    return from_lti(mimo, "state_space", **options)
+        ctl = pid_from_parameters(params, **options)
+    elif kind == "modal":
+        ctl = modal(params, laws, **options)
+    elif kind == "transfer_function":
+        ctl = from_lti(systems, "transfer_function", **options)
+    else:
+        ctl = from_lti(mimo, "state_space", **options)
+    _check_rate(ctl, _sample_time_key(table, legacy, dt_key), timestep, duration)
+    return ctl
+
+
+def _sample_time_key(table: Mapping[str, Any], legacy: Mapping[str, Any], dt_key: str) -> str:
+    """The key that set a digital law's sample time: controller.sample_time, the [simulation]
+    digital keys, or the first law's own dt (state_space: dt_key)."""
+    if "sample_time" in table:
+        return "controller.sample_time"
+    if legacy:
+        return "simulation.controller_sample_steps"
+    if dt_key:
+        return dt_key
+    return next((f"{key}.dt" for key, law in _law_tables(table) if "dt" in law),
+                "controller.sample_time")
+
+
+def _law_tables(table: Mapping[str, Any]) -> list[tuple[str, Mapping[str, Any]]]:
+    """(key, table) of each transfer function or mode law in a [controller] table."""
+    out = [(f"controller.{d}", table[d]) for d in ("vertical", "lateral") if d in table]
+    for group in ("channels", "modes"):
+        out += [(f"controller.{group}.{k}", law) for k, law in table.get(group, {}).items()]
+    return [(k, law) for k, law in out if isinstance(law, Mapping)]
+
+
+def _check_rate(ctl: Controller, key: str, timestep: float, duration: float) -> None:
+    """A digital law's sample time (set by `key`): a whole number of physics steps (timestep,
+    s), and no longer than the run (duration, s)."""
+    from ..sim.realisation import sample_steps_of
+
+    sample_steps_of(ctl, timestep, key)
+    if ctl.digital and ctl.sample_time > duration:
+        raise ParameterError(f"{key}: {ctl.sample_time:g} s is longer than the run "
+                             f"(simulation.duration = {duration:g} s)")
 
 
 def _mode_laws(table: Mapping[str, Any], params: Parameters) -> dict[str, Any]:

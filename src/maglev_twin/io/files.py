@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import OutputError, ParameterError
+from ..model.parameters import MAX_INPUT_BYTES
 
 WRITE_ERRNOS = frozenset({
     errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EACCES, errno.EPERM,
@@ -467,12 +468,67 @@ LABEL_ARRAYS = ("channels", "pose_names")
 """The text arrays of a run's timeseries.npz (and of identify's frequency data): column
 labels; every other array of an .npz the tool reads holds numbers."""
 
+NPZ_MAX_BYTES = MAX_INPUT_BYTES
+"""Most bytes (2 GiB) the arrays of one .npz may declare together, checked in the members'
+headers before any is read: as much as the largest input file read (np.savez stores arrays
+uncompressed, so no file the tool accepts holds more), and as much as a run's timeseries.npz
+holds under simulation.memory_limit_mb's default of 2048 MB (twin.ROW_BYTES per logged row
+covers every array of a row). A compressed member may declare far more than its file size."""
 
-def load_npz(path: Path) -> dict[str, np.ndarray]:
+
+def _size(nbytes: int) -> str:
+    """`nbytes` in GiB, MiB or kiB, three digits."""
+    for unit, scale in (("GiB", 2**30), ("MiB", 2**20)):
+        if nbytes >= scale:
+            return f"{nbytes / scale:.3g} {unit}"
+    return f"{nbytes / 2**10:.3g} kiB"
+
+
+def _check_npz_headers(path: Path, archive: zipfile.ZipFile, max_bytes: int) -> None:
+    """Read the .npy header of every member of the npz `archive` (at `path`) and refuse, with
+    a ParameterError naming the file and member, one that is not a .npy array, holds Python
+    objects, or brings the bytes the arrays declare (shape x item size) beyond `max_bytes`;
+    no array data are read."""
+    total = 0
+    for info in archive.infolist():
+        name = info.filename.removesuffix(".npy")
+        try:
+            with archive.open(info) as member:
+                try:
+                    version = np.lib.format.read_magic(member)
+                except ValueError:
+                    raise ParameterError(f"{path}: not a readable .npz file (member {name!r} "
+                                         "is not a .npy array)") from None
+                if version == (1, 0):
+                    shape, _, dtype = np.lib.format.read_array_header_1_0(member)
+                elif version == (2, 0):
+                    shape, _, dtype = np.lib.format.read_array_header_2_0(member)
+                else:
+                    raise ParameterError(f"{path}: not a readable .npz file (member {name!r}: "
+                                         f".npy format version {version[0]}.{version[1]}, "
+                                         "expected 1.0 or 2.0)")
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+            raise ParameterError(f"{path}: not a readable .npz file (member {name!r}: "
+                                 f"{exc})") from None
+        if dtype.hasobject:
+            raise ParameterError(f"{path}: {name}: expected numbers, got an array of Python "
+                                 f"objects ({dtype}: pickled data, which is not read)")
+        nbytes = math.prod(shape) * dtype.itemsize
+        total += max(nbytes, 0)
+        if total > max_bytes:
+            which = "" if total == nbytes else f" (with the arrays before it, {_size(total)})"
+            raise ParameterError(f"{path}: {name}: declares shape {shape} of {dtype}, "
+                                 f"{_size(nbytes)}{which}: more than the {_size(max_bytes)} "
+                                 "of arrays this file may hold")
+
+
+def load_npz(path: Path, max_bytes: int = NPZ_MAX_BYTES) -> dict[str, np.ndarray]:
     """Every array of the .npz file at `path` (no pickles), or a ParameterError "<path>: not a
     readable .npz file (<why>)" for one that is empty, truncated, not an npz archive (a bare
-    .npy array, say) or holding a member that is not an array, or "<path>: <name>: expected
-    numbers" for an array of anything but numbers or booleans, LABEL_ARRAYS apart."""
+    .npy array, say) or holding a member that is not an array, "<path>: <name>: expected
+    numbers" for an array of anything but numbers or booleans, LABEL_ARRAYS apart, or
+    "<path>: <name>: declares shape ..." where the arrays' headers declare more than
+    `max_bytes` bytes together (checked before any array is read)."""
     try:
         data = np.load(path, allow_pickle=False)
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
@@ -481,6 +537,7 @@ def load_npz(path: Path) -> dict[str, np.ndarray]:
         raise ParameterError(f"{path}: not a readable .npz file (a single array, not an npz "
                              "archive of named arrays)")
     with data:
+        _check_npz_headers(path, data.zip, max_bytes)
         try:
             arrays = {k: data[k] for k in data.files}
         except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:

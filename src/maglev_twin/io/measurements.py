@@ -106,10 +106,10 @@ def _read_npz(path: Path) -> TimeSeriesData | FrequencyData:
     signals: dict[str, np.ndarray] = {}
     for fam, (key, _, _) in SIGNAL_FAMILIES.items():
         if key in arrays:
-            block = _block(path, key, arrays[key], arrays["t"].size, len(CHANNELS))
+            block = series_block(path, key, arrays[key], arrays["t"].size, len(CHANNELS))
             signals.update({f"{fam}_{ch}": block[:, k] for k, ch in enumerate(CHANNELS)})
     if "pose" in arrays:
-        block = _block(path, "pose", arrays["pose"], arrays["t"].size, len(POSE))
+        block = series_block(path, "pose", arrays["pose"], arrays["t"].size, len(POSE))
         signals.update({name: block[:, k] for k, name in enumerate(POSE)})
     for name in TIME_SIGNALS:
         if name in arrays:
@@ -117,11 +117,15 @@ def _read_npz(path: Path) -> TimeSeriesData | FrequencyData:
     return _time_series(path, np.asarray(arrays["t"]), signals)
 
 
-def _block(path: Path, key: str, a: np.ndarray, n: int, width: int) -> np.ndarray:
+def series_block(path: Path, key: str, a: np.ndarray, n: int, width: int | None = None
+                 ) -> np.ndarray:
+    """Array `key` of the time-series file at `path` as floats, one row per sample: (n, width)
+    numbers, or (n,) if width is None; else a ParameterError naming the file, key and shapes."""
     a = np.asarray(a)
-    if a.shape != (n, width) or not np.issubdtype(a.dtype, np.number):
-        raise ParameterError(f"{path}: '{key}' has shape {a.shape}, expected ({n}, {width}) "
-                             f"numbers")
+    shape = (n,) if width is None else (n, width)
+    if a.shape != shape or not np.issubdtype(a.dtype, np.number):
+        raise ParameterError(f"{path}: '{key}' has shape {a.shape}, expected "
+                             f"({', '.join(map(str, shape))}{',' * (width is None)}) numbers")
     return a.astype(float)
 
 
@@ -234,4 +238,4 @@ def _frequency(path: Path, f: np.ndarray, s: dict[str, np.ndarray]) -> Frequency
 
 
 __all__ = ["SIGNAL_FAMILIES", "TIME_SIGNALS", "FrequencyData", "TimeSeriesData",
-           "read_measurement", "signal_unit"]
+           "read_measurement", "series_block", "signal_unit"]

@@ -80,7 +80,6 @@ from ..sim.mjcf import (
     start_pose,
     stop_distance,
 )
-from ..sim.realisation import sample_steps_of
 from .controller_spec import controller_from_dict, legacy_digital
 
 MAX_STEPS = 200_000_000
@@ -349,11 +348,7 @@ def _from_dict(data: Mapping[str, Any], name: str, source: str,
     if base_dir is None:  # files named in the scenario are relative to it
         base_dir = Path(source).parent if not source.startswith("<") else Path.cwd()
     controller = controller_from_dict(data.get("controller"), params, legacy_digital(sim),
-                                      base_dir)
-    sample_steps_of(controller, sim.timestep)
-    if controller.digital and controller.sample_time > sim.duration:
-        raise ParameterError(f"controller.sample_time: {controller.sample_time:g} s is longer "
-                             f"than the run (simulation.duration = {sim.duration:g} s)")
+                                      base_dir, timestep=sim.timestep, duration=sim.duration)
     init_raw = _table(data, "initial", tuple(_INITIAL_CHECKS))
     initial = Initial(
         on_pads=check_value("initial.on_pads", init_raw.get("on_pads", False),

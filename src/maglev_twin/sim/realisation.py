@@ -240,18 +240,19 @@ class Realisation:
         return rows
 
 
-def sample_steps_of(ctl: Controller, dt: float) -> int:
-    """Physics steps per controller sample (0 for an analog controller)."""
+def sample_steps_of(ctl: Controller, dt: float, key: str = "controller.sample_time") -> int:
+    """Physics steps (of dt, s) per controller sample (0 for an analog controller); errors
+    name `key`, the setting that gave the sample time."""
     if not ctl.digital:
         return 0
     ratio = ctl.sample_time / dt
     if not 1.0 - 1e-9 <= ratio <= 1e8:
-        raise ParameterError(f"controller.sample_time: {ctl.sample_time:g} s must lie between "
-                             f"the physics step ({dt:g} s) and 1e8 steps")
+        raise ParameterError(f"{key}: {ctl.sample_time:g} s must lie between the physics step "
+                             f"({dt:g} s) and 1e8 steps")
     steps = round(ratio)
     if steps < 1 or abs(ratio - steps) > 1e-6 * ratio:
-        raise ParameterError(f"controller.sample_time: {ctl.sample_time:g} s is not a whole "
-                             f"number of physics steps ({dt:g} s)")
+        raise ParameterError(f"{key}: {ctl.sample_time:g} s is not a whole number of physics "
+                             f"steps ({dt:g} s)")
     return steps
 
 
