@@ -481,3 +481,34 @@ def test_an_import_failed_by_ctrl_c_counts_as_an_interrupt_and_no_other_does():
         __import__("no_such_module_here")
     assert _caused_by_interrupt(interrupted.value)
     assert not _caused_by_interrupt(missing.value)
+
+
+def test_running_out_of_memory_past_the_estimate_is_one_line(tmp_path):
+    """Under an address-space limit (`ulimit -v`) the up-front estimate cannot see, a run
+    whose samples do not fit ends with one line and exit 2, and writes nothing; the same
+    limit runs a short run (so the limit is not what fails it)."""
+    import resource
+
+    from maglev_twin.sim.twin import physical_memory
+
+    need = 10**7 * ROW_BYTES  # 20 s logged every step: 9.3 GB, a 3.8 GB array of them
+    if (physical_memory() or 0) < 2 * need:
+        pytest.skip("the machine refuses this run up front (half its memory is under 9.3 GB)")
+
+    def limited() -> None:
+        resource.setrlimit(resource.RLIMIT_AS, (2 * 10**9, 2 * 10**9))
+
+    def simulate(duration: float, out: Path) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            [sys.executable, "-m", "maglev_twin", "simulate", LIFTOFF, "--quiet", "--out",
+             str(out), "--set", "simulation.log_interval=1", "--set",
+             "simulation.memory_limit_mb=1e5", "--set", f"simulation.duration={duration}"],
+            capture_output=True, text=True, timeout=120, preexec_fn=limited)
+
+    short = simulate(0.002, tmp_path / "short")
+    assert short.returncode == 0, short.stderr
+    proc = simulate(20.0, tmp_path / "long")
+    err = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(err) == 1, proc.stderr
+    assert err[0].startswith("maglev-twin: error: out of memory: ")
+    assert not (tmp_path / "long").exists()

@@ -16,7 +16,7 @@ from maglev_twin.io.scenario import load_scenario
 from maglev_twin.model.parameters import ParameterError
 from maglev_twin.sim import kernel as kn
 from maglev_twin.sim import mjcf
-from maglev_twin.sim.twin import StepArrays, Twin, memory_estimate, run_scenario
+from maglev_twin.sim.twin import ROW_BYTES, StepArrays, Twin, memory_estimate, run_scenario
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 
@@ -82,6 +82,22 @@ def test_memory_scales_with_logged_samples_and_is_refused_over_the_limit() -> No
                           duration=0.02)
     with pytest.raises(ParameterError, match=r"simulation\.memory_limit_mb"):
         Twin(small).run()
+
+
+def test_a_memory_limit_past_half_the_machine_is_refused_before_the_run() -> None:
+    """memory_limit_mb may be set up to 1e7 MB; a run that would keep more than half of the
+    machine's physical memory is refused anyway (it was a MemoryError or the OOM killer)."""
+    from maglev_twin.sim.twin import check_memory, physical_memory
+
+    ram = physical_memory()
+    assert ram is not None and ram > 2**30
+    duration = min(1e4, 1.5 * ram / 2 / ROW_BYTES * 2e-6)  # 1.5x half the RAM, logged each step
+    sc = load_scenario(SCENARIOS / "liftoff.toml", ["simulation.log_interval=1",
+                                                    "simulation.memory_limit_mb=1e7"],
+                       duration=duration)
+    assert ram / 2 < memory_estimate(sc) < 1e7 * 2**20
+    with pytest.raises(ParameterError, match=r"more than half of this machine's memory"):
+        check_memory(sc)
 
 
 def test_largest_allowed_loads_and_gains_end_with_a_verdict_and_finite_logs() -> None:

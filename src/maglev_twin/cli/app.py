@@ -119,6 +119,10 @@ def _run_recorded(argv: Sequence[str] | None, interrupts: list[int]) -> int:
     except (UsageError, ParameterError, OutputError) as exc:
         print(f"maglev-twin: error: {exc}", file=sys.stderr)
         return 2
+    except MemoryError as exc:  # past the up-front estimate, e.g. under a `ulimit -v`
+        print(f"maglev-twin: error: out of memory{': ' + str(exc) if str(exc) else ''} (raise "
+              "simulation.log_interval, shorten the run, or free memory)", file=sys.stderr)
+        return 2
     except BrokenPipeError:  # the reader (e.g. `head`) has gone: stop quietly, like SIGPIPE
         _drop_stdout()
         return 128 + signal.SIGPIPE

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import copy
 import ctypes
+import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -109,11 +110,26 @@ def memory_estimate(scenario: Scenario) -> int:
     return rows * ROW_BYTES
 
 
+def physical_memory() -> int | None:
+    """This machine's physical memory (bytes), or None where the system does not say."""
+    try:
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError):
+        return None
+
+
 def check_memory(scenario: Scenario, where: str | None = None) -> None:
     """Refuse (one ParameterError line, naming `where` or the scenario's file) a run that
     would keep more samples than simulation.memory_limit_mb."""
     sim = scenario.simulation
     need = memory_estimate(scenario)
+    ram = physical_memory()
+    if ram is not None and need > ram / 2:
+        raise ParameterError(
+            f"{where or scenario.source}: simulation.memory_limit_mb: this run would keep "
+            f"{need / 2**20:.0f} MB of samples, more than half of this machine's memory "
+            f"({ram / 2**20:.0f} MB; its summary and files need room beside them): raise "
+            f"simulation.log_interval or shorten simulation.duration")
     if need > sim.memory_limit_mb * 2**20:
         raise ParameterError(
             f"{where or scenario.source}: simulation.memory_limit_mb: this run would keep "
