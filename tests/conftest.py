@@ -34,13 +34,16 @@ def with_delta() -> Callable[[float], Parameters]:
 @pytest.fixture
 def mount_tmpfs(tmp_path: Path) -> Iterator[Callable[..., Path]]:
     """Factory: mount a real tmpfs of `size` (e.g. "64k") on a new folder under tmp_path,
-    read-only with ro=True; unmounted at teardown. Skips where mounting is not allowed."""
+    read-only with ro=True, with at most `inodes` file entries; unmounted at teardown. Skips
+    where mounting is not allowed."""
     mounted: list[Path] = []
 
-    def mount(name: str, size: str = "1m", ro: bool = False) -> Path:
+    def mount(name: str, size: str = "1m", ro: bool = False, inodes: int | None = None
+              ) -> Path:
         point = tmp_path / name
         point.mkdir()
-        options = f"size={size}" + (",ro" if ro else "")
+        options = (f"size={size}" + (",ro" if ro else "")
+                   + (f",nr_inodes={inodes}" if inodes is not None else ""))
         if os.geteuid() != 0 or subprocess.run(
                 ["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(point)],
                 capture_output=True).returncode != 0:

@@ -136,7 +136,7 @@ def test_full_disk_is_refused_before_the_work_and_leaves_nothing(mount_tmpfs, ca
         start = time.perf_counter()
         line = one_error_line(capfd, main(args))
         assert line.startswith(f"maglev-twin: error: {option}: No space left on device in "
-                               f"{small}: 0.0625 MiB free, ") and line.endswith(" MiB needed")
+                               f"{small}: 0.0625 MiB free, ") and " MiB needed" in line
         assert time.perf_counter() - start < 2.0  # before the work
     assert tree(small) == []
     # a run's folder: 1 MiB for the summary, and the time series' own bytes: 2000 steps of
@@ -153,7 +153,8 @@ def test_outputs_on_one_disk_need_their_free_space_together(mount_tmpfs, capfd):
     disk = mount_tmpfs("disk", size="1536k")
     line = one_error_line(capfd, main(["tune", LIFTOFF, "--out", str(disk / "t.toml")]))
     assert line == (f"maglev-twin: error: --out and --out (report): No space left on device "
-                    f"in {disk}: 1.5 MiB free, 2 MiB needed")
+                    f"in {disk}: 1.5 MiB free, 2 MiB needed, more than the whole file "
+                    "system holds (1.5 MiB)")
     assert tree(disk) == []
 
 
@@ -166,6 +167,7 @@ def test_recording_too_big_for_the_disk_is_refused_before_writing(mount_tmpfs, t
                                        str(tmp_path / "o"), "--rrd", str(disk / "r.rrd")]))
     assert line.startswith(f"maglev-twin: error: {disk}/r.rrd: No space left on device in "
                            f"{disk}: 1.56 MiB free, ")
+    assert line.endswith("needed, more than the whole file system holds (1.56 MiB)")
     needed = float(line.split(", ")[1].split()[0])
     assert 1.7 < needed < 1.8  # the 1.77 MiB of arrays
     assert tree(disk) == [] and not (tmp_path / "o").exists()
@@ -427,9 +429,14 @@ def test_an_interrupted_command_in_process_gives_back_the_handlers(sigint_handle
     sender = threading.Thread(target=ctrl_c, args=(2,))
     sender.start()
     status = main(["simulate", LIFTOFF, "--duration", "2", "--out", str(tmp_path / "o")])
-    sender.join()
+    handler = signal.getsignal(signal.SIGINT)
+    try:  # the second Ctrl-C may come after main has returned (its wind-down can take < 5 ms)
+        sender.join()
+        time.sleep(0.05)
+    except KeyboardInterrupt:
+        pass  # it did: Python's handler, given back, raised it here
     assert status == 130
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert handler is signal.default_int_handler
     assert sys.unraisablehook is hook
     assert not (tmp_path / "o").exists()
 

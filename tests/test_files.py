@@ -139,6 +139,28 @@ def test_unwritable_folder_is_refused(tmp_path):
     assert tree(locked) == []
 
 
+def test_too_few_inodes_or_a_need_beyond_the_whole_disk_is_refused_before_the_work(
+        mount_tmpfs):
+    """A file system out of file entries (inodes) is refused up front, not after the run (it
+    was "No space left on device" once the work was done); a need larger than the whole file
+    system says so, rather than that the disk is full."""
+    few = mount_tmpfs("few", inodes=3)
+    free = os.statvfs(few).f_ffree
+    out = OutputFolder("--out", few / "o", RUN)
+    assert out.inodes_needed == len(RUN) + 1 > free
+    with pytest.raises(OutputError, match=rf"--out: No space left on device in {few}: {free} "
+                                          rf"file entries \(inodes\) free, {len(RUN) + 1} "
+                                          "needed"):
+        check_outputs(out)
+    check_outputs(OutputFile("--rrd", few / "r.rrd"))  # one entry: there is room
+    small = mount_tmpfs("small", size="64k")
+    with pytest.raises(OutputError, match=r"--out: No space left on device in .*: 0\.0625 MiB "
+                                          r"free, 1\.02e\+03 MiB needed, more than the whole "
+                                          r"file system holds \(0\.0625 MiB\)$"):
+        check_outputs(OutputFolder("--out", small / "o", RUN, min_free_bytes=2**30 + 2**20))
+    assert tree(few) == [] and tree(small) == []
+
+
 def test_full_disk_leaves_nothing_and_names_the_final_file(mount_tmpfs):
     small = mount_tmpfs("small", size="64k")
     target = small / "new" / "deep" / "o"
@@ -293,6 +315,29 @@ def test_a_symlink_output_is_replaced_and_a_dangling_one_is_no_crash(tmp_path, t
     atomic_write_bytes(link, b"rrd")
     assert not link.is_symlink() and link.read_bytes() == b"rrd"
     assert not (tmp_path / "later.rrd").exists()
+
+
+def test_the_command_line_writes_through_a_live_link_and_refuses_a_dangling_one(tmp_path,
+                                                                                capsys):
+    """An output option naming a symbolic link writes where it points and keeps the link (as
+    --out naming a link to a folder does); a dangling link is refused in one line, exit 2,
+    before any work (it was silently replaced by a file)."""
+    from maglev_twin.cli import main
+
+    scenario = str(Path(__file__).resolve().parents[1] / "scenarios" / "liftoff.toml")
+    (tmp_path / "target").mkdir()
+    (tmp_path / "target" / "real.rrd").write_bytes(b"old")
+    live, dangling = tmp_path / "live.rrd", tmp_path / "dangling.rrd"
+    live.symlink_to(tmp_path / "target" / "real.rrd")
+    dangling.symlink_to(tmp_path / "nowhere" / "x.rrd")
+    run = ["simulate", scenario, "--quiet", "--set", "simulation.duration=0.002"]
+    assert main([*run, "--out", str(tmp_path / "a"), "--rrd", str(dangling)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "a dangling symbolic link" in err[0]
+    assert dangling.is_symlink() and not (tmp_path / "a").exists()
+    assert main([*run, "--out", str(tmp_path / "b"), "--rrd", str(live)]) == 0
+    assert live.is_symlink() and (tmp_path / "target" / "real.rrd").read_bytes()[:3] != b"old"
+    assert (tmp_path / "target" / "real.rrd").stat().st_size > 1000
 
 
 def test_a_dangling_link_above_an_output_is_refused(tmp_path):

@@ -36,10 +36,18 @@ def positive_float(allow_zero: bool = False) -> Callable[[str], float]:
 
 def output_path(text: str) -> Path:
     """argparse type of every output option (--out, --rrd, --plot, --maps): a non-empty path
-    (Path("") would be the current folder)."""
+    (Path("") would be the current folder); a symbolic link is followed to where it points
+    (the output is written there, the link kept), and a dangling one refused."""
     if not text:
         raise argparse.ArgumentTypeError("empty path (give a file or folder name)")
-    return Path(text)
+    path = Path(text)
+    if path.is_symlink():
+        if not path.exists():
+            raise argparse.ArgumentTypeError(f"{text}: a dangling symbolic link (to "
+                                             f"{os.readlink(path)}); remove it or give "
+                                             "another name")
+        return Path(os.path.realpath(path))
+    return path
 
 
 def check_png_path(option: str, path: Path) -> None:

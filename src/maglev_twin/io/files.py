@@ -82,6 +82,11 @@ class OutputFile:
         """min_free_bytes (as OutputFolder.free_bytes_needed)."""
         return self.min_free_bytes
 
+    @property
+    def inodes_needed(self) -> int:
+        """File-system entries (inodes) it takes: the file itself (staged, then renamed)."""
+        return 1
+
 
 @dataclass(frozen=True)
 class OutputFolder:
@@ -92,12 +97,19 @@ class OutputFolder:
     path: Path
     files: tuple[str, ...]
     min_free_bytes: int | None = None
+    more_entries: int = 0  # files and folders it writes besides `files` (a sweep's chunks)
 
     @property
     def free_bytes_needed(self) -> int:
         """min_free_bytes, or FILE_MIN_FREE_BYTES for each file named."""
         return len(self.files) * FILE_MIN_FREE_BYTES if self.min_free_bytes is None \
             else self.min_free_bytes
+
+    @property
+    def inodes_needed(self) -> int:
+        """File-system entries (inodes) it takes: its files, their staging folder and
+        more_entries."""
+        return len(self.files) + 1 + self.more_entries
 
 
 # ---- checks before the work
@@ -137,9 +149,10 @@ def _free_bytes(st: os.statvfs_result) -> int:
     return (st.f_bfree if os.geteuid() == 0 else st.f_bavail) * st.f_frsize
 
 
-def _check_free(option: str, folder: Path, min_free_bytes: int) -> None:
-    """At least `min_free_bytes` free where `folder` is (or will be); no check if unknown."""
-    if min_free_bytes <= 0:
+def _check_free(option: str, folder: Path, min_free_bytes: int, inodes: int) -> None:
+    """At least `min_free_bytes` and `inodes` file-system entries free where `folder` is (or
+    will be); no check where the file system does not say."""
+    if min_free_bytes <= 0 and inodes <= 0:
         return
     home = _nearest_existing(folder)
     try:
@@ -147,13 +160,22 @@ def _check_free(option: str, folder: Path, min_free_bytes: int) -> None:
     except OSError:
         return
     free = _free_bytes(st)
-    if free >= min_free_bytes:
+    free_inodes = st.f_ffree if os.geteuid() == 0 else st.f_favail
+    lacks_inodes = st.f_files > 0 and free_inodes < inodes  # f_files 0: not counted (btrfs)
+    if free >= min_free_bytes and not lacks_inodes:
         return
     if st.f_blocks == 0:
         raise OutputError(f"{option}: {home} is on a file system with no storage (such as /proc"
                           " or /sys): files cannot be written there")
+    if lacks_inodes:
+        raise OutputError(f"{option}: {os.strerror(errno.ENOSPC)} in {home}: {free_inodes} "
+                          f"file entries (inodes) free, {inodes} needed")
+    whole = st.f_blocks * st.f_frsize
+    beyond = (f", more than the whole file system holds ({whole / 2**20:.3g} MiB)"
+              if min_free_bytes > whole else "")
     raise OutputError(f"{option}: {os.strerror(errno.ENOSPC)} in {home}: "
-                      f"{free / 2**20:.3g} MiB free, {min_free_bytes / 2**20:.3g} MiB needed")
+                      f"{free / 2**20:.3g} MiB free, {min_free_bytes / 2**20:.3g} MiB needed"
+                      f"{beyond}")
 
 
 def recording_free_bytes(series_bytes: int, rrd: Path, others: tuple[Path, ...] = ()) -> int:
@@ -203,7 +225,7 @@ def _check_file(out: OutputFile) -> None:
         raise OutputError(f"{out.option}: {out.path} is a folder, expected a file name")
     _check_not_special(out.option, out.path)
     _check_creatable(out.option, out.path.parent)
-    _check_free(out.option, out.path.parent, out.min_free_bytes)
+    _check_free(out.option, out.path.parent, out.min_free_bytes, out.inodes_needed)
 
 
 def _check_folder(out: OutputFolder) -> None:
@@ -215,7 +237,7 @@ def _check_folder(out: OutputFolder) -> None:
             raise OutputError(f"{out.option}: {out.path / name} is a folder, and this command "
                               "writes a file of that name")
         _check_not_special(out.option, out.path / name)
-    _check_free(out.option, out.path, out.free_bytes_needed)
+    _check_free(out.option, out.path, out.free_bytes_needed, out.inodes_needed)
 
 
 def check_outputs(*outputs: OutputFile | OutputFolder) -> None:
@@ -262,8 +284,9 @@ def _check_free_together(outputs: tuple[OutputFile | OutputFolder, ...]) -> None
             shared.setdefault(device, []).append((out, home))
     for group in shared.values():
         need = sum(out.free_bytes_needed for out, _ in group)
+        inodes = sum(out.inodes_needed for out, _ in group)
         if len(group) > 1:
-            _check_free(" and ".join(out.option for out, _ in group), group[0][1], need)
+            _check_free(" and ".join(out.option for out, _ in group), group[0][1], need, inodes)
 
 
 # ---- staging
@@ -383,7 +406,7 @@ def staged_file(path: str | Path, min_free_bytes: int = 0) -> Iterator[Path]:
     created: list[Path] = []
     tmp: Path | None = None
     try:
-        _check_free(str(path), path.parent, min_free_bytes)
+        _check_free(str(path), path.parent, min_free_bytes, 1)
         _make_folders(path.parent, created)
         remove_stale_staging(path.parent)
         tmp = path.parent / _staging_name(path)

@@ -674,7 +674,8 @@ def plan(sweep: Sweep, out: str | Path, figure: bool = True) -> tuple[bool, list
     names = OUTPUTS if figure else OUTPUTS[:-1]
     pending = sweep.n_chunks - len(reusable)
     check_outputs(OutputFolder("--out", out, names, values * VALUE_BYTES
-                               + pending * CHUNK_FILE_BYTES + FILE_MIN_FREE_BYTES * len(names)))
+                               + pending * CHUNK_FILE_BYTES + FILE_MIN_FREE_BYTES * len(names),
+                               more_entries=pending + 2))  # chunks, their folder, manifest
     return has_manifest, reusable
 
 
