@@ -68,6 +68,9 @@ def test_bad_scenario_file(tmp_path, capsys, name, content, needle):
     (["simulate", str(LIFTOFF), "--set", "simulation.duration"], "expected dotted.key=value"),
     (["simulate", str(LIFTOFF), "--duration", "nan"], "--duration"),
     (["simulate", str(LIFTOFF), "--duration", "0.01", "--rrd-rate", "-5"], "--rrd-rate"),
+    (["simulate", str(LIFTOFF), "--set", "scenario.name="], "scenario.name: expected a name "
+     "of 1 to 200 printable characters (it heads each result line), got ''"),
+    (["simulate", str(LIFTOFF), "--set", "scenario.name=a\nb"], "got 'a\\nb'"),
 ])
 def test_bad_command_line(tmp_path, capsys, args, needle):
     out = tmp_path / "out"

@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -29,6 +30,9 @@ def test_modes_json(capsys):
     assert out["stable"] is True and len(out["modes"]) == 34
 
 
+LIFTOFF = str(Path(__file__).resolve().parents[1] / "scenarios" / "liftoff.toml")
+
+
 @pytest.mark.parametrize(("args", "needle"), [
     (["stability", "--direction", "sideways"], "--direction"),
     (["stability", "--direction", "vertical", "--ki", "-1"], "--ki"),
@@ -37,6 +41,10 @@ def test_modes_json(capsys):
      "/nonexistent.toml: cannot read"),
     (["stability", "--direction", "vertical", "--params", "/"], "is a directory"),
     (["modes", "/bin/sh"], "/bin/sh"),
+    (["stability", "--direction", "vertical", "--params", LIFTOFF],
+     f"{LIFTOFF}: scenario: unknown key (valid: control, electronics, geometry, "
+     "magnet, table) (a scenario file: a parameter file holds what a scenario has under "
+     "[parameters])"),
 ])
 def test_bad_input_is_one_line_and_exit_2(args, needle, capfd):
     assert main(args) == 2
@@ -51,7 +59,7 @@ def test_bad_parameter_file_names_key_in_a_real_process(tmp_path):
     bad.write_text("[table]\nmass = -3\n")
     proc = run_cli("stability", "--direction", "vertical", "--params", str(bad))
     assert proc.returncode == 2 and proc.stdout == ""
-    assert proc.stderr == ("maglev-twin: error: table.mass: must be in "
+    assert proc.stderr == (f"maglev-twin: error: {bad}: table.mass: must be in "
                            "[0.1, 1000] kg, got -3\n")
 
 

@@ -150,6 +150,9 @@ def test_cli_json_keys(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> No
     (["scenarios/liftoff_B.toml", "--channels", "z1", "--f-high", "1e9"], "225000 Hz"),
     (["scenarios/digital_20khz.toml", "--channels", "z1", "--f-high", "15000"], "9000 Hz"),
     (["scenarios/liftoff_B.toml", "--per-decade", "100000"], "--per-decade: at most 200"),
+    (["scenarios/liftoff_B.toml", "--f-low", "0.001"],  # 2025 s of 2 µs steps
+     "--f-low: 0.001 Hz is too low to measure: a point there is a run the twin refuses "
+     "(simulation.duration: 2025 s at 2e-06 s is 1012500000 steps"),
 ])
 def test_frequencies_beyond_the_loops_nyquist_are_refused(args, needle, capsys):
     """Nothing above 0.9 of the loop's Nyquist frequency (the physics step's for an analog

@@ -135,6 +135,13 @@ def _band(args: argparse.Namespace, pl: Any) -> tuple[float, float]:
     if not f_low < f_high:
         raise ParameterError(f"--f-low/--f-high: need low < high (the highest usable is "
                              f"{f_high:g} Hz), got {f_low:g} Hz")
+    if args.method == "sine":  # its lowest point is the longest run
+        try:
+            ss.sine_run(pl, 0, f_low, 0.0)
+        except ParameterError as exc:
+            reason = str(exc).removeprefix(f"{pl.scenario.source}: ")
+            raise ParameterError(f"--f-low: {f_low:g} Hz is too low to measure: a point there "
+                                 f"is a run the twin refuses ({reason})") from None
     return f_low, f_high
 
 

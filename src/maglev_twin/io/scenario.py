@@ -293,6 +293,8 @@ _EVENT_CHECKS = {
 }
 _EVENT_KEYS = ("time", "kind", "value", "duration", "detail", "channel", "seed")
 _EVENT_REQUIRED = ("time", "kind")
+MAX_NAME = 200
+"""Longest scenario name (characters)."""
 _HEAD_KEYS = {"name": "scenario name (default: the file stem)",
               "description": "what the scenario shows (free text)"}
 
@@ -338,6 +340,10 @@ def _from_dict(data: Mapping[str, Any], name: str, source: str,
     for key in head:
         if not isinstance(head[key], str):
             raise ParameterError(f"scenario.{key}: expected a string, got {head[key]!r}")
+    if "name" in head and not (head["name"].strip() and head["name"].isprintable()
+                               and len(head["name"]) <= MAX_NAME):
+        raise ParameterError(f"scenario.name: expected a name of 1 to {MAX_NAME} printable "
+                             f"characters (it heads each result line), got {head['name']!r}")
     given = given_keys(data)
     sim_raw = _table(data, "simulation", tuple(_SIM_CHECKS))
     sim = Simulation(**{k: check_value(f"simulation.{k}", v, _SIM_CHECKS[k])

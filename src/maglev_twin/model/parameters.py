@@ -576,8 +576,15 @@ def parameters_from_dict(data: Mapping[str, Any], base: Parameters | None = None
 
 
 def load_parameters(path: str | Path) -> Parameters:
-    """Read parameters from a TOML file (sections magnet, table, geometry, electronics, control)."""
-    return parameters_from_dict(read_toml(path))
+    """Read parameters from a TOML file (sections magnet, table, geometry, electronics,
+    control); errors name the file."""
+    data = read_toml(path)
+    try:
+        return parameters_from_dict(data)
+    except ParameterError as exc:
+        hint = (" (a scenario file: a parameter file holds what a scenario has under "
+                "[parameters])" if "scenario" in data or "parameters" in data else "")
+        raise ParameterError(f"{path}: {exc}{hint}") from None
 
 
 MAX_INPUT_BYTES = 1 << 31
