@@ -48,7 +48,8 @@ def test_loop_responses_agree_with_30_digit_solves(name, channel):
     near 5e17; a sampled loop on z = e^{jωT}) on the Hessenberg route, to 1e-10 of the loop's
     largest |L| over the points: its error is absolute, not relative to |L| there (worst
     measured 1.7e-11; the notch loop at 100 kHz, where |L| is 1.5e-5, is off by 5e-13, which is
-    1.4e-8 of |L| on a Zen 3 host and 3.4e-8 on a Zen 4 one, with the same packages)."""
+    1.4e-8 of |L| on a Zen 3 host and 3.4e-8 on a Zen 4 one, with the same packages: 1e-7 of
+    |L| at each point is asked too)."""
     loop = loop_of(name, channel)
     dt = float(loop.dt) if loop.dt else 0.0
     omega = FREQUENCIES[np.pi / dt > FREQUENCIES] if dt else FREQUENCIES
@@ -58,6 +59,7 @@ def test_loop_responses_agree_with_30_digit_solves(name, channel):
     assert response.method == "hessenberg"
     want = exact(loop, points)
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-10 * np.abs(want).max())
+    np.testing.assert_allclose(got, want, rtol=1e-7)  # and 1e-7 of |L| at each point
 
 
 def test_a_long_sample_time_falls_back_to_the_dense_solve():
