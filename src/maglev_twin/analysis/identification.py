@@ -65,7 +65,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -93,8 +93,8 @@ NOISE_RUNS = 32
 MIN_NOISE_RUNS = 4
 """Fewest noise realisations (the interval's t quantile has M - 1 degrees of freedom)."""
 MAX_NOISE_RUNS = 256
-"""Most noise realisations: each is twin runs and a Jacobian held at once (32 of a 0.15 s
-record took about 1 GB), and the interval's t quantile gains nothing past a few dozen."""
+"""Most noise realisations: each is a twin run (reduced as it arrives to p numbers a signal,
+_NoiseSummary), and the interval's t quantile gains nothing past a few dozen."""
 WEIGHT_GRID = (1.0, 0.3, 0.1, 0.0)
 """Multipliers tried per signal family for the weighting (the largest is 1)."""
 REWEIGHT = 1.5
@@ -107,8 +107,9 @@ unmeasured signal is named as separating a group."""
 Model = Callable[[Sequence[np.ndarray]], list[dict[str, np.ndarray]]]
 """Parameter vectors (SI, fitted-key order) -> per vector, a prediction for every signal the
 model can give (measured or not), each shaped as the measured one."""
-NoiseModel = Callable[[np.ndarray, Sequence[int]], list[dict[str, np.ndarray]]]
-"""One parameter vector and realisation indices -> per index, with the machine's noise drawn
+NoiseModel = Callable[[np.ndarray, Sequence[int]], Iterable[dict[str, np.ndarray]]]
+"""One parameter vector and realisation indices -> per index (a list, or a generator that
+yields them one at a time, so that only a few are held at once), with the machine's noise drawn
 afresh (a different noise sequence per index), the deviation of the data the machine would
 give from the model's prediction for those data, for every signal the model gives (shaped as
 Model's). For an output-error signal that is the noisy run minus the noise-free one; for a
@@ -268,12 +269,29 @@ def decorrelation_lag(r: np.ndarray, level: float = 0.05) -> int:
     return int(below[0]) if below.size else n
 
 
+HAC_DIRECT = 256
+"""Largest lag (samples) hac_meat sums directly; past it, by FFT (the direct sum costs
+n x lag: 13 s for 100 000 samples at lag 25 000 and 4 keys)."""
+
+
 def hac_meat(jac: np.ndarray, r: np.ndarray, lag: int) -> np.ndarray:
     """Bartlett-weighted sum of the score outer products g_t g_{t-l}' (g_t = jac_t r_t) to
-    `lag`: Newey-West's estimate of J' Omega J for one time-ordered signal."""
+    `lag`: Newey-West's estimate of J' Omega J for one time-ordered signal. Lags past
+    HAC_DIRECT are summed from the scores' cross-correlations by FFT (O(p^2 n log n))."""
     g = jac * r[:, None]
     meat = g.T @ g
-    for lg in range(1, min(lag, r.size - 1) + 1):
+    top = min(lag, r.size - 1)
+    if top > HAC_DIRECT:
+        spec = np.fft.rfft(g, 2 * r.size, axis=0)
+        w = 1.0 - np.arange(1, top + 1) / (lag + 1.0)
+        for a in range(g.shape[1]):
+            # cross[l, b] = sum_t g[t + l, a] g[t, b], lags 1..top
+            cross = np.fft.irfft(spec[:, [a]] * np.conj(spec), 2 * r.size, axis=0)[1:top + 1]
+            c = w @ cross
+            meat[a] += c
+            meat[:, a] += c
+        return meat
+    for lg in range(1, top + 1):
         w = 1.0 - lg / (lag + 1.0)
         c = g[lg:].T @ g[:-lg]
         meat += w * (c + c.T)
@@ -325,29 +343,53 @@ def _merge(groups: list[list[int]], dirs: list[np.ndarray]
     return out, out_dirs
 
 
+CACHE_ENTRIES = 64
+"""Most model evaluations the evaluation cache keeps (least recently used dropped first)."""
+CACHE_BYTES = 128 * 2**20
+"""Most bytes of predictions the evaluation cache keeps (128 MiB; more only while the latest
+call's own evaluations need more): an evaluation of a long record is every signal at every
+sample (36 signals x 8 B = 288 B a sample), and 64 of 200 000 samples were 3.7 GB."""
+
+
 class _Evaluator:
-    """Model evaluations with a cache by parameter vector, counted, reported to `on_eval`."""
+    """Model evaluations with a cache by parameter vector, counted, reported to `on_eval`.
+
+    The cache keeps the most recently used evaluations, at most CACHE_ENTRIES and CACHE_BYTES
+    (the latest call's always: a Jacobian's base point is the last residual's point)."""
 
     def __init__(self, model: Model, on_eval: Callable[[int], None] | None) -> None:
         self.model = model
         self.on_eval = on_eval
         self.cache: dict[bytes, dict[str, np.ndarray]] = {}
+        self.nbytes: dict[bytes, int] = {}
         self.count = 0
 
     def __call__(self, values: Sequence[np.ndarray]) -> list[dict[str, np.ndarray]]:
-        todo = [v for v in values if v.tobytes() not in self.cache]
-        unique = list({v.tobytes(): v for v in todo}.values())
+        names = [v.tobytes() for v in values]
+        unique = list({k: v for k, v in zip(names, values, strict=True)
+                       if k not in self.cache}.items())
         if unique:
-            for v, out in zip(unique, self.model(unique), strict=True):
-                self.cache[v.tobytes()] = out
+            for (k, _), out in zip(unique, self.model([v for _, v in unique]), strict=True):
+                self.cache[k] = out
+                self.nbytes[k] = sum(np.asarray(y).nbytes for y in out.values())
             self.count += len(unique)
             if self.on_eval is not None:
                 self.on_eval(len(unique))
-        out = [self.cache[v.tobytes()] for v in values]
-        if len(self.cache) > 64:  # bounded memory: keep the newest entries
-            for k in list(self.cache)[:-32]:
-                del self.cache[k]
+        out = [self.cache[k] for k in names]
+        for k in dict.fromkeys(names):  # most recently used last
+            self.cache[k] = self.cache.pop(k)
+        self._trim(set(names))
         return out
+
+    def _trim(self, keep: set[bytes]) -> None:
+        """Drop the least recently used entries not in `keep` while over either bound."""
+        total = sum(self.nbytes.values())
+        for k in list(self.cache):
+            if len(self.cache) <= CACHE_ENTRIES and total <= CACHE_BYTES:
+                break
+            if k not in keep:
+                total -= self.nbytes.pop(k)
+                del self.cache[k]
 
 
 @dataclass
@@ -383,9 +425,10 @@ class _Problem:
         h = np.full(z.size, self.step)
         return np.where(z + h > high, -h, h)  # step inwards at an upper bound
 
-    def jac_all(self, z: np.ndarray, high: np.ndarray
+    def jac_all(self, z: np.ndarray, high: np.ndarray, signals: bool = True
                 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        """Jacobian of the residual, and of every predicted signal, in z (forward differences)."""
+        """Jacobian of the residual, and (if `signals`, else {}) of every predicted signal
+        (n, p each), in z (forward differences)."""
         h = self.steps(z, high)
         points = [self.values(z)] + [self.values(z + h[i] * np.eye(z.size)[i])
                                      for i in range(z.size)]
@@ -393,36 +436,74 @@ class _Problem:
         r0 = self.residual(preds[0])
         jac = np.column_stack([(self.residual(p) - r0) / h[i]
                                for i, p in enumerate(preds[1:])])
-        signals = {s: np.column_stack([((p[s] - preds[0][s]) / h[i]).ravel()
-                                       for i, p in enumerate(preds[1:])]) for s in preds[0]}
-        return jac, signals
+        if not signals:
+            return jac, {}
+        return jac, {s: np.column_stack([((p[s] - preds[0][s]) / h[i]).ravel()
+                                         for i, p in enumerate(preds[1:])]) for s in preds[0]}
+
+
+@dataclass
+class _NoiseSummary:
+    """What the fit keeps of M noise realisations e_j at one point, per signal s (every signal
+    the noise model gives): the sum of squares and the count of its e_j (its RMS), and its raw
+    scores (p, M), column j = J_s' e_j with J_s the model's signal Jacobian in the scaled
+    variables (n, p), or, for a signal the noise model gives its own derivative D_j (SI) of,
+    D_j' e_j (`own`). O(p M) numbers a signal, whatever the record's length: the deviations
+    themselves (M x 36 signals x 8 B = 9 kB a sample at M = 32) are not kept."""
+
+    sumsq: dict[str, float] = field(default_factory=dict)
+    size: dict[str, int] = field(default_factory=dict)
+    score: dict[str, np.ndarray] = field(default_factory=dict)
+    own: set[str] = field(default_factory=set)
+
+    def __contains__(self, signal: object) -> bool:
+        return signal in self.size
+
+    def rms(self, signal: str) -> float:
+        """RMS of the signal's deviations over every realisation and sample (its unit)."""
+        return math.sqrt(self.sumsq[signal] / max(self.size[signal], 1))
 
 
 class _NoiseRuns:
     """The model run with the stated noise at fresh seeds: each realisation's deviations
-    (NoiseModel), per signal (every signal the model gives, measured or not)."""
+    (NoiseModel), per signal (every signal the model gives, measured or not), reduced to a
+    _NoiseSummary as they arrive."""
 
     def __init__(self, model: NoiseModel, runs: int, on_eval: Callable[[int], None] | None
                  ) -> None:
         self.model, self.runs, self.on_eval = model, runs, on_eval
         self.count = 0
 
-    def deviations(self, values: np.ndarray, first: int) -> dict[str, np.ndarray]:
-        """(runs, signal size) deviations at parameter `values`, realisations first.., and
-        (runs, signal size, p) derivatives under signal + JAC where the model gives them."""
-        devs = self.model(values, range(first, first + self.runs))
-        self.count += len(devs)
-        if self.on_eval is not None:
-            self.on_eval(len(devs))
-        return {s: np.array([d[s] if s.endswith(JAC) else d[s].ravel() for d in devs])
-                for s in devs[0]}
+    def deviations(self, values: np.ndarray, first: int, sig: Mapping[str, np.ndarray]
+                   ) -> _NoiseSummary:
+        """The summary of realisations first.. at parameter `values`, whose signal Jacobian
+        (jac_all, every key) is `sig`."""
+        out = _NoiseSummary()
+        cols: dict[str, list[np.ndarray]] = {}
+        for d in self.model(values, range(first, first + self.runs)):
+            for s, y in d.items():
+                if s.endswith(JAC):
+                    continue
+                e = np.asarray(y, dtype=float).ravel()
+                out.sumsq[s] = out.sumsq.get(s, 0.0) + float(e @ e)
+                out.size[s] = out.size.get(s, 0) + e.size
+                if s + JAC in d:
+                    out.own.add(s)
+                    cols.setdefault(s, []).append(np.asarray(d[s + JAC]).T @ e)
+                elif s in sig:
+                    cols.setdefault(s, []).append(sig[s].T @ e)
+            self.count += 1
+            if self.on_eval is not None:
+                self.on_eval(1)
+        out.score = {s: np.column_stack(c) for s, c in cols.items()}
+        return out
 
 
-def _noise_sigmas(dev: Mapping[str, np.ndarray], names: Sequence[str]) -> dict[str, float]:
+def _noise_sigmas(dev: _NoiseSummary, names: Sequence[str]) -> dict[str, float]:
     """Each signal's simulated noise RMS (its deviation from the noise-free response), floored
     by FAMILY_FLOOR of its family's largest and by RESOLUTION (a signal the noise leaves
     untouched still gets a finite weight)."""
-    rms = {s: _rms(dev[s]) for s in names}
+    rms = {s: dev.rms(s) for s in names}
     top: dict[str, float] = {}
     for s, v in rms.items():
         top[family(s)] = max(top.get(family(s), 0.0), v)
@@ -440,7 +521,7 @@ class _Moments:
     c: dict[str, np.ndarray]
 
     @classmethod
-    def of(cls, sig: Mapping[str, np.ndarray], dev: Mapping[str, np.ndarray],
+    def of(cls, sig: Mapping[str, np.ndarray], dev: _NoiseSummary,
            sigma: Mapping[str, float], cols: Sequence[int], scales: np.ndarray) -> _Moments:
         a: dict[str, np.ndarray] = {}
         c: dict[str, np.ndarray] = {}
@@ -448,11 +529,9 @@ class _Moments:
             j = sig[s][:, cols] / w
             f = family(s)
             a[f] = a.get(f, 0.0) + j.T @ j
-            if s + JAC in dev:  # each realisation's score with its own Jacobian
-                own = dev[s + JAC][:, :, cols] * (scales[cols] / w)
-                score = np.einsum("mnp,mn->pm", own, dev[s] / w)
-            else:
-                score = j.T @ (dev[s].T / w)
+            score = dev.score[s][cols] / w**2
+            if s in dev.own:  # each realisation's score with its own Jacobian (SI -> scaled)
+                score = score * scales[cols][:, None]
             c[f] = c.get(f, 0.0) + score
         return cls(a, c)
 
@@ -503,11 +582,11 @@ def identify(model: Model, measured: Mapping[str, np.ndarray], keys: Sequence[Fi
     bounds = (np.array([k.low for k in keys]) / scales, np.array([k.high for k in keys]) / scales)
     initial = evaluate([prob.values(z0)])[0]
     prob.sigma = signal_sigmas(initial, measured)
-    dev0: dict[str, np.ndarray] = {}
-    if noise is not None:
-        dev0 = noise.deviations(prob.values(z0), 0)
+    dev0 = _NoiseSummary()
+    if noise is not None:  # the signals' Jacobian needs no weights; the residual's does
+        dev0 = noise.deviations(prob.values(z0), 0, prob.jac_all(z0, bounds[1])[1])
         prob.sigma = _noise_sigmas(dev0, list(measured))
-    jac0, sig0 = prob.jac_all(z0, bounds[1])
+    jac0, sig0 = prob.jac_all(z0, bounds[1])  # the evaluations are cached
     groups, dirs = _groups(jac0, None)
     held = sorted({k for g in groups for k in g[1:]} | {g[0] for g in groups if len(g) == 1})
     prob.free = [k for k in range(p) if k not in held]
@@ -522,6 +601,10 @@ def identify(model: Model, measured: Mapping[str, np.ndarray], keys: Sequence[Fi
         held = sorted(set(held) | set(poor))
         prob.free = [k for k in range(p) if k not in held]
         prob.factor = {s: weights[family(s)] for s in measured}
+    # what the unmeasured signals do along each direction found so far, for the suggestions:
+    # the start's Jacobians (every signal at every sample) need not be kept through the fit
+    start_changes = {id(d): _changes(d, sig0, jac0, set(measured)) for d in dirs}
+    del jac0, sig0
     z_fit, message, converged = _fit(prob, z0, bounds, max_evaluations, noise is None)
     zf = prob.values(z_fit) / scales
     free, prob.free = prob.free, list(range(p))  # the final Jacobian over every key
@@ -534,7 +617,7 @@ def identify(model: Model, measured: Mapping[str, np.ndarray], keys: Sequence[Fi
         cov[np.ix_(free, free)] = _covariance(jac[:, free], r, measured)
         dof = max(r.size - len(free), 1)
     elif free:
-        dev = noise.deviations(prob.values(zf), noise_runs)
+        dev = noise.deviations(prob.values(zf), noise_runs, sig)
         mom = _Moments.of(sig, dev, prob.sigma, free, scales)
         spread, shift = mom.covariance(weights)
         # the noise-free twin is not the mean response (the loop's noise meets the current
@@ -566,8 +649,9 @@ def identify(model: Model, measured: Mapping[str, np.ndarray], keys: Sequence[Fi
                               f"excites it more would determine it")
     groups, dirs = _merge(groups, dirs)
     texts = [suggestions.get(g[0]) if len(g) == 1 and g[0] in suggestions else
-             _suggest([keys[k].key for k in g], d, sig0 if g[0] in held else sig, pred,
-                      jac0 if g[0] in held else jac, set(measured))
+             _suggest([keys[k].key for k in g], start_changes[id(d)]
+                      if g[0] in held and id(d) in start_changes
+                      else _changes(d, sig, jac, set(measured)), pred)
              for g, d in zip(groups, dirs, strict=True)]
     estimates = _estimates(keys, values, sd * scales, half, held, groups)
     jn = jac / np.where(np.linalg.norm(jac, axis=0) > 0, np.linalg.norm(jac, axis=0), 1.0)
@@ -586,7 +670,7 @@ def identify(model: Model, measured: Mapping[str, np.ndarray], keys: Sequence[Fi
         weights=weights, noise_runs=noise.count if noise else 0)
 
 
-def _screen(prob: _Problem, sig0: Mapping[str, np.ndarray], dev0: Mapping[str, np.ndarray],
+def _screen(prob: _Problem, sig0: Mapping[str, np.ndarray], dev0: _NoiseSummary,
             initial: Mapping[str, np.ndarray], runs: int
             ) -> tuple[dict[str, float], dict[int, str]]:
     """Before the fit, from the simulated noise at the start: the family weighting, and the
@@ -635,13 +719,15 @@ def _fit(prob: _Problem, z0: np.ndarray, bounds: tuple[np.ndarray, np.ndarray],
         return np.zeros(0), "no identifiable key to fit", True
     low, high = bounds[0][f], bounds[1][f]
     z = z0[f]
-    res = None
+    message, converged = "", False
     for _stage in range(2 if reweight else 1):
         budget = max(max_evaluations - prob.evaluate.count, 2 * (len(f) + 1))
-        res = least_squares(prob.fun, z, jac=lambda x: prob.jac_all(x, high)[0],
+        res = least_squares(prob.fun, z, jac=lambda x: prob.jac_all(x, high, False)[0],
                             bounds=(low, high), method="trf", x_scale=1.0,
                             max_nfev=max(budget // (len(f) + 1), 2), xtol=1e-6, ftol=1e-6)
-        z = res.x
+        # keep the outcome, not the result (its Jacobian and residual: a record's size each)
+        z, message, converged = res.x, str(res.message), bool(res.status > 0)
+        del res
         if not reweight:
             break
         pred = prob.evaluate([prob.values(z)])[0]
@@ -650,8 +736,7 @@ def _fit(prob: _Problem, z0: np.ndarray, bounds: tuple[np.ndarray, np.ndarray],
         prob.sigma = sigma
         if max(ratio) < REWEIGHT and min(ratio) > 1 / REWEIGHT:
             break
-    assert res is not None
-    return z, str(res.message), bool(res.status > 0)
+    return z, message, converged
 
 
 def _estimates(keys: Sequence[FitKey], values: np.ndarray, sd: np.ndarray, half: np.ndarray,
@@ -718,19 +803,25 @@ def _covariance(jac: np.ndarray, r: np.ndarray, measured: Mapping[str, np.ndarra
     return bread @ meat @ bread
 
 
-def _suggest(group: list[str], direction: np.ndarray, sig: Mapping[str, np.ndarray],
-             pred: Mapping[str, np.ndarray], jac: np.ndarray, measured: set[str]) -> str:
-    """Which unmeasured signals change along the group's null direction (so would separate it)."""
+def _changes(direction: np.ndarray, sig: Mapping[str, np.ndarray], jac: np.ndarray,
+             measured: set[str]) -> dict[str, float]:
+    """RMS change (its unit) of each unmeasured signal along a group's null `direction` (in
+    unit-column space of the residual Jacobian `jac`), for a unit change of its dominant key."""
     norms = np.linalg.norm(jac, axis=0)
     dz = direction / np.where(norms > 0, norms, 1.0)
     dz = dz / max(float(np.abs(dz).max()), 1e-300)  # a unit change of the dominant key
+    return {s: _rms(j @ dz) for s, j in sig.items() if s not in measured}
+
+
+def _suggest(group: list[str], changes: Mapping[str, float], pred: Mapping[str, np.ndarray]
+             ) -> str:
+    """Which unmeasured signals change along the group's null direction (`changes`, relative
+    to their size in `pred`), so would separate it."""
     effect = {}
-    for s, j in sig.items():
-        if s in measured:
-            continue
+    for s, change in changes.items():
         scale = _rms(pred[s] - np.mean(pred[s])) or _rms(pred[s])
         if scale > 0:
-            effect[s] = _rms(j @ dz) / scale
+            effect[s] = change / scale
     names = [s for s, e in sorted(effect.items(), key=lambda kv: -kv[1]) if e > SEPARATES]
     if len(group) == 1:
         head = f"{group[0]} has no effect on the measured signals"

@@ -5,7 +5,9 @@ response (loop-at-a-time sensitivity per channel); see maglev_twin.io.measuremen
 columns. Time series are fitted with the MuJoCo twin, frequency responses with the linear
 model. Writes DIR/calibrated.toml (the scenario with the estimates), DIR/identification.json
 and DIR/comparison.png; with --rrd a Rerun recording of the calibrated twin with the measured
-signals on the same panels.
+signals on the same panels. A time series holds at most 200 000 samples, samples x (keys + 1)
+at most 500 000, and no more than one sample per twin timestep on average; a frequency
+response at most 20 000 frequencies (README, Calibration: the memory they take).
 """
 
 from __future__ import annotations
@@ -93,8 +95,10 @@ def run(args: argparse.Namespace) -> int:
     check_outputs(*outputs)
     from ..io.identification_plot import plot_identification  # after the checks: seconds
     from ..io.progress import progress
-    from ..sim.calibration import calibrate, has_noise
+    from ..sim.calibration import calibrate, check_record, fit_keys, has_noise
 
+    if isinstance(data, TimeSeriesData):  # its length and rate against the twin, before work
+        check_record(scenario, data, len(fit_keys(scenario, args.fit)))
     noisy = isinstance(data, TimeSeriesData) and has_noise(scenario)
     total = args.max_evaluations + (2 * noise_runs if noisy else 0)
     with progress(total, "identify", not args.quiet, unit="run") as bar:

@@ -21,8 +21,10 @@ column and row.
 
 from __future__ import annotations
 
+import array
 import csv
 import difflib
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -73,6 +75,25 @@ class FrequencyData:
 
 MIN_SAMPLES = 3
 """Fewest samples (rows) a measurement may have."""
+MAX_SAMPLES = 200_000
+"""Most samples of a time series (10 s at 20 kHz, 0.4 s at the twin's 2 us step): identify
+holds every signal of the twin at every sample, a few kB a sample (README, Calibration)."""
+MAX_FREQUENCIES = 20_000
+"""Most frequencies of a frequency response: each model run evaluates the linear loop at every
+one (about 9 us each; 200 000 took 34 s for 18 runs)."""
+NPZ_BYTES_PER_SAMPLE = 2048
+"""Bytes of arrays a measurement .npz may hold per sample of MAX_SAMPLES (400 MiB), checked in
+the arrays' headers before any is read: a `simulate` timeseries.npz holds 616 a sample, so one
+of up to 3 x MAX_SAMPLES rows is read and refused by its count, one line naming the cap."""
+
+
+def _count(path: Path, name: str, n: int) -> None:
+    """Refuse more than MAX_SAMPLES samples ('t') or MAX_FREQUENCIES ('frequency_hz')."""
+    limit, what = ((MAX_FREQUENCIES, "frequencies") if name == "frequency_hz" else
+                   (MAX_SAMPLES, "samples"))
+    if n > limit:
+        raise ParameterError(f"{path}: column '{name}': {n} {what}, more than the {limit} "
+                             f"identify takes; decimate the record (or fit a part of it)")
 
 
 def read_measurement(path: str | Path) -> TimeSeriesData | FrequencyData:
@@ -88,7 +109,10 @@ def read_measurement(path: str | Path) -> TimeSeriesData | FrequencyData:
 
 
 def _read_npz(path: Path) -> TimeSeriesData | FrequencyData:
-    arrays = load_npz(path)
+    arrays = load_npz(path, MAX_SAMPLES * NPZ_BYTES_PER_SAMPLE)
+    axis = "frequency_hz" if "frequency_hz" in arrays else "t"
+    if axis in arrays:  # before any work per sample
+        _count(path, axis, arrays[axis].size)
     if "frequency_hz" in arrays:
         for key in ("channels", "s_measured"):
             if key not in arrays:
@@ -132,13 +156,31 @@ def series_block(path: Path, key: str, a: np.ndarray, n: int, width: int | None 
 def _read_csv(path: Path) -> TimeSeriesData | FrequencyData:
     try:
         with open(path, newline="", encoding="utf-8") as handle:
-            rows = list(csv.reader(handle))
-    except (OSError, UnicodeDecodeError) as exc:
+            # row by row into floats (8 B a cell; a row of text is kB), at most MAX_SAMPLES
+            rows = (r for r in csv.reader(handle) if r and any(c.strip() for c in r))
+            head = next(rows, None)
+            if head is None:
+                raise ParameterError(f"{path}: empty file, expected a header row")
+            header = [c.strip() for c in head]
+            frequency = _csv_header(path, header)
+            values = _csv_values(path, header, rows)
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise ParameterError(f"{path}: cannot read as CSV text ({exc})") from None
-    rows = [r for r in rows if r and any(c.strip() for c in r)]
-    if not rows:
-        raise ParameterError(f"{path}: empty file, expected a header row")
-    header = [c.strip() for c in rows[0]]
+    cols = {name: values[:, j] for j, name in enumerate(header)}
+    if not frequency:
+        return _time_series(path, cols.pop("t"), cols)
+    s = {}
+    for ch in CHANNELS:
+        re, im = cols.get(f"{ch}_re"), cols.get(f"{ch}_im")
+        if (re is None) != (im is None):
+            raise ParameterError(f"{path}: column '{ch}_re' needs '{ch}_im' and the reverse")
+        if re is not None and im is not None:
+            s[ch] = re + 1j * im
+    return _frequency(path, cols["frequency_hz"], s)
+
+
+def _csv_header(path: Path, header: list[str]) -> bool:
+    """Check the CSV header row; whether it is a frequency response's."""
     if len(set(header)) != len(header):
         dup = next(c for c in header if header.count(c) > 1)
         raise ParameterError(f"{path}: column '{dup}' appears twice")
@@ -153,34 +195,34 @@ def _read_csv(path: Path) -> TimeSeriesData | FrequencyData:
             close = difflib.get_close_matches(col, allowed, n=1)
             hint = f" (did you mean '{close[0]}'?)" if close else ""
             raise ParameterError(f"{path}: unknown column '{col}'{hint}")
-    values = np.empty((len(rows) - 1, len(header)))
-    for i, row in enumerate(rows[1:], start=2):
+    return frequency
+
+
+def _csv_values(path: Path, header: list[str], rows: Iterator[list[str]]) -> np.ndarray:
+    """The CSV's data rows (row 2 on) as floats (rows, columns); more than MAX_SAMPLES rows are
+    refused as soon as the next one is read."""
+    flat = array.array("d")
+    limit = MAX_FREQUENCIES if header[0] == "frequency_hz" else MAX_SAMPLES
+    for i, row in enumerate(rows, start=2):
+        if i - 1 > limit:
+            _count(path, header[0], i - 1)
         if len(row) != len(header):
             raise ParameterError(f"{path}: row {i} has {len(row)} fields, the header "
                                  f"{len(header)}")
         for j, cell in enumerate(row):
             try:
-                values[i - 2, j] = float(cell)
+                flat.append(float(cell))
             except ValueError:
                 raise ParameterError(f"{path}: column '{header[j]}', row {i}: not a number: "
                                      f"{cell.strip()!r}") from None
-    cols = {name: values[:, j] for j, name in enumerate(header)}
-    if not frequency:
-        return _time_series(path, cols.pop("t"), cols)
-    s = {}
-    for ch in CHANNELS:
-        re, im = cols.get(f"{ch}_re"), cols.get(f"{ch}_im")
-        if (re is None) != (im is None):
-            raise ParameterError(f"{path}: column '{ch}_re' needs '{ch}_im' and the reverse")
-        if re is not None and im is not None:
-            s[ch] = re + 1j * im
-    return _frequency(path, cols["frequency_hz"], s)
+    return np.array(flat, dtype=float).reshape(-1, len(header))
 
 
 def _axis(path: Path, name: str, x: np.ndarray, positive: bool) -> np.ndarray:
     x = np.asarray(x, dtype=float).ravel()
     if x.size < MIN_SAMPLES:
         raise ParameterError(f"{path}: {x.size} samples, at least {MIN_SAMPLES} needed")
+    _count(path, name, x.size)
     if not np.all(np.isfinite(x)):
         raise ParameterError(f"{path}: column '{name}': not finite at row "
                              f"{int(np.argmax(~np.isfinite(x))) + 2}")

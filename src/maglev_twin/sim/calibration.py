@@ -21,7 +21,7 @@ import copy
 import dataclasses
 import hashlib
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -43,7 +43,7 @@ from ..io.measurements import SIGNAL_FAMILIES, FrequencyData, TimeSeriesData
 from ..io.scenario import LAG_RESOLUTION, Scenario, scenario_from_dict, set_dotted
 from ..model.geometry import POSE
 from ..model.parameters import CHANNELS, ParameterError, Parameters, Spec
-from .batch import run_batch
+from .batch import map_runs, run_batch
 from .prediction import compared_samples, predict_currents, predictable, uniform_interval
 from .twin import RunResult
 
@@ -222,7 +222,7 @@ def twin_model(scenario: Scenario, keys: Sequence[str], t: np.ndarray, nthread: 
 
     def model(vectors: Sequence[np.ndarray]) -> list[dict[str, np.ndarray]]:
         scs = [build(v) for v in vectors]
-        out = [time_signals(r.timeseries, t) for r in run_batch(scs, nthread=nthread)]
+        out = map_runs(scs, lambda r: time_signals(r.timeseries, t), nthread=nthread)
         if currents is not None:
             for sig, sc in zip(out, scs, strict=True):
                 sig.update(currents.of(sc))
@@ -231,8 +231,9 @@ def twin_model(scenario: Scenario, keys: Sequence[str], t: np.ndarray, nthread: 
     return model
 
 
-NOISE_CHUNK = 8
-"""Noisy runs held in memory at once (a 0.15 s record's run is about 20 MB)."""
+NOISE_CHUNK = 4
+"""Noisy runs at once (two a thread); each run is reduced to its signals at the data's times
+as it ends, and the realisations are handed on one at a time (NoiseModel's generator)."""
 PREDICTION_STEP = 1e-3
 """Relative step of the currents' prediction derivative per realisation."""
 
@@ -250,21 +251,22 @@ def twin_noise_model(scenario: Scenario, keys: Sequence[str], t: np.ndarray,
         return None
     build = _builder(scenario, keys, t)
 
-    def model(values: np.ndarray, realisations: Sequence[int]) -> list[dict[str, np.ndarray]]:
+    def signals(run: RunResult) -> dict[str, np.ndarray]:
+        return time_signals(run.timeseries, t)
+
+    def model(values: np.ndarray, realisations: Sequence[int]
+              ) -> Iterator[dict[str, np.ndarray]]:
         base = build(values)
-        clean = time_signals(run_batch([base], nthread=nthread)[0].timeseries, t)
+        clean = map_runs([base], signals, nthread=nthread)[0]
         steps = _prediction_steps(values, base) if currents is not None else {}
-        out = []
         for start in range(0, len(realisations), NOISE_CHUNK):
             scs = [build(values, salt * REALISATIONS_PER_SALT + j)
                    for j in realisations[start:start + NOISE_CHUNK]]
-            for run in run_batch(scs, nthread=nthread):
-                sig = time_signals(run.timeseries, t)
+            for sig in map_runs(scs, signals, nthread=nthread):
                 dev = {s: sig[s] - clean[s] for s in clean}
                 if currents is not None:
                     dev.update(_current_deviations(currents, base, steps, sig, len(keys)))
-                out.append(dev)
-        return out
+                yield dev
 
     def _prediction_steps(values: np.ndarray, base: Scenario) -> dict[int, tuple[float,
                                                                                Scenario]]:
@@ -422,17 +424,14 @@ def calibrate(scenario: Scenario, data: TimeSeriesData | FrequencyData, keys: Se
     """Fit parameter `keys` of `scenario` to `data` (time series: the twin; frequency: the
     linear model); `signals` picks the measured signals used (default: all in `data`). A
     time series of a scenario that states sensor noise gets its weights, screening and
-    covariance from `noise_runs` noisy twin runs at the start and as many at the estimate."""
+    covariance from `noise_runs` noisy twin runs at the start and as many at the estimate.
+    A time series is checked against the scenario first (check_record: its end, its rate and
+    its size)."""
     noise = None
     fkeys = fit_keys(scenario, keys)
     names = [k.key for k in fkeys]
     if isinstance(data, TimeSeriesData):
-        end = scenario.simulation.duration
-        if data.t[-1] > end + scenario.simulation.timestep:  # each run would be stretched
-            raise ParameterError(
-                f"{data.source}: t: the samples run to {data.t[-1]:g} s, past the end of "
-                f"{scenario.source} ({end:g} s); t counts from the scenario's start (shift "
-                f"the record, or lengthen simulation.duration)")
+        check_record(scenario, data, len(fkeys))
         measured = _pick(data.signals, signals, data.source)
         currents = predicted_currents(scenario, data, list(measured))
         model = twin_model(scenario, names, data.t, nthread, currents)
@@ -451,6 +450,40 @@ def calibrate(scenario: Scenario, data: TimeSeriesData | FrequencyData, keys: Se
     return Calibration(result, calibrated, data, measured, axis)
 
 
+MAX_SAMPLE_KEYS = 500_000
+"""Most samples x (fitted keys + 1) of a time series: a Jacobian holds every signal of the
+twin (36) at every sample for every key, and one batch of evaluations the keys + 1 runs
+(measured 2026-12-24: roughly 2 + 1.2 x keys kB a sample; 100 000 samples and 4 keys peaked
+at 1.1-1.2 GB)."""
+
+
+def check_record(scenario: Scenario, data: TimeSeriesData, nkeys: int) -> None:
+    """Refuse (one line naming the file) a time series that runs past the scenario's end
+    (each run would be stretched), whose samples are finer on average than the twin's
+    timestep (it resolves nothing between its steps), or of more than MAX_SAMPLE_KEYS
+    samples x (nkeys + 1); before any run."""
+    n, dt = data.t.size, scenario.simulation.timestep
+    end = scenario.simulation.duration
+    if data.t[-1] > end + dt:
+        raise ParameterError(
+            f"{data.source}: t: the samples run to {data.t[-1]:g} s, past the end of "
+            f"{scenario.source} ({end:g} s); t counts from the scenario's start (shift "
+            f"the record, or lengthen simulation.duration)")
+    span = float(data.t[-1] - data.t[0])
+    if (n - 1) * dt > span * (1 + 1e-6):
+        most = math.floor(span / dt * (1 + 1e-6)) + 1
+        raise ParameterError(
+            f"{data.source}: t: {n} samples in {span:g} s, {span / (n - 1):.3g} s apart on "
+            f"average, finer than the twin's timestep {dt:g} s ({scenario.source}), which "
+            f"resolves nothing between its steps; decimate the record to at most {most} "
+            f"samples (one a step), or shorten simulation.timestep")
+    if n * (nkeys + 1) > MAX_SAMPLE_KEYS:
+        raise ParameterError(
+            f"{data.source}: t: {n} samples x ({nkeys} fitted keys + 1) is more than the "
+            f"{MAX_SAMPLE_KEYS} identify holds (every signal's Jacobian); decimate the "
+            f"record to {MAX_SAMPLE_KEYS // (nkeys + 1)} samples or fit fewer keys")
+
+
 def _pick(available: Mapping[str, np.ndarray], wanted: Sequence[str] | None, source: str
           ) -> dict[str, np.ndarray]:
     """The measured signals to fit: `wanted` names or families ('gap_*'), default all."""
@@ -466,7 +499,8 @@ def _pick(available: Mapping[str, np.ndarray], wanted: Sequence[str] | None, sou
     return out
 
 
-__all__ = ["RECORDED_AS", "Calibration", "FrequencyData", "PredictedCurrents", "TimeSeriesData",
-           "calibrate", "calibrated_run", "fit_keys", "frequency_model", "has_noise",
+__all__ = ["MAX_SAMPLE_KEYS", "RECORDED_AS", "Calibration", "FrequencyData",
+           "PredictedCurrents", "TimeSeriesData", "calibrate", "calibrated_run",
+           "check_record", "fit_keys", "frequency_model", "has_noise",
            "measured_timeseries", "predicted_currents", "scenario_with", "sensitivity",
            "time_signals", "twin_model", "twin_noise_model"]
