@@ -4,7 +4,9 @@ real and its dt is named as the file's, and a run's series must have the shapes 
 writes. Each is one line, exit 2, nothing written."""
 
 import io
+import re
 import shutil
+import warnings
 import zipfile
 from pathlib import Path
 
@@ -164,17 +166,21 @@ def test_controller_file_matrices_must_be_real(tmp_path: Path,
 
 
 @pytest.mark.parametrize(("key", "change", "needle"), [
-    ("current", lambda a: a[:, :3], "'current' has shape ({n}, 3), expected ({n}, 6) numbers"),
-    ("pose", lambda a: a[:, :5], "'pose' has shape ({n}, 5), expected ({n}, 6) numbers"),
+    ("current", lambda a: a[:, :3], "'current' has shape ({n}, 3), expected ({n}, 6) real numbers"),
+    ("pose", lambda a: a[:, :5], "'pose' has shape ({n}, 5), expected ({n}, 6) real numbers"),
     ("force", lambda a: np.vstack([a, a[:1]]),
-     "'force' has shape ({n1}, 6), expected ({n}, 6) numbers"),
+     "'force' has shape ({n1}, 6), expected ({n}, 6) real numbers"),
     ("motor_force", lambda a: np.column_stack([a, a]),
-     "'motor_force' has shape ({n}, 2), expected ({n},) numbers"),
-    ("x_reference", lambda a: a[1:], "'x_reference' has shape ({n_1},), expected ({n},) numbers"),
+     "'motor_force' has shape ({n}, 2), expected ({n},) real numbers"),
+    ("x_reference", lambda a: a[1:],
+     "'x_reference' has shape ({n_1},), expected ({n},) real numbers"),
     ("pose_names", lambda a: a[::-1], "'pose_names' is ['omega', 'beta'"),
+    ("current", lambda a: a + 0j, "'current' holds complex128 values, expected ({n}, 6) real "
+     "numbers"),
+    ("pose", lambda a: a > 0, "'pose' holds bool values, expected ({n}, 6) real numbers"),
     ("t", lambda a: a.reshape(-1, 2), "'t' has shape ({h}, 2), expected (n,) numbers"),
 ], ids=["current", "pose", "force-rows", "motor-columns", "x-reference-rows", "pose-names",
-        "t-2d"])
+        "current-complex", "pose-bool", "t-2d"])
 def test_plot_refuses_series_of_the_wrong_shape(tmp_path: Path, run_dir: Path,
                                                 capsys: pytest.CaptureFixture[str], key: str,
                                                 change, needle: str) -> None:
@@ -240,3 +246,55 @@ def test_a_transfer_functions_own_dt_is_named_when_off_the_step_or_longer_than_t
 def test_a_bad_file_dt_names_the_file_member(tmp_path: Path, capsys: pytest.CaptureFixture[str],
                                              dt: np.ndarray, needle: str) -> None:
     check_one_line(capsys, main(["modes", str(law_scenario(tmp_path, law(dt=dt)))]), needle)
+
+
+def _npy(array: np.ndarray) -> bytes:
+    """The .npy bytes of `array`."""
+    buffer = io.BytesIO()
+    np.save(buffer, array)
+    return buffer.getvalue()
+
+
+@pytest.mark.parametrize(("members", "why"), [
+    ([("A.npy", _npy(np.eye(3))), ("A.npy", _npy(np.eye(2)))], "member 'A' is there twice)"),
+    ([("A.npy", _npy(np.eye(2))), ("junk.bin", b"x" * 100)],
+     "member 'junk.bin': not a .npy array)"),
+    ([("A.npy", _npy(np.eye(2)).replace(b"'descr': '<f8'", b"'descr': nope"))],
+     "member 'A': its .npy header is malformed)"),
+    (None, "not a zip archive)"),
+], ids=["duplicate", "not-npy", "malformed-header", "text"])
+def test_odd_npz_files_are_one_plain_line(tmp_path: Path, members, why) -> None:
+    """A member twice (numpy keeps the last, which the header check had not seen), a member
+    that is no .npy array (its message was wrapped twice), a malformed header (numpy's text
+    quoted an AST node) and a text file (numpy calls it pickled data)."""
+    path = tmp_path / "law.npz"
+    if members is None:
+        path.write_text("hello")
+    else:
+        with warnings.catch_warnings(), zipfile.ZipFile(path, "w") as archive:
+            warnings.simplefilter("ignore")  # zipfile warns of the duplicate name
+            for name, data in members:
+                archive.writestr(name, data)
+    with pytest.raises(ParameterError) as err:
+        load_npz(path)
+    assert str(err.value) == f"{path}: not a readable .npz file ({why}"
+
+
+@pytest.mark.parametrize(("table", "needle"), [
+    ({"kind": "state_space", "file": "law.npz", "dt": 3e-6},
+     "controller.dt: 3e-06 s, but controller.file[dt] is 1e-05 s: give one of them"),
+    ({"kind": "state_space", "file": "law.npz", "sample_time": 2e-5},
+     "controller.file[dt]: 1e-05 s, but controller.sample_time is 2e-05 s"),
+    ({"kind": "transfer_function", "vertical": {"num": [1.0], "den": [1.0, -0.5], "dt": 1e-5},
+      "lateral": {"num": [1.0], "den": [1.0, -0.5], "dt": 2e-5}},
+     "controller.lateral.dt: 2e-05 s, but controller.vertical.dt is 1e-05 s"),
+    ({"kind": "transfer_function", "vertical": {"num": [1.0], "den": [1.0, 1.0]},
+      "lateral": {"num": [1.0], "den": [1.0, -0.5], "dt": 1e-5}},
+     "controller.vertical: no dt, but controller.lateral.dt is 1e-05 s"),
+])
+def test_conflicting_sample_times_name_both_keys(tmp_path: Path, table, needle) -> None:
+    """A law's own dt against another's or against controller.sample_time: refused naming
+    the keys (a table dt beside a file's was ignored; the others said only "controller")."""
+    write_npz(tmp_path / "law.npz", **law(dt=np.array(1e-5)))
+    with pytest.raises(ParameterError, match=re.escape(needle)):
+        controller_from_dict(table, Parameters(), {}, tmp_path, timestep=1e-6, duration=1.0)

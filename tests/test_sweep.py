@@ -363,10 +363,11 @@ GRID_OF_1E24 = "".join(f"'parameters.control.{k}' = {list(range(1, 1001))}\n" fo
      "[montecarlo.keys.'parameters.table.mass']\ndistribution = 'normal'\nmean = 11.0\n"
      "std = 30.0\n", "parameters.table.mass: must be in [0.1"),
     ("[sweep]\nscenario = 'S'\n[grid]\n" + GRID_OF_1E24,
-     "grid: 1e+24 points (1000 x 1000 x 1000 x 1000 x 1000 x 1000 x 1000 x 1000), at most 1e+09"),
+     f"grid: {10**24} points (1000 x 1000 x 1000 x 1000 x 1000 x 1000 x 1000 x 1000), at most "
+     "1000000000"),
     ("[sweep]\nscenario = 'S'\n[montecarlo]\nsamples = 10000000000\n"
      "[montecarlo.keys.'parameters.table.mass']\ndistribution = 'normal'\nmean = 11.0\n"
-     "std = 0.1\n", "montecarlo.samples: 1e+10, at most 1e+09"),
+     "std = 0.1\n", "montecarlo.samples: 10000000000, at most 1000000000"),
     ("[sweep]\nscenario = 'S'\nchunk_size = 1000000\n[grid]\n'a.b' = [1]\n",
      "sweep.chunk_size: 1000000, at most 100000"),
 ])

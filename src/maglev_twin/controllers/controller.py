@@ -46,9 +46,9 @@ DISCRETISATIONS = ("zoh", "tustin")
 ANTI_WINDUP = ("conditional", "none")
 MAX_STATES = 256
 """Most states a controller may have: its loop's frequency responses (margins, frequency,
-tuning) cost O(n^3) a point, about 45 s for `margins` and 55 s for `frequency` at 252
-controller states on the dense route (2026-12-24, 2-core AMD EPYC), and a twin step grows as
-the states' square. An LQG over the 34-state plant needs 34."""
+tuning) cost O(n^3) a point, 30-75 s for `margins` and 40-180 s for `frequency` near 256
+states (2026-12-24, 2-core AMD EPYC), and a twin step grows as the states' square. An LQG
+over the 34-state plant needs 34."""
 
 
 @dataclass(frozen=True, eq=False)

@@ -31,6 +31,7 @@ The older ``[simulation]`` keys ``controller_rate = "digital"``, ``controller_sa
 from __future__ import annotations
 
 import difflib
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import fields
 from pathlib import Path
@@ -276,6 +277,7 @@ def controller_from_dict(raw: Any, params: Parameters, legacy: Mapping[str, Any]
     for key in table:
         if _owner(key) not in (None, kind):
             raise _not_this_kind(key, kind)
+    _check_law_rates(table, options, kind, mimo, dt_key)
     if kind == "pid":
         ctl = pid_from_parameters(params, **options)
     elif kind == "modal":
@@ -286,6 +288,36 @@ def controller_from_dict(raw: Any, params: Parameters, legacy: Mapping[str, Any]
         ctl = from_lti(mimo, "state_space", **options)
     _check_rate(ctl, _sample_time_key(table, legacy, dt_key), timestep, duration)
     return ctl
+
+
+def _check_law_rates(table: Mapping[str, Any], options: Mapping[str, Any], kind: str,
+                     mimo: control.StateSpace | None, dt_key: str) -> None:
+    """The laws' own sample times (a dt in a law's table, or a state_space file's) agree with
+    each other and with controller.sample_time, and every law has one if any has: refused
+    naming the two keys that differ."""
+    if kind == "state_space":
+        rates = [(dt_key, float(mimo.dt))] if mimo is not None and mimo.dt else []
+        if "dt" in table and dt_key != "controller.dt":
+            file_dt = rates[0][1] if rates else 0.0
+            if not math.isclose(float(table["dt"]), file_dt, rel_tol=1e-9):
+                raise ParameterError(f"controller.dt: {table['dt']:g} s, but {dt_key} is "
+                                     f"{file_dt:g} s: give one of them")
+    else:
+        laws = [(key, law) for key, law in _law_tables(table)
+                if kind == "modal" or not key.startswith("controller.modes.")]
+        rates = [(f"{key}.dt", float(law["dt"])) for key, law in laws if "dt" in law]
+        if rates and len(rates) < len(laws) and kind == "transfer_function":
+            analog = next(key for key, law in laws if "dt" not in law)
+            raise ParameterError(f"{analog}: no dt, but {rates[0][0]} is {rates[0][1]:g} s: "
+                                 "every law is discrete or none is")
+    if "sample_time" in options:
+        key = ("controller.sample_time" if "sample_time" in table
+               else "simulation.controller_sample_steps")
+        rates = [(key, float(options["sample_time"])), *rates]
+    for key, dt in rates[1:]:
+        if not math.isclose(dt, rates[0][1], rel_tol=1e-9):
+            raise ParameterError(f"{key}: {dt:g} s, but {rates[0][0]} is {rates[0][1]:g} s: "
+                                 "a controller has one sample time")
 
 
 def _sample_time_key(table: Mapping[str, Any], legacy: Mapping[str, Any], dt_key: str) -> str:

@@ -507,32 +507,49 @@ def _size(nbytes: int) -> str:
     return f"{nbytes / 2**10:.3g} kiB"
 
 
+def _npy_header(path: Path, archive: zipfile.ZipFile, info: zipfile.ZipInfo, name: str
+                ) -> tuple[tuple[int, ...], np.dtype]:
+    """(shape, dtype) from the .npy header of member `info` (named `name`) of the npz at
+    `path`; a ParameterError saying why the member is no readable .npy array."""
+    def refused(why: str) -> ParameterError:
+        return ParameterError(f"{path}: not a readable .npz file (member {name!r}: {why})")
+
+    try:
+        with archive.open(info) as member:
+            try:
+                version = np.lib.format.read_magic(member)
+            except ValueError:
+                raise refused("not a .npy array") from None
+            readers = {(1, 0): np.lib.format.read_array_header_1_0,
+                       (2, 0): np.lib.format.read_array_header_2_0}
+            if version not in readers:
+                raise refused(f".npy format version {version[0]}.{version[1]}, expected 1.0 "
+                              "or 2.0")
+            try:
+                shape, _, dtype = readers[version](member)
+            except (ValueError, SyntaxError, TypeError):  # numpy quotes the bad header's AST
+                raise refused("its .npy header is malformed") from None
+    except ParameterError:
+        raise
+    except (OSError, EOFError, zipfile.BadZipFile) as exc:
+        raise refused(str(exc)) from None
+    return shape, dtype
+
+
 def _check_npz_headers(path: Path, archive: zipfile.ZipFile, max_bytes: int) -> None:
     """Read the .npy header of every member of the npz `archive` (at `path`) and refuse, with
     a ParameterError naming the file and member, one that is not a .npy array, holds Python
     objects, or brings the bytes the arrays declare (shape x item size) beyond `max_bytes`;
     no array data are read."""
     total = 0
+    seen: set[str] = set()
     for info in archive.infolist():
         name = info.filename.removesuffix(".npy")
-        try:
-            with archive.open(info) as member:
-                try:
-                    version = np.lib.format.read_magic(member)
-                except ValueError:
-                    raise ParameterError(f"{path}: not a readable .npz file (member {name!r} "
-                                         "is not a .npy array)") from None
-                if version == (1, 0):
-                    shape, _, dtype = np.lib.format.read_array_header_1_0(member)
-                elif version == (2, 0):
-                    shape, _, dtype = np.lib.format.read_array_header_2_0(member)
-                else:
-                    raise ParameterError(f"{path}: not a readable .npz file (member {name!r}: "
-                                         f".npy format version {version[0]}.{version[1]}, "
-                                         "expected 1.0 or 2.0)")
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-            raise ParameterError(f"{path}: not a readable .npz file (member {name!r}: "
-                                 f"{exc})") from None
+        if name in seen:  # numpy would keep the last, unseen by this check
+            raise ParameterError(f"{path}: not a readable .npz file (member {name!r} is "
+                                 "there twice)")
+        seen.add(name)
+        shape, dtype = _npy_header(path, archive, info, name)
         if dtype.hasobject:
             raise ParameterError(f"{path}: {name}: expected numbers, got an array of Python "
                                  f"objects ({dtype}: pickled data, which is not read)")
@@ -553,9 +570,14 @@ def load_npz(path: Path, max_bytes: int = NPZ_MAX_BYTES) -> dict[str, np.ndarray
     "<path>: <name>: declares shape ..." where the arrays' headers declare more than
     `max_bytes` bytes together (checked before any array is read)."""
     try:
-        data = np.load(path, allow_pickle=False)
+        with open(path, "rb") as f:
+            magic = f.read(6)
+        data = np.load(path, allow_pickle=False) if magic.startswith((b"PK", b"\x93NUMPY")) \
+            else None
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
         raise ParameterError(f"{path}: not a readable .npz file ({exc})") from None
+    if data is None:  # numpy takes anything else for a pickle
+        raise ParameterError(f"{path}: not a readable .npz file (not a zip archive)")
     if not isinstance(data, np.lib.npyio.NpzFile):
         raise ParameterError(f"{path}: not a readable .npz file (a single array, not an npz "
                              "archive of named arrays)")

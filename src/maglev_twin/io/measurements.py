@@ -147,9 +147,11 @@ def series_block(path: Path, key: str, a: np.ndarray, n: int, width: int | None 
     numbers, or (n,) if width is None; else a ParameterError naming the file, key and shapes."""
     a = np.asarray(a)
     shape = (n,) if width is None else (n, width)
-    if a.shape != shape or not np.issubdtype(a.dtype, np.number):
-        raise ParameterError(f"{path}: '{key}' has shape {a.shape}, expected "
-                             f"({', '.join(map(str, shape))}{',' * (width is None)}) numbers")
+    wanted = f"({', '.join(map(str, shape))}{',' * (width is None)}) real numbers"
+    if a.shape != shape:
+        raise ParameterError(f"{path}: '{key}' has shape {a.shape}, expected {wanted}")
+    if a.dtype.kind not in "iuf":  # complex, bool, text: not a measured signal
+        raise ParameterError(f"{path}: '{key}' holds {a.dtype} values, expected {wanted}")
     return a.astype(float)
 
 

@@ -326,7 +326,7 @@ def _montecarlo(raw: Any, where: str) -> tuple[tuple[str, ...], int, int,
                              "(valid: samples, seed, keys)")
     samples = _whole(f"{where}.samples", raw.get("samples", 0), 1)
     if samples > MAX_POINTS:
-        raise ParameterError(f"{where}.samples: {samples:.3g}, at most {MAX_POINTS:.0e}")
+        raise ParameterError(f"{where}.samples: {samples}, at most {MAX_POINTS}")
     seed = _whole(f"{where}.seed", raw.get("seed", 0), 0)
     specs = raw.get("keys", {})
     if not isinstance(specs, Mapping) or not specs:
@@ -442,8 +442,8 @@ def load_sweep(path: str | Path, upfront_points: int = UPFRONT_POINTS) -> Sweep:
             points = math.prod(len(a) for a in axes)
             if points > MAX_POINTS:
                 sizes = " x ".join(str(len(a)) for a in axes)
-                raise ParameterError(f"grid: {points:.3g} points ({sizes}), at most "
-                                     f"{MAX_POINTS:.0e}")
+                raise ParameterError(f"grid: {points} points ({sizes}), at most "
+                                     f"{MAX_POINTS}")
             rule: dict[str, Any] = {"axes": axes, "kinds": tuple(_value_kind(a) for a in axes)}
         else:
             keys, samples, seed, distributions = _montecarlo(data["montecarlo"], "montecarlo")
