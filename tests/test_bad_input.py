@@ -208,7 +208,7 @@ def _npz(**members: bytes | np.ndarray) -> bytes:
     (b"PK\x03\x04", "not a readable .npz file"),
     (b"not a zip at all", "not a readable .npz file"),
     (_bare_npy(), "a single array, not an npz archive"),  # was a TypeError traceback
-    (_npz(t=b"garbage"), "member 't' is not a .npy array"),  # an AttributeError
+    (_npz(t=b"garbage"), "member 't': not a .npy array"),  # an AttributeError
     (_npz(**{"t.npy": np.array(["a", "b"]), "A.npy": np.array(["a"])}),
      "expected numbers, got an array of <U1"),  # a ValueError in identify and plot
 ], ids=["empty", "truncated", "garbage", "bare-npy", "raw-member", "text-array"])

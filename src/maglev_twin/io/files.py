@@ -589,8 +589,8 @@ def load_npz(path: Path, max_bytes: int = NPZ_MAX_BYTES) -> dict[str, np.ndarray
             raise ParameterError(f"{path}: not a readable .npz file ({exc})") from None
     for name, value in arrays.items():
         if not isinstance(value, np.ndarray):
-            raise ParameterError(f"{path}: not a readable .npz file (member {name!r} is not "
-                                 "a .npy array)")
+            raise ParameterError(f"{path}: not a readable .npz file (member {name!r}: not a "
+                                 ".npy array)")
         if name not in LABEL_ARRAYS and value.dtype.kind not in "biufc":
             raise ParameterError(f"{path}: {name}: expected numbers, got an array of "
                                  f"{value.dtype}")
