@@ -144,6 +144,15 @@ def _check_creatable(option: str, folder: Path) -> None:
         raise OutputError(f"{option}: cannot write in {base}: {reason}")
 
 
+def _fs_stats(path: Path) -> os.statvfs_result | None:
+    """statvfs of the file system holding the existing `path`, or None where it cannot be
+    told."""
+    try:
+        return os.statvfs(path)
+    except OSError:
+        return None
+
+
 def _free_bytes(st: os.statvfs_result) -> int:
     """Bytes this user can still write on the file system `st` describes."""
     return (st.f_bfree if os.geteuid() == 0 else st.f_bavail) * st.f_frsize
@@ -155,9 +164,8 @@ def _check_free(option: str, folder: Path, min_free_bytes: int, inodes: int) -> 
     if min_free_bytes <= 0 and inodes <= 0:
         return
     home = _nearest_existing(folder)
-    try:
-        st = os.statvfs(home)
-    except OSError:
+    st = _fs_stats(home)
+    if st is None:
         return
     free = _free_bytes(st)
     free_inodes = st.f_ffree if os.geteuid() == 0 else st.f_favail
@@ -365,11 +373,8 @@ def _remove_folders(created: list[Path]) -> None:
 
 def _no_space_left(folder: Path) -> bool:
     """True if the file system holding `folder` has no free block left for this user."""
-    try:
-        st = os.statvfs(_nearest_existing(folder))
-    except OSError:
-        return False
-    return _free_bytes(st) == 0
+    st = _fs_stats(_nearest_existing(folder))
+    return st is not None and _free_bytes(st) == 0
 
 
 def _restated(path: Path, problem: str, tmp: Path | None, target: Path) -> WriteError:
@@ -529,8 +534,6 @@ def _npy_header(path: Path, archive: zipfile.ZipFile, info: zipfile.ZipInfo, nam
                 shape, _, dtype = readers[version](member)
             except (ValueError, SyntaxError, TypeError):  # numpy quotes the bad header's AST
                 raise refused("its .npy header is malformed") from None
-    except ParameterError:
-        raise
     except (OSError, EOFError, zipfile.BadZipFile) as exc:
         raise refused(str(exc)) from None
     return shape, dtype
