@@ -277,7 +277,8 @@ def controller_from_dict(raw: Any, params: Parameters, legacy: Mapping[str, Any]
     for key in table:
         if _owner(key) not in (None, kind):
             raise _not_this_kind(key, kind)
-    _check_law_rates(table, options, kind, mimo, dt_key)
+    sample_key = _sample_time_key(table, legacy, dt_key)
+    _check_law_rates(table, options, kind, mimo, dt_key, sample_key)
     if kind == "pid":
         ctl = pid_from_parameters(params, **options)
     elif kind == "modal":
@@ -286,15 +287,15 @@ def controller_from_dict(raw: Any, params: Parameters, legacy: Mapping[str, Any]
         ctl = from_lti(systems, "transfer_function", **options)
     else:
         ctl = from_lti(mimo, "state_space", **options)
-    _check_rate(ctl, _sample_time_key(table, legacy, dt_key), timestep, duration)
+    _check_rate(ctl, sample_key, timestep, duration)
     return ctl
 
 
 def _check_law_rates(table: Mapping[str, Any], options: Mapping[str, Any], kind: str,
-                     mimo: control.StateSpace | None, dt_key: str) -> None:
+                     mimo: control.StateSpace | None, dt_key: str, sample_key: str) -> None:
     """The laws' own sample times (a dt in a law's table, or a state_space file's) agree with
-    each other and with controller.sample_time, and every law has one if any has: refused
-    naming the two keys that differ."""
+    each other and with the sample time of options (set by `sample_key`), and every law has
+    one if any has: refused naming the two keys that differ."""
     if kind == "state_space":
         rates = [(dt_key, float(mimo.dt))] if mimo is not None and mimo.dt else []
         if "dt" in table and dt_key != "controller.dt":
@@ -310,10 +311,8 @@ def _check_law_rates(table: Mapping[str, Any], options: Mapping[str, Any], kind:
             analog = next(key for key, law in laws if "dt" not in law)
             raise ParameterError(f"{analog}: no dt, but {rates[0][0]} is {rates[0][1]:g} s: "
                                  "every law is discrete or none is")
-    if "sample_time" in options:
-        key = ("controller.sample_time" if "sample_time" in table
-               else "simulation.controller_sample_steps")
-        rates = [(key, float(options["sample_time"])), *rates]
+    if "sample_time" in options:  # sample_key: controller.sample_time or the [simulation] keys
+        rates = [(sample_key, float(options["sample_time"])), *rates]
     for key, dt in rates[1:]:
         if not math.isclose(dt, rates[0][1], rel_tol=1e-9):
             raise ParameterError(f"{key}: {dt:g} s, but {rates[0][0]} is {rates[0][1]:g} s: "
