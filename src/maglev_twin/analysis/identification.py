@@ -582,11 +582,12 @@ def identify(model: Model, measured: Mapping[str, np.ndarray], keys: Sequence[Fi
     bounds = (np.array([k.low for k in keys]) / scales, np.array([k.high for k in keys]) / scales)
     initial = evaluate([prob.values(z0)])[0]
     prob.sigma = signal_sigmas(initial, measured)
+    jac0, sig0 = prob.jac_all(z0, bounds[1])
     dev0 = _NoiseSummary()
     if noise is not None:  # the signals' Jacobian needs no weights; the residual's does
-        dev0 = noise.deviations(prob.values(z0), 0, prob.jac_all(z0, bounds[1])[1])
+        dev0 = noise.deviations(prob.values(z0), 0, sig0)
         prob.sigma = _noise_sigmas(dev0, list(measured))
-    jac0, sig0 = prob.jac_all(z0, bounds[1])  # the evaluations are cached
+        jac0 = prob.jac_all(z0, bounds[1], signals=False)[0]  # the evaluations are cached
     groups, dirs = _groups(jac0, None)
     held = sorted({k for g in groups for k in g[1:]} | {g[0] for g in groups if len(g) == 1})
     prob.free = [k for k in range(p) if k not in held]
